@@ -1,0 +1,41 @@
+#!/usr/bin/env bash
+# The whole test suite on a fresh Debian machine (root): installs what it needs, then
+# runs pytest on Python 3.11 with numpy 1.26 (as inside Blender 5.0 and the LTS
+# releases) and, where a Python 3.13 exists, again on 3.13 with numpy 2 (Blender 5.1+).
+# Extra arguments go to pytest.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+if ! command -v cc >/dev/null 2>&1; then  # the fused C kernel is built at install
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends build-essential
+fi
+
+find_python313() {
+    local candidate
+    for candidate in "$(command -v python3.13 || true)" /root/.pyenv/versions/3.13*/bin/python3.13 \
+        /usr/local/bin/python3.13 /usr/bin/python3.13; do
+        if [ -n "$candidate" ] && [ -x "$candidate" ] &&
+            "$candidate" -c 'import sys; assert sys.version_info[:2] == (3, 13)' 2>/dev/null; then
+            echo "$candidate"
+            return 0
+        fi
+    done
+    return 1
+}
+
+run_suite() {
+    local python=$1 numpy_spec=$2 venv=$3
+    shift 3
+    echo "== $("$python" --version) with $numpy_spec in $venv"
+    "$python" -m venv "$venv"
+    "$venv/bin/python" -m pip install -q --upgrade pip
+    "$venv/bin/python" -m pip install -q -e ".[dev]" "$numpy_spec"
+    HAARVOL_STRICT_SKIPS=1 "$venv/bin/python" -m pytest "$@"
+}
+
+run_suite python3 "numpy>=1.26,<2" .venv-test-py311 "$@"
+if python313=$(find_python313); then
+    run_suite "$python313" "numpy>=2.2" .venv-test-py313 "$@"
+else
+    echo "== no Python 3.13 on this machine: the numpy 2 run is left out"
+fi
