@@ -52,12 +52,12 @@ def _format_table(figures: list[LevelFigures], raw_nbytes: int, voxels: int) -> 
 
 
 def _transform(args: argparse.Namespace) -> int:
-    from .io.registry import load_volume
+    from .io.registry import open_volume
 
-    volume = load_volume(args.source)
-    data = np.asarray(volume.data)
+    volume = open_volume(args.source)
+    data = volume[...]
     levels = max_levels(data.shape) if args.levels is None else args.levels
-    print(f"source: {volume.source}")
+    print(f"source: {args.source} ({volume.source.format})")
     print(f"shape (z, y, x): {data.shape}  dtype: {data.dtype}  spacing (dz, dy, dx): {volume.spacing}")
     print(f"levels: {levels}  mode: {args.mode}  kernel: {'compiled' if compiled_kernel_available() else 'numpy'}")
     start = time.perf_counter()

@@ -1,50 +1,72 @@
-"""Open any supported volume source by path, in haarvol's ``(z, y, x)`` order."""
+"""Open any supported volume source by path as a lazy ``(z, y, x[, c])`` proxy."""
 
 from __future__ import annotations
 
 import re
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError, InvalidInputError
+from ..errors import FormatError
 from ..phantom import shepp_logan
-from .nifti import read_nifti
+from ..source import ArraySource, VolumeProxy, VolumeSource
 
-__all__ = ["LoadedVolume", "load_volume"]
+__all__ = ["open_volume", "open_source", "READ_FORMATS"]
 
 _PHANTOM = re.compile(r"phantom:(\d+)(?:x(\d+)x(\d+))?$")
 
+READ_FORMATS = (
+    ".vols / .volb / .volc (SDSC VOL v1)",
+    ".hdr (Mesh Viewer header + raw data)",
+    ".nii / .nii.gz (NIfTI-1)",
+    ".npy (memory-mapped)",
+    ".tif / .tiff (multi-page TIFF stack, one page per slice; needs haarvol[io])",
+    "a folder of DICOM files (one series; needs haarvol[io])",
+    "phantom:N or phantom:ZxYxX (the synthetic CT phantom)",
+)
 
-@dataclass(frozen=True)
-class LoadedVolume:
-    """A whole volume in memory with its spacing and where it came from."""
 
-    data: np.ndarray
-    spacing: tuple[float, ...]
-    source: str
-
-
-def load_volume(source: str | Path) -> LoadedVolume:
-    """Load ``.nii``/``.nii.gz``, ``.npy`` or ``phantom:N`` (``phantom:ZxYxX``) whole."""
+def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSource:
+    """The :class:`VolumeSource` for a path (or ``phantom:N``), chosen by its name."""
     text = str(source)
     match = _PHANTOM.match(text)
     if match:
         z = int(match.group(1))
         shape = (z, int(match.group(2)), int(match.group(3))) if match.group(2) else (z, z, z)
-        return LoadedVolume(shepp_logan(shape), (1.0, 1.0, 1.0), text)
+        return ArraySource(shepp_logan(shape), format="phantom", name=text)
     path = Path(text)
     if not path.exists():
-        raise FormatError(f"{path}: no such file")
+        raise FormatError(f"{path}: no such file or folder")
     name = path.name.lower()
+    if path.is_dir():
+        from .dicom import open_dicom_series
+
+        return open_dicom_series(path)
+    if name.endswith((".vols", ".volb", ".volc")):
+        from .vol import open_vol
+
+        return open_vol(path, budget=budget)
+    if name.endswith(".hdr"):
+        from .hdr import open_hdr
+
+        return open_hdr(path, budget=budget)
     if name.endswith((".nii", ".nii.gz")):
-        volume = read_nifti(path)
-        return LoadedVolume(volume.data, volume.spacing, text)
+        from .nifti import open_nifti
+
+        return open_nifti(path, budget=budget)
     if name.endswith(".npy"):
         try:
             data = np.load(path, mmap_mode="r", allow_pickle=False)
         except (ValueError, OSError) as exc:
             raise FormatError(f"{path}: not a readable .npy file: {exc}") from exc
-        return LoadedVolume(data, (1.0,) * data.ndim, text)
-    raise InvalidInputError(f"{path}: unknown volume format; expected .nii, .nii.gz, .npy or phantom:N")
+        return ArraySource(data, format="npy", name=str(path))
+    if name.endswith((".tif", ".tiff")):
+        from .stack import open_tiff_stack
+
+        return open_tiff_stack(path)
+    raise FormatError(f"{path}: unknown volume format; haarvol reads: " + "; ".join(READ_FORMATS))
+
+
+def open_volume(source: str | Path, *, budget: int | None = None) -> VolumeProxy:
+    """Open any supported source lazily; slicing the proxy reads only what it needs."""
+    return VolumeProxy(open_source(source, budget=budget))

@@ -11,21 +11,27 @@ import numpy as np
 import pytest
 
 from haarvol.errors import FormatError
-from haarvol.io import read_nifti
+from haarvol.io.nifti import open_nifti
+from haarvol.source import VolumeProxy
+
+
+def read_nifti(path):
+    return VolumeProxy(open_nifti(path))
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.nii.gz"
 NIBABEL_DATA = Path(nibabel.__file__).parent / "tests" / "data"
 
 
-@pytest.mark.parametrize("path", [SAMPLE, NIBABEL_DATA / "anatomical.nii", NIBABEL_DATA / "example4d.nii.gz"])
+@pytest.mark.parametrize("path", [SAMPLE, NIBABEL_DATA / "anatomical.nii"])
 def test_matches_nibabel_in_zyx_order(path: Path) -> None:
     ours = read_nifti(path)
     image = nibabel.load(path)
     theirs = np.asanyarray(image.dataobj.get_unscaled())
-    # nibabel indexes (x, y, z[, t]); haarvol is C-ordered with x fastest: (..., z, y, x)
-    assert ours.data.shape == tuple(reversed(theirs.shape))
-    assert ours.data.dtype == image.get_data_dtype()
-    np.testing.assert_array_equal(ours.data, theirs.transpose())
+    # nibabel indexes (x, y, z); haarvol is C-ordered with x fastest: (z, y, x)
+    assert ours.shape == tuple(reversed(theirs.shape))
+    assert ours.dtype == image.get_data_dtype().newbyteorder("=")
+    np.testing.assert_array_equal(ours[...], theirs.transpose())
+    np.testing.assert_array_equal(ours[3:9, ::-3, 5], theirs.transpose()[3:9, ::-3, 5])
     zooms = image.header.get_zooms()
     assert ours.spacing == tuple(float(z) for z in reversed(zooms[:3]))
 
@@ -36,9 +42,14 @@ def test_three_distinct_axis_lengths_keep_their_places(tmp_path: Path) -> None:
     path = tmp_path / "axes.nii.gz"
     nibabel.save(image, path)
     ours = read_nifti(path)
-    assert ours.data.shape == (3, 4, 5)
+    assert ours.shape == (3, 4, 5)
     assert ours.spacing == (2.0, 0.75, 0.5)
-    assert ours.data[2, 1, 4] == data[4, 1, 2]
+    assert ours[2, 1, 4] == data[4, 1, 2]
+
+
+def test_four_dimensional_data_is_refused() -> None:
+    with pytest.raises(FormatError, match=r"4-D data \(128, 96, 24, 2\); only 3-D"):
+        read_nifti(NIBABEL_DATA / "example4d.nii.gz")
 
 
 def _header(path: Path) -> bytearray:
@@ -80,5 +91,5 @@ def test_short_file_and_missing_file(tmp_path: Path) -> None:
     path.write_bytes(b"\x5c\x01\x00\x00")
     with pytest.raises(FormatError, match="header is 4 bytes, expected 348"):
         read_nifti(path)
-    with pytest.raises(FormatError, match="cannot open"):
+    with pytest.raises(FormatError, match="no such file"):
         read_nifti(tmp_path / "absent.nii")

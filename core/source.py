@@ -1,0 +1,306 @@
+"""Volume sources and the lazy array proxy over them.
+
+A source knows its shape, dtype, channels and spacing and can read one axis-aligned
+box of voxels. :class:`VolumeProxy` (in the spirit of nibabel's ``ArrayProxy``) adds
+numpy basic indexing on top and reads only the box the index needs. Everything is in
+haarvol's axis order: ``(z, y, x)``, plus a trailing channel axis for multi-channel
+sources; spacing is ``(dz, dy, dx)``.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from dataclasses import dataclass, field
+from typing import Any, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from .errors import FormatError, InvalidInputError
+from .paged import PagedFile
+
+__all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource"]
+
+
+@runtime_checkable
+class VolumeSource(Protocol):
+    """What every reader provides; ``read_box`` takes spatial ``(z, y, x)`` bounds."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    spacing: tuple[float, float, float]
+    channels: int
+    format: str
+    name: str
+
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray: ...
+
+    def close(self) -> None: ...
+
+
+class VolumeProxy:
+    """A lazy ``(z, y, x[, c])`` array over a :class:`VolumeSource`.
+
+    Supports integers, slices (any step) and ``...``; fancy (array/list/bool) indexing
+    is refused. ``np.asarray(proxy)`` reads everything.
+    """
+
+    def __init__(self, source: VolumeSource) -> None:
+        self.source = source
+
+    shape = property(lambda self: self.source.shape)
+    dtype = property(lambda self: self.source.dtype)
+    spacing = property(lambda self: self.source.spacing)
+    channels = property(lambda self: self.source.channels)
+    ndim = property(lambda self: len(self.source.shape))
+
+    @property
+    def nbytes(self) -> int:
+        return math.prod(self.shape) * self.dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __repr__(self) -> str:
+        return f"VolumeProxy({self.source.format} {self.source.name!r}, shape={self.shape}, dtype={self.dtype})"
+
+    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+        data = self[...]
+        return data if dtype is None else data.astype(dtype, copy=False)
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        index = _normalise_index(key, self.shape)
+        spatial = 3
+        start, stop, local = [], [], []
+        for axis, item in enumerate(index):
+            if isinstance(item, int):
+                lo, hi, sel = item, item + 1, 0
+            else:
+                lo, hi, step = item
+                count = len(range(lo, hi, step))
+                if count == 0:
+                    lo = hi = 0
+                    sel = slice(0, 0)
+                elif step > 0:
+                    last = lo + (count - 1) * step
+                    sel = slice(0, last - lo + 1, step)
+                    hi = last + 1
+                else:
+                    last = lo + (count - 1) * step
+                    sel = slice(lo - last, None, step)  # lo - last is a multiple of -step
+                    lo, hi = last, lo + 1
+            if axis < spatial:
+                start.append(lo)
+                stop.append(hi)
+            local.append(sel)
+        if any(hi <= lo for lo, hi in zip(start, stop)):
+            box = np.empty(tuple(max(0, h - l) for l, h in zip(start, stop)) + self.shape[spatial:], self.dtype)
+        else:
+            box = self.source.read_box(tuple(start), tuple(stop))
+        return np.ascontiguousarray(box[tuple(local)])
+
+
+def _normalise_index(key: Any, shape: tuple[int, ...]) -> list[int | tuple[int, int, int]]:
+    items = key if isinstance(key, tuple) else (key,)
+    if sum(item is Ellipsis for item in items) > 1:
+        raise InvalidInputError("an index can only have a single ellipsis ('...')")
+    if Ellipsis in [i for i in items if i is Ellipsis]:
+        at = next(n for n, i in enumerate(items) if i is Ellipsis)
+        fill = len(shape) - (len(items) - 1)
+        items = items[:at] + (slice(None),) * fill + items[at + 1 :]
+    if len(items) > len(shape):
+        raise InvalidInputError(f"too many indices: {len(items)} for a {len(shape)}-dimensional volume")
+    items = tuple(items) + (slice(None),) * (len(shape) - len(items))
+    result: list[int | tuple[int, int, int]] = []
+    for axis, (item, n) in enumerate(zip(items, shape)):
+        if isinstance(item, slice):
+            result.append(item.indices(n))
+            continue
+        if isinstance(item, (bool, np.bool_)) or item is None:
+            raise InvalidInputError(f"axis {axis}: {item!r} indexing is not supported; use integers and slices")
+        try:
+            position = operator.index(item)
+        except TypeError:
+            raise InvalidInputError(
+                f"axis {axis}: fancy indexing with {type(item).__name__} is not supported; "
+                "use integers and slices (read a box, then index the numpy array)"
+            ) from None
+        if not -n <= position < n:
+            raise IndexError(f"index {position} is out of bounds for axis {axis} with size {n}")
+        result.append(position % n)
+    return result
+
+
+@dataclass(frozen=True)
+class RawLayout:
+    """Where voxels lie in a file: a C-ordered array at ``offset``.
+
+    ``file_shape`` is the spatial shape in file order (slowest first) and ``axes[i]``
+    the file axis holding haarvol axis ``i`` (z, y, x); ``dtype`` is one sample, with
+    ``samples`` per voxel stored adjacently.
+    """
+
+    offset: int
+    file_shape: tuple[int, int, int]
+    axes: tuple[int, int, int]
+    dtype: np.dtype
+    samples: int = 1
+
+    @property
+    def voxel_bytes(self) -> int:
+        return self.dtype.itemsize * self.samples
+
+    @property
+    def payload_bytes(self) -> int:
+        return math.prod(self.file_shape) * self.voxel_bytes
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.file_shape[a] for a in self.axes)  # type: ignore[return-value]
+
+    def check_fits(self, name: str, file_size: int, *, exact: bool) -> None:
+        """Refuse a payload that the file cannot hold (before anything is allocated)."""
+        if any(n <= 0 for n in self.file_shape):
+            raise FormatError(f"{name}: dimensions {self.file_shape} must all be positive")
+        available = file_size - self.offset
+        if available < self.payload_bytes:
+            raise FormatError(
+                f"{name}: truncated payload at offset {self.offset}: expected {self.payload_bytes} bytes "
+                f"for dimensions {self.file_shape} x {self.voxel_bytes} bytes, found {max(available, 0)}"
+            )
+        if exact and available != self.payload_bytes:
+            raise FormatError(
+                f"{name}: {available - self.payload_bytes} bytes after the payload "
+                f"(expected exactly {self.payload_bytes} bytes from offset {self.offset})"
+            )
+
+
+class RawVolume:
+    """Voxels of a :class:`RawLayout` read through a :class:`PagedFile`.
+
+    ``decode`` turns a box of raw samples (file order, shape ``(..., samples)``) into
+    output samples; ``encode`` is its inverse for writing.
+    """
+
+    def __init__(
+        self,
+        paged: PagedFile,
+        layout: RawLayout,
+        *,
+        dtype: np.dtype,
+        channels: int,
+        spacing: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        format: str = "raw",
+        decode: Any = None,
+        encode: Any = None,
+    ) -> None:
+        self.paged = paged
+        self.layout = layout
+        self.dtype = np.dtype(dtype)
+        self.channels = channels
+        self.spacing = spacing
+        self.format = format
+        self.name = paged.file.name
+        self._decode = decode
+        self._encode = encode
+        self.shape = layout.shape + ((channels,) if channels > 1 else ())
+
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+        lay = self.layout
+        fstart = [0, 0, 0]
+        fstop = [0, 0, 0]
+        for axis in range(3):
+            fstart[lay.axes[axis]], fstop[lay.axes[axis]] = start[axis], stop[axis]
+        raw = self._read_file_box(fstart, fstop)
+        if self._decode is not None:
+            raw = self._decode(raw)
+        elif raw.dtype != self.dtype:
+            raw = raw.astype(self.dtype)
+        # file order -> (z, y, x); the sample axis stays last
+        order = list(lay.axes) + [3]
+        out = raw.transpose(order)
+        return out if self.channels > 1 else out[..., 0]
+
+    def _read_file_box(self, start: list[int], stop: list[int]) -> np.ndarray:
+        lay = self.layout
+        s0, s1, s2 = lay.file_shape
+        vb = lay.voxel_bytes
+        counts = [stop[i] - start[i] for i in range(3)]
+        sample = lay.dtype
+        out = np.empty(counts + [lay.samples], sample)
+        row_bytes = s2 * vb
+        for i in range(start[0], stop[0]):
+            if row_bytes >= self.paged.page_size:
+                for j in range(start[1], stop[1]):
+                    offset = lay.offset + ((i * s1 + j) * s2 + start[2]) * vb
+                    run = self.paged.read(offset, counts[2] * vb)
+                    out[i - start[0], j - start[1]] = np.frombuffer(run, sample).reshape(counts[2], lay.samples)
+            else:
+                offset = lay.offset + (i * s1 + start[1]) * s2 * vb
+                span = self.paged.read(offset, counts[1] * row_bytes)
+                rows = np.frombuffer(span, sample).reshape(counts[1], s2, lay.samples)
+                out[i - start[0]] = rows[:, start[2] : stop[2]]
+        return out
+
+    def write_box(self, start: Sequence[int], data: np.ndarray) -> None:
+        """Write ``data`` (haarvol order, this source's dtype) with its corner at ``start``."""
+        lay = self.layout
+        data = np.asarray(data)
+        if self.channels == 1:
+            data = data[..., None]
+        if data.shape[3] != self.channels or data.ndim != 4:
+            raise InvalidInputError(f"data of shape {data.shape} does not match {self.channels} channels")
+        stop = [start[a] + data.shape[a] for a in range(3)]
+        if any(s < 0 or e > n for s, e, n in zip(start, stop, self.shape[:3])):
+            raise InvalidInputError(f"box {tuple(start)}..{tuple(stop)} is outside the volume {self.shape[:3]}")
+        inverse_order = [0, 0, 0]
+        for axis in range(3):
+            inverse_order[lay.axes[axis]] = axis
+        file_box = data.transpose(inverse_order + [3])
+        raw = self._encode(file_box) if self._encode is not None else file_box.astype(lay.dtype, copy=False)
+        raw = np.ascontiguousarray(raw)
+        fstart = [start[inverse_order[i]] for i in range(3)]
+        s0, s1, s2 = lay.file_shape
+        vb = lay.voxel_bytes
+        full_rows = raw.shape[2] == s2
+        for i in range(raw.shape[0]):
+            if full_rows:  # the rows of this plane are adjacent in the file: one write
+                offset = lay.offset + ((fstart[0] + i) * s1 + fstart[1]) * s2 * vb
+                self.paged.write(offset, raw[i].tobytes())
+                continue
+            for j in range(raw.shape[1]):
+                offset = lay.offset + (((fstart[0] + i) * s1 + fstart[1] + j) * s2 + fstart[2]) * vb
+                self.paged.write(offset, raw[i, j].tobytes())
+
+    def close(self) -> None:
+        self.paged.close()
+
+
+@dataclass
+class ArraySource:
+    """An in-memory (or memory-mapped) array as a source; already in haarvol order."""
+
+    array: np.ndarray
+    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    format: str = "array"
+    name: str = "<array>"
+    channels: int = field(init=False)
+
+    def __post_init__(self) -> None:
+        if self.array.ndim not in (3, 4):
+            raise InvalidInputError(f"{self.name}: expected a 3-D or 4-D array, found {self.array.ndim}-D")
+        self.channels = self.array.shape[3] if self.array.ndim == 4 else 1
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.array.shape
+
+    @property
+    def dtype(self) -> np.dtype:
+        return self.array.dtype
+
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+        return np.asarray(self.array[tuple(slice(a, b) for a, b in zip(start, stop))])
+
+    def close(self) -> None:
+        pass

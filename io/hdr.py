@@ -1,0 +1,210 @@
+"""The SDSC Mesh Viewer ``.hdr`` sidecar: a raw volume's (or a VOL file's) description.
+
+One ``Key: value`` per line, ``#`` starts a comment line. Keys: ``Datafile``,
+``Resolution`` (X Y Z), ``Spacing`` (X Y Z), ``VoxelType`` (``SCALAR``, ``RGB``,
+``RGBA``, ``MULTI N``), ``FieldType`` (``BYTE`` = uint8, ``SHORT`` = int16, ``INT`` =
+int32, ``FLOAT`` = float32), ``MinVal``, ``MaxVal``, ``ByteOrder`` (``MSB``, the
+default, or ``LSB``), ``CoordSystem`` (``RIGHT_HANDED``, the default, or
+``LEFT_HANDED``; recorded, not applied), ``SkipBytes``. Unknown keys, repeated keys and
+malformed values are errors naming the line.
+
+The data file is read in the VOL family's order (X slowest, Z fastest), as the toolkit's
+own example (``SkipBytes: 18`` over a ``#VOLC`` file) implies.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..atomic import atomic_write_text
+from ..errors import FormatError
+from ..paged import LocalFile, PagedFile
+from ..source import RawLayout, RawVolume
+
+__all__ = ["MeshHeader", "read_hdr", "write_hdr", "open_hdr", "VOL_AXES"]
+
+# haarvol axis (z, y, x) -> file axis, for files stored X slowest and Z fastest.
+VOL_AXES = (2, 1, 0)
+
+FIELD_TYPES = {"BYTE": "u1", "SHORT": "i2", "INT": "i4", "FLOAT": "f4"}
+VOXEL_TYPES = {"SCALAR": 1, "RGB": 3, "RGBA": 4}
+_KEYS = ("Datafile", "Resolution", "Spacing", "VoxelType", "FieldType", "MinVal", "MaxVal",
+         "ByteOrder", "CoordSystem", "SkipBytes")
+MAX_HDR_BYTES = 1 << 16
+
+
+@dataclass(frozen=True)
+class MeshHeader:
+    """A parsed ``.hdr``; sizes and spacing are in the file's X Y Z order."""
+
+    datafile: str
+    resolution: tuple[int, int, int]
+    spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    channels: int = 1
+    voxel_type: str = "SCALAR"
+    field_type: str = "BYTE"
+    min_val: float | None = None
+    max_val: float | None = None
+    byte_order: str = "MSB"
+    coord_system: str = "RIGHT_HANDED"
+    skip_bytes: int = 0
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(FIELD_TYPES[self.field_type]).newbyteorder(">" if self.byte_order == "MSB" else "<")
+
+    @property
+    def zyx_spacing(self) -> tuple[float, float, float]:
+        sx, sy, sz = self.spacing
+        return (sz, sy, sx)
+
+    def to_text(self) -> str:
+        voxel = f"MULTI {self.channels}" if self.voxel_type == "MULTI" else self.voxel_type
+        lines = [
+            "# SDSC Mesh Viewer header written by haarvol",
+            f"Datafile: {self.datafile}",
+            "Resolution: " + " ".join(str(n) for n in self.resolution),
+            "Spacing: " + " ".join(repr(float(s)) for s in self.spacing),
+            f"VoxelType: {voxel}",
+            f"FieldType: {self.field_type}",
+        ]
+        if self.min_val is not None:
+            lines.append(f"MinVal: {self.min_val!r}")
+        if self.max_val is not None:
+            lines.append(f"MaxVal: {self.max_val!r}")
+        lines += [f"ByteOrder: {self.byte_order}", f"CoordSystem: {self.coord_system}", f"SkipBytes: {self.skip_bytes}"]
+        return "\n".join(lines) + "\n"
+
+    @classmethod
+    def parse(cls, text: str, name: str = "<hdr>") -> MeshHeader:
+        values: dict[str, tuple[int, str]] = {}
+        for number, raw in enumerate(text.splitlines(), start=1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            key, sep, value = line.partition(":")
+            key, value = key.strip(), value.strip()
+            canonical = next((k for k in _KEYS if k.lower() == key.lower()), None)
+            if not sep or canonical is None:
+                raise FormatError(f"{name}: line {number}: unknown key {key!r}; expected one of {', '.join(_KEYS)}")
+            if canonical in values:
+                raise FormatError(f"{name}: line {number}: {canonical} given twice (first on line {values[canonical][0]})")
+            values[canonical] = (number, value)
+        for required in ("Datafile", "Resolution"):
+            if required not in values:
+                raise FormatError(f"{name}: the required key {required} is missing")
+        parsed: dict[str, object] = {}
+        for key, (number, value) in values.items():
+            where = f"{name}: line {number}: {key}"
+            parsed.update(_parse_value(key, value, where))
+        return cls(**parsed)  # type: ignore[arg-type]
+
+
+def _parse_value(key: str, value: str, where: str) -> dict[str, object]:
+    words = value.split()
+    try:
+        if key == "Datafile":
+            if not value:
+                raise ValueError("empty file name")
+            return {"datafile": value}
+        if key == "Resolution":
+            sizes = tuple(int(w) for w in words)
+            if len(sizes) != 3 or any(n <= 0 for n in sizes):
+                raise ValueError("three positive integers expected")
+            return {"resolution": sizes}
+        if key == "Spacing":
+            spacing = tuple(float(w) for w in words)
+            if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
+                raise ValueError("three positive numbers expected")
+            return {"spacing": spacing}
+        if key == "VoxelType":
+            upper = [w.upper() for w in words]
+            if len(upper) == 1 and upper[0] in VOXEL_TYPES:
+                return {"voxel_type": upper[0], "channels": VOXEL_TYPES[upper[0]]}
+            if len(upper) == 2 and upper[0] == "MULTI" and int(upper[1]) >= 1:
+                return {"voxel_type": "MULTI", "channels": int(upper[1])}
+            raise ValueError("SCALAR, RGB, RGBA or MULTI N expected")
+        if key == "FieldType":
+            if value.upper() not in FIELD_TYPES:
+                raise ValueError(f"one of {', '.join(FIELD_TYPES)} expected")
+            return {"field_type": value.upper()}
+        if key in ("MinVal", "MaxVal"):
+            number = float(value)
+            if not math.isfinite(number):
+                raise ValueError("a finite number expected")
+            return {"min_val" if key == "MinVal" else "max_val": number}
+        if key == "ByteOrder":
+            if value.upper() not in ("MSB", "LSB"):
+                raise ValueError("MSB or LSB expected")
+            return {"byte_order": value.upper()}
+        if key == "CoordSystem":
+            if value.upper() not in ("RIGHT_HANDED", "LEFT_HANDED"):
+                raise ValueError("RIGHT_HANDED or LEFT_HANDED expected")
+            return {"coord_system": value.upper()}
+        if key == "SkipBytes":
+            skip = int(value)
+            if skip < 0:
+                raise ValueError("a non-negative integer expected")
+            return {"skip_bytes": skip}
+    except ValueError as exc:
+        raise FormatError(f"{where}: bad value {value!r}: {exc}") from None
+    raise AssertionError(key)  # every key of _KEYS is handled above
+
+
+def read_hdr(path: str | Path) -> MeshHeader:
+    path = Path(path)
+    try:
+        with open(path, "rb") as handle:
+            raw = handle.read(MAX_HDR_BYTES + 1)
+    except OSError as exc:
+        raise FormatError(f"{path}: cannot read ({exc.strerror})") from exc
+    if len(raw) > MAX_HDR_BYTES:
+        raise FormatError(f"{path}: larger than {MAX_HDR_BYTES} bytes; not a Mesh Viewer header")
+    try:
+        text = raw.decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise FormatError(f"{path}: offset {exc.start}: not ASCII text; not a Mesh Viewer header") from None
+    return MeshHeader.parse(text, str(path))
+
+
+def write_hdr(path: str | Path, header: MeshHeader) -> None:
+    atomic_write_text(path, header.to_text())
+
+
+def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> RawVolume:
+    """Open the raw data a ``.hdr`` describes, lazily."""
+    path = Path(path)
+    header = read_hdr(path)
+    data_path = (path.parent / header.datafile)
+    layout = RawLayout(header.skip_bytes, header.resolution, VOL_AXES, header.dtype, header.channels)
+    file = LocalFile(data_path)
+    try:
+        layout.check_fits(str(data_path), file.size(), exact=True)
+    except FormatError:
+        file.close()
+        raise
+    paged = PagedFile(file, budget=budget, **({"page_size": page_size} if page_size else {}))
+    volume = RawVolume(paged, layout, dtype=header.dtype.newbyteorder("="), channels=header.channels,
+                       spacing=header.zyx_spacing, format="hdr")
+    volume.header = header  # type: ignore[attr-defined]
+    return volume
+
+
+def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype, spacing_zyx: tuple[float, float, float],
+               *, skip_bytes: int = 0) -> MeshHeader:
+    """The header describing a ``(z, y, x[, c])`` volume stored in VOL order."""
+    dt = np.dtype(dtype)
+    field = next((k for k, v in FIELD_TYPES.items() if np.dtype(v) == dt.newbyteorder("=")), None)
+    if field is None:
+        raise FormatError(f"{datafile}: dtype {dt} has no Mesh Viewer FieldType (BYTE, SHORT, INT, FLOAT)")
+    channels = shape_zyx[3] if len(shape_zyx) == 4 else 1
+    voxel = {1: "SCALAR", 3: "RGB", 4: "RGBA"}.get(channels, "MULTI")
+    z, y, x = shape_zyx[:3]
+    dz, dy, dx = spacing_zyx
+    order = "LSB" if dt.byteorder == "<" or (dt.byteorder in "=|" and np.little_endian and dt.itemsize > 1) else "MSB"
+    return replace(MeshHeader(datafile, (x, y, z)), spacing=(dx, dy, dz), channels=channels, voxel_type=voxel,
+                   field_type=field, byte_order=order, skip_bytes=skip_bytes)
