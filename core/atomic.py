@@ -18,6 +18,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     fd, temp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent or ".")
     os.close(fd)
     temp_path = Path(temp)
+    os.chmod(temp_path, 0o666 & ~_umask())  # mkstemp's 0600 is for the temporary only
     try:
         yield temp_path
         with open(temp_path, "rb+") as handle:
@@ -27,6 +28,18 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         with contextlib.suppress(FileNotFoundError):
             temp_path.unlink()
         raise
+
+
+def _umask() -> int:
+    # /proc avoids os.umask's set-and-restore, which races with other threads
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    return 0o022
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -80,6 +80,71 @@ def _transform(args: argparse.Namespace) -> int:
     return 0
 
 
+_UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+
+def parse_bytes(text: str) -> int:
+    """``"512M"``, ``"2G"``, ``"1048576"`` -> bytes (binary units)."""
+    value = text.strip().upper().removesuffix("IB").removesuffix("B")
+    unit = value[-1:] if value[-1:] in _UNITS else ""
+    try:
+        number = float(value[: len(value) - len(unit)])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a size: {text!r} (use e.g. 256M or 2G)") from None
+    if number <= 0:
+        raise argparse.ArgumentTypeError(f"size must be positive, got {text!r}")
+    return int(number * _UNITS[unit])
+
+
+def _describe(proxy) -> dict:
+    source = proxy.source
+    return {
+        "path": source.name,
+        "format": source.format,
+        "shape": list(source.shape),
+        "axes": "zyxc" if source.channels > 1 else "zyx",
+        "dtype": str(source.dtype),
+        "channels": source.channels,
+        "bit_depths": list(getattr(source, "bit_depths", ())) or None,
+        "spacing": list(source.spacing),
+        "nbytes": int(proxy.nbytes),
+    }
+
+
+def _info(args: argparse.Namespace) -> int:
+    import json
+
+    from .io.registry import open_volume
+    from .volumeops import stderr_progress, value_range
+
+    proxy = open_volume(args.path, budget=args.memory_budget)
+    info = _describe(proxy)
+    progress = stderr_progress("info: value range", 256 << 20, info["nbytes"])
+    found = value_range(proxy.source, budget=args.memory_budget, progress=progress)
+    info["min"], info["max"], info["non_finite"] = list(found.minimum), list(found.maximum), found.non_finite
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    for key in ("path", "format", "shape", "axes", "dtype", "channels", "bit_depths", "spacing", "nbytes",
+                "min", "max", "non_finite"):
+        if info[key] is not None:
+            print(f"{key:>10}: {info[key]}")
+    return 0
+
+
+def _convert(args: argparse.Namespace) -> int:
+    from .io.registry import open_volume
+    from .volumeops import convert, stderr_progress
+
+    proxy = open_volume(args.source, budget=args.memory_budget)
+    progress = stderr_progress("convert", 256 << 20, proxy.nbytes)
+    start = time.perf_counter()
+    target = convert(proxy.source, args.destination, budget=args.memory_budget, progress=progress)
+    seconds = time.perf_counter() - start
+    print(f"wrote {target} ({proxy.nbytes:,} bytes of voxels in {seconds:.2f} s)")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="haarvol",
@@ -96,6 +161,22 @@ def _parser() -> argparse.ArgumentParser:
     transform.add_argument("--levels", type=int, default=None, help="number of cycles (default: the maximum)")
     transform.add_argument("--mode", choices=MODES, default="lossless")
     transform.set_defaults(run=_transform)
+
+    info = commands.add_parser("info", help="describe a volume file: format, shape, dtype, spacing, value range",
+                               description="Describe PATH; the value range is computed out-of-core.")
+    info.add_argument("path", help="volume file or DICOM folder")
+    info.add_argument("--json", action="store_true", help="print JSON for machines")
+    info.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
+                      help="page-cache budget, e.g. 256M (default: 1/8 of RAM)")
+    info.set_defaults(run=_info)
+
+    convert = commands.add_parser("convert", help="convert a volume between formats, slab by slab",
+                                  description="Convert SOURCE to DESTINATION; formats follow the extensions.")
+    convert.add_argument("source")
+    convert.add_argument("destination", help="a .vols, .volb, .volc, .hdr (+ .raw), .npy or .nii path")
+    convert.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
+                         help="page-cache budget, e.g. 256M (default: 1/8 of RAM)")
+    convert.set_defaults(run=_convert)
     return parser
 
 

@@ -97,15 +97,18 @@ class PageStats:
 class PagedFile:
     """Byte ranges of a :class:`PositionalFile` through an LRU page cache.
 
-    ``budget`` bounds the bytes held in cached pages (at least one page is kept). Reads
+    ``budget`` bounds the bytes held in cached pages (at least one page is kept); the
+    page size defaults to 1 MiB, smaller when the budget is under four pages. Reads
     and writes touch only the pages covering the range; dirty pages are written back
     when evicted and on :meth:`flush`.
     """
 
-    def __init__(self, file: PositionalFile, *, page_size: int = DEFAULT_PAGE_SIZE, budget: int | None = None) -> None:
+    def __init__(self, file: PositionalFile, *, page_size: int | None = None, budget: int | None = None) -> None:
+        budget = default_budget() if budget is None else int(budget)
+        if page_size is None:  # 1 MiB, or smaller so that a small budget still holds four pages
+            page_size = max(512, min(DEFAULT_PAGE_SIZE, 1 << max(0, (budget // 4).bit_length() - 1)))
         if page_size < 512 or page_size & (page_size - 1):
             raise InvalidInputError(f"page_size must be a power of two >= 512, got {page_size}")
-        budget = default_budget() if budget is None else int(budget)
         if budget < page_size:
             raise InvalidInputError(f"budget {budget} is smaller than one page ({page_size} bytes)")
         self.file = file

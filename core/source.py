@@ -19,7 +19,7 @@ import numpy as np
 from .errors import FormatError, InvalidInputError
 from .paged import PagedFile
 
-__all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource"]
+__all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource", "iter_slabs"]
 
 
 @runtime_checkable
@@ -204,6 +204,8 @@ class RawVolume:
         self._decode = decode
         self._encode = encode
         self.shape = layout.shape + ((channels,) if channels > 1 else ())
+        # the haarvol axis stored slowest in the file: slabs along it are contiguous
+        self.slab_axis = layout.axes.index(0)
 
     def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
         lay = self.layout
@@ -285,6 +287,7 @@ class ArraySource:
     format: str = "array"
     name: str = "<array>"
     channels: int = field(init=False)
+    slab_axis: int = 0
 
     def __post_init__(self) -> None:
         if self.array.ndim not in (3, 4):
@@ -304,3 +307,15 @@ class ArraySource:
 
     def close(self) -> None:
         pass
+
+
+def iter_slabs(shape: Sequence[int], axis: int, max_bytes: int, voxel_bytes: int):
+    """``(start, stop)`` spatial boxes of whole slabs along ``axis``, each within ``max_bytes``."""
+    spatial = list(shape[:3])
+    plane = max(1, math.prod(n for a, n in enumerate(spatial) if a != axis) * voxel_bytes)
+    step = max(1, max_bytes // plane)
+    for lo in range(0, spatial[axis], step):
+        start = [0, 0, 0]
+        stop = list(spatial)
+        start[axis], stop[axis] = lo, min(lo + step, spatial[axis])
+        yield tuple(start), tuple(stop)

@@ -187,9 +187,10 @@ def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | No
     except FormatError:
         file.close()
         raise
-    paged = PagedFile(file, budget=budget, **({"page_size": page_size} if page_size else {}))
+    paged = PagedFile(file, budget=budget, page_size=page_size)
     volume = RawVolume(paged, layout, dtype=header.dtype.newbyteorder("="), channels=header.channels,
                        spacing=header.zyx_spacing, format="hdr")
+    volume.name = str(path)
     volume.header = header  # type: ignore[attr-defined]
     return volume
 

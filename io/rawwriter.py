@@ -42,8 +42,12 @@ class RawVolumeWriter:
         self.path = Path(path)
         self._atomic = atomic_path(self.path)
         self._temp = self._atomic.__enter__()
-        paged = PagedFile(LocalFile(self._temp, "w"), budget=budget)
-        paged.write(0, prefix)
+        try:
+            paged = PagedFile(LocalFile(self._temp, "w"), budget=budget)
+            paged.write(0, prefix)
+        except BaseException as exc:
+            self._atomic.__exit__(type(exc), exc, exc.__traceback__)
+            raise
         self.volume = RawVolume(paged, layout, dtype=dtype, channels=channels, format=format, encode=encode)
         self.shape = self.volume.shape
         self.layout = layout

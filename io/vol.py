@@ -139,7 +139,7 @@ def open_vol(path: str | Path, *, budget: int | None = None, page_size: int | No
     except BaseException:
         file.close()
         raise
-    paged = PagedFile(file, budget=budget, **({"page_size": page_size} if page_size else {}))
+    paged = PagedFile(file, budget=budget, page_size=page_size)
     volume = RawVolume(
         paged, layout, dtype=np.dtype(flavour.dtype), channels=flavour.channels, spacing=spacing,
         format=name.lower(), decode=decode_volc if name == "VOLC" else None,

@@ -7,4 +7,6 @@ python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e .
 .venv/bin/haarvol transform samples/data/colin27_t1.nii.gz
+.venv/bin/haarvol info samples/data/colin27_t1.vols
+.venv/bin/haarvol transform samples/data/colin27_t1.vols --levels 4
 .venv/bin/haarvol transform phantom:128

@@ -1,0 +1,94 @@
+"""Whole-volume operations done slab by slab within a memory budget: statistics and
+conversion between formats."""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .paged import default_budget
+from .source import VolumeSource, iter_slabs
+
+__all__ = ["ValueRange", "value_range", "convert", "Progress"]
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class ValueRange:
+    """Per-channel minimum and maximum over finite values, and the non-finite count."""
+
+    minimum: tuple[float, ...]
+    maximum: tuple[float, ...]
+    non_finite: int
+
+
+def _slab_bytes(budget: int | None) -> int:
+    # a quarter of the budget for the slab itself leaves room for its decoded copy
+    return max(1 << 20, (budget or default_budget()) // 4)
+
+
+def _voxel_bytes(source: VolumeSource) -> int:
+    return source.dtype.itemsize * source.channels
+
+
+def value_range(source: VolumeSource, *, budget: int | None = None, progress: Progress | None = None) -> ValueRange:
+    """Min and max per channel, reading the source once in slabs."""
+    axis = getattr(source, "slab_axis", 0)
+    boxes = list(iter_slabs(source.shape, axis, _slab_bytes(budget), _voxel_bytes(source)))
+    lows = np.full(source.channels, np.inf)
+    highs = np.full(source.channels, -np.inf)
+    non_finite = 0
+    for done, (start, stop) in enumerate(boxes, start=1):
+        slab = source.read_box(start, stop).reshape(-1, source.channels)
+        if slab.dtype.kind == "f":
+            finite = np.isfinite(slab)
+            non_finite += int(slab.size - finite.sum())
+            slab = np.where(finite, slab, np.nan)
+            with np.errstate(invalid="ignore"):
+                low, high = np.nanmin(slab, axis=0), np.nanmax(slab, axis=0)
+        else:
+            low, high = slab.min(axis=0), slab.max(axis=0)
+        lows = np.fmin(lows, low)
+        highs = np.fmax(highs, high)
+        if progress:
+            progress(done, len(boxes))
+    as_number = (lambda v: int(v)) if source.dtype.kind in "iu" else float
+    return ValueRange(tuple(as_number(v) for v in lows), tuple(as_number(v) for v in highs), non_finite)
+
+
+def convert(source: VolumeSource, destination: str | Path, *, budget: int | None = None,
+            progress: Progress | None = None) -> Path:
+    """Copy ``source`` to ``destination`` (format by extension), slab by slab."""
+    from .io.writers import create_writer
+
+    writer = create_writer(destination, tuple(source.shape), source.dtype, spacing=tuple(source.spacing),
+                           budget=budget)
+    with writer:
+        boxes = list(iter_slabs(source.shape, writer.slab_axis, _slab_bytes(budget), _voxel_bytes(source)))
+        for done, (start, stop) in enumerate(boxes, start=1):
+            writer.write_box(start, source.read_box(start, stop))
+            if progress:
+                progress(done, len(boxes))
+    return Path(destination)
+
+
+def stderr_progress(label: str, min_total_bytes: int, total_bytes: int) -> Progress | None:
+    """A one-line progress bar on stderr for jobs big enough to need one."""
+    if total_bytes < min_total_bytes:
+        return None
+
+    def show(done: int, total: int) -> None:
+        width = 30
+        filled = math.floor(width * done / total)
+        sys.stderr.write(f"\r{label}: [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
+        if done == total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
