@@ -116,11 +116,25 @@ def _split(x: np.ndarray, axis: int, detail_dtype: np.dtype, lossless: bool) -> 
         high = np.subtract(even, odd, dtype=detail_dtype)
         low[_along(axis, slice(0, m))] = odd + (high >> 1)
     else:
-        high = (even - odd) / 2
-        low[_along(axis, slice(0, m))] = (even + odd) / 2
+        with np.errstate(over="ignore"):  # overflowed sums are redone by _halved
+            high = _halved(np.subtract(even, odd), even, -odd)
+            low[_along(axis, slice(0, m))] = _halved(np.add(even, odd), even, odd)
     if n % 2:
         low[_along(axis, slice(m, m + 1))] = x[_along(axis, slice(n - 1, n))]
     return low, high
+
+
+def _halved(total: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``total / 2`` for ``total = a + b``; where the sum overflowed, ``a / 2 + b / 2``.
+
+    Halving first everywhere would flush subnormals to zero; adding first overflows
+    near the float64 maximum; this keeps both ends exact where float64 can.
+    """
+    total /= 2
+    overflow = np.isinf(total) & np.isfinite(a) & np.isfinite(b)
+    if overflow.any():
+        total[overflow] = a[overflow] / 2 + b[overflow] / 2
+    return total
 
 
 def _merge(low: np.ndarray, high: np.ndarray, axis: int, n: int, out_dtype: np.dtype, lossless: bool) -> np.ndarray:
@@ -332,8 +346,8 @@ def forward(
 def inverse(decomposition: Decomposition, level: int = 0, *, backend: Backend = "auto") -> np.ndarray:
     """Reconstruct the approximation after ``level`` cycles (0 = the full-resolution data).
 
-    Lossless mode returns the input dtype at every level (exact at level 0); average
-    mode returns float64 means.
+    Lossless mode returns the input dtype (in native byte order) at every level, exact
+    at level 0; average mode returns float64 means.
     """
     p = decomposition.plan
     p.approx_shape(level)  # validates the level

@@ -50,7 +50,7 @@ def max_levels(shape: Sequence[int], channel_axis: int | None = None) -> int:
     axes = _transformed_axes(len(shape), channel_axis)
     if any(n <= 0 for n in shape):
         raise InvalidInputError(f"shape {shape} has an empty axis; nothing to transform")
-    return max(math.ceil(math.log2(shape[a])) if shape[a] > 1 else 0 for a in axes)
+    return max((shape[a] - 1).bit_length() for a in axes)  # exact ceil(log2 n), no floats
 
 
 def coefficient_dtypes(dtype: np.dtype | type | str, mode: Mode, n_axes: int) -> tuple[np.dtype, np.dtype]:
