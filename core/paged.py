@@ -120,6 +120,7 @@ class PagedFile:
         self._dirty: set[int] = set()
         self._lock = threading.RLock()
         self._size = file.size()
+        self._disk_size = self._size  # bytes the file holds on disk (grows on write-back)
 
     @property
     def size(self) -> int:
@@ -195,31 +196,35 @@ class PagedFile:
                     page.extend(bytes(need - len(page)))
                 return page
             self.stats.misses += 1
-            start = index * self.page_size
-            on_disk = max(0, min(self.page_size, self.file.size() - start))
-            page = bytearray(self.file.read_at(start, on_disk)) if on_disk else bytearray()
-            self.stats.bytes_read += len(page)
-            expected = min(self.page_size, self._size - start) if not for_write else len(page)
-            if len(page) < expected:
-                raise FormatError(
-                    f"{self.file.name}: page at offset {start}: read {len(page)} bytes, expected {expected}"
-                )
-            if for_write and len(page) < need:
-                page.extend(bytes(need - len(page)))
-            self._pages[index] = page
-            while len(self._pages) > self._max_pages:
-                old, _ = next(iter(self._pages.items()))
+            # make room first, so the budget holds even while a dirty page is written back
+            while len(self._pages) >= self._max_pages:
+                old = next(iter(self._pages))
                 if old in self._dirty:
                     self._write_back(old)
                     self._dirty.discard(old)
                 del self._pages[old]
                 self.stats.evictions += 1
+            start = index * self.page_size
+            on_disk = max(0, min(self.page_size, self._disk_size - start))
+            page = bytearray(self.file.read_at(start, on_disk)) if on_disk else bytearray()
+            self.stats.bytes_read += len(page)
+            if len(page) < on_disk:
+                raise FormatError(
+                    f"{self.file.name}: page at offset {start}: read {len(page)} bytes, expected {on_disk} "
+                    "(the file was truncated)"
+                )
+            # bytes past what is on disk but inside the logical size were never written: zeros
+            logical = max(0, min(self.page_size, self._size - start))
+            if len(page) < max(logical, need if for_write else 0):
+                page.extend(bytes(max(logical, need if for_write else 0) - len(page)))
+            self._pages[index] = page
             return page
 
     def _write_back(self, index: int) -> None:
         page = self._pages[index]
         self.file.write_at(index * self.page_size, page)
         self.stats.bytes_written += len(page)
+        self._disk_size = max(self._disk_size, index * self.page_size + len(page))
 
 
 class MemoryFile:

@@ -73,6 +73,10 @@ class VolumeProxy:
         spatial = 3
         start, stop, local = [], [], []
         for axis, item in enumerate(index):
+            if axis >= spatial:  # channels: read_box returns them all, so select absolutely
+                lo, hi, step = (item, item + 1, 1) if isinstance(item, int) else item
+                local.append(item if isinstance(item, int) else slice(lo, hi if hi >= 0 else None, step))
+                continue
             if isinstance(item, int):
                 lo, hi, sel = item, item + 1, 0
             else:
@@ -89,15 +93,16 @@ class VolumeProxy:
                     last = lo + (count - 1) * step
                     sel = slice(lo - last, None, step)  # lo - last is a multiple of -step
                     lo, hi = last, lo + 1
-            if axis < spatial:
-                start.append(lo)
-                stop.append(hi)
+            start.append(lo)
+            stop.append(hi)
             local.append(sel)
         if any(hi <= lo for lo, hi in zip(start, stop)):
             box = np.empty(tuple(max(0, h - l) for l, h in zip(start, stop)) + self.shape[spatial:], self.dtype)
         else:
             box = self.source.read_box(tuple(start), tuple(stop))
-        return np.ascontiguousarray(box[tuple(local)])
+        selected = box[tuple(local)]
+        # a copy, so no view keeps the whole box alive; all-integer indices give a scalar
+        return selected.copy() if isinstance(selected, np.ndarray) else selected
 
 
 def _normalise_index(key: Any, shape: tuple[int, ...]) -> list[int | tuple[int, int, int]]:
@@ -237,11 +242,13 @@ class RawVolume:
                     offset = lay.offset + ((i * s1 + j) * s2 + start[2]) * vb
                     run = self.paged.read(offset, counts[2] * vb)
                     out[i - start[0], j - start[1]] = np.frombuffer(run, sample).reshape(counts[2], lay.samples)
-            else:
-                offset = lay.offset + (i * s1 + start[1]) * s2 * vb
-                span = self.paged.read(offset, counts[1] * row_bytes)
-                rows = np.frombuffer(span, sample).reshape(counts[1], s2, lay.samples)
-                out[i - start[0]] = rows[:, start[2] : stop[2]]
+            else:  # one read from the box's first voxel in this plane to its last
+                offset = lay.offset + ((i * s1 + start[1]) * s2 + start[2]) * vb
+                length = ((counts[1] - 1) * s2 + counts[2]) * vb
+                span = np.frombuffer(self.paged.read(offset, length), sample)
+                out[i - start[0]] = np.lib.stride_tricks.as_strided(
+                    span, (counts[1], counts[2], lay.samples), (row_bytes, vb, sample.itemsize), writeable=False
+                )
         return out
 
     def write_box(self, start: Sequence[int], data: np.ndarray) -> None:

@@ -67,6 +67,12 @@ def convert(source: VolumeSource, destination: str | Path, *, budget: int | None
     """Copy ``source`` to ``destination`` (format by extension), slab by slab."""
     from .io.writers import create_writer
 
+    if str(destination).lower().endswith((".tif", ".tiff")):  # written page by page
+        from .io.stack import write_tiff_stack
+        from .source import VolumeProxy
+
+        return write_tiff_stack(destination, VolumeProxy(source), spacing=tuple(source.spacing))
+
     writer = create_writer(destination, tuple(source.shape), source.dtype, spacing=tuple(source.spacing),
                            budget=budget)
     with writer:

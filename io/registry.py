@@ -21,7 +21,7 @@ READ_FORMATS = (
     ".nii / .nii.gz (NIfTI-1)",
     ".npy (memory-mapped)",
     ".tif / .tiff (multi-page TIFF stack, one page per slice; needs haarvol[io])",
-    "a folder of DICOM files (one series; needs haarvol[io])",
+    "a folder of DICOM files (one series) or a multi-frame .dcm (needs haarvol[io])",
     "phantom:N or phantom:ZxYxX (the synthetic CT phantom)",
 )
 
@@ -38,7 +38,7 @@ def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSourc
     if not path.exists():
         raise FormatError(f"{path}: no such file or folder")
     name = path.name.lower()
-    if path.is_dir():
+    if path.is_dir() or name.endswith(".dcm"):
         from .dicom import open_dicom_series
 
         return open_dicom_series(path)

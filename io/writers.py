@@ -24,7 +24,7 @@ from .vol import FLAVOURS, create_vol, flavour_for_path
 
 __all__ = ["create_writer", "WRITE_FORMATS"]
 
-WRITE_FORMATS = (".vols", ".volb", ".volc", ".hdr (+ .raw)", ".npy", ".nii")
+WRITE_FORMATS = (".vols", ".volb", ".volc", ".hdr (+ .raw)", ".npy", ".nii", ".tif/.tiff (via convert)")
 
 _NIFTI_TYPES = {"u1": 2, "i2": 4, "i4": 8, "f4": 16, "f8": 64, "i1": 256, "u2": 512, "u4": 768, "i8": 1024, "u8": 1280}
 

@@ -490,7 +490,9 @@ def average_bound(levels: int, n_axes: int, scale: float) -> float:
     u = 2.0**-53
     inner = 2**n_axes - 1
     count = (1 + levels * inner) * levels * n_axes + levels * inner
-    return count * u * scale * (1 + 1e-6) + count * 2.0**-1075
+    # each rounding also loses up to half a subnormal unit, 2**-1075: that is not a
+    # float64, so count * 2**-1075 is rounded up to whole units, ceil(count / 2) * 2**-1074
+    return count * u * scale * (1 + 1e-6) + (count + 1) // 2 * 2.0**-1074
 
 
 @PROP

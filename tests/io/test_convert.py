@@ -86,3 +86,11 @@ def test_the_shipped_vol_sample_equals_the_nifti_sample() -> None:
     nifti = open_volume(SAMPLES / "colin27_t1.nii.gz")
     assert vol.spacing == nifti.spacing
     np.testing.assert_array_equal(vol[...], nifti[...])
+
+
+def test_convert_to_a_tiff_stack_streams_pages_and_keeps_spacing(tmp_path: Path, capsys) -> None:
+    source = open_volume(SAMPLES / "colin27_t1.vols")
+    assert main(["convert", str(SAMPLES / "colin27_t1.vols"), str(tmp_path / "c.tif")]) == 0
+    copy = open_volume(tmp_path / "c.tif")
+    assert copy.shape == source.shape and copy.spacing == source.spacing
+    np.testing.assert_array_equal(copy[...], source[...])

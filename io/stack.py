@@ -1,0 +1,246 @@
+"""Multi-page TIFF stacks (one page per z slice) through OpenImageIO, read lazily.
+
+Page ``k`` is slice ``z = k``; a page's rows are ``y`` and its columns ``x``, so a stack
+of ``n`` pages of ``w x h`` pixels with ``c`` channels has shape ``(n, h, w)`` (``c == 1``)
+or ``(n, h, w, c)``. Every page must have the size, channel count and sample format of
+the first. The dtype is the file's own sample format (uint8, uint16, float32, ...):
+samples are returned as stored, never scaled. OpenImageIO is asked for raw colour and
+unassociated alpha, so it neither converts CMYK nor premultiplies a stored alpha.
+
+Spacing ``(dz, dy, dx)``: TIFF has no tag for the distance between pages, and its
+XResolution/YResolution are mostly print densities (the 72 dpi many writers put in), so
+plain resolution tags are not taken as voxel sizes: the spacing is ``(1, 1, 1)`` and the
+tags are kept in :attr:`TiffStack.resolution`. A stack with an ImageJ description
+(``ImageJ=...`` with ``unit=`` and ``spacing=``, as ImageJ/Fiji and
+:func:`write_tiff_stack` write it) is calibrated: ``dx = 1/XResolution``,
+``dy = 1/YResolution`` and ``dz = spacing``, converted to mm when ``unit`` is a length
+(micron, nm, mm, cm, m, inch) and left in the file's unit otherwise.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..atomic import atomic_path
+from ..errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+
+__all__ = ["TiffStack", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS"]
+
+# OpenImageIO's names for its TypeDesc base types
+_TYPES = {
+    "uint8": "u1", "int8": "i1", "uint16": "u2", "int16": "i2", "uint": "u4", "int": "i4",
+    "uint64": "u8", "int64": "i8", "half": "f2", "float": "f4", "double": "f8",
+}
+_OIIO_NAMES = {np.dtype(code): name for name, code in _TYPES.items()}
+# float16 is left out: OpenImageIO reads a half-float TIFF back as float32
+WRITE_DTYPES = tuple(np.dtype(t) for t in ("u1", "i1", "u2", "i2", "u4", "i4", "f4", "f8"))
+COMPRESSIONS = ("zip", "lzw", "none")  # lossless only
+_MM_PER_UNIT = {
+    "mm": 1.0, "millimeter": 1.0, "cm": 10.0, "centimeter": 10.0, "m": 1000.0, "meter": 1000.0,
+    "micron": 1e-3, "um": 1e-3, "\u00b5m": 1e-3, "\\u00b5m": 1e-3, "microns": 1e-3, "nm": 1e-6,
+    "inch": 25.4, "in": 25.4,
+}
+
+
+def _oiio() -> Any:
+    try:
+        import OpenImageIO
+    except ImportError as exc:
+        raise MissingDependencyError(f"TIFF stacks need OpenImageIO ({exc}): pip install haarvol[io]") from exc
+    return OpenImageIO
+
+
+class TiffStack:
+    """A multi-page TIFF as a :class:`~haarvol.source.VolumeSource`; see the module docs.
+
+    The file stays open until :meth:`close`; ``pages_read`` counts decoded pages.
+    """
+
+    format = "tiff"
+
+    def __init__(self, path: Path, image_input: Any, pages: int, spec: Any, oiio_format: Any) -> None:
+        self.name = str(path)
+        self._input = image_input
+        self._format = oiio_format
+        self._lock = threading.Lock()  # an ImageInput reads one page at a time
+        self.channels = int(spec.nchannels)
+        self.dtype = np.dtype(_TYPES[str(oiio_format)])
+        self.shape: tuple[int, ...] = (pages, int(spec.height), int(spec.width)) + (
+            (self.channels,) if self.channels > 1 else ()
+        )
+        self.resolution = (
+            spec.getattribute("XResolution"),
+            spec.getattribute("YResolution"),
+            spec.getattribute("ResolutionUnit"),
+        )
+        self.spacing = _spacing(path, spec)
+        self.pages_read = 0
+
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+        """Decode pages ``start[0]..stop[0]-1`` and crop them to the box's rows and columns."""
+        (z0, y0, x0), (z1, y1, x1) = tuple(start)[:3], tuple(stop)[:3]
+        if not all(0 <= lo <= hi <= n for lo, hi, n in zip((z0, y0, x0), (z1, y1, x1), self.shape)):
+            raise InvalidInputError(f"{self.name}: box {tuple(start)}..{tuple(stop)} is outside {self.shape[:3]}")
+        out = np.empty((z1 - z0, y1 - y0, x1 - x0, self.channels), self.dtype)
+        if out.size:
+            with self._lock:
+                if self._input is None:
+                    raise InvalidInputError(f"{self.name}: the TIFF stack is closed")
+                for k, page in enumerate(range(z0, z1)):
+                    # whole pages: OpenImageIO 3.0-3.2 return garbage from read_scanlines on a
+                    # row range of a float64 TIFF (and strips are decoded whole anyway)
+                    pixels = self._input.read_image(page, 0, 0, self.channels, self._format)
+                    if pixels is None:
+                        raise FormatError(f"{self.name}: page {page}: {self._input.geterror() or 'unreadable'}")
+                    self.pages_read += 1
+                    pixels = np.asarray(pixels).reshape(self.shape[1], self.shape[2], self.channels)
+                    out[k] = pixels[y0:y1, x0:x1]
+        return out if self.channels > 1 else out[..., 0]
+
+    def close(self) -> None:
+        with self._lock:
+            if self._input is not None:
+                self._input.close()
+                self._input = None
+
+    def __repr__(self) -> str:
+        return f"TiffStack({self.name!r}, shape={self.shape}, dtype={self.dtype})"
+
+
+def open_tiff_stack(path: str | Path) -> TiffStack:
+    """Open a multi-page TIFF lazily; reads page headers only."""
+    oiio = _oiio()
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: no such file")
+    config = oiio.ImageSpec()
+    config.attribute("oiio:RawColor", 1)
+    config.attribute("oiio:UnassociatedAlpha", 1)
+    image_input = oiio.ImageInput.open(str(path), config)
+    if image_input is None:
+        raise FormatError(f"{path}: not a readable TIFF: {oiio.geterror()}")
+    try:
+        if image_input.format_name() != "tiff":
+            raise FormatError(f"{path}: not a TIFF (OpenImageIO reads it as {image_input.format_name()})")
+        first = image_input.spec()
+        _check_page(path, 0, first, first)
+        pages = 1
+        while image_input.seek_subimage(pages, 0):
+            _check_page(path, pages, image_input.spec(), first)
+            pages += 1
+        image_input.geterror()  # seeking past the last page leaves an error message behind
+        return TiffStack(path, image_input, pages, first, first.format)
+    except BaseException:
+        image_input.close()
+        raise
+
+
+def _check_page(path: Path, page: int, spec: Any, first: Any) -> None:
+    described = f"{spec.width}x{spec.height} pixels, {spec.nchannels} channels of {spec.format}"
+    if page == 0:
+        if str(spec.format) not in _TYPES or len(spec.channelformats) > 0:
+            raise FormatError(f"{path}: page 0: sample format {described} is not supported")
+    elif (spec.width, spec.height, spec.nchannels, str(spec.format)) != (
+        first.width, first.height, first.nchannels, str(first.format)
+    ) or len(spec.channelformats) > 0:
+        raise FormatError(
+            f"{path}: page {page} is {described}; page 0 is "
+            f"{first.width}x{first.height} pixels, {first.nchannels} channels of {first.format}"
+        )
+    if spec.deep or spec.depth != 1:
+        raise FormatError(f"{path}: page {page}: deep or volumetric TIFF pages are not supported")
+
+
+def _spacing(path: Path, spec: Any) -> tuple[float, float, float]:
+    description = spec.getattribute("ImageDescription")
+    if not isinstance(description, str) or not description.startswith("ImageJ="):
+        return (1.0, 1.0, 1.0)
+    fields = dict(line.split("=", 1) for line in description.splitlines() if "=" in line)
+    factor = _MM_PER_UNIT.get(fields.get("unit", "").strip().lower(), 1.0)
+
+    def size(value: Any, invert: bool, name: str) -> float:
+        if value is None:
+            return 1.0
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise FormatError(f"{path}: {name} {value!r} is not a number") from None
+        if not math.isfinite(number) or number <= 0:
+            raise FormatError(f"{path}: {name} {value!r} must be positive")
+        return (1.0 / number if invert else number) * factor
+
+    return (
+        size(fields.get("spacing"), False, "ImageJ spacing"),
+        size(spec.getattribute("YResolution"), True, "YResolution"),
+        size(spec.getattribute("XResolution"), True, "XResolution"),
+    )
+
+
+def write_tiff_stack(
+    path: str | Path,
+    array: Any,
+    *,
+    compression: str = "zip",
+    spacing: tuple[float, float, float] | None = None,
+) -> Path:
+    """Write a ``(z, y, x)`` or ``(z, y, x, c)`` array as a lossless multi-page TIFF.
+
+    ``array`` is a numpy array or anything with ``shape``, ``dtype`` and basic slicing
+    (a :class:`haarvol.source.VolumeProxy` streams: one slice is read per page).
+    One page per z slice, in the array's dtype (see :data:`WRITE_DTYPES`); written to a
+    temporary file beside ``path`` and renamed over it only when complete. ``spacing``
+    ``(dz, dy, dx)`` in mm is stored ImageJ-style so that :func:`open_tiff_stack` (and
+    ImageJ) read it back.
+    """
+    oiio = _oiio()
+    path = Path(path)
+    data = array if hasattr(array, "shape") and hasattr(array, "dtype") else np.asarray(array)
+    if len(data.shape) not in (3, 4) or 0 in data.shape:
+        raise InvalidInputError(f"{path}: expected a non-empty (z, y, x) or (z, y, x, c) array, got shape {data.shape}")
+    dtype = data.dtype.newbyteorder("=")
+    if dtype not in WRITE_DTYPES:
+        raise UnsupportedDtypeError(
+            f"{path}: cannot write {data.dtype} to TIFF; supported: " + ", ".join(str(t) for t in WRITE_DTYPES)
+        )
+    if compression not in COMPRESSIONS:
+        raise InvalidInputError(f"{path}: compression {compression!r} is not one of {COMPRESSIONS} (lossless)")
+    depth, height, width = data.shape[:3]
+    channels = data.shape[3] if len(data.shape) == 4 else 1
+    spec = oiio.ImageSpec(width, height, channels, _OIIO_NAMES[dtype])
+    spec.attribute("compression", compression)
+    if spacing is not None:
+        dz, dy, dx = (float(s) for s in spacing)
+        if not all(math.isfinite(s) and s > 0 for s in (dz, dy, dx)):
+            raise InvalidInputError(f"{path}: spacing {spacing} must be three positive numbers")
+        spec.attribute("ImageDescription", f"ImageJ=1.11a\nimages={depth}\nslices={depth}\nunit=mm\nspacing={dz!r}\n")
+        spec.attribute("XResolution", 1.0 / dx)
+        spec.attribute("YResolution", 1.0 / dy)
+        # OpenImageIO writes YResolution as XResolution * PixelAspectRatio, ignoring the above
+        spec.attribute("PixelAspectRatio", dx / dy)
+        spec.attribute("ResolutionUnit", "none")
+    with atomic_path(path) as temp:
+        output = oiio.ImageOutput.create("tiff")
+        if output is None:
+            raise MissingDependencyError(f"OpenImageIO has no TIFF writer: {oiio.geterror()}; pip install haarvol[io]")
+        try:
+            # success is judged by return values: libtiff leaves a spurious Exif message
+            # in geterror() after every page even when the file is fine
+            if not output.open(str(temp), [spec] * depth):
+                raise FormatError(f"{path}: cannot create the TIFF: {output.geterror()}")
+            for z in range(depth):
+                if z and not output.open(str(temp), spec, "AppendSubimage"):
+                    raise FormatError(f"{path}: cannot start page {z}: {output.geterror()}")
+                # (h, w, channels): OpenImageIO scrambles a 2-D array
+                page = np.ascontiguousarray(data[z], dtype=dtype).reshape(height, width, channels)
+                if not output.write_image(page):
+                    raise FormatError(f"{path}: writing page {z} failed: {output.geterror()}")
+        finally:
+            closed = output.close()
+        if not closed:
+            raise FormatError(f"{path}: closing the TIFF failed: {output.geterror()}")
+    return path
