@@ -10,6 +10,20 @@ from .errors import HaarvolError
 from .haar import Decomposition, compiled_kernel_available, forward, inverse
 from .plan import Plan, max_levels, plan
 
+
+def open(url: str, *, cache_bytes: int = 256 << 20):  # noqa: A001 - the public name the issues ask for
+    """Open a haarvol store (folder, ``file://``, ``http(s)://``, ``s3://``) for progressive reading."""
+    from .stream import open_store
+
+    return open_store(url, cache_bytes=cache_bytes)
+
+
+def encode(source, store, **options):
+    """Encode a volume into a store; see :func:`haarvol.encoder.encode`."""
+    from .encoder import encode as _encode
+
+    return _encode(source, store, **options)
+
 __all__ = [
     "__version__",
     "HaarvolError",
@@ -20,4 +34,6 @@ __all__ = [
     "inverse",
     "max_levels",
     "plan",
+    "open",
+    "encode",
 ]

@@ -32,7 +32,8 @@ except ImportError:  # pragma: no cover - exercised where no compiler was availa
 
 Backend = Literal["auto", "numpy", "compiled"]
 
-__all__ = ["Decomposition", "forward", "inverse", "compiled_kernel_available"]
+__all__ = ["Decomposition", "forward", "inverse", "decompose", "inverse_cycle_block", "to_work_domain",
+           "from_work_domain", "compiled_kernel_available"]
 
 # Bytes of input per slab: keeps the numpy path's temporaries small and cache-friendly.
 _SLAB_BYTES = 1 << 20
@@ -189,9 +190,9 @@ def _forward_cycle_numpy(src: np.ndarray, n_axes: int, p: Plan, level: int) -> t
     return approx, details
 
 
-def _inverse_cycle_numpy(approx: np.ndarray, details: dict[str, np.ndarray], n_axes: int, p: Plan, level: int) -> np.ndarray:
+def _inverse_cycle_numpy(approx: np.ndarray, details: dict[str, np.ndarray], n_axes: int, p: Plan,
+                         parent: tuple[int, ...]) -> np.ndarray:
     lossless = p.mode == "lossless"
-    parent = _canonical(p, p.approx_shape(level - 1))
     out = np.empty(parent, p.approx_dtype)
     all_low = "a" * n_axes
     step = _slab_planes(parent, p.approx_dtype.itemsize)
@@ -259,8 +260,8 @@ def _forward_cycle_compiled(src: np.ndarray, n_axes: int, p: Plan, level: int, c
     return approx, details
 
 
-def _inverse_cycle_compiled(approx: np.ndarray, details: dict[str, np.ndarray], n_axes: int, p: Plan, level: int, code: int) -> np.ndarray:
-    parent = _canonical(p, p.approx_shape(level - 1))
+def _inverse_cycle_compiled(approx: np.ndarray, details: dict[str, np.ndarray], n_axes: int, p: Plan,
+                            parent: tuple[int, ...], code: int) -> np.ndarray:
     out = np.empty(parent, p.approx_dtype)
     empty = np.empty(0, p.detail_dtype)
     ins = tuple(np.ascontiguousarray(details[k]) if k else empty for k in _keys_3d(n_axes))
@@ -322,12 +323,15 @@ def forward(
     """
     array = _check_array(data)
     p = plan(array.shape, levels, array.dtype, mode=mode, channel_axis=channel_axis)
+    return decompose(array, p, backend=backend)
+
+
+def decompose(array: np.ndarray, p: Plan, *, backend: Backend = "auto") -> Decomposition:
+    """:func:`forward` for a given plan (which may come from a larger volume: a brick of
+    it may have fewer levels than ``p.levels`` would need, and then gets empty cycles)."""
     n_axes = len(p.axes)
     code = _use_kernel(p, backend)
-    if mode == "lossless":
-        work = _to_work(array, p.approx_dtype)
-    else:
-        work = array.astype(np.float64, copy=False)
+    work = to_work_domain(array, p)
     if p.channel_axis is not None:
         work = np.moveaxis(work, p.channel_axis, -1)
     details: list[dict[str, np.ndarray]] = []
@@ -351,19 +355,43 @@ def inverse(decomposition: Decomposition, level: int = 0, *, backend: Backend = 
     """
     p = decomposition.plan
     p.approx_shape(level)  # validates the level
-    n_axes = len(p.axes)
     code = _use_kernel(p, backend)
     current = _canonical_array(p, decomposition.approx)
     if level == p.levels:
         current = current.copy()  # never hand out the decomposition's own buffer
     for k in range(p.levels, level, -1):
         bands = {key: _canonical_array(p, v) for key, v in decomposition.details[k - 1].items()}
-        if code is None:
-            current = _inverse_cycle_numpy(current, bands, n_axes, p, k)
-        else:
-            current = _inverse_cycle_compiled(current, bands, n_axes, p, k, code)
-    result = _user_axes(p, current)
-    return _from_work(result, p.dtype) if p.mode == "lossless" else result
+        current = _inverse_cycle(current, bands, p, _canonical(p, p.approx_shape(k - 1)), code)
+    return from_work_domain(_user_axes(p, current), p)
+
+
+def _inverse_cycle(approx: np.ndarray, details: dict[str, np.ndarray], p: Plan, parent: tuple[int, ...],
+                   code: int | None) -> np.ndarray:
+    if code is None:
+        return _inverse_cycle_numpy(approx, details, len(p.axes), p, parent)
+    return _inverse_cycle_compiled(approx, details, len(p.axes), p, parent, code)
+
+
+def inverse_cycle_block(approx: np.ndarray, details: dict[str, np.ndarray], p: Plan, parent: tuple[int, ...],
+                        *, backend: Backend = "auto") -> np.ndarray:
+    """Undo one cycle on a block: ``approx`` and ``details`` cover coefficients
+    ``[lo, hi)`` of one level (canonical layout: transformed axes, then channels) and
+    ``parent`` is the block's shape one level finer, starting at ``2 * lo``.
+
+    Each coefficient yields two samples, and a block that ends at an odd volume edge
+    carries its last sample, so the block of the reconstruction is exact.
+    """
+    return _inverse_cycle(approx, details, p, tuple(parent), _use_kernel(p, backend))
+
+
+def to_work_domain(data: np.ndarray, p: Plan) -> np.ndarray:
+    """``data`` in the integers the lossless transform works on (floats bit-mapped)."""
+    return _to_work(data, p.approx_dtype) if p.mode == "lossless" else data.astype(np.float64, copy=False)
+
+
+def from_work_domain(work: np.ndarray, p: Plan) -> np.ndarray:
+    """The inverse of :func:`to_work_domain` (average mode stays float64)."""
+    return _from_work(work, p.dtype) if p.mode == "lossless" else work
 
 
 def _canonical_array(p: Plan, array: np.ndarray) -> np.ndarray:

@@ -152,13 +152,18 @@ def plan(
     *,
     mode: Mode = "lossless",
     channel_axis: int | None = None,
+    allow_excess: bool = False,
 ) -> Plan:
-    """Plan a ``levels``-cycle decomposition of an array of ``shape`` and ``dtype``."""
+    """Plan a ``levels``-cycle decomposition of an array of ``shape`` and ``dtype``.
+
+    ``allow_excess`` permits more cycles than ``max_levels`` (the extra ones change
+    nothing): a brick at the edge of a volume is planned with the volume's levels.
+    """
     shape = tuple(int(n) for n in shape)
     top = max_levels(shape, channel_axis)
     if isinstance(levels, bool) or not isinstance(levels, (int, np.integer)):
         raise LevelError(f"levels must be an integer, got {levels!r}")
-    if not 0 <= levels <= top:
+    if levels < 0 or (levels > top and not allow_excess):
         raise LevelError(f"levels={levels} is outside 0..{top} for shape {shape}")
     axes = _transformed_axes(len(shape), channel_axis)
     dt = _checked_dtype(dtype)

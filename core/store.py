@@ -1,0 +1,458 @@
+"""The multiresolution store: a Zarr v3 group of Haar levels (``docs/FORMAT.md``).
+
+Writing goes through zarr-python; reading goes through :class:`ChunkReader`, which
+fetches each chunk's bytes itself (from a folder or any fsspec URL), verifies the
+chunk's crc32c and decodes it, so that a missing or corrupt chunk is an error naming
+the chunk, never a chunk of fill values, and every chunk fetched is counted.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .errors import FormatError, InvalidInputError, MissingDependencyError
+from .plan import Plan, plan, subband_keys
+
+__all__ = ["FORMAT_VERSION", "StoreCodec", "LevelInfo", "StoreMeta", "ChunkReader", "array_path", "zigzag",
+           "unzigzag", "ByteStore", "open_byte_store"]
+
+FORMAT_VERSION = 1
+ATTRIBUTE = "haarvol"
+
+
+def array_path(level: int, key: str | None) -> str:
+    """Name of the approximation (``key=None``) or of a detail subband inside the group."""
+    return "approx" if key is None else f"levels/{level}/{key}"
+
+
+def zigzag(detail: np.ndarray) -> np.ndarray:
+    """Signed detail coefficients -> unsigned of the same width (0, -1, 1, -2 -> 0, 1, 2, 3)."""
+    bits = detail.dtype.itemsize * 8
+    return ((detail << 1) ^ (detail >> (bits - 1))).view(f"u{detail.dtype.itemsize}")
+
+
+def unzigzag(stored: np.ndarray, detail_dtype: np.dtype) -> np.ndarray:
+    """The inverse of :func:`zigzag`."""
+    signed = stored.view(detail_dtype)
+    return ((stored >> 1).view(detail_dtype)) ^ -(signed & 1)
+
+
+@dataclass(frozen=True)
+class StoreCodec:
+    """How chunks are compressed: Blosc (zstd, byte shuffle) then a crc32c checksum.
+
+    Chosen by measurement on the Colin27 MRI (``docs/BENCHMARKS-stream.md``): with the
+    zigzag map of detail coefficients, Blosc-zstd with byte shuffle made the whole
+    store 17% smaller than the same codec on the raw volume; plain zstd, bit shuffle
+    and lz4 did worse.
+    """
+
+    cname: str = "zstd"
+    clevel: int = 5
+    shuffle: str = "shuffle"
+    zigzag: bool = True
+
+    def __post_init__(self) -> None:
+        if self.cname not in ("zstd", "lz4", "lz4hc", "blosclz", "zlib"):
+            raise InvalidInputError(f"codec cname {self.cname!r} is not a Blosc compressor")
+        if not 0 <= self.clevel <= 9:
+            raise InvalidInputError(f"codec clevel {self.clevel} is outside 0..9")
+        if self.shuffle not in ("noshuffle", "shuffle", "bitshuffle"):
+            raise InvalidInputError(f"codec shuffle {self.shuffle!r} is not noshuffle, shuffle or bitshuffle")
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": "blosc+crc32c", **asdict(self)}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> StoreCodec:
+        if not isinstance(data, dict) or data.get("name") != "blosc+crc32c":
+            raise FormatError(f"codec {data!r}: expected name 'blosc+crc32c'")
+        fields = {k: data[k] for k in ("cname", "clevel", "shuffle", "zigzag") if k in data}
+        try:
+            return cls(**fields)
+        except (TypeError, InvalidInputError) as exc:
+            raise FormatError(f"codec {data!r}: {exc}") from None
+
+    def zarr_compressors(self, itemsize: int) -> list[Any]:
+        from zarr.codecs import BloscCodec, Crc32cCodec
+
+        return [BloscCodec(cname=self.cname, clevel=self.clevel, shuffle=self.shuffle, typesize=itemsize),
+                Crc32cCodec()]
+
+
+@dataclass(frozen=True)
+class LevelInfo:
+    """A level's stored bytes and its error against the full-resolution data."""
+
+    level: int
+    shape: tuple[int, ...]
+    stored_bytes: int
+    max_abs: float
+    rmse: float
+    psnr: float
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["shape"] = list(self.shape)
+        out["psnr"] = None if math.isinf(self.psnr) else self.psnr  # JSON has no infinity
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LevelInfo:
+        psnr = data["psnr"]
+        return cls(int(data["level"]), tuple(int(n) for n in data["shape"]), int(data["stored_bytes"]),
+                   float(data["max_abs"]), float(data["rmse"]), math.inf if psnr is None else float(psnr))
+
+
+@dataclass(frozen=True)
+class StoreMeta:
+    """Everything the ``haarvol`` attribute of a store's root group says."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    channels: int
+    spacing: tuple[float, float, float]
+    levels: int
+    mode: str
+    approx_dtype: np.dtype
+    detail_dtype: np.dtype
+    codec: StoreCodec
+    brick: int
+    chunks: tuple[tuple[int, ...], ...]  # chunk shape of level k's subbands at [k - 1]; approx last
+    level_info: tuple[LevelInfo, ...] = ()  # coarsest first
+    complete: bool = False
+    source: str = ""
+    format_version: int = FORMAT_VERSION
+
+    @property
+    def plan(self) -> Plan:
+        return plan(self.shape, self.levels, self.dtype, mode=self.mode,  # type: ignore[arg-type]
+                    channel_axis=-1 if self.channels > 1 else None)
+
+    @property
+    def spatial_shape(self) -> tuple[int, int, int]:
+        return tuple(self.shape[:3])  # type: ignore[return-value]
+
+    def stored_dtype(self, key: str | None) -> np.dtype:
+        if key is None or not self.codec.zigzag or self.mode != "lossless":
+            return self.approx_dtype if key is None else self.detail_dtype
+        return np.dtype(f"u{self.detail_dtype.itemsize}")
+
+    def chunk_shape(self, level: int, key: str | None) -> tuple[int, ...]:
+        return self.chunks[-1] if key is None else self.chunks[level - 1]
+
+    def to_attrs(self) -> dict[str, Any]:
+        return {
+            "format_version": self.format_version,
+            "source": self.source,
+            "shape": list(self.shape),
+            "dtype": self.dtype.str,
+            "channels": self.channels,
+            "spacing": list(self.spacing),
+            "levels": self.levels,
+            "mode": self.mode,
+            "approx_dtype": self.approx_dtype.str,
+            "detail_dtype": self.detail_dtype.str,
+            "codec": self.codec.to_dict(),
+            "brick": self.brick,
+            "chunks": [list(c) for c in self.chunks],
+            "level_info": [i.to_dict() for i in self.level_info],
+            "complete": self.complete,
+        }
+
+    @classmethod
+    def from_attrs(cls, attrs: Any, where: str) -> StoreMeta:
+        if not isinstance(attrs, dict) or ATTRIBUTE not in attrs:
+            raise FormatError(f"{where}: not a haarvol store (no '{ATTRIBUTE}' attribute in zarr.json)")
+        data = attrs[ATTRIBUTE]
+        version = data.get("format_version") if isinstance(data, dict) else None
+        if not isinstance(version, int):
+            raise FormatError(f"{where}: field format_version: expected an integer, found {version!r}")
+        if version > FORMAT_VERSION:
+            raise FormatError(f"{where}: field format_version: store format {version} is newer than this "
+                              f"haarvol reads ({FORMAT_VERSION}); upgrade haarvol")
+        try:
+            meta = cls(
+                shape=_int_tuple(data["shape"], "shape"),
+                dtype=_dtype(data["dtype"], "dtype"),
+                channels=_int(data["channels"], "channels"),
+                spacing=tuple(float(s) for s in data["spacing"]),  # type: ignore[arg-type]
+                levels=_int(data["levels"], "levels"),
+                mode=str(data["mode"]),
+                approx_dtype=_dtype(data["approx_dtype"], "approx_dtype"),
+                detail_dtype=_dtype(data["detail_dtype"], "detail_dtype"),
+                codec=StoreCodec.from_dict(data["codec"]),
+                brick=_int(data["brick"], "brick"),
+                chunks=tuple(_int_tuple(c, "chunks") for c in data["chunks"]),
+                level_info=tuple(LevelInfo.from_dict(i) for i in data["level_info"]),
+                complete=bool(data["complete"]),
+                source=str(data.get("source", "")),
+                format_version=version,
+            )
+        except KeyError as exc:
+            raise FormatError(f"{where}: field {exc.args[0]} is missing") from None
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, FormatError):
+                raise FormatError(f"{where}: {exc}") from None
+            raise FormatError(f"{where}: malformed haarvol attributes: {exc}") from None
+        meta._validate(where)
+        return meta
+
+    def _validate(self, where: str) -> None:
+        if len(self.shape) not in (3, 4) or any(n <= 0 for n in self.shape):
+            raise FormatError(f"{where}: field shape: expected 3 or 4 positive lengths, found {list(self.shape)}")
+        if (self.shape[3] if len(self.shape) == 4 else 1) != self.channels:
+            raise FormatError(f"{where}: field channels: {self.channels} does not match shape {list(self.shape)}")
+        if len(self.spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in self.spacing):
+            raise FormatError(f"{where}: field spacing: expected three positive numbers, found {self.spacing}")
+        try:
+            p = self.plan
+        except (InvalidInputError, ValueError) as exc:
+            raise FormatError(f"{where}: fields shape/dtype/levels/mode are inconsistent: {exc}") from None
+        if (p.approx_dtype, p.detail_dtype) != (self.approx_dtype, self.detail_dtype):
+            raise FormatError(
+                f"{where}: fields approx_dtype/detail_dtype: expected {p.approx_dtype}/{p.detail_dtype} for "
+                f"{self.dtype} in {self.mode} mode, found {self.approx_dtype}/{self.detail_dtype}"
+            )
+        if len(self.chunks) != self.levels + 1 or any(len(c) != len(self.shape) or min(c) < 1 for c in self.chunks):
+            raise FormatError(f"{where}: field chunks: expected {self.levels + 1} chunk shapes of "
+                              f"{len(self.shape)} positive lengths, found {[list(c) for c in self.chunks]}")
+        if self.complete and [i.level for i in self.level_info] != list(range(self.levels, -1, -1)):
+            raise FormatError(f"{where}: field level_info: expected levels {self.levels}..0, "
+                              f"found {[i.level for i in self.level_info]}")
+
+
+def _int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise FormatError(f"field {name}: expected a non-negative integer, found {value!r}")
+    return value
+
+
+def _int_tuple(value: Any, name: str) -> tuple[int, ...]:
+    if not isinstance(value, list):
+        raise FormatError(f"field {name}: expected a list of integers, found {value!r}")
+    return tuple(_int(v, name) for v in value)
+
+
+def _dtype(value: Any, name: str) -> np.dtype:
+    try:
+        dt = np.dtype(value)
+    except TypeError:
+        raise FormatError(f"field {name}: {value!r} is not a dtype") from None
+    if dt.kind not in "iuf":
+        raise FormatError(f"field {name}: {dt} is not an integer or float dtype")
+    return dt
+
+
+# --- reading bytes ----------------------------------------------------------------------
+
+
+class ByteStore:
+    """Read-only key -> bytes over a folder or an fsspec URL; ``None`` for a missing key."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url.rstrip("/")
+        self._fs = None
+        self._root: Path | None = None
+        if "://" in url and not url.startswith("file://"):
+            try:
+                import fsspec
+            except ImportError:
+                raise MissingDependencyError(f"{url}: remote stores need fsspec; pip install haarvol[io]") from None
+            self._fs, self._fs_root = fsspec.core.url_to_fs(self.url)
+        else:
+            self._root = Path(url.removeprefix("file://"))
+
+    def get(self, key: str) -> bytes | None:
+        if self._root is not None:
+            try:
+                return (self._root / key).read_bytes()
+            except FileNotFoundError:
+                return None
+            except OSError as exc:
+                raise FormatError(f"{self.url}/{key}: cannot read ({exc.strerror})") from exc
+        try:
+            return self._fs.cat_file(f"{self._fs_root}/{key}")
+        except FileNotFoundError:
+            return None
+
+    def __repr__(self) -> str:
+        return f"ByteStore({self.url!r})"
+
+
+def open_byte_store(url: str | Path) -> ByteStore:
+    return ByteStore(str(url))
+
+
+def read_group_meta(store: ByteStore) -> StoreMeta:
+    """Parse the root ``zarr.json``'s haarvol attributes; clear errors for bad metadata."""
+    raw = store.get("zarr.json")
+    where = f"{store.url}/zarr.json"
+    if raw is None:
+        raise FormatError(f"{where}: missing; not a zarr v3 store")
+    try:
+        document = json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FormatError(f"{where}: not valid JSON: {exc}") from None
+    if not isinstance(document, dict) or document.get("zarr_format") != 3 or document.get("node_type") != "group":
+        raise FormatError(f"{where}: expected a zarr v3 group")
+    return StoreMeta.from_attrs(document.get("attributes"), where)
+
+
+# --- chunks --------------------------------------------------------------------------
+
+
+@dataclass
+class FetchStats:
+    """What a reader fetched: chunks, bytes over the wire, chunks served from the cache."""
+
+    chunks_read: int = 0
+    bytes_fetched: int = 0
+    cache_hits: int = 0
+    keys: list[str] = field(default_factory=list)
+
+
+class ChunkReader:
+    """Decoded chunks of a store's arrays, through an LRU cache bounded in bytes."""
+
+    def __init__(self, store: ByteStore, meta: StoreMeta, *, cache_bytes: int = 256 << 20) -> None:
+        self.store = store
+        self.meta = meta
+        self.cache_bytes = cache_bytes
+        self.stats = FetchStats()
+        self._cache: OrderedDict[tuple[str, tuple[int, ...]], np.ndarray] = OrderedDict()
+        self._cached = 0
+        self._lock = threading.Lock()
+        self._arrays: dict[str, dict[str, Any]] = {}
+
+    def array_meta(self, path: str) -> dict[str, Any]:
+        if path not in self._arrays:
+            raw = self.store.get(f"{path}/zarr.json")
+            where = f"{self.store.url}/{path}/zarr.json"
+            if raw is None:
+                raise FormatError(f"{where}: missing (the array {path} is not in the store)")
+            try:
+                document = json.loads(raw)
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise FormatError(f"{where}: not valid JSON: {exc}") from None
+            self._arrays[path] = _check_array_meta(document, where)
+        return self._arrays[path]
+
+    def chunk(self, level: int, key: str | None, index: tuple[int, ...]) -> np.ndarray:
+        """The decoded chunk ``index`` of an array, cropped to the array's bounds."""
+        path = array_path(level, key)
+        cache_key = (path, index)
+        with self._lock:
+            hit = self._cache.get(cache_key)
+            if hit is not None:
+                self._cache.move_to_end(cache_key)
+                self.stats.cache_hits += 1
+                return hit
+        info = self.array_meta(path)
+        chunk_shape, shape = info["chunks"], info["shape"]
+        if len(index) != len(shape) or any(not 0 <= i < -(-n // c) for i, n, c in zip(index, shape, chunk_shape)):
+            raise InvalidInputError(f"{path}: chunk {index} is outside the chunk grid")
+        key_name = f"{path}/c/" + "/".join(str(i) for i in index)
+        raw = self.store.get(key_name)
+        if raw is None:
+            raise FormatError(f"{self.store.url}/{key_name}: chunk missing (the store is damaged or incomplete)")
+        decoded = _decode_chunk(raw, info, f"{self.store.url}/{key_name}")
+        crop = tuple(slice(0, min(c, n - i * c)) for i, n, c in zip(index, shape, chunk_shape))
+        data = decoded[crop]
+        data = unzigzag(data, self.meta.detail_dtype) if info["zigzag"] else data
+        with self._lock:
+            self.stats.chunks_read += 1
+            self.stats.bytes_fetched += len(raw)
+            self.stats.keys.append(key_name)
+            self._cache[cache_key] = data
+            self._cached += data.nbytes
+            while self._cached > self.cache_bytes and len(self._cache) > 1:
+                _, old = self._cache.popitem(last=False)
+                self._cached -= old.nbytes
+        return data
+
+    def chunk_indices(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> list[tuple[int, ...]]:
+        """Indices of the chunks intersecting the box ``[lo, hi)`` of an array."""
+        chunk_shape = self.array_meta(array_path(level, key))["chunks"]
+        if any(h <= l for l, h in zip(lo, hi)):
+            return []
+        return list(itertools.product(*(range(l // c, -(-h // c)) for l, h, c in zip(lo, hi, chunk_shape))))
+
+    def read_box(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> np.ndarray:
+        """The box ``[lo, hi)`` of an array (all axes, channels included), from its chunks."""
+        info = self.array_meta(array_path(level, key))
+        chunk_shape = info["chunks"]
+        dtype = self.meta.approx_dtype if key is None else self.meta.detail_dtype
+        out = np.empty(tuple(h - l for l, h in zip(lo, hi)), dtype)
+        for index in self.chunk_indices(level, key, lo, hi):
+            data = self.chunk(level, key, index)
+            start = [i * c for i, c in zip(index, chunk_shape)]
+            src = tuple(slice(max(l, s) - s, min(h, s + n) - s) for l, h, s, n in zip(lo, hi, start, data.shape))
+            dst = tuple(slice(max(l, s) - l, min(h, s + n) - l) for l, h, s, n in zip(lo, hi, start, data.shape))
+            out[dst] = data[src]
+        return out
+
+
+def _check_array_meta(document: Any, where: str) -> dict[str, Any]:
+    """The parts of an array's zarr.json the reader relies on, checked."""
+    try:
+        if document["zarr_format"] != 3 or document["node_type"] != "array":
+            raise FormatError(f"{where}: expected a zarr v3 array")
+        shape = [int(n) for n in document["shape"]]
+        dtype = np.dtype(document["data_type"])
+        grid = document["chunk_grid"]
+        chunks = [int(n) for n in grid["configuration"]["chunk_shape"]]
+        encoding = document.get("chunk_key_encoding", {"name": "default"})
+        codecs = document["codecs"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise FormatError(f"{where}: malformed array metadata: {exc!r}") from None
+    if grid.get("name") != "regular" or len(chunks) != len(shape) or min(chunks, default=1) < 1:
+        raise FormatError(f"{where}: field chunk_grid: expected a regular grid of {len(shape)} positive lengths")
+    separator = encoding.get("configuration", {}).get("separator", "/")
+    if encoding.get("name") != "default" or separator != "/":
+        raise FormatError(f"{where}: field chunk_key_encoding: expected default with '/' separator")
+    names = [c.get("name") for c in codecs]
+    if names != ["bytes", "blosc", "crc32c"]:
+        raise FormatError(f"{where}: field codecs: expected bytes, blosc, crc32c, found {names}")
+    endian = codecs[0].get("configuration", {}).get("endian", "little")
+    return {"shape": shape, "chunks": chunks, "dtype": dtype.newbyteorder("<" if endian == "little" else ">"),
+            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False))}
+
+
+def _crc32c(data: bytes) -> int:
+    try:
+        import google_crc32c
+
+        return google_crc32c.value(data)
+    except ImportError:
+        import crc32c
+
+        return crc32c.crc32c(data)
+
+
+def _decode_chunk(raw: bytes, info: dict[str, Any], where: str) -> np.ndarray:
+    import numcodecs
+
+    if len(raw) < 4:
+        raise FormatError(f"{where}: chunk of {len(raw)} bytes is too short to hold its checksum")
+    body, stored = raw[:-4], int.from_bytes(raw[-4:], "little")
+    computed = _crc32c(body)
+    if computed != stored:
+        raise FormatError(f"{where}: corrupt chunk: stored crc32c {stored:#010x}, computed {computed:#010x}")
+    try:
+        decoded = numcodecs.Blosc().decode(body)
+    except Exception as exc:  # blosc raises RuntimeError/ValueError variants
+        raise FormatError(f"{where}: cannot decompress the chunk: {exc}") from None
+    expected = math.prod(info["chunks"]) * info["dtype"].itemsize
+    if len(decoded) != expected:
+        raise FormatError(f"{where}: decoded chunk is {len(decoded)} bytes, expected {expected}")
+    return np.frombuffer(decoded, info["dtype"]).reshape(info["chunks"]).astype(info["dtype"].newbyteorder("="))

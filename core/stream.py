@@ -1,0 +1,285 @@
+"""The progressive reader: open a store, ask for what a scene needs, refine coarse to fine.
+
+A :class:`Request` names a region of interest (full-resolution voxels), channels and a
+target level. :class:`Refinement` fetches the coarsest approximation of the region,
+then each level's detail chunks, and undoes one cycle at a time on the region's block
+only, reusing the previous level. ``step()`` does one bounded unit of work (one chunk,
+or one slab of one inverse cycle) so that a UI timer can drive it; iterating yields a
+:class:`LevelResult` per level. Stopping at any point leaves the reader consistent.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .errors import InvalidInputError, LevelError
+from .haar import from_work_domain, inverse_cycle_block
+from .lod import box_at_level, level_for_budget, level_for_camera
+from .plan import subband_keys
+from .store import ChunkReader, LevelInfo, StoreMeta, open_byte_store, read_group_meta
+
+__all__ = ["HaarStore", "open_store", "Request", "LevelResult", "Refinement", "StepReport"]
+
+_SLAB_VOXELS = 1 << 21  # voxels of output per inverse step: a few MB, tens of milliseconds
+
+
+@dataclass(frozen=True)
+class Request:
+    """What a scene needs: a full-resolution box ``[lo, hi)``, channels, a target level."""
+
+    level: int
+    lo: tuple[int, int, int]
+    hi: tuple[int, int, int]
+    channels: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class LevelResult:
+    """One refinement: the region at ``level`` and the figures of getting there."""
+
+    level: int
+    data: np.ndarray            # (z, y, x[, c]) in the source dtype (float64 in average mode)
+    lo: tuple[int, int, int]    # the block's position at this level
+    bytes_fetched: int          # cumulative, since the refinement started
+    chunks_read: int
+    seconds: float
+    stored: LevelInfo           # the store's bytes and error figures for this level (whole volume)
+
+
+@dataclass(frozen=True)
+class StepReport:
+    done: bool
+    level: int | None            # the level last completed
+    units_done: int
+    units_total: int
+    bytes_fetched: int
+
+
+class HaarStore:
+    """A haarvol store opened for reading (a folder, ``file://``, ``http(s)://``, ``s3://``)."""
+
+    def __init__(self, url: str, *, cache_bytes: int = 256 << 20) -> None:
+        self.url = str(url)
+        self.bytes = open_byte_store(self.url)
+        self.meta: StoreMeta = read_group_meta(self.bytes)
+        if not self.meta.complete:
+            raise InvalidInputError(f"{self.url}: the store is incomplete (its encode did not finish)")
+        self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes)
+        self.plan = self.meta.plan
+
+    levels = property(lambda self: self.meta.levels)
+    shape = property(lambda self: self.meta.shape)
+    spacing = property(lambda self: self.meta.spacing)
+    channels = property(lambda self: self.meta.channels)
+
+    def level_shape(self, level: int) -> tuple[int, ...]:
+        return self.plan.approx_shape(level)
+
+    def level_info(self, level: int) -> LevelInfo:
+        return next(i for i in self.meta.level_info if i.level == level)
+
+    def request(
+        self,
+        level: int | None = None,
+        *,
+        roi: Sequence[Sequence[int]] | None = None,
+        world_roi: Sequence[Sequence[float]] | None = None,
+        channels: Sequence[int] | None = None,
+        camera: dict | None = None,
+        voxel_budget: int | None = None,
+        memory_budget: int | None = None,
+    ) -> Request:
+        """A request; ``roi`` is ``((z0, z1), (y0, y1), (x0, x1))`` in voxels, ``world_roi``
+        the same in the spacing's units (voxel ``i`` sits at ``i * spacing``). The level is
+        ``level``, else the coarsest that a ``camera`` (``distance``, ``fov_y_degrees``,
+        ``viewport_pixels``) needs, else the finest that fits a voxel or memory budget,
+        else 0."""
+        spatial = self.meta.spatial_shape
+        if roi is not None and world_roi is not None:
+            raise InvalidInputError("give roi or world_roi, not both")
+        if world_roi is not None:
+            roi = [(math.floor(a / s), math.ceil(b / s) + 1) for (a, b), s in zip(world_roi, self.spacing)]
+        box = [(0, n) for n in spatial] if roi is None else [tuple(int(v) for v in r) for r in roi]
+        if len(box) != 3:
+            raise InvalidInputError(f"roi must have three (start, stop) pairs, got {roi!r}")
+        lo = tuple(max(0, a) for a, _ in box)
+        hi = tuple(min(n, b) for (_, b), n in zip(box, spatial))
+        if any(b <= a for a, b in zip(lo, hi)):
+            raise InvalidInputError(f"roi {roi!r} does not intersect the volume {spatial}")
+        if channels is not None:
+            channels = tuple(int(c) for c in channels)
+            if not channels or any(not 0 <= c < self.channels for c in channels):
+                raise InvalidInputError(f"channels {channels} are outside 0..{self.channels - 1}")
+        if level is None:
+            shapes = [self.level_shape(k)[:3] for k in range(self.levels + 1)]
+            if camera is not None:
+                level = level_for_camera(self.spacing, self.levels, **camera)
+            elif voxel_budget is not None or memory_budget is not None:
+                per_voxel = self.meta.dtype.itemsize * (len(channels) if channels else self.channels)
+                budget = voxel_budget if voxel_budget is not None else max(1, memory_budget // per_voxel)
+                level = level_for_budget(lo, hi, self.levels, shapes, budget)
+            else:
+                level = 0
+        if not 0 <= level <= self.levels:
+            raise LevelError(f"level {level} is outside 0..{self.levels} of {self.url}")
+        return Request(level, lo, hi, channels)  # type: ignore[arg-type]
+
+    def refine(self, request: Request | None = None) -> Refinement:
+        return Refinement(self, request or self.request())
+
+    def read(self, level: int = 0, **kwargs) -> np.ndarray:
+        """The region at ``level``, refined all the way (no intermediate results kept)."""
+        result = None
+        for result in self.refine(self.request(level, **kwargs)):
+            pass
+        assert result is not None
+        return result.data
+
+
+def open_store(url: str, *, cache_bytes: int = 256 << 20) -> HaarStore:
+    """Open a store; metadata is read now, voxels only when refined."""
+    return HaarStore(str(url), cache_bytes=cache_bytes)
+
+
+class Refinement:
+    """Coarse-to-fine reconstruction of one request, in bounded steps."""
+
+    def __init__(self, store: HaarStore, request: Request) -> None:
+        self.store = store
+        self.request = request
+        meta = store.meta
+        self._channels = request.channels or (tuple(range(meta.channels)) if meta.channels > 1 else None)
+        # the block needed at each level, from the region upward
+        self._boxes = []
+        lo, hi = request.lo, request.hi
+        for level in range(meta.levels + 1):
+            self._boxes.append(box_at_level(lo, hi, level, store.level_shape(level)[:3]))
+        self._started = time.perf_counter()
+        self._fetched0 = store.reader.stats.bytes_fetched
+        self._chunks0 = store.reader.stats.chunks_read
+        self._units = self._plan_units()
+        self._done_units = 0
+        self._work = self._run()
+        self.current: LevelResult | None = None
+        self._finished = False
+        self._pending: list[LevelResult] = []
+
+    @property
+    def done(self) -> bool:
+        return self._finished
+
+    def _box_parts(self, level: int, key: str | None) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The box of an array (approx at ``level``, or a subband of ``level``) the block needs."""
+        lo, hi = self._boxes[level]
+        if key is None:
+            return lo, hi
+        parent = self.store.level_shape(level - 1)[:3]
+        hi = tuple(h if letter == "a" else min(h, n // 2) for h, n, letter in zip(hi, parent, key))
+        return lo, hi
+
+    def _channel_boxes(self, lo: tuple[int, ...], hi: tuple[int, ...]) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+        if self._channels is None:
+            return [(lo, hi)]
+        return [(lo + (c,), hi + (c + 1,)) for c in self._channels]
+
+    def _plan_units(self) -> int:
+        reader = self.store.reader
+        meta = self.store.meta
+        units = 0
+        for lo, hi in self._channel_boxes(*self._box_parts(meta.levels, None)):
+            units += len(reader.chunk_indices(meta.levels, None, lo, hi))
+        for level in range(meta.levels, self.request.level, -1):
+            for key in subband_keys(3):
+                for lo, hi in self._channel_boxes(*self._box_parts(level, key)):
+                    units += len(reader.chunk_indices(level, key, lo, hi))
+            units += len(self._slabs(level))
+        return units
+
+    def _slabs(self, level: int) -> list[tuple[int, int]]:
+        """Even-aligned z ranges of the parent block, each about ``_SLAB_VOXELS``."""
+        lo, hi = self._boxes[level]
+        parent_shape = self.store.level_shape(level - 1)[:3]
+        z0, z1 = 2 * lo[0], min(2 * hi[0], parent_shape[0])
+        plane = max(1, (min(2 * hi[1], parent_shape[1]) - 2 * lo[1]) * (min(2 * hi[2], parent_shape[2]) - 2 * lo[2]))
+        step = max(2, (_SLAB_VOXELS // plane) // 2 * 2)
+        return [(s, min(s + step, z1)) for s in range(z0, z1, step)]
+
+    def _fetch(self, level: int, key: str | None) -> Iterator[np.ndarray]:
+        """Yield ``None`` after each chunk fetched; return the assembled box."""
+        reader = self.store.reader
+        lo, hi = self._box_parts(level, key)
+        parts = []
+        for clo, chi in self._channel_boxes(lo, hi):
+            for index in reader.chunk_indices(level, key, clo, chi):
+                reader.chunk(level, key, index)  # fetch into the cache; assembled below
+                self._done_units += 1
+                yield None
+            parts.append(reader.read_box(level, key, clo, chi))
+        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+
+    def _result(self, level: int, block: np.ndarray) -> LevelResult:
+        stats = self.store.reader.stats
+        target_lo, target_hi = self._boxes[level]
+        data = from_work_domain(block, self.store.plan)
+        return LevelResult(level, data, target_lo, stats.bytes_fetched - self._fetched0,
+                           stats.chunks_read - self._chunks0, time.perf_counter() - self._started,
+                           self.store.level_info(level))
+
+    def _run(self) -> Iterator[LevelResult | None]:
+        meta = self.store.meta
+        block = yield from self._fetch(meta.levels, None)
+        yield self._result(meta.levels, block)
+        for level in range(meta.levels, self.request.level, -1):
+            details = {}
+            for key in subband_keys(3):
+                details[key] = yield from self._fetch(level, key)
+            lo, _ = self._boxes[level]
+            parent_shape = self.store.level_shape(level - 1)[:3]
+            _, hi = self._boxes[level]
+            out_hi = tuple(min(2 * h, n) for h, n in zip(hi, parent_shape))
+            out_lo = tuple(2 * l for l in lo)
+            channels = block.shape[3:]
+            parent = np.empty(tuple(b - a for a, b in zip(out_lo, out_hi)) + channels, block.dtype)
+            for s, e in self._slabs(level):
+                a0 = (s - out_lo[0]) // 2
+                a1 = a0 + (e - s + 1) // 2
+                d1 = a0 + (e - s) // 2
+                sub = {k: v[a0 : (d1 if k[0] == "d" else a1)] for k, v in details.items()}
+                shape = (e - s,) + parent.shape[1:]
+                parent[s - out_lo[0] : e - out_lo[0]] = inverse_cycle_block(block[a0:a1], sub, self.store.plan, shape)
+                self._done_units += 1
+                yield None
+            want_lo, want_hi = self._boxes[level - 1]
+            crop = tuple(slice(w - o, w - o + (b - w)) for w, b, o in zip(want_lo, want_hi, out_lo))
+            block = parent[crop]
+            yield self._result(level - 1, block)
+
+    def step(self) -> StepReport:
+        """Do one unit of work (one chunk fetched, or one slab of one inverse cycle)."""
+        if not self._finished:
+            try:
+                produced = next(self._work)
+                if produced is not None:
+                    self.current = produced
+                    self._pending.append(produced)
+            except StopIteration:
+                self._finished = True
+        level = None if self.current is None else self.current.level
+        if level == self.request.level and not self._finished:
+            self._finished = True
+        stats = self.store.reader.stats
+        return StepReport(self._finished, level, self._done_units, self._units, stats.bytes_fetched - self._fetched0)
+
+    def __iter__(self) -> Iterator[LevelResult]:
+        while True:
+            if self._pending:
+                yield self._pending.pop(0)
+                continue
+            if self._finished:
+                return
+            self.step()
