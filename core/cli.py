@@ -111,10 +111,50 @@ def _describe(proxy) -> dict:
     }
 
 
+def _is_store(path: str) -> bool:
+    from pathlib import Path
+
+    if "://" in path and not path.startswith("file://"):
+        return True
+    return (Path(path.removeprefix("file://")) / "zarr.json").is_file()
+
+
+def _store_info(args: argparse.Namespace) -> int:
+    import json
+
+    from .stream import open_store
+
+    store = open_store(args.path)
+    meta = store.meta
+    info = {"path": args.path, "format": "haarvol store", **meta.to_attrs()}
+    if args.json:
+        print(json.dumps(info, indent=2))
+        return 0
+    print(f"store: {args.path} (format {meta.format_version}, source {meta.source})")
+    print(f"shape (z, y, x{', c' if meta.channels > 1 else ''}): {meta.shape}  dtype: {meta.dtype}  "
+          f"spacing: {meta.spacing}  mode: {meta.mode}")
+    print(f"levels: {meta.levels}  brick: {meta.brick}  codec: {meta.codec.to_dict()}")
+    raw = math.prod(meta.shape) * meta.dtype.itemsize
+    print("| level | shape | stored bytes | cumulative | bits/voxel | max abs err | RMSE | PSNR dB |")
+    print("|---|---|---|---|---|---|---|---|")
+    cumulative = 0
+    voxels = math.prod(meta.shape)
+    for level in meta.level_info:
+        cumulative += level.stored_bytes
+        psnr = "inf" if math.isinf(level.psnr) else f"{level.psnr:.2f}"
+        print(f"| {level.level} | {'x'.join(map(str, level.shape))} | {level.stored_bytes:,} | {cumulative:,} | "
+              f"{8 * cumulative / voxels:.3f} | {level.max_abs:.6g} | {level.rmse:.6g} | {psnr} |")
+    print(f"raw volume: {raw:,} bytes; store: {cumulative:,} bytes ({100 * cumulative / raw:.1f}%)")
+    return 0
+
+
 def _info(args: argparse.Namespace) -> int:
     import json
 
     from .io.registry import open_volume
+
+    if _is_store(args.path):
+        return _store_info(args)
     from .volumeops import stderr_progress, value_range
 
     proxy = open_volume(args.path, budget=args.memory_budget)
@@ -142,6 +182,87 @@ def _convert(args: argparse.Namespace) -> int:
     target = convert(proxy.source, args.destination, budget=args.memory_budget, progress=progress)
     seconds = time.perf_counter() - start
     print(f"wrote {target} ({proxy.nbytes:,} bytes of voxels in {seconds:.2f} s)")
+    return 0
+
+
+def _parse_roi(text: str) -> tuple[tuple[int, int], ...]:
+    try:
+        parts = [tuple(int(v) for v in part.split(":")) for part in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1") from None
+    if len(parts) != 3 or any(len(p) != 2 or p[1] <= p[0] for p in parts):
+        raise argparse.ArgumentTypeError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 with start < stop")
+    return tuple(parts)  # type: ignore[return-value]
+
+
+def _encode(args: argparse.Namespace) -> int:
+    from .encoder import encode
+    from .store import StoreCodec
+    from .volumeops import stderr_progress
+
+    start = time.perf_counter()
+    meta = encode(args.source, args.store, levels=args.levels, mode=args.mode, chunk=args.chunk,
+                  budget=args.memory_budget, workers=args.workers, scheduler=args.scheduler,
+                  overwrite=args.overwrite, codec=StoreCodec(),
+                  progress=stderr_progress("encode", 0, 1) if sys.stderr.isatty() else None)
+    seconds = time.perf_counter() - start
+    raw = math.prod(meta.shape) * meta.dtype.itemsize
+    stored = sum(i.stored_bytes for i in meta.level_info)
+    print(f"encoded {args.source} -> {args.store}: {meta.levels} levels, brick {meta.brick}, "
+          f"{stored:,} bytes ({100 * stored / raw:.1f}% of {raw:,} raw) in {seconds:.2f} s "
+          f"({raw / seconds / 1e6:.1f} MB/s)")
+    return 0
+
+
+def _stream(args: argparse.Namespace) -> int:
+    from .stream import open_store
+
+    start = time.perf_counter()
+    store = open_store(args.store)
+    opened = time.perf_counter() - start
+    request = store.request(args.level, roi=args.roi)
+    print(f"opened {args.store} in {opened:.4f} s: {store.levels} levels, shape {store.shape}; "
+          f"streaming to level {request.level}, region {list(zip(request.lo, request.hi))}")
+    print("| level | shape | bytes fetched | chunks | seconds | max abs err | RMSE | PSNR dB |")
+    print("|---|---|---|---|---|---|---|---|")
+    for result in store.refine(request):
+        stored = result.stored
+        psnr = "inf" if math.isinf(stored.psnr) else f"{stored.psnr:.2f}"
+        print(f"| {result.level} | {'x'.join(map(str, result.data.shape))} | {result.bytes_fetched:,} | "
+              f"{result.chunks_read} | {result.seconds:.4f} | {stored.max_abs:.6g} | {stored.rmse:.6g} | {psnr} |")
+    return 0
+
+
+def _decode(args: argparse.Namespace) -> int:
+    from .source import ArraySource
+    from .stream import open_store
+    from .volumeops import convert
+
+    store = open_store(args.store)
+    request = store.request(args.level, roi=args.roi)
+    result = None
+    for result in store.refine(request):
+        pass
+    assert result is not None
+    scale = 1 << result.level
+    spacing = tuple(s * scale for s in store.spacing)
+    target = convert(ArraySource(result.data, spacing=spacing, name=args.store), args.output)
+    print(f"wrote level {result.level} {result.data.shape} to {target} ({result.bytes_fetched:,} bytes fetched)")
+    return 0
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from .serve import make_server
+
+    server = make_server(args.store, args.host, args.port, verbose=True)
+    host, port = server.server_address[:2]
+    print(f"serving {args.store} read-only at http://{host}:{port}/ (Ctrl-C stops)", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
     return 0
 
 
@@ -177,6 +298,39 @@ def _parser() -> argparse.ArgumentParser:
     convert.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
                          help="page-cache budget, e.g. 256M (default: 1/8 of RAM)")
     convert.set_defaults(run=_convert)
+
+    encode = commands.add_parser("encode", help="encode a volume into a progressive Haar store (Zarr v3)",
+                                 description="Encode SOURCE into STORE (a folder or an fsspec URL), brick by brick.")
+    encode.add_argument("source")
+    encode.add_argument("store")
+    encode.add_argument("--levels", type=int, default=None, help="cycles (default: coarsest level <= 32 voxels)")
+    encode.add_argument("--mode", choices=MODES, default="lossless")
+    encode.add_argument("--chunk", type=int, default=None, help="level-1 chunk edge; bricks are twice that")
+    encode.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE")
+    encode.add_argument("--workers", type=int, default=None, help="encode on a local Dask cluster of N processes")
+    encode.add_argument("--scheduler", default=None, help="encode on the Dask scheduler at ADDRESS")
+    encode.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    encode.set_defaults(run=_encode)
+
+    stream = commands.add_parser("stream", help="stream a store level by level, printing bytes, time and error",
+                                 description="Refine STORE coarse to fine and report every level.")
+    stream.add_argument("store")
+    stream.add_argument("--level", type=int, default=None, help="target level (default 0, full resolution)")
+    stream.add_argument("--roi", type=_parse_roi, default=None, help="z0:z1,y0:y1,x0:x1 in full-resolution voxels")
+    stream.set_defaults(run=_stream)
+
+    decode = commands.add_parser("decode", help="reconstruct a level (or a region of it) into a volume file")
+    decode.add_argument("store")
+    decode.add_argument("--level", type=int, default=0)
+    decode.add_argument("--roi", type=_parse_roi, default=None, help="z0:z1,y0:y1,x0:x1 in full-resolution voxels")
+    decode.add_argument("-o", "--output", required=True, help="a .vols, .volb, .volc, .hdr, .npy, .nii or .tif path")
+    decode.set_defaults(run=_decode)
+
+    serve = commands.add_parser("serve", help="serve a store read-only over HTTP (loopback by default)")
+    serve.add_argument("store")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
+    serve.set_defaults(run=_serve)
     return parser
 
 

@@ -98,16 +98,29 @@ class BrickResult:
     partials: list[tuple[float, float, int, float, float]] = field(default_factory=list)
 
 
-def _error_partial(reference: np.ndarray, estimate: np.ndarray) -> tuple[float, float, int, float, float]:
-    ref = reference.astype(np.float64).ravel()
-    est = estimate.astype(np.float64).ravel()
-    finite = np.isfinite(ref) & np.isfinite(est)
-    if not finite.all():
-        ref, est = ref[finite], est[finite]
-    if ref.size == 0:
-        return (0.0, 0.0, 0, math.inf, -math.inf)
-    diff = np.abs(ref - est)
-    return (float(diff.max()), float(np.dot(diff, diff)), int(diff.size), float(ref.min()), float(ref.max()))
+def _error_partial(reference: np.ndarray, approx: np.ndarray, level: int) -> tuple[float, float, int, float, float]:
+    """Error figures of ``approx`` (level ``level``) against ``reference``, in slabs so that
+    the expanded approximation and the float64 differences stay small."""
+    step = max(1 << level, 8)
+    max_abs, squares, count = 0.0, 0.0, 0
+    low, high = math.inf, -math.inf
+    factors = (1 << level,) * 3 + (1,) * (reference.ndim - 3)
+    for z0 in range(0, reference.shape[0], step):
+        ref = reference[z0 : z0 + step]
+        rows = approx[z0 >> level : -(-(z0 + ref.shape[0]) // (1 << level))]
+        est = expand(rows, ref.shape, factors)
+        ref64, est64 = ref.astype(np.float64), est.astype(np.float64)
+        finite = np.isfinite(ref64) & np.isfinite(est64)
+        if not finite.all():
+            ref64, est64 = ref64[finite], est64[finite]
+        if ref64.size == 0:
+            continue
+        diff = np.abs(ref64 - est64)
+        max_abs = max(max_abs, float(diff.max()))
+        squares += float(np.vdot(diff, diff))
+        count += diff.size
+        low, high = min(low, float(ref64.min())), max(high, float(ref64.max()))
+    return (max_abs, squares, count, low, high)
 
 
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
@@ -128,7 +141,6 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
 
     results = []
     channel_axis = -1 if meta.channels > 1 else None
-    spatial_factors = [1, 1, 1] + ([1] if meta.channels > 1 else [])
     try:
         for lo, hi in boxes:
             data = source.read_box(lo, hi)
@@ -148,10 +160,7 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                     start = [a >> level for a in lo]
                     region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
                     array(level, key)[region] = stored
-            for level in range(meta.levels + 1):
-                approx = inverse(dec, level)
-                factors = [1 << level] * 3 + spatial_factors[3:]
-                result.partials.append(_error_partial(data, expand(approx, data.shape, tuple(factors))))
+            result.partials = [_error_partial(data, inverse(dec, level), level) for level in range(meta.levels + 1)]
             results.append(result)
     finally:
         source.close()

@@ -1,0 +1,65 @@
+"""Serve a store read-only over HTTP: GET and HEAD of files inside it, nothing else."""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import os
+import threading
+from pathlib import Path
+
+from .errors import InvalidInputError
+
+__all__ = ["StoreRequestHandler", "make_server", "serve_in_thread"]
+
+
+class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
+    """Files under the store's folder; no listings, no paths outside, no symlinks out."""
+
+    server_version = "haarvol"
+
+    def list_directory(self, path: str | os.PathLike[str]):  # type: ignore[override]
+        self.send_error(404, "no listings")
+        return None
+
+    def send_head(self):  # type: ignore[override]
+        root = Path(self.directory).resolve()
+        target = Path(self.translate_path(self.path)).resolve()
+        if target != root and root not in target.parents:
+            self.send_error(404, "outside the store")
+            return None
+        if target.is_dir():
+            self.send_error(404, "no listings")
+            return None
+        return super().send_head()
+
+    def log_message(self, format: str, *args) -> None:  # noqa: A002 - the base class's name
+        if getattr(self.server, "verbose", False):
+            super().log_message(format, *args)
+
+    def do_POST(self) -> None:  # noqa: N802 - http.server's naming
+        self.send_error(405, "read-only")
+
+    do_PUT = do_DELETE = do_PATCH = do_POST  # noqa: N815
+
+
+def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, verbose: bool = False
+                ) -> http.server.ThreadingHTTPServer:
+    root = Path(store)
+    if not (root / "zarr.json").is_file():
+        raise InvalidInputError(f"{root}: not a store folder (no zarr.json)")
+    handler = functools.partial(StoreRequestHandler, directory=str(root.resolve()))
+    server = http.server.ThreadingHTTPServer((host, port), handler)
+    server.daemon_threads = True
+    server.verbose = verbose  # type: ignore[attr-defined]
+    return server
+
+
+def serve_in_thread(store: str | Path, host: str = "127.0.0.1", port: int = 0
+                    ) -> tuple[http.server.ThreadingHTTPServer, str]:
+    """Start a server in a daemon thread; returns it and its base URL (call ``shutdown()``)."""
+    server = make_server(store, host, port)
+    thread = threading.Thread(target=server.serve_forever, name="haarvol-serve", daemon=True)
+    thread.start()
+    address, bound = server.server_address[:2]
+    return server, f"http://{address}:{bound}"
