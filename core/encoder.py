@@ -142,26 +142,28 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
     results = []
     channel_axis = -1 if meta.channels > 1 else None
     try:
-        for lo, hi in boxes:
-            data = source.read_box(lo, hi)
-            p = plan(data.shape, meta.levels, meta.dtype, mode=meta.mode, channel_axis=channel_axis,
-                     allow_excess=True)
-            dec = decompose(data, p)
-            result = BrickResult(lo)
-            pieces: list[tuple[int, str | None, np.ndarray]] = [(meta.levels, None, dec.approx)]
-            for level, bands in enumerate(dec.details, start=1):
-                pieces += [(level, key, band) for key, band in bands.items()]
-            for level, key, band in pieces:
-                stored = band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
-                fine = job.fine[-1] if key is None else job.fine[level - 1]
-                if not fine:
-                    result.coarse[(level, key)] = np.ascontiguousarray(stored)
-                elif band.size:
-                    start = [a >> level for a in lo]
-                    region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
-                    array(level, key)[region] = stored
-            result.partials = [_error_partial(data, inverse(dec, level), level) for level in range(meta.levels + 1)]
-            results.append(result)
+        # every chunk is written, all-zero ones too: a missing chunk must mean damage
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            for lo, hi in boxes:
+                data = source.read_box(lo, hi)
+                p = plan(data.shape, meta.levels, meta.dtype, mode=meta.mode, channel_axis=channel_axis,
+                         allow_excess=True)
+                dec = decompose(data, p)
+                result = BrickResult(lo)
+                pieces: list[tuple[int, str | None, np.ndarray]] = [(meta.levels, None, dec.approx)]
+                for level, bands in enumerate(dec.details, start=1):
+                    pieces += [(level, key, band) for key, band in bands.items()]
+                for level, key, band in pieces:
+                    stored = band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
+                    fine = job.fine[-1] if key is None else job.fine[level - 1]
+                    if not fine:
+                        result.coarse[(level, key)] = np.ascontiguousarray(stored)
+                    elif band.size:
+                        start = [a >> level for a in lo]
+                        region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
+                        array(level, key)[region] = stored
+                result.partials = [_error_partial(data, inverse(dec, level), level) for level in range(meta.levels + 1)]
+                results.append(result)
     finally:
         source.close()
     return results
@@ -237,12 +239,12 @@ def encode(
             array_path(level, key), shape=shape_k, dtype=stored, chunks=meta.chunk_shape(level, key),
             compressors=codec.zarr_compressors(stored.itemsize), fill_value=0,
             attributes={"zigzag": key is not None and stored.kind == "u"},
-            config={"write_empty_chunks": True},
         )
     job = EncodeJob(str(source), store, meta, fine, budget)
     boxes = brick_boxes(spatial, brick)
     results = _run(job, boxes, workers, scheduler, progress)
-    _write_coarse(group, meta, fine, results)
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        _write_coarse(group, meta, fine, results)
     info = _level_info(meta, full, results, store)
     final = replace(meta, level_info=info, complete=True)
     group.attrs[ATTRIBUTE] = final.to_attrs()

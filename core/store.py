@@ -15,7 +15,7 @@ import threading
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -387,8 +387,10 @@ class ChunkReader:
             return []
         return list(itertools.product(*(range(l // c, -(-h // c)) for l, h, c in zip(lo, hi, chunk_shape))))
 
-    def read_box(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> np.ndarray:
-        """The box ``[lo, hi)`` of an array (all axes, channels included), from its chunks."""
+    def read_box_steps(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]
+                       ) -> Iterator[None]:
+        """Assemble the box ``[lo, hi)`` of an array chunk by chunk, yielding after each
+        chunk; the generator's return value is the box (all axes, channels included)."""
         info = self.array_meta(array_path(level, key))
         chunk_shape = info["chunks"]
         dtype = self.meta.approx_dtype if key is None else self.meta.detail_dtype
@@ -399,7 +401,17 @@ class ChunkReader:
             src = tuple(slice(max(l, s) - s, min(h, s + n) - s) for l, h, s, n in zip(lo, hi, start, data.shape))
             dst = tuple(slice(max(l, s) - l, min(h, s + n) - l) for l, h, s, n in zip(lo, hi, start, data.shape))
             out[dst] = data[src]
+            yield None
         return out
+
+    def read_box(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> np.ndarray:
+        """The box ``[lo, hi)`` of an array, from its chunks."""
+        steps = self.read_box_steps(level, key, lo, hi)
+        while True:
+            try:
+                next(steps)
+            except StopIteration as done:
+                return done.value
 
 
 def _check_array_meta(document: Any, where: str) -> dict[str, Any]:

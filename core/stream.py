@@ -209,17 +209,20 @@ class Refinement:
         step = max(2, (_SLAB_VOXELS // plane) // 2 * 2)
         return [(s, min(s + step, z1)) for s in range(z0, z1, step)]
 
-    def _fetch(self, level: int, key: str | None) -> Iterator[np.ndarray]:
-        """Yield ``None`` after each chunk fetched; return the assembled box."""
+    def _fetch(self, level: int, key: str | None) -> Iterator[None]:
+        """Yield after each chunk fetched; return the assembled box."""
         reader = self.store.reader
-        lo, hi = self._box_parts(level, key)
         parts = []
-        for clo, chi in self._channel_boxes(lo, hi):
-            for index in reader.chunk_indices(level, key, clo, chi):
-                reader.chunk(level, key, index)  # fetch into the cache; assembled below
+        for lo, hi in self._channel_boxes(*self._box_parts(level, key)):
+            steps = reader.read_box_steps(level, key, lo, hi)
+            while True:
+                try:
+                    next(steps)
+                except StopIteration as done:
+                    parts.append(done.value)
+                    break
                 self._done_units += 1
                 yield None
-            parts.append(reader.read_box(level, key, clo, chi))
         return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
 
     def _result(self, level: int, block: np.ndarray) -> LevelResult:

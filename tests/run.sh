@@ -29,7 +29,7 @@ run_suite() {
     echo "== $("$python" --version) with $numpy_spec in $venv"
     "$python" -m venv "$venv"
     "$venv/bin/python" -m pip install -q --upgrade pip
-    "$venv/bin/python" -m pip install -q -e ".[dev,io]" "$numpy_spec"
+    "$venv/bin/python" -m pip install -q -e ".[dev,io,dask]" "$numpy_spec"
     HAARVOL_STRICT_SKIPS=1 "$venv/bin/python" -m pytest "$@"
 }
 
