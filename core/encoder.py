@@ -45,9 +45,11 @@ def choose_brick(levels: int, voxel_bytes: int, budget: int, chunk: int | None =
     """Brick edge ``S`` (a multiple of ``2**levels``) whose working set fits ``budget``.
 
     A brick's working set is about 8 times its bytes (data, coefficients at up to 8
-    bytes per voxel for 32-bit data, the expanded approximations for the error figures).
-    ``chunk``, the level-1 chunk edge, fixes ``S = 2 * chunk``.
+    bytes per voxel for 32-bit data, the expanded approximations for the error figures);
+    the source's page cache takes another quarter of the budget. ``chunk``, the level-1
+    chunk edge, fixes ``S = 2 * chunk``.
     """
+    bricks_budget = budget - budget // 4
     unit = 1 << levels
     if chunk is not None:
         brick = 2 * chunk
@@ -56,10 +58,10 @@ def choose_brick(levels: int, voxel_bytes: int, budget: int, chunk: int | None =
                                     f"{unit // 2 or 1} for {levels} levels")
     else:
         brick = max(unit, 128)
-        while brick * 2 <= 256 and (brick * 2) ** 3 * voxel_bytes * 8 <= budget:
+        while brick * 2 <= 256 and (brick * 2) ** 3 * voxel_bytes * 8 <= bricks_budget:
             brick *= 2
     needed = brick**3 * voxel_bytes * 8
-    if needed > budget:
+    if needed > bricks_budget:
         raise InvalidInputError(
             f"{levels} levels need bricks of {brick}^3 voxels, about {needed / 2**20:.0f} MiB of working memory; "
             f"the memory budget is {budget / 2**20:.0f} MiB: raise --memory-budget or lower --levels"
@@ -109,7 +111,8 @@ def _error_partial(reference: np.ndarray, approx: np.ndarray, level: int) -> tup
         ref = reference[z0 : z0 + step]
         rows = approx[z0 >> level : -(-(z0 + ref.shape[0]) // (1 << level))]
         est = expand(rows, ref.shape, factors)
-        ref64, est64 = ref.astype(np.float64), est.astype(np.float64)
+        with np.errstate(invalid="ignore"):  # a signalling NaN warns when cast; it is still NaN
+            ref64, est64 = ref.astype(np.float64), est.astype(np.float64)
         finite = np.isfinite(ref64) & np.isfinite(est64)
         if not finite.all():
             ref64, est64 = ref64[finite], est64[finite]
@@ -117,7 +120,9 @@ def _error_partial(reference: np.ndarray, approx: np.ndarray, level: int) -> tup
             continue
         diff = np.abs(ref64 - est64)
         max_abs = max(max_abs, float(diff.max()))
-        squares += float(np.vdot(diff, diff))
+        # numpy's own (pairwise) sum, not BLAS: a BLAS dot product's rounding depends on its
+        # thread count, which Dask workers set to 1, and serial and distributed stores must match
+        squares += float(np.square(diff).sum())
         count += diff.size
         low, high = min(low, float(ref64.min())), max(high, float(ref64.max()))
     return (max_abs, squares, count, low, high)

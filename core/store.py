@@ -103,14 +103,18 @@ class LevelInfo:
     def to_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["shape"] = list(self.shape)
-        out["psnr"] = None if math.isinf(self.psnr) else self.psnr  # JSON has no infinity
+        # JSON has no infinities: "inf" (an exact level) and "-inf" (a constant reference
+        # with a non-zero error) are written as strings
+        out["psnr"] = ("inf" if self.psnr > 0 else "-inf") if math.isinf(self.psnr) else self.psnr
         return out
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> LevelInfo:
         psnr = data["psnr"]
+        if isinstance(psnr, str) and psnr not in ("inf", "-inf"):
+            raise ValueError(f"psnr {psnr!r} is neither a number nor 'inf' / '-inf'")
         return cls(int(data["level"]), tuple(int(n) for n in data["shape"]), int(data["stored_bytes"]),
-                   float(data["max_abs"]), float(data["rmse"]), math.inf if psnr is None else float(psnr))
+                   float(data["max_abs"]), float(data["rmse"]), float(psnr))
 
 
 @dataclass(frozen=True)
@@ -185,7 +189,7 @@ class StoreMeta:
                 shape=_int_tuple(data["shape"], "shape"),
                 dtype=_dtype(data["dtype"], "dtype"),
                 channels=_int(data["channels"], "channels"),
-                spacing=tuple(float(s) for s in data["spacing"]),  # type: ignore[arg-type]
+                spacing=_float_tuple(data["spacing"], "spacing"),  # type: ignore[arg-type]
                 levels=_int(data["levels"], "levels"),
                 mode=str(data["mode"]),
                 approx_dtype=_dtype(data["approx_dtype"], "approx_dtype"),
@@ -193,8 +197,8 @@ class StoreMeta:
                 codec=StoreCodec.from_dict(data["codec"]),
                 brick=_int(data["brick"], "brick"),
                 chunks=tuple(_int_tuple(c, "chunks") for c in data["chunks"]),
-                level_info=tuple(LevelInfo.from_dict(i) for i in data["level_info"]),
-                complete=bool(data["complete"]),
+                level_info=_level_infos(data["level_info"]),
+                complete=_bool(data["complete"], "complete"),
                 source=str(data.get("source", "")),
                 format_version=version,
             )
@@ -231,6 +235,32 @@ class StoreMeta:
                               f"found {[i.level for i in self.level_info]}")
 
 
+def _bool(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise FormatError(f"field {name}: expected true or false, found {value!r}")
+    return value
+
+
+def _float_tuple(value: Any, name: str) -> tuple[float, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise FormatError(f"field {name}: expected a list of numbers, found {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _level_infos(value: Any) -> tuple[LevelInfo, ...]:
+    if not isinstance(value, list):
+        raise FormatError(f"field level_info: expected a list, found {value!r}")
+    infos = []
+    for i, entry in enumerate(value):
+        try:
+            infos.append(LevelInfo.from_dict(entry))
+        except KeyError as exc:
+            raise FormatError(f"field level_info: entry {i} has no {exc.args[0]!r}") from None
+        except (TypeError, ValueError) as exc:
+            raise FormatError(f"field level_info: entry {i} is malformed: {exc}") from None
+    return tuple(infos)
+
+
 def _int(value: Any, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or value < 0:
         raise FormatError(f"field {name}: expected a non-negative integer, found {value!r}")
@@ -244,6 +274,8 @@ def _int_tuple(value: Any, name: str) -> tuple[int, ...]:
 
 
 def _dtype(value: Any, name: str) -> np.dtype:
+    if not isinstance(value, str):  # np.dtype(None) would be float64
+        raise FormatError(f"field {name}: {value!r} is not a dtype string")
     try:
         dt = np.dtype(value)
     except TypeError:

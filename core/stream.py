@@ -17,7 +17,7 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
-from .errors import InvalidInputError, LevelError
+from .errors import FormatError, InvalidInputError, LevelError
 from .haar import from_work_domain, inverse_cycle_block
 from .lod import box_at_level, level_for_budget, level_for_camera
 from .plan import subband_keys
@@ -68,7 +68,8 @@ class HaarStore:
         self.bytes = open_byte_store(self.url)
         self.meta: StoreMeta = read_group_meta(self.bytes)
         if not self.meta.complete:
-            raise InvalidInputError(f"{self.url}: the store is incomplete (its encode did not finish)")
+            raise FormatError(f"{self.url}/zarr.json: field complete is false: the store is incomplete "
+                              "(its encode did not finish)")
         self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes)
         self.plan = self.meta.plan
 
