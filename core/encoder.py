@@ -57,7 +57,7 @@ def choose_brick(levels: int, voxel_bytes: int, budget: int, chunk: int | None =
             raise InvalidInputError(f"--chunk {chunk}: the level-1 chunk must be a multiple of 2**(levels-1) = "
                                     f"{unit // 2 or 1} for {levels} levels")
     else:
-        brick = max(unit, 128)
+        brick = max(unit, 64)
         while brick * 2 <= 256 and (brick * 2) ** 3 * voxel_bytes * 8 <= bricks_budget:
             brick *= 2
     needed = brick**3 * voxel_bytes * 8
@@ -282,7 +282,7 @@ def _run(job: EncodeJob, boxes: list, workers: int | None, scheduler: str | None
     cluster = None
     if scheduler is None:
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None)
+                               dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
     client = Client(scheduler or cluster)
     try:
         futures = client.map(encode_bricks, [job] * len(groups), groups, pure=False)

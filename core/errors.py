@@ -13,6 +13,7 @@ __all__ = [
     "LevelError",
     "FormatError",
     "MissingDependencyError",
+    "NetworkError",
 ]
 
 
@@ -38,3 +39,7 @@ class FormatError(HaarvolError, OSError):
 
 class MissingDependencyError(HaarvolError, ImportError):
     """An optional backend is not installed; the message names the extra to install."""
+
+
+class NetworkError(HaarvolError, OSError):
+    """A remote store could not be reached or answered with an error."""

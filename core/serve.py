@@ -24,11 +24,17 @@ class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
 
     def send_head(self):  # type: ignore[override]
         root = Path(self.directory).resolve()
-        target = Path(self.translate_path(self.path)).resolve()
-        if target != root and root not in target.parents:
+        try:
+            target = Path(self.translate_path(self.path)).resolve()
+            inside = target == root or root in target.parents
+            is_dir = inside and target.is_dir()
+        except (OSError, ValueError, RuntimeError):  # a NUL byte, a symlink loop, a name too long
+            self.send_error(404, "not found")
+            return None
+        if not inside:
             self.send_error(404, "outside the store")
             return None
-        if target.is_dir():
+        if is_dir:
             self.send_error(404, "no listings")
             return None
         return super().send_head()

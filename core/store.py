@@ -19,7 +19,7 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from .errors import FormatError, InvalidInputError, MissingDependencyError
+from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
 from .plan import Plan, plan, subband_keys
 
 __all__ = ["FORMAT_VERSION", "StoreCodec", "LevelInfo", "StoreMeta", "ChunkReader", "array_path", "zigzag",
@@ -316,6 +316,8 @@ class ByteStore:
             return self._fs.cat_file(f"{self._fs_root}/{key}")
         except FileNotFoundError:
             return None
+        except Exception as exc:  # aiohttp, botocore, socket errors: one clear error instead
+            raise NetworkError(f"{self.url}/{key}: cannot fetch: {type(exc).__name__}: {exc}") from exc
 
     def __repr__(self) -> str:
         return f"ByteStore({self.url!r})"
@@ -376,7 +378,12 @@ class ChunkReader:
                 document = json.loads(raw)
             except (UnicodeDecodeError, json.JSONDecodeError) as exc:
                 raise FormatError(f"{where}: not valid JSON: {exc}") from None
-            self._arrays[path] = _check_array_meta(document, where)
+            info = _check_array_meta(document, where)
+            level, key = _level_key(path)
+            if tuple(info["chunks"]) != tuple(self.meta.chunk_shape(level, key)):
+                raise FormatError(f"{where}: field chunk_shape {info['chunks']} differs from the group's "
+                                  f"chunks {list(self.meta.chunk_shape(level, key))}")
+            self._arrays[path] = info
         return self._arrays[path]
 
     def chunk(self, level: int, key: str | None, index: tuple[int, ...]) -> np.ndarray:
@@ -414,7 +421,8 @@ class ChunkReader:
 
     def chunk_indices(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> list[tuple[int, ...]]:
         """Indices of the chunks intersecting the box ``[lo, hi)`` of an array."""
-        chunk_shape = self.array_meta(array_path(level, key))["chunks"]
+        # from the group's metadata: planning a request fetches no array metadata
+        chunk_shape = self.meta.chunk_shape(level, key)
         if any(h <= l for l, h in zip(lo, hi)):
             return []
         return list(itertools.product(*(range(l // c, -(-h // c)) for l, h, c in zip(lo, hi, chunk_shape))))
@@ -444,6 +452,14 @@ class ChunkReader:
                 next(steps)
             except StopIteration as done:
                 return done.value
+
+
+def _level_key(path: str) -> tuple[int, str | None]:
+    """The inverse of :func:`array_path`."""
+    if path == "approx":
+        return 0, None
+    _, level, key = path.split("/")
+    return int(level), key
 
 
 def _check_array_meta(document: Any, where: str) -> dict[str, Any]:

@@ -356,13 +356,13 @@ def test_encode_refuses_a_bad_chunk(tmp_path: Path, levels: int, chunk: int) -> 
     assert not store.exists()
 
 
-@pytest.mark.parametrize("levels, chunk, budget", [(3, None, 8 << 20), (7, None, 15 << 20), (3, 64, 15 << 20),
+@pytest.mark.parametrize("levels, chunk, budget", [(3, None, 1 << 20), (7, None, 15 << 20), (3, 64, 15 << 20),
                                                    (2, 32, 1 << 20)])
 def test_encode_refuses_a_budget_too_small_for_the_levels(tmp_path: Path, levels, chunk, budget) -> None:
     source = tmp_path / "a.npy"
     np.save(source, np.zeros((130, 20, 20), np.uint8))
     store = tmp_path / "s.zarr"
-    brick = 2 * chunk if chunk else max(128, 1 << levels)
+    brick = 2 * chunk if chunk else max(64, 1 << levels)
     with pytest.raises(InvalidInputError, match=rf"{levels} levels need bricks of {brick}\^3.*memory budget.*"
                                                 r"--memory-budget"):
         haarvol.encode(source, store, levels=levels, chunk=chunk, budget=budget)

@@ -1,4 +1,4 @@
-"""Out-of-core encoding: a 160 MiB VOL file encoded within a 16 MiB memory budget.
+"""Out-of-core encoding: a 160 MiB VOL file encoded within a 24 MiB memory budget.
 
 The source is written slab by slab (8 x planes at a time, the file's slowest axis) with
 ``create_vol``; its voxels are a function of the coordinates, :func:`voxels`, so any box
@@ -11,12 +11,12 @@ script measures its baseline after importing numpy, zarr, numcodecs and haarvol,
 encodes with ``tracemalloc`` running and reports ``ru_maxrss``, ``VmHWM`` and the peak
 of traced allocations (numpy reports its buffers to tracemalloc).
 
-The bounds, and why (budget B = 16 MiB, source S = 160 MiB):
+The bounds, and why (budget B = 24 MiB, source S = 160 MiB):
 
-* traced allocations <= 1.5 B + 4 MiB: ``choose_brick`` picks 128**3 bricks whose working
-  set (about 8x the brick's 2 MiB) is at most B, the source's page cache takes B / 4 and
-  the coordinator only the coarse levels (under 1 MiB here). Measured about 1.4 B.
-* RSS above the baseline <= 4 B + 16 MiB = S / 2 (80 MiB): the same allocations, plus
+* traced allocations <= B + 4 MiB: ``choose_brick`` picks 128**3 bricks whose working
+  set (about 8x the brick's 2 MiB) is at most 3/4 B, the source's page cache takes the
+  other B / 4 and the coordinator only the coarse levels (under 1 MiB here).
+* RSS above the baseline <= 2 B + 32 MiB = S / 2 (80 MiB): the same allocations, plus
   what glibc keeps in the per-thread malloc arenas of zarr's codec threads after the
   buffers are freed (measured +54 MiB in all on a 2-core machine; on a 48 MiB source,
   +50 MiB with zarr's default thread pool and +29 MiB with it cut to one worker, while
@@ -53,10 +53,10 @@ zarr = pytest.importorskip("zarr")
 MiB = 1 << 20
 SHAPE = (333, 497, 1013)  # (z, y, x) uint8: 159.9 MiB, odd lengths, partial bricks on every axis
 SOURCE_BYTES = SHAPE[0] * SHAPE[1] * SHAPE[2]
-BUDGET = 16 * MiB
+BUDGET = 24 * MiB
 LEVELS = 4
-TRACED_BOUND = BUDGET * 3 // 2 + 4 * MiB
-RSS_ALLOWANCE = 4 * BUDGET + 16 * MiB  # = SOURCE_BYTES / 2 here
+TRACED_BOUND = BUDGET + 4 * MiB
+RSS_ALLOWANCE = 2 * BUDGET + 32 * MiB  # = SOURCE_BYTES / 2 here
 KEYS = tuple("".join(k) for k in itertools.product("ad", repeat=3))[1:]
 
 
@@ -105,7 +105,7 @@ def write_source(path: Path) -> None:
             writer.write_box((0, 0, x0), voxels(0, SHAPE[0], 0, SHAPE[1], x0, min(SHAPE[2], x0 + 8)))
 
 
-def test_encode_a_source_ten_times_the_budget(tmp_path: Path) -> None:
+def test_encode_a_source_several_times_the_budget(tmp_path: Path) -> None:
     need = 3 * SOURCE_BYTES
     if shutil.disk_usage(tmp_path).free < need:
         pytest.fail(f"{tmp_path}: the out-of-core test needs {need / MiB:.0f} MiB of free disk")
