@@ -331,6 +331,43 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     serve.set_defaults(run=_serve)
+
+    # `haarvol render` (haarvol[render]): the work is in haarvol.render.command, imported
+    # only when the command runs, so the other commands never load moderngl or Pillow.
+    def _render(args: argparse.Namespace) -> int:
+        from .render.command import run_render
+
+        return run_render(args)
+
+    from .render.command import parse_size
+
+    render = commands.add_parser(
+        "render", help="render a store or volume headless to a PNG (one level, or a contact sheet of all)",
+        description="Render STORE_OR_FILE with the thesis' texture-slicing methods on an offscreen EGL context.")
+    render.add_argument("source", metavar="STORE_OR_FILE", help="a haarvol store, a volume file or phantom:N")
+    which = render.add_mutually_exclusive_group()
+    which.add_argument("--level", type=int, default=None, help="the level to render (default 0, full resolution)")
+    which.add_argument("--all-levels", action="store_true",
+                       help="render every level into a contact sheet annotated with level, bytes and PSNR")
+    render.add_argument("--method", choices=("planes3d", "stacks2d"), default="planes3d",
+                        help="view-aligned planes through a 3-D texture, or the facing stack of 2-D slices")
+    render.add_argument("--preset", choices=("ct", "mri"), default=None,
+                        help="transfer function (default: ct for data with negative values, else mri)")
+    render.add_argument("--window", type=float, default=None, help="window width, in data values (with --center)")
+    render.add_argument("--center", type=float, default=None, help="window centre (level), in data values")
+    render.add_argument("--azimuth", type=float, default=30.0, help="degrees in the x-y plane from +x (default 30)")
+    render.add_argument("--elevation", type=float, default=20.0, help="degrees towards +z, the up axis (default 20)")
+    render.add_argument("--perspective", action="store_true", help="perspective instead of orthographic")
+    render.add_argument("--zoom", type=float, default=1.0, help="magnification (default 1: the volume always fits)")
+    render.add_argument("--planes", type=int, default=None,
+                        help="planes (planes3d; default one per voxel of depth) or slices (stacks2d; default all)")
+    render.add_argument("--size", type=parse_size, default=(256, 256), metavar="WxH", help="image size (256x256)")
+    render.add_argument("-o", "--output", required=True, help="the .png to write")
+    render.set_defaults(run=_render)
+
+    from .export import add_export_command
+
+    add_export_command(commands)
     return parser
 
 

@@ -21,6 +21,7 @@ READ_FORMATS = (
     ".nii / .nii.gz (NIfTI-1)",
     ".npy (memory-mapped)",
     ".tif / .tiff (multi-page TIFF stack, one page per slice; needs haarvol[io])",
+    "a folder of image slices with slices.json (EXR/PNG/TIFF, as haarvol export --slices writes)",
     "a folder of DICOM files (one series) or a multi-frame .dcm (needs haarvol[io])",
     "phantom:N or phantom:ZxYxX (the synthetic CT phantom)",
 )
@@ -38,6 +39,10 @@ def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSourc
     if not path.exists():
         raise FormatError(f"{path}: no such file or folder")
     name = path.name.lower()
+    if path.is_dir() and (path / "slices.json").is_file():
+        from .slices import open_slices
+
+        return open_slices(path)
     if path.is_dir() or name.endswith(".dcm"):
         from .dicom import open_dicom_series
 

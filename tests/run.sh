@@ -6,8 +6,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-if ! command -v cc >/dev/null 2>&1; then  # the fused C kernel is built at install
-    apt-get update -qq && apt-get install -y -qq --no-install-recommends build-essential
+# a C compiler for the fused kernel; EGL on Mesa llvmpipe for the headless renderers
+# (moderngl, pyvista); vdb_print, an independent OpenVDB reader the export tests use
+APT_PACKAGES="build-essential libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libopenvdb-tools"
+missing=$(for p in $APT_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+if [ -n "$missing" ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
 fi
 
 find_python313() {
@@ -29,7 +33,7 @@ run_suite() {
     echo "== $("$python" --version) with $numpy_spec in $venv"
     "$python" -m venv "$venv"
     "$venv/bin/python" -m pip install -q --upgrade pip
-    "$venv/bin/python" -m pip install -q -e ".[dev,io,dask]" "$numpy_spec"
+    "$venv/bin/python" -m pip install -q -e ".[all]" "$numpy_spec"
     HAARVOL_STRICT_SKIPS=1 "$venv/bin/python" -m pytest "$@"
 }
 

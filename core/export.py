@@ -1,0 +1,363 @@
+"""The export job: levels of a store as scene assets (OpenVDB, USD, TIFF stacks, slices).
+
+:func:`export` streams a store coarse to fine (``haarvol.open`` + ``refine``) and writes
+each wanted level as it arrives, so a level is in memory only while it is written:
+
+* ``vdb=DIR``: ``DIR/name_NNNN.vdb`` per level (:mod:`haarvol.io.openvdb`), numbered
+  from 1 at the store's coarsest level to ``levels + 1`` at full resolution: the same
+  level always gets the same file name, and the numbers are a sequence Blender plays;
+* ``usd=FILE``: a stage referencing those files (:mod:`haarvol.io.usd`); without
+  ``vdb`` they are written beside it;
+* ``tiff=FILE``: a multi-page TIFF of z pages (:func:`haarvol.io.stack.write_tiff_stack`);
+* ``slices=DIR``: one image per slice along ``slice_axis`` (:mod:`haarvol.io.slices`).
+
+With ``all_levels`` a TIFF and a slice folder are written per level:
+``FILE`` becomes ``stem_level<k>.tif`` and ``DIR`` gets a ``level<k>`` folder each.
+
+:func:`add_export_command` registers ``haarvol export`` on the CLI's subparsers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from .errors import HaarvolError, InvalidInputError
+
+__all__ = ["LevelExport", "ExportReport", "export", "parse_roi", "add_export_command", "run_export", "main"]
+
+Progress = Callable[[int, int], None]
+_AXES = {"z": 0, "y": 1, "x": 2, "0": 0, "1": 1, "2": 2}
+
+
+@dataclass
+class LevelExport:
+    """What was written for one level, and how long it took (refinement excluded)."""
+
+    level: int
+    shape: tuple[int, ...]
+    lo: tuple[int, int, int]
+    seconds: float = 0.0
+    vdb: Any = None                  # haarvol.io.openvdb.VdbReport
+    tiff: Path | None = None
+    tiff_bytes: int = 0
+    slices: Any = None               # haarvol.io.slices.SliceReport
+
+    @property
+    def file_bytes(self) -> int:
+        return ((self.vdb.file_bytes if self.vdb else 0) + self.tiff_bytes
+                + (self.slices.file_bytes if self.slices else 0))
+
+
+@dataclass
+class ExportReport:
+    store: str
+    levels: list[LevelExport] = field(default_factory=list)   # in the order written: coarsest first
+    usd: Path | None = None
+    seconds: float = 0.0
+    refine_seconds: float = 0.0
+
+
+def parse_roi(text: str) -> tuple[tuple[int, int], ...]:
+    """``"z0:z1,y0:y1,x0:x1"`` (full-resolution voxels) -> ``((z0, z1), (y0, y1), (x0, x1))``."""
+    try:
+        parts = [tuple(int(v) for v in part.split(":")) for part in text.split(",")]
+    except ValueError:
+        raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 (integers)") from None
+    if len(parts) != 3 or any(len(p) != 2 or p[1] <= p[0] or p[0] < 0 for p in parts):
+        raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 with 0 <= start < stop")
+    return tuple(parts)  # type: ignore[return-value]
+
+
+def _window(window: Sequence[float] | None) -> tuple[float, float] | None:
+    if window is None:
+        return None
+    low, high = (float(w) for w in window)
+    if not (math.isfinite(low) and math.isfinite(high) and high > low):
+        raise InvalidInputError(f"window must be (low, high) with low < high, got {tuple(window)}")
+    return low, high
+
+
+def _per_level(path: Path, level: int, many: bool, *, folder: bool) -> Path:
+    if not many:
+        return path
+    return path / f"level{level}" if folder else path.with_name(f"{path.stem}_level{level}{path.suffix}")
+
+
+def export(
+    store: Any,
+    *,
+    level: int | None = None,
+    all_levels: bool = False,
+    roi: Sequence[Sequence[int]] | str | None = None,
+    vdb: str | Path | None = None,
+    usd: str | Path | None = None,
+    tiff: str | Path | None = None,
+    slices: str | Path | None = None,
+    name: str | None = None,
+    window: Sequence[float] | None = None,
+    tolerance: float = 0.0,
+    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    slice_axis: int | str = 0,
+    slice_format: str = "png",
+    meters_per_unit: float = 0.001,
+    progress: Progress | None = None,
+) -> ExportReport:
+    """Export ``level`` (or every level with ``all_levels``) of ``store`` (a path, URL or
+    an opened :class:`haarvol.stream.HaarStore`), optionally a ``roi`` of
+    full-resolution voxels, to any combination of outputs (see the module docstring).
+
+    ``window``/``tolerance`` shape the VDB values (:func:`haarvol.io.openvdb.write_vdb`);
+    ``origin`` ``(z, y, x)`` is the world centre of voxel 0. Arguments are all checked
+    before anything is read or written. ``progress(done, total)`` is called after each
+    refinement step and each file written.
+    """
+    from .stream import HaarStore, open_store
+
+    started = time.perf_counter()
+    if (level is None) == (not all_levels):
+        raise InvalidInputError("give one of level=L or all_levels=True")
+    if all(o is None for o in (vdb, usd, tiff, slices)):
+        raise InvalidInputError("nothing to export: give at least one of --vdb DIR, --usd FILE, --tiff FILE, "
+                                "--slices DIR")
+    if isinstance(roi, str):
+        roi = parse_roi(roi)
+    window = _window(window)
+    if not (math.isfinite(tolerance) and tolerance >= 0):
+        raise InvalidInputError(f"tolerance must be a finite number >= 0, got {tolerance}")
+    axis = _AXES.get(str(slice_axis).lower()) if not isinstance(slice_axis, int) else slice_axis
+    if axis not in (0, 1, 2):
+        raise InvalidInputError(f"slice axis must be z, y or x (0, 1, 2), got {slice_axis!r}")
+    usd_path = Path(usd) if usd is not None else None
+    if usd_path is not None and usd_path.suffix.lower() not in (".usda", ".usd", ".usdc"):
+        raise InvalidInputError(f"--usd {usd_path}: the stage must be a .usda, .usd or .usdc file")
+    if usd_path is not None and not (math.isfinite(meters_per_unit) and meters_per_unit > 0):
+        raise InvalidInputError(f"--meters-per-unit must be a positive number, got {meters_per_unit}")
+    tiff_path = Path(tiff) if tiff is not None else None
+    if tiff_path is not None and tiff_path.suffix.lower() not in (".tif", ".tiff"):
+        raise InvalidInputError(f"--tiff {tiff_path}: a multi-page TIFF ends in .tif or .tiff")
+    opened = store if isinstance(store, HaarStore) else open_store(str(store))
+    url = opened.url
+    request = opened.request(0 if all_levels else level, roi=roi)  # LevelError names a bad level
+    wanted = set(range(request.level, opened.levels + 1)) if all_levels else {request.level}
+    dtype = opened.meta.dtype if opened.meta.mode == "lossless" else np.dtype("f8")  # average mode: float64
+    if slices is not None:
+        from .io.slices import check_slice_dtype
+
+        check_slice_dtype(slice_format, dtype, f"--slices {slices} (levels of {opened.url})")
+    if tiff_path is not None:
+        from .io.stack import WRITE_DTYPES
+
+        if dtype not in WRITE_DTYPES:
+            raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels")
+    vdb_dir = Path(vdb) if vdb is not None else (usd_path.parent if usd_path is not None else None)
+    stem = name or (usd_path.stem if usd_path is not None else _store_stem(url))
+    if vdb_dir is not None:
+        from .io.openvdb import level_file_name, load_openvdb
+
+        level_file_name(stem, 1)  # refuses a bad name now
+        load_openvdb()            # a missing module is an error before any work
+    if usd_path is not None:
+        from .io.usd import require_usd
+
+        require_usd()
+    for folder in [p for p in (vdb_dir, usd_path.parent if usd_path else None,
+                               tiff_path.parent if tiff_path else None, Path(slices) if slices else None) if p]:
+        folder.mkdir(parents=True, exist_ok=True)
+
+    report = ExportReport(url)
+    refinement = opened.refine(request)
+    results = iter(refinement)
+    writes_per_level = sum(o is not None for o in (vdb_dir, tiff_path, slices))
+    extra = len(wanted) * writes_per_level + (usd_path is not None)
+    done_writes = 0
+    total = extra + 1
+    seen = None
+    usd_levels = []
+    while not refinement.done:
+        began = time.perf_counter()
+        step = refinement.step()
+        report.refine_seconds += time.perf_counter() - began
+        total = step.units_total + extra
+        if progress is not None:
+            progress(step.units_done + done_writes, total)
+        if refinement.current is seen or refinement.current is None:
+            continue
+        seen = refinement.current
+        result = next(results)  # the level step() just finished (the iterator hands it over and forgets it)
+        if result.level not in wanted:
+            continue
+        many = all_levels and len(wanted) > 1
+        item = LevelExport(result.level, tuple(result.data.shape), tuple(result.lo))  # type: ignore[arg-type]
+        began = time.perf_counter()
+        scale = 1 << result.level
+        level_spacing = tuple(s * scale for s in opened.spacing)
+        if vdb_dir is not None:
+            from .io.openvdb import level_box, level_file_name, sequence_number, write_vdb
+
+            number = sequence_number(opened.levels, result.level)
+            item.vdb = write_vdb(vdb_dir / level_file_name(stem, number), result.data, spacing=opened.spacing,
+                                 level=result.level, lo=result.lo, origin=origin, window=window,
+                                 tolerance=tolerance, source=url, levels=opened.levels)
+            if usd_path is not None:
+                from .io.usd import UsdLevel
+
+                low, high = level_box(result.data.shape, opened.spacing, result.level, origin, result.lo)
+                usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))  # type: ignore[arg-type]
+            done_writes += 1
+        if tiff_path is not None:
+            from .io.stack import write_tiff_stack
+
+            item.tiff = write_tiff_stack(_per_level(tiff_path, result.level, many, folder=False), result.data,
+                                         spacing=level_spacing)
+            item.tiff_bytes = item.tiff.stat().st_size
+            done_writes += 1
+        if slices is not None:
+            from .io.slices import write_slices
+
+            item.slices = write_slices(_per_level(Path(slices), result.level, many, folder=True), result.data,
+                                       axis=axis, format=slice_format, name=stem, spacing=level_spacing,
+                                       metadata={"source": url, "level": result.level, "lo": list(result.lo)})
+            done_writes += 1
+        item.seconds = time.perf_counter() - began
+        report.levels.append(item)
+        if progress is not None:
+            progress(step.units_done + done_writes, step.units_total + extra)
+    if usd_path is not None:
+        from .io.openvdb import grid_names
+        from .io.usd import write_usd_stage
+
+        report.usd = write_usd_stage(usd_path, usd_levels, name=stem, grids=grid_names(opened.channels),
+                                     meters_per_unit=meters_per_unit)
+        done_writes += 1
+        if progress is not None:
+            progress(total, total)
+    report.seconds = time.perf_counter() - started
+    return report
+
+
+def _store_stem(url: str) -> str:
+    stem = Path(url.rstrip("/").split("/")[-1] or "volume").name
+    for suffix in (".zarr", ".haarvol"):
+        stem = stem.removesuffix(suffix)
+    return stem or "volume"
+
+
+# --- the command ---------------------------------------------------------------------
+
+
+def _argument(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+    """An argparse type from a parser raising InvalidInputError (argparse prints the message)."""
+
+    def convert(text: str) -> Any:
+        try:
+            return parse(text)
+        except InvalidInputError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    convert.__name__ = parse.__name__
+    return convert
+
+
+def _numbers(count: int, separator: str, what: str) -> Callable[[str], tuple[float, ...]]:
+    def parse(text: str) -> tuple[float, ...]:
+        try:
+            values = tuple(float(v) for v in text.split(separator))
+        except ValueError:
+            values = ()
+        if len(values) != count or not all(math.isfinite(v) for v in values):
+            raise InvalidInputError(f"{what} {text!r}: expected {count} numbers separated by {separator!r}")
+        return values
+
+    parse.__name__ = what
+    return parse
+
+
+def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``haarvol export`` on ``subparsers`` (from ``add_subparsers``); the
+    parser's ``run`` default is :func:`run_export`."""
+    parser = subparsers.add_parser(
+        "export", help="export levels of a store as OpenVDB, USD, a TIFF stack or slice images",
+        description="Export --level L (or --all-levels) of STORE, optionally a --roi, to any combination of "
+                    "--vdb DIR, --usd FILE, --tiff FILE and --slices DIR. Level files are numbered from the "
+                    "coarsest (name_0001.vdb) to full resolution.")
+    parser.add_argument("store", help="a haarvol store (folder or URL)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--level", type=int, help="the level to export (0 = full resolution)")
+    which.add_argument("--all-levels", action="store_true", help="every level, coarsest first")
+    parser.add_argument("--roi", type=_argument(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
+                        help="a region in full-resolution voxels")
+    parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR")
+    parser.add_argument("--usd", metavar="FILE", help="write a USD stage (.usda/.usd/.usdc) referencing the .vdb "
+                                                      "files (written beside it without --vdb)")
+    parser.add_argument("--tiff", metavar="FILE", help="write a multi-page TIFF (one z page per slice)")
+    parser.add_argument("--slices", metavar="DIR", help="write one image per slice into DIR")
+    parser.add_argument("--slice-axis", choices=("z", "y", "x"), default="z", help="the axis slices cut (default z)")
+    parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
+                        help="slice image format (default png)")
+    parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
+    parser.add_argument("--window", type=_argument(_numbers(2, ":", "window")), default=None, metavar="LOW:HIGH",
+                        help="map VDB values to (v - LOW) / (HIGH - LOW), clipped to 0..1 "
+                             "(negative LOW: --window=-1000:3000)")
+    parser.add_argument("--tolerance", type=float, default=0.0,
+                        help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
+    parser.add_argument("--origin", type=_argument(_numbers(3, ",", "origin")), default=(0.0, 0.0, 0.0),
+                        metavar="Z,Y,X", help="world position of voxel 0's centre (default 0,0,0)")
+    parser.add_argument("--meters-per-unit", type=float, default=0.001,
+                        help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
+    progress = parser.add_mutually_exclusive_group()
+    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
+                          help="show a progress bar on stderr (default: when stderr is a terminal)")
+    progress.add_argument("--no-progress", dest="progress", action="store_false")
+    parser.set_defaults(run=run_export)
+    return parser
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Run a parsed ``haarvol export``; prints one row per level written."""
+    from .volumeops import stderr_progress
+
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+    report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,
+                    usd=args.usd, tiff=args.tiff, slices=args.slices, name=args.name, window=args.window,
+                    tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,
+                    slice_format=args.slice_format, meters_per_unit=args.meters_per_unit,
+                    progress=stderr_progress("export", 0, 1) if show else None)
+    print(f"exported {report.store}: {len(report.levels)} level(s) in {report.seconds:.2f} s")
+    print("| level | shape | files | bytes | active voxels | seconds |")
+    print("|---|---|---|---|---|---|")
+    for item in report.levels:
+        files = [str(p) for p in (item.vdb.path if item.vdb else None, item.tiff,
+                                  item.slices.folder if item.slices else None) if p is not None]
+        active = f"{item.vdb.active_voxels:,}" if item.vdb else "-"
+        print(f"| {item.level} | {'x'.join(map(str, item.shape))} | {', '.join(files)} | {item.file_bytes:,} | "
+              f"{active} | {item.seconds:.3f} |")
+    if report.usd is not None:
+        print(f"USD stage: {report.usd}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m haarvol.export STORE ...``: the command on its own, as ``haarvol export`` runs it."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] != ["export"]:
+        argv.insert(0, "export")
+    parser = argparse.ArgumentParser(prog="haarvol")
+    add_export_command(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return args.run(args)
+    except HaarvolError as exc:
+        print(f"haarvol {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

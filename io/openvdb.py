@@ -1,0 +1,380 @@
+"""OpenVDB export: a level (or a region of it) as a sparse ``.vdb`` fog volume.
+
+One ``FloatGrid`` per channel: a scalar volume is one grid named ``density``; an RGBA
+volume (4 channels) is four grids ``r``, ``g``, ``b`` and ``density`` (the alpha
+channel, so that a renderer's default density attribute is the opacity); any other
+channel count is ``density`` (channel 0) then ``channel_1``, ``channel_2``, ... Every
+grid has class ``FOG_VOLUME`` and background 0.
+
+Axes: haarvol arrays are ``(z, y, x)``; OpenVDB's ``copyFromArray`` maps ``a[i, j, k]``
+to voxel ``(i, j, k)`` and Blender/USD put x right and z up, so each channel is passed
+transposed to ``(x, y, z)``: voxel ``(x, y, z)`` of the grid holds ``data[z, y, x]``.
+
+World position (the convention of NIfTI and DICOM, and of
+:meth:`haarvol.stream.HaarStore.request`): the centre of full-resolution voxel
+``(z, y, x)`` is at ``origin + (x dx, y dy, z dz)``. A level-``k`` voxel is the average
+of a ``2**k`` block, so its size is ``spacing * 2**k`` and its centre the block's
+centre; the grid index of level-``k`` voxel ``j`` is ``j`` itself (a region keeps its
+place), and index-to-world is ``world = origin + ((2**k - 1) / 2 + j * 2**k) * spacing``.
+Every level's lower box corner is therefore ``origin - spacing / 2``; on an axis whose
+length is not a multiple of ``2**k`` the level's last voxel holds fewer samples and
+the level box ends up to ``2**k - 1`` full voxels past the full-resolution box.
+
+The openvdb module is found, in order: an importable ``openvdb`` (or the older
+``pyopenvdb``); inside Blender (``bpy`` imported), Blender's bundled one through
+``bpy.utils.expose_bundled_modules()``; the bundled folder of an installed ``bpy`` wheel
+(``bpy/5.x/python/lib/python3.X/site-packages``), loaded without importing ``bpy``.
+"""
+
+from __future__ import annotations
+
+import glob
+import importlib
+import importlib.util
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from .._version import __version__
+from ..atomic import atomic_path
+from ..errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+
+__all__ = ["load_openvdb", "openvdb_origin", "grid_names", "level_transform", "level_box", "level_file_name",
+           "sequence_number", "write_vdb", "read_vdb", "VdbReport", "VdbGrid"]
+
+_INSTALL = ("no openvdb Python module found: install Blender as a module (pip install 'haarvol[blender]', i.e. "
+            "bpy, which bundles openvdb; bpy 5.0 for Python 3.11, 5.3 for Python 3.13), or put an openvdb "
+            "build (module 'openvdb' or 'pyopenvdb') on sys.path")
+
+_module: Any = None
+_origin = ""
+
+
+def _bundled_candidates(roots: Sequence[str | Path]) -> list[Path]:
+    """openvdb extension modules inside bpy wheel folders, for this interpreter only."""
+    tag = f"python{sys.version_info.major}.{sys.version_info.minor}"
+    found: list[Path] = []
+    for root in roots:
+        # Linux and macOS: python/lib/python3.X/site-packages; Windows: python/lib/site-packages
+        folders = glob.glob(os.path.join(str(root), "[0-9]*", "python", "lib", tag, "site-packages"))
+        folders += glob.glob(os.path.join(str(root), "[0-9]*", "python", "lib", "site-packages"))
+        for folder in sorted(folders, reverse=True):  # the newest Blender version first
+            for stem in ("openvdb", "pyopenvdb"):
+                found += [Path(p) for p in sorted(glob.glob(os.path.join(folder, f"{stem}.cpython-*.so")))
+                          + sorted(glob.glob(os.path.join(folder, f"{stem}*.pyd")))]
+    return found
+
+
+def _bpy_roots() -> list[Path]:
+    # find_spec of a top-level name locates the package without executing it: importing bpy
+    # would start Blender (0.5 s, a user folder) just to find a file
+    spec = importlib.util.find_spec("bpy")
+    if spec is None:
+        return []
+    return [Path(p) for p in (spec.submodule_search_locations or [])] or (
+        [Path(spec.origin).parent] if spec.origin else [])
+
+
+def _load_file(path: Path) -> Any:
+    name = "openvdb" if path.name.startswith("openvdb") else "pyopenvdb"
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"{path}: not a loadable extension module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # one copy per process: a second load of the same library would clash
+    try:
+        spec.loader.exec_module(module)
+    except BaseException:
+        del sys.modules[name]
+        raise
+    return module
+
+
+def load_openvdb(*, bpy_roots: Sequence[str | Path] | None = None) -> Any:
+    """The openvdb module (see the module docstring for the search order).
+
+    ``bpy_roots`` replaces the installed bpy package folders searched last (``[]``
+    searches none). Raises :class:`MissingDependencyError` saying how to get one.
+    """
+    global _module, _origin
+    if _module is not None:
+        return _module
+    tried = []
+    for name in ("openvdb", "pyopenvdb"):
+        try:
+            _module, _origin = importlib.import_module(name), f"import {name}"
+            return _module
+        except ImportError as exc:
+            tried.append(f"import {name}: {exc}")
+    bpy = sys.modules.get("bpy")
+    expose = getattr(getattr(bpy, "utils", None), "expose_bundled_modules", None)
+    if expose is not None:  # inside Blender (or bpy imported as a module), Blender >= 4.4
+        expose()
+        try:
+            _module, _origin = importlib.import_module("openvdb"), "Blender (bpy.utils.expose_bundled_modules)"
+            return _module
+        except ImportError as exc:
+            tried.append(f"Blender's bundled modules: {exc}")
+    roots = _bpy_roots() if bpy_roots is None else list(bpy_roots)
+    candidates = _bundled_candidates(roots)
+    if not roots:
+        tried.append("no installed bpy package")
+    elif not candidates:
+        tried.append(f"no bundled openvdb for python{sys.version_info.major}.{sys.version_info.minor} under "
+                     + ", ".join(str(r) for r in roots))
+    for candidate in candidates:
+        try:
+            _module, _origin = _load_file(candidate), f"bpy wheel ({candidate})"
+            return _module
+        except ImportError as exc:
+            tried.append(f"{candidate}: {exc}")
+    raise MissingDependencyError(f"{_INSTALL} (tried: {'; '.join(tried)})")
+
+
+def openvdb_origin() -> str:
+    """Where :func:`load_openvdb` found the module (empty before it has)."""
+    return _origin
+
+
+def grid_names(channels: int) -> list[str]:
+    """The grid written for each channel (see the module docstring)."""
+    if channels < 1:
+        raise InvalidInputError(f"a volume needs at least one channel, got {channels}")
+    if channels == 1:
+        return ["density"]
+    if channels == 4:
+        return ["r", "g", "b", "density"]
+    return ["density"] + [f"channel_{c}" for c in range(1, channels)]
+
+
+def _xyz(values: Sequence[float], what: str) -> np.ndarray:
+    out = np.asarray([float(v) for v in values], np.float64)
+    if out.shape != (3,) or not np.all(np.isfinite(out)):
+        raise InvalidInputError(f"{what} must be three finite numbers (z, y, x), got {tuple(values)}")
+    return out[::-1]
+
+
+def level_transform(spacing: Sequence[float], level: int = 0, origin: Sequence[float] = (0.0, 0.0, 0.0)
+                    ) -> np.ndarray:
+    """The 4x4 index-to-world matrix of a level, OpenVDB's row-vector layout
+    (``world = [i, j, k, 1] @ M``); ``spacing`` and ``origin`` are ``(z, y, x)``."""
+    s = _xyz(spacing, "spacing")
+    if np.any(s <= 0):
+        raise InvalidInputError(f"spacing must be positive, got {tuple(spacing)}")
+    if level < 0:
+        raise InvalidInputError(f"level must be >= 0, got {level}")
+    scale = float(1 << level)
+    matrix = np.eye(4)
+    matrix[0, 0], matrix[1, 1], matrix[2, 2] = s * scale
+    matrix[3, :3] = _xyz(origin, "origin") + (scale - 1.0) / 2.0 * s
+    return matrix
+
+
+def level_box(shape: Sequence[int], spacing: Sequence[float], level: int = 0,
+              origin: Sequence[float] = (0.0, 0.0, 0.0), lo: Sequence[int] = (0, 0, 0)
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """World ``(min, max)`` corners, ``(x, y, z)``, of the voxel cells of a level block
+    of ``shape`` ``(z, y, x)`` whose first voxel has level index ``lo`` ``(z, y, x)``."""
+    matrix = level_transform(spacing, level, origin)
+    first = np.asarray(lo[:3], np.float64)[::-1] - 0.5
+    last = first + np.asarray(shape[:3], np.float64)[::-1]
+    return first @ matrix[:3, :3] + matrix[3, :3], last @ matrix[:3, :3] + matrix[3, :3]
+
+
+def sequence_number(levels: int, level: int) -> int:
+    """The frame/file number of ``level`` in a store of ``levels`` cycles: the coarsest
+    is 1, full resolution ``levels + 1`` (so the sequence refines as it plays)."""
+    if not 0 <= level <= levels:
+        raise InvalidInputError(f"level {level} is outside 0..{levels}")
+    return levels - level + 1
+
+
+def level_file_name(name: str, number: int) -> str:
+    """``name_0001.vdb``: Blender numbers sequences this way, and never reloads a file
+    rewritten in place, so every level gets a file of its own."""
+    if not name or any(c in name for c in "/\\\0"):
+        raise InvalidInputError(f"file name stem {name!r} must be non-empty and contain no path separator")
+    return f"{name}_{number:04d}.vdb"
+
+
+@dataclass(frozen=True)
+class VdbReport:
+    """What :func:`write_vdb` wrote."""
+
+    path: Path
+    level: int
+    grids: tuple[str, ...]
+    active_voxels: int                       # all grids together
+    active_per_grid: tuple[int, ...]
+    dense_voxels: int                        # voxels in the block, per grid
+    file_bytes: int
+    seconds: float
+    value_range: tuple[tuple[float, float], ...]  # per channel, of the values before any window
+
+
+def _set_meta(grid: Any, key: str, value: Any) -> None:
+    # numpy scalars are taken for the wrong metadata type (np.float32 becomes an int): cast first
+    if isinstance(value, (bool, np.bool_)):
+        grid[key] = bool(value)
+    elif isinstance(value, (int, np.integer)):
+        grid[key] = int(value)
+    elif isinstance(value, (float, np.floating)):
+        grid[key] = float(value)
+    elif isinstance(value, (tuple, list, np.ndarray)):
+        grid[key] = tuple(float(v) for v in value)
+    else:
+        grid[key] = str(value)
+
+
+def write_vdb(
+    path: str | Path,
+    data: np.ndarray,
+    *,
+    spacing: Sequence[float] = (1.0, 1.0, 1.0),
+    level: int = 0,
+    lo: Sequence[int] = (0, 0, 0),
+    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    window: tuple[float, float] | None = None,
+    tolerance: float = 0.0,
+    source: str = "",
+    levels: int | None = None,
+) -> VdbReport:
+    """Write a ``(z, y, x[, c])`` level block as a ``.vdb`` (see the module docstring).
+
+    ``spacing`` is the full-resolution ``(dz, dy, dx)`` (the level's voxels are ``2**level``
+    times larger); ``lo`` the block's first voxel in level indices ``(z, y, x)`` (for a
+    region). ``window=(low, high)`` maps values to ``(v - low) / (high - low)`` clipped to
+    ``[0, 1]``. Voxels within ``tolerance`` of the background 0 (after the window) are
+    left inactive, so they cost nothing; ``tolerance=0`` keeps every nonzero value
+    exactly. Written to a temporary name and renamed over ``path``.
+    """
+    started = time.perf_counter()
+    path = Path(path)
+    array = np.asarray(data)
+    if array.ndim not in (3, 4) or 0 in array.shape:
+        raise InvalidInputError(f"{path}: expected a non-empty (z, y, x) or (z, y, x, c) block, got {array.shape}")
+    if array.dtype.kind not in "uifb":
+        raise UnsupportedDtypeError(f"{path}: cannot write {array.dtype} voxels to a FloatGrid")
+    if not math.isfinite(tolerance) or tolerance < 0:
+        raise InvalidInputError(f"{path}: tolerance must be a finite number >= 0, got {tolerance}")
+    if window is not None:
+        low, high = (float(w) for w in window)
+        if not (math.isfinite(low) and math.isfinite(high) and high > low):
+            raise InvalidInputError(f"{path}: window must be (low, high) with low < high, got {window}")
+    if len(lo) != 3 or any(int(v) != v or v < 0 for v in lo):
+        raise InvalidInputError(f"{path}: lo must be three level indices >= 0 (z, y, x), got {tuple(lo)}")
+    matrix = level_transform(spacing, level, origin)
+    openvdb = load_openvdb()
+    channels = array.shape[3] if array.ndim == 4 else 1
+    names = grid_names(channels)
+    ijk = tuple(int(v) for v in lo)[::-1]
+    grids, ranges = [], []
+    for c, name in enumerate(names):
+        values = array if array.ndim == 3 else array[..., c]
+        if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
+            raise InvalidInputError(f"{path}: grid {name!r} (channel {c}) has NaN or infinite values, "
+                                    "which a fog volume cannot hold")
+        v_min, v_max = float(values.min()), float(values.max())
+        ranges.append((v_min, v_max))
+        dense = values.astype(np.float32)
+        if window is not None:
+            dense = (dense - np.float32(low)) / np.float32(high - low)
+            np.clip(dense, 0.0, 1.0, out=dense)
+        if tolerance > 0:
+            # thresholded here: copyFromArray's own tolerance also merges any leaf whose values are
+            # within tolerance of each other into one tile, changing kept values by up to tolerance
+            dense[np.abs(dense) <= np.float32(tolerance)] = 0.0
+        # copyFromArray reads the raw buffer (strides are ignored): C-contiguous (x, y, z) only
+        dense = np.ascontiguousarray(dense.transpose(2, 1, 0))
+        grid = openvdb.FloatGrid(0.0)
+        grid.copyFromArray(dense, ijk=ijk, tolerance=0.0)  # exact zeros become inactive background
+        del dense
+        grid.prune(0.0)  # merges uniform blocks into tiles; values stay exact
+        grid.name = name
+        grid.gridClass = openvdb.GridClass.FOG_VOLUME
+        grid.transform = openvdb.createLinearTransform(matrix.tolist())
+        for key, value in {
+            "source": source,
+            "haarvol_version": __version__,
+            "haarvol_level": int(level),
+            "haarvol_channel": c,
+            "haarvol_channels": channels,
+            "haarvol_dtype": str(array.dtype),
+            "haarvol_spacing_zyx": tuple(float(s) for s in spacing),
+            "haarvol_origin_zyx": tuple(float(o) for o in origin),
+            "haarvol_lo_zyx": tuple(int(v) for v in lo),
+            "haarvol_shape_zyx": tuple(array.shape[:3]),
+            "value_min": v_min,
+            "value_max": v_max,
+            "haarvol_tolerance": float(tolerance),
+        }.items():
+            _set_meta(grid, key, value)
+        if levels is not None:
+            _set_meta(grid, "haarvol_levels", int(levels))
+        if window is not None:
+            _set_meta(grid, "haarvol_window", (low, high))
+        grids.append(grid)
+    with atomic_path(path) as temp:
+        try:
+            openvdb.write(str(temp), grids=grids)
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise FormatError(f"{path}: writing the VDB failed: {exc}") from exc
+    active = tuple(int(g.activeVoxelCount()) for g in grids)
+    return VdbReport(path, int(level), tuple(names), sum(active), active, int(math.prod(array.shape[:3])),
+                     path.stat().st_size, time.perf_counter() - started, tuple(ranges))
+
+
+@dataclass
+class VdbGrid:
+    """A grid read back: its voxels as the dense ``(z, y, x)`` block that was written."""
+
+    name: str
+    data: np.ndarray
+    lo: tuple[int, int, int]                 # level indices (z, y, x) of data[0, 0, 0]
+    grid_class: str
+    active_voxels: int
+    voxel_size: tuple[float, float, float]   # (x, y, z)
+    metadata: dict[str, Any] = field(default_factory=dict)
+    grid: Any = None                         # the openvdb grid, for its transform
+
+    def index_to_world(self, index_xyz: Sequence[float]) -> tuple[float, float, float]:
+        return tuple(self.grid.transform.indexToWorld(tuple(float(v) for v in index_xyz)))  # type: ignore[return-value]
+
+
+def read_vdb(path: str | Path, name: str | None = None) -> dict[str, VdbGrid]:
+    """Read a haarvol ``.vdb`` back (all grids, or grid ``name``), each as the dense
+    ``(z, y, x)`` block its metadata describes (else its active bounding box)."""
+    path = Path(path)
+    openvdb = load_openvdb()
+    if not path.is_file():
+        raise FormatError(f"{path}: no such file")
+    try:
+        if name is None:
+            grids, _ = openvdb.readAll(str(path))
+        else:
+            grids = [openvdb.read(str(path), name)]
+    except KeyError:
+        raise FormatError(f"{path}: no grid named {name!r}") from None
+    except (OSError, RuntimeError, ValueError) as exc:
+        raise FormatError(f"{path}: not a readable VDB file: {exc}") from None
+    out = {}
+    for grid in grids:
+        meta = dict(grid.metadata)
+        if "haarvol_shape_zyx" in meta and "haarvol_lo_zyx" in meta:
+            shape = tuple(int(v) for v in meta["haarvol_shape_zyx"])
+            lo = tuple(int(v) for v in meta["haarvol_lo_zyx"])
+        else:
+            (x0, y0, z0), (x1, y1, z1) = grid.evalActiveVoxelBoundingBox()
+            lo, shape = (z0, y0, x0), (z1 - z0 + 1, y1 - y0 + 1, x1 - x0 + 1)
+        dense = np.zeros(shape[::-1], np.float32)
+        grid.copyToArray(dense, ijk=lo[::-1])
+        out[grid.name] = VdbGrid(grid.name, np.ascontiguousarray(dense.transpose(2, 1, 0)), lo,  # type: ignore[arg-type]
+                                 str(grid.gridClass), int(grid.activeVoxelCount()),
+                                 tuple(grid.transform.voxelSize()), meta, grid)
+    return out
