@@ -333,13 +333,17 @@ def _parser() -> argparse.ArgumentParser:
     serve.set_defaults(run=_serve)
 
     # `haarvol render` (haarvol[render]): the work is in haarvol.render.command, imported
-    # only when the command runs, so the other commands never load moderngl or Pillow.
+    # only when the command runs, so the other commands never load moderngl or Pillow and
+    # building this parser never imports haarvol.render.
     def _render(args: argparse.Namespace) -> int:
         from .render.command import run_render
 
         return run_render(args)
 
-    from .render.command import parse_size
+    def parse_size(text: str) -> tuple[int, int]:
+        from .render.command import parse_size as parse
+
+        return parse(text)
 
     render = commands.add_parser(
         "render", help="render a store or volume headless to a PNG (one level, or a contact sheet of all)",

@@ -2,15 +2,23 @@
 # The main job on the bundled samples, the thesis' pipeline: encode the real Colin27 T1
 # MRI (in the thesis' own VOL format) into a progressive Haar store, then stream it back
 # level by level, coarse first, printing bytes, time and error per level; also the exact
-# in-memory round trip of the MRI and of the synthetic CT phantom.
+# in-memory round trip of the MRI and of the synthetic CT phantom, and a contact sheet of
+# the levels rendered headless (.venv/contact-sheet-colin27.png).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[io]"
+.venv/bin/python -m pip install -q -e ".[io,render]"
+# EGL on Mesa llvmpipe for the headless renderer (no display, no GPU needed)
+missing=$(for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+if [ -n "$missing" ]; then
+    apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
+fi
 .venv/bin/haarvol transform samples/data/colin27_t1.nii.gz
 .venv/bin/haarvol info samples/data/colin27_t1.vols
 .venv/bin/haarvol encode samples/data/colin27_t1.vols .venv/colin27.zarr --overwrite
 .venv/bin/haarvol info .venv/colin27.zarr
 .venv/bin/haarvol stream .venv/colin27.zarr
+.venv/bin/haarvol render .venv/colin27.zarr --all-levels --azimuth 60 --elevation 15 -o .venv/contact-sheet-colin27.png
+echo "contact sheet of the levels: .venv/contact-sheet-colin27.png"
 .venv/bin/haarvol transform phantom:128

@@ -1,0 +1,83 @@
+"""``haarvol render``: one level, or every level as a contact sheet, to a PNG.
+
+The parser is registered in :mod:`haarvol.cli`; this module holds the work, and imports
+moderngl and Pillow only when it runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from ..errors import InvalidInputError
+
+__all__ = ["parse_size", "run_render"]
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"256x192"`` -> ``(256, 192)`` (width, height); ``"256"`` -> square."""
+    parts = text.lower().split("x")
+    try:
+        values = [int(p) for p in parts]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r}: expected WxH, e.g. 256x256") from None
+    if len(values) == 1:
+        values *= 2
+    if len(values) != 2 or min(values) < 1 or max(values) > 8192:
+        raise argparse.ArgumentTypeError(f"size {text!r}: expected WxH with 1..8192 pixels each")
+    return values[0], values[1]
+
+
+def _transfer(args: argparse.Namespace):
+    from .transfer import preset
+
+    if (args.window is None) != (args.center is None):
+        raise InvalidInputError("--window and --center go together (window width and centre, in data values)")
+    if args.preset is None:
+        if args.window is not None:
+            raise InvalidInputError("--window/--center need --preset ct or mri")
+        return None  # chosen per volume: CT for data with negative values, else MRI
+    tf = preset(args.preset)
+    return tf if args.window is None else tf.with_window(args.window, args.center)
+
+
+def run_render(args: argparse.Namespace) -> int:
+    """Render ``args.source`` (a store, a volume file or ``phantom:N``) to ``args.output``."""
+    from .camera import Camera
+    from .gl import Renderer
+    from .sheet import contact_sheet, render_levels, save_png
+
+    camera = Camera(azimuth=args.azimuth, elevation=args.elevation,
+                    projection="perspective" if args.perspective else "orthographic", zoom=args.zoom)
+    transfer = _transfer(args)
+    output = Path(args.output)
+    if output.suffix.lower() != ".png":
+        raise InvalidInputError(f"{output}: the output must be a .png file")
+    level = 0 if args.all_levels or args.level is None else args.level
+    with Renderer(args.size) as renderer:
+        renders = render_levels(args.source, renderer, camera=camera, transfer=transfer, method=args.method,
+                                planes=args.planes, level=level, every=args.all_levels)
+        planes = renderer.last.get("planes")
+        device = renderer.device
+    if args.all_levels:
+        name = Path(str(args.source).rstrip("/")).name or str(args.source)
+        title = (f"{name}: {args.method}, {planes} planes, az {args.azimuth:g} el {args.elevation:g}, "
+                 f"PSNR / SSIM against level 0")
+        contact_sheet(renders, title=title).save(output)
+        print(f"rendered {len(renders)} levels of {args.source} with {args.method} ({planes} planes at level 0) "
+              f"on {device}")
+        print("| level | shape | bytes | render s | max abs | RMSE | PSNR dB | SSIM |")
+        print("|---|---|---|---|---|---|---|---|")
+        for r in renders:
+            e = r.error
+            psnr = "inf" if math.isinf(e.psnr) else f"{e.psnr:.2f}"
+            print(f"| {r.level} | {'x'.join(map(str, r.shape[:3]))} | {r.nbytes:,} | {r.seconds:.3f} | "
+                  f"{e.max_abs:.4g} | {e.rmse:.4g} | {psnr} | {e.ssim:.4f} |")
+        print(f"wrote the contact sheet {output}")
+        return 0
+    last = renders[-1]
+    save_png(last.image, output)
+    print(f"wrote {output}: level {last.level} {'x'.join(map(str, last.shape[:3]))} ({last.nbytes:,} bytes), "
+          f"{args.method} with {planes} planes, {args.size[0]}x{args.size[1]} in {last.seconds:.2f} s on {device}")
+    return 0

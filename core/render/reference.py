@@ -1,0 +1,182 @@
+"""The numpy reference: the GL renderer's compositing, ray by ray, in float64.
+
+For every pixel centre the ray is intersected with each plane the GL renderer draws
+(the same depths and slices, from :mod:`haarvol.render.geometry`); where the hit lies in
+the box the texture is sampled as GL samples it (trilinear for ``planes3d``, bilinear
+within a slice for ``stacks2d``, clamp to edge, texel centres at ``(i + 0.5) / n``), the
+transfer function is applied, the opacity corrected for the ray's length through the
+slab between planes, and the samples are composited back to front with premultiplied
+"over". :func:`composite_along_axis` is the plain slice compositing of an axis-aligned
+orthographic view, one pixel per voxel, with no resampling at all.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from ..errors import InvalidInputError
+from .camera import Camera
+from .geometry import METHODS, Prepared, default_planes, prepare, stack_slices, view_planes
+from .transfer import TransferFunction, correct_opacity, preset
+
+__all__ = ["render_reference", "composite_along_axis", "resolve_transfer", "classify"]
+
+
+def resolve_transfer(transfer: TransferFunction | str | None, prepared: Prepared) -> TransferFunction:
+    """A transfer function with a concrete window and opacity unit for this volume.
+
+    ``None`` picks the CT preset for data with negative values (Hounsfield units), else
+    the MRI one. A window left open is taken from the texels' values, so GL and the
+    reference, given the same volume, always resolve to the same function.
+    """
+    if transfer is None:
+        transfer = preset("ct" if prepared.value_range[0] < 0 else "mri")
+    elif isinstance(transfer, str):
+        transfer = preset(transfer)
+    if not prepared.rgba and not transfer.resolved_window:
+        transfer = transfer.resolved(value_range=prepared.auto_window())
+    if transfer.unit is None:
+        transfer = transfer.with_unit(prepared.min_spacing)
+    return transfer
+
+
+def classify(prepared: Prepared, transfer: TransferFunction, samples: np.ndarray) -> np.ndarray:
+    """Non-premultiplied RGBA of normalised texel samples (``(..., 1)`` or ``(..., 4)``)."""
+    if prepared.rgba:
+        return samples
+    return transfer.lookup(prepared.offset + prepared.scale * samples[..., 0])
+
+
+def _linear(coord: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """GL linear filtering along one axis: the two texels and the weight of the second."""
+    x = coord * n - 0.5
+    i0 = np.floor(x)
+    w = x - i0
+    i0 = i0.astype(np.int64)
+    return np.clip(i0, 0, n - 1), np.clip(i0 + 1, 0, n - 1), w
+
+
+def trilinear(texels: np.ndarray, tex: np.ndarray) -> np.ndarray:
+    """Sample ``texels`` ``(z, y, x[, c])`` at texture coordinates ``tex`` ``(..., 3)`` (xyz)."""
+    values = texels if texels.ndim == 4 else texels[..., None]
+    nz, ny, nx = values.shape[:3]
+    x0, x1, wx = _linear(tex[..., 0], nx)
+    y0, y1, wy = _linear(tex[..., 1], ny)
+    z0, z1, wz = _linear(tex[..., 2], nz)
+    wx, wy, wz = wx[..., None], wy[..., None], wz[..., None]
+
+    def at(z: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return values[z, y, x0] * (1 - wx) + values[z, y, x1] * wx
+
+    return (at(z0, y0) * (1 - wy) + at(z0, y1) * wy) * (1 - wz) + (at(z1, y0) * (1 - wy) + at(z1, y1) * wy) * wz
+
+
+def bilinear(layer: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Sample a ``(rows, cols[, c])`` slice at ``u`` (along cols) and ``v`` (along rows)."""
+    values = layer if layer.ndim == 3 else layer[..., None]
+    rows, cols = values.shape[:2]
+    c0, c1, wu = _linear(u, cols)
+    r0, r1, wv = _linear(v, rows)
+    wu, wv = wu[..., None], wv[..., None]
+    top = values[r0, c0] * (1 - wu) + values[r0, c1] * wu
+    bottom = values[r1, c0] * (1 - wu) + values[r1, c1] * wu
+    return top * (1 - wv) + bottom * wv
+
+
+def _stack_layer(texels: np.ndarray, axis: int, index: int) -> tuple[np.ndarray, int, int]:
+    """Slice ``index`` of the stack along world ``axis``, and the world axes of its cols and rows."""
+    if axis == 0:   # x: a (z, y) image
+        return texels[:, :, index], 1, 2
+    if axis == 1:   # y: a (z, x) image
+        return texels[:, index, :], 0, 2
+    return texels[index], 0, 1   # z: a (y, x) image
+
+
+def render_reference(volume: np.ndarray | Prepared, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+                     transfer: TransferFunction | str | None = None, camera: Camera | None = None,
+                     size: tuple[int, int] = (64, 64), method: str = "planes3d", planes: int | None = None,
+                     extent: Sequence[float] | None = None, margin: float = 0.0) -> np.ndarray:
+    """The image ``(height, width, 4)`` (premultiplied RGBA, float64, row 0 at the top)
+    the GL renderer draws for the same arguments; see :meth:`Renderer.render`.
+
+    ``margin`` (world units) grows the box for the inside test only (negative: shrinks
+    it). Tests render with ``+m`` and ``-m`` to find the pixels whose centres lie on a
+    polygon edge, where coverage is the rasteriser's call (llvmpipe snaps vertices to
+    1/256 pixel) and one sample more or fewer is no error.
+    """
+    if method not in METHODS:
+        raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
+    prepared = volume if isinstance(volume, Prepared) else prepare(volume, spacing, extent=extent)
+    tf = resolve_transfer(transfer, prepared)
+    frame = (camera or Camera()).frame(prepared.box, size)
+    origins, directions = frame.rays()
+    texels = prepared.normalised()
+    image = np.zeros(origins.shape[:2] + (4,))
+    box = prepared.box
+    if method == "planes3d":
+        count = planes if planes is not None else default_planes(frame, box, prepared.min_spacing)
+        depths, step = view_planes(frame, box, count)
+        along = directions @ frame.forward                         # cos of the ray to the view axis
+        start = (origins - frame.eye) @ frame.forward
+        ratio = step / (tf.unit * np.abs(along))
+        for depth in depths:
+            t = (depth - start) / along
+            points = origins + t[..., None] * directions
+            inside = np.all((points >= -margin) & (points <= box + margin), axis=-1)
+            if not inside.any():
+                continue
+            rgba = classify(prepared, tf, trilinear(texels, points[inside] / prepared.tex_extent))
+            _over(image, inside, rgba, ratio[inside])
+    else:
+        slices = stack_slices(frame, prepared, planes)
+        a = slices.axis
+        along = directions[..., a]
+        ratio = slices.step / (tf.unit * np.abs(along))
+        for index, position in zip(slices.indices, slices.positions):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (position - origins[..., a]) / along
+            points = origins + t[..., None] * directions
+            layer, col_axis, row_axis = _stack_layer(texels, a, int(index))
+            inside = np.isfinite(t) & _in_plane(points, box, a, margin)
+            if not inside.any():
+                continue
+            hit = points[inside]
+            samples = bilinear(layer, hit[:, col_axis] / prepared.tex_extent[col_axis],
+                               hit[:, row_axis] / prepared.tex_extent[row_axis])
+            _over(image, inside, classify(prepared, tf, samples), ratio[inside])
+    return image
+
+
+def _in_plane(points: np.ndarray, box: np.ndarray, axis: int, margin: float) -> np.ndarray:
+    """Inside the box's cross-section (the slice's own coordinate is on the plane by construction)."""
+    others = [k for k in range(3) if k != axis]
+    return np.all((points[..., others] >= -margin) & (points[..., others] <= box[others] + margin), axis=-1)
+
+
+def _over(image: np.ndarray, where: np.ndarray, rgba: np.ndarray, ratio: np.ndarray) -> None:
+    """Composite ``rgba`` (non-premultiplied, per unit length) over ``image[where]``."""
+    alpha = correct_opacity(rgba[:, 3], ratio)
+    source = np.concatenate([rgba[:, :3] * alpha[:, None], alpha[:, None]], axis=1)
+    image[where] = source + (1.0 - alpha[:, None]) * image[where]
+
+
+def composite_along_axis(volume: np.ndarray, spacing: Sequence[float], transfer: TransferFunction, *,
+                         axis: int = 0, towards_higher: bool = False) -> np.ndarray:
+    """Premultiplied RGBA of every ray through voxel centres along array ``axis``
+    (``(z, y, x)`` numbering), without resampling. The viewer sits on the high side of
+    the axis (``towards_higher=False``: looking towards index 0) or the low side; the
+    result keeps the other two array axes in their order."""
+    prepared = prepare(volume, spacing)
+    tf = resolve_transfer(transfer, prepared)
+    rgba = classify(prepared, tf, prepared.normalised()[..., None] if not prepared.rgba else prepared.normalised())
+    ratio = float(spacing[axis]) / tf.unit
+    slabs = np.moveaxis(rgba, axis, 0)
+    order = range(len(slabs)) if not towards_higher else range(len(slabs) - 1, -1, -1)  # far slices first
+    out = np.zeros(slabs.shape[1:3] + (4,))
+    for k in order:
+        alpha = correct_opacity(slabs[k][..., 3], ratio)
+        source = np.concatenate([slabs[k][..., :3] * alpha[..., None], alpha[..., None]], axis=-1)
+        out = source + (1.0 - alpha[..., None]) * out
+    return out
