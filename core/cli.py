@@ -185,16 +185,6 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_roi(text: str) -> tuple[tuple[int, int], ...]:
-    try:
-        parts = [tuple(int(v) for v in part.split(":")) for part in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1") from None
-    if len(parts) != 3 or any(len(p) != 2 or p[1] <= p[0] for p in parts):
-        raise argparse.ArgumentTypeError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 with start < stop")
-    return tuple(parts)  # type: ignore[return-value]
-
-
 def _encode(args: argparse.Namespace) -> int:
     from .encoder import encode
     from .store import StoreCodec
@@ -267,6 +257,9 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from .export import add_export_command, argparse_type, parse_roi
+
+    roi_type = argparse_type(parse_roi)
     parser = argparse.ArgumentParser(
         prog="haarvol",
         description="Progressive, out-of-core 3-D Haar wavelet volumes: coarse preview first, exact at the end.",
@@ -316,13 +309,13 @@ def _parser() -> argparse.ArgumentParser:
                                  description="Refine STORE coarse to fine and report every level.")
     stream.add_argument("store")
     stream.add_argument("--level", type=int, default=None, help="target level (default 0, full resolution)")
-    stream.add_argument("--roi", type=_parse_roi, default=None, help="z0:z1,y0:y1,x0:x1 in full-resolution voxels")
+    stream.add_argument("--roi", type=roi_type, default=None, help="z0:z1,y0:y1,x0:x1 in full-resolution voxels")
     stream.set_defaults(run=_stream)
 
     decode = commands.add_parser("decode", help="reconstruct a level (or a region of it) into a volume file")
     decode.add_argument("store")
     decode.add_argument("--level", type=int, default=0)
-    decode.add_argument("--roi", type=_parse_roi, default=None, help="z0:z1,y0:y1,x0:x1 in full-resolution voxels")
+    decode.add_argument("--roi", type=roi_type, default=None, help="z0:z1,y0:y1,x0:x1 in full-resolution voxels")
     decode.add_argument("-o", "--output", required=True, help="a .vols, .volb, .volc, .hdr, .npy, .nii or .tif path")
     decode.set_defaults(run=_decode)
 
@@ -368,8 +361,6 @@ def _parser() -> argparse.ArgumentParser:
     render.add_argument("--size", type=parse_size, default=(256, 256), metavar="WxH", help="image size (256x256)")
     render.add_argument("-o", "--output", required=True, help="the .png to write")
     render.set_defaults(run=_render)
-
-    from .export import add_export_command
 
     add_export_command(commands)
     return parser

@@ -13,8 +13,6 @@ brick, in brick order, so serial and distributed runs write identical stores.
 from __future__ import annotations
 
 import math
-import os
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable, Sequence
@@ -23,7 +21,7 @@ import numpy as np
 
 from .errors import InvalidInputError, MissingDependencyError
 from .haar import decompose, inverse
-from .metrics import expand
+from .metrics import ErrorSums, level_error_sums
 from .paged import default_budget
 from .plan import MODES, max_levels, plan, subband_keys
 from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, zigzag
@@ -96,36 +94,7 @@ class EncodeJob:
 class BrickResult:
     lo: tuple[int, ...]
     coarse: dict[tuple[int, str | None], np.ndarray] = field(default_factory=dict)
-    # per level 0..L: (max abs, sum of squares, count, data min, data max)
-    partials: list[tuple[float, float, int, float, float]] = field(default_factory=list)
-
-
-def _error_partial(reference: np.ndarray, approx: np.ndarray, level: int) -> tuple[float, float, int, float, float]:
-    """Error figures of ``approx`` (level ``level``) against ``reference``, in slabs so that
-    the expanded approximation and the float64 differences stay small."""
-    step = max(1 << level, 8)
-    max_abs, squares, count = 0.0, 0.0, 0
-    low, high = math.inf, -math.inf
-    factors = (1 << level,) * 3 + (1,) * (reference.ndim - 3)
-    for z0 in range(0, reference.shape[0], step):
-        ref = reference[z0 : z0 + step]
-        rows = approx[z0 >> level : -(-(z0 + ref.shape[0]) // (1 << level))]
-        est = expand(rows, ref.shape, factors)
-        with np.errstate(invalid="ignore"):  # a signalling NaN warns when cast; it is still NaN
-            ref64, est64 = ref.astype(np.float64), est.astype(np.float64)
-        finite = np.isfinite(ref64) & np.isfinite(est64)
-        if not finite.all():
-            ref64, est64 = ref64[finite], est64[finite]
-        if ref64.size == 0:
-            continue
-        diff = np.abs(ref64 - est64)
-        max_abs = max(max_abs, float(diff.max()))
-        # numpy's own (pairwise) sum, not BLAS: a BLAS dot product's rounding depends on its
-        # thread count, which Dask workers set to 1, and serial and distributed stores must match
-        squares += float(np.square(diff).sum())
-        count += diff.size
-        low, high = min(low, float(ref64.min())), max(high, float(ref64.max()))
-    return (max_abs, squares, count, low, high)
+    partials: list[ErrorSums] = field(default_factory=list)  # per level 0..L
 
 
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
@@ -167,7 +136,8 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                         start = [a >> level for a in lo]
                         region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
                         array(level, key)[region] = stored
-                result.partials = [_error_partial(data, inverse(dec, level), level) for level in range(meta.levels + 1)]
+                result.partials = [level_error_sums(data, inverse(dec, level), level)
+                                   for level in range(meta.levels + 1)]
                 results.append(result)
     finally:
         source.close()
@@ -316,13 +286,11 @@ def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: 
 def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], store: str) -> tuple[LevelInfo, ...]:
     info = []
     for level in range(meta.levels, -1, -1):
-        parts = [r.partials[level] for r in results]
-        max_abs = max(p[0] for p in parts)
-        squares = sum(p[1] for p in parts)
-        count = sum(p[2] for p in parts)
-        peak = max(p[4] for p in parts) - min(p[3] for p in parts)
-        rmse = math.sqrt(squares / count) if count else 0.0
-        psnr = math.inf if rmse == 0 else (20 * math.log10(peak / rmse) if peak > 0 else -math.inf)
+        sums = ErrorSums()
+        for result in results:  # in brick order, whatever order the bricks ran in
+            sums.merge(result.partials[level])
+        stats = sums.stats()
         prefix = "approx" if level == meta.levels else f"levels/{level + 1}"
-        info.append(LevelInfo(level, full.approx_shape(level), _stored_bytes(store, prefix), max_abs, rmse, psnr))
+        info.append(LevelInfo(level, full.approx_shape(level), _stored_bytes(store, prefix), stats.max_abs,
+                              stats.rmse, stats.psnr))
     return tuple(info)

@@ -29,9 +29,9 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from .errors import HaarvolError, InvalidInputError
+from .errors import InvalidInputError
 
-__all__ = ["LevelExport", "ExportReport", "export", "parse_roi", "add_export_command", "run_export", "main"]
+__all__ = ["LevelExport", "ExportReport", "export", "parse_roi", "add_export_command", "run_export", "argparse_type"]
 
 Progress = Callable[[int, int], None]
 _AXES = {"z": 0, "y": 1, "x": 2, "0": 0, "1": 1, "2": 2}
@@ -253,7 +253,7 @@ def _store_stem(url: str) -> str:
 # --- the command ---------------------------------------------------------------------
 
 
-def _argument(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+def argparse_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     """An argparse type from a parser raising InvalidInputError (argparse prints the message)."""
 
     def convert(text: str) -> Any:
@@ -292,7 +292,7 @@ def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--level", type=int, help="the level to export (0 = full resolution)")
     which.add_argument("--all-levels", action="store_true", help="every level, coarsest first")
-    parser.add_argument("--roi", type=_argument(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
+    parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
                         help="a region in full-resolution voxels")
     parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR")
     parser.add_argument("--usd", metavar="FILE", help="write a USD stage (.usda/.usd/.usdc) referencing the .vdb "
@@ -303,12 +303,12 @@ def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
                         help="slice image format (default png)")
     parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
-    parser.add_argument("--window", type=_argument(_numbers(2, ":", "window")), default=None, metavar="LOW:HIGH",
+    parser.add_argument("--window", type=argparse_type(_numbers(2, ":", "window")), default=None, metavar="LOW:HIGH",
                         help="map VDB values to (v - LOW) / (HIGH - LOW), clipped to 0..1 "
                              "(negative LOW: --window=-1000:3000)")
     parser.add_argument("--tolerance", type=float, default=0.0,
                         help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
-    parser.add_argument("--origin", type=_argument(_numbers(3, ",", "origin")), default=(0.0, 0.0, 0.0),
+    parser.add_argument("--origin", type=argparse_type(_numbers(3, ",", "origin")), default=(0.0, 0.0, 0.0),
                         metavar="Z,Y,X", help="world position of voxel 0's centre (default 0,0,0)")
     parser.add_argument("--meters-per-unit", type=float, default=0.001,
                         help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
@@ -342,22 +342,3 @@ def run_export(args: argparse.Namespace) -> int:
     if report.usd is not None:
         print(f"USD stage: {report.usd}")
     return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m haarvol.export STORE ...``: the command on its own, as ``haarvol export`` runs it."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] != ["export"]:
-        argv.insert(0, "export")
-    parser = argparse.ArgumentParser(prog="haarvol")
-    add_export_command(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return args.run(args)
-    except HaarvolError as exc:
-        print(f"haarvol {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

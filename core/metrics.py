@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["ErrorStats", "LevelFigures", "error_stats", "expand"]
+__all__ = ["ErrorStats", "ErrorSums", "LevelFigures", "error_stats", "level_error_sums", "expand"]
 
 
 @dataclass(frozen=True)
@@ -45,33 +45,69 @@ def expand(approx: np.ndarray, shape: tuple[int, ...], factors: tuple[int, ...])
     return out[tuple(slice(0, n) for n in shape)]
 
 
-def error_stats(reference: np.ndarray, estimate: np.ndarray, *, slab: int = 16) -> ErrorStats:
-    """Error of ``estimate`` against ``reference`` (same shape), in float64 slabs."""
-    if reference.shape != estimate.shape:
-        raise ValueError(f"shapes differ: {reference.shape} vs {estimate.shape}")
-    max_abs = 0.0
-    squares = 0.0
-    count = 0
-    low, high = math.inf, -math.inf
-    for start in range(0, reference.shape[0], slab):
-        ref = reference[start : start + slab].astype(np.float64)
-        est = estimate[start : start + slab].astype(np.float64)
+@dataclass
+class ErrorSums:
+    """Running sums from which :class:`ErrorStats` follow; sums of parts (bricks, slabs)
+    merge exactly in a fixed order, so serial and distributed runs agree to the bit."""
+
+    max_abs: float = 0.0
+    squares: float = 0.0
+    count: int = 0
+    low: float = math.inf
+    high: float = -math.inf
+
+    def add(self, reference: np.ndarray, estimate: np.ndarray) -> None:
+        """Add the voxels of ``reference`` and ``estimate`` (same shape) finite in both."""
+        with np.errstate(invalid="ignore"):  # a signalling NaN warns when cast; it stays NaN
+            ref, est = reference.astype(np.float64), estimate.astype(np.float64)
         finite = np.isfinite(ref) & np.isfinite(est)
         if not finite.all():
             ref, est = ref[finite], est[finite]
         if ref.size == 0:
-            continue
+            return
         diff = np.abs(ref - est)
-        max_abs = max(max_abs, float(diff.max()))
-        squares += float(np.dot(diff.ravel(), diff.ravel()))
-        count += diff.size
-        low, high = min(low, float(ref.min())), max(high, float(ref.max()))
-    rmse = math.sqrt(squares / count) if count else 0.0
-    peak = high - low if count else 0.0
-    if rmse == 0.0:
-        psnr = math.inf
-    elif peak == 0.0:
-        psnr = -math.inf
-    else:
-        psnr = 20.0 * math.log10(peak / rmse)
-    return ErrorStats(max_abs, rmse, psnr)
+        self.max_abs = max(self.max_abs, float(diff.max()))
+        # numpy's pairwise sum, not a BLAS dot product, whose rounding depends on threads
+        self.squares += float(np.square(diff).sum())
+        self.count += diff.size
+        self.low, self.high = min(self.low, float(ref.min())), max(self.high, float(ref.max()))
+
+    def merge(self, other: ErrorSums) -> None:
+        self.max_abs = max(self.max_abs, other.max_abs)
+        self.squares += other.squares
+        self.count += other.count
+        self.low, self.high = min(self.low, other.low), max(self.high, other.high)
+
+    def stats(self) -> ErrorStats:
+        rmse = math.sqrt(self.squares / self.count) if self.count else 0.0
+        peak = self.high - self.low if self.count else 0.0
+        if rmse == 0.0:
+            psnr = math.inf
+        elif peak == 0.0:
+            psnr = -math.inf
+        else:
+            psnr = 20.0 * math.log10(peak / rmse)
+        return ErrorStats(self.max_abs, rmse, psnr)
+
+
+def error_stats(reference: np.ndarray, estimate: np.ndarray, *, slab: int = 16) -> ErrorStats:
+    """Error of ``estimate`` against ``reference`` (same shape), in float64 slabs."""
+    if reference.shape != estimate.shape:
+        raise ValueError(f"shapes differ: {reference.shape} vs {estimate.shape}")
+    sums = ErrorSums()
+    for start in range(0, reference.shape[0], slab):
+        sums.add(reference[start : start + slab], estimate[start : start + slab])
+    return sums.stats()
+
+
+def level_error_sums(reference: np.ndarray, approx: np.ndarray, level: int) -> ErrorSums:
+    """:class:`ErrorSums` of a level-``level`` approximation against ``reference``
+    (``(z, y, x[, c])``), expanding the approximation one slab at a time."""
+    step = max(1 << level, 8)
+    factors = (1 << level,) * 3 + (1,) * (reference.ndim - 3)
+    sums = ErrorSums()
+    for z0 in range(0, reference.shape[0], step):
+        ref = reference[z0 : z0 + step]
+        rows = approx[z0 >> level : -(-(z0 + ref.shape[0]) // (1 << level))]
+        sums.add(ref, expand(rows, ref.shape, factors))
+    return sums

@@ -20,7 +20,7 @@ from typing import Any, Iterator, Sequence
 import numpy as np
 
 from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
-from .plan import Plan, plan, subband_keys
+from .plan import Plan, plan
 
 __all__ = ["FORMAT_VERSION", "StoreCodec", "LevelInfo", "StoreMeta", "ChunkReader", "array_path", "zigzag",
            "unzigzag", "ByteStore", "open_byte_store"]

@@ -11,7 +11,6 @@ depths :data:`VOLC_BITS`. A ``.hdr`` beside a VOL file (same stem, naming it as 
 
 from __future__ import annotations
 
-import math
 import struct
 from dataclasses import dataclass
 from pathlib import Path

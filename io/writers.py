@@ -20,7 +20,7 @@ from ..source import RawLayout
 from .hdr import VOL_AXES, header_for, write_hdr
 from .nifti import HEADER_BYTES
 from .rawwriter import RawVolumeWriter
-from .vol import FLAVOURS, create_vol, flavour_for_path
+from .vol import create_vol, flavour_for_path
 
 __all__ = ["create_writer", "WRITE_FORMATS"]
 

@@ -5,6 +5,7 @@ clearly and before anything is written."""
 from __future__ import annotations
 
 import argparse
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +15,13 @@ import pytest
 
 import haarvol
 from haarvol.errors import FormatError, InvalidInputError, LevelError
-from haarvol.export import add_export_command, export, main, parse_roi
+from haarvol.cli import main as haarvol_main
+from haarvol.export import add_export_command, export, parse_roi
+
+
+def main(argv: list[str]) -> int:
+    """``haarvol export ARGV``, in this process."""
+    return haarvol_main(["export", *argv])
 from haarvol.io.openvdb import read_vdb
 from haarvol.io.slices import open_slices
 from haarvol.io.usd import validate_stage
@@ -70,7 +77,9 @@ def test_progress_reaches_the_total(tmp_path: Path, colin) -> None:
 
 
 def test_command_line_with_progress_bar(tmp_path: Path, phantom) -> None:
-    result = subprocess.run([sys.executable, "-m", "haarvol.export", phantom.url, "--level", "0", "--vdb",
+    exe = shutil.which("haarvol", path=str(Path(sys.executable).parent))
+    assert exe, "the console script 'haarvol' is not installed beside this Python"
+    result = subprocess.run([exe, "export", phantom.url, "--level", "0", "--vdb",
                              str(tmp_path), "--progress"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     assert "export: [" in result.stderr and "##############################]" in result.stderr
