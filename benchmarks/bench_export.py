@@ -44,21 +44,12 @@ import haarvol
 from haarvol.export import export
 from haarvol.io.openvdb import load_openvdb, openvdb_origin, read_vdb
 from haarvol.phantom import shepp_logan
+from machine import cpu_model  # noqa: E402 - beside this script
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "data" / "colin27_t1.vols"
 DEFAULT_OUTPUT = ROOT / "docs" / "BENCHMARKS-export.md"
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def version(module: str) -> str:

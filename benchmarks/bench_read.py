@@ -50,6 +50,7 @@ import numpy as np
 import haarvol
 from haarvol.io.vol import create_vol, open_vol
 from haarvol.source import VolumeProxy
+from machine import cpu_model, memory_total, write_atomic  # noqa: E402 - beside this script
 
 MiB = 1 << 20
 HEADER = 17  # b"VOLS\n" + three big-endian int32
@@ -62,23 +63,6 @@ Box = tuple[int, int, int, int, int, int]  # z0, z1, y0, y1, x0, x1
 
 # --- machine -------------------------------------------------------------------------
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def memory_total() -> str:
-    try:
-        return f"{os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / (1 << 30):.1f} GiB"
-    except (ValueError, OSError, AttributeError):
-        return "unknown"
 
 
 def filesystem_of(path: str) -> str:
@@ -281,21 +265,6 @@ def fmt(value: float) -> str:
 def ratio(a: float, b: float) -> str:
     return f"{a / b:.2f}×"
 
-
-def write_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=f".{os.path.basename(path)}.", suffix=".partial", dir=folder)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:

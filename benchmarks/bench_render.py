@@ -44,22 +44,13 @@ import haarvol
 from haarvol.io.registry import open_volume
 from haarvol.phantom import shepp_logan
 from haarvol.render import Camera, Renderer, image_error, render_levels
+from machine import cpu_model  # noqa: E402 - beside this script
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "data" / "colin27_t1.vols"
 DEFAULT_OUTPUT = ROOT / "docs" / "BENCHMARKS-render.md"
 CAMERA = Camera(30, 20)
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def time_frames(renderer: Renderer, handle, method: str, planes: int, repeat: int, min_seconds: float) -> float:

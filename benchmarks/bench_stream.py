@@ -67,6 +67,7 @@ from haarvol.io.vol import create_vol
 from haarvol.phantom import AIR_HU, _ELLIPSOIDS, shepp_logan
 from haarvol.serve import serve_in_thread
 from haarvol.store import ByteStore
+from machine import cpu_model, memory_total, write_atomic  # noqa: E402 - beside this script
 
 MiB = 1 << 20
 VOL_HEADER = 17  # b"VOLS\n" + three big-endian int32
@@ -77,23 +78,6 @@ DEFAULT_OUTPUT = ROOT / "docs" / "BENCHMARKS-stream.md"
 
 # --- machine -------------------------------------------------------------------------
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo") as handle:
-            for line in handle:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
-def memory_total() -> str:
-    try:
-        return f"{os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / (1 << 30):.1f} GiB"
-    except (ValueError, OSError, AttributeError):
-        return "unknown"
 
 
 def source_revision() -> str:
@@ -925,21 +909,6 @@ def _contention_line(c: dict[str, Any]) -> str:
             f"({others / c['capacity']:.0%}; /proc/stat busy time minus this process tree's), steal "
             f"{c['steal']:.1f} s. A large share of other load makes every timing here slower and noisier.")
 
-
-def write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, temp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            handle.write(text)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(temp, 0o644)
-        os.replace(temp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temp)
-        raise
 
 
 def filesystem_of(path: str) -> str:

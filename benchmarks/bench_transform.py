@@ -31,7 +31,6 @@ import os
 import platform
 import shlex
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from typing import Callable
@@ -39,6 +38,7 @@ from typing import Callable
 import numpy as np
 
 import haarvol
+from machine import cpu_model, write_atomic  # noqa: E402 - beside this script
 
 try:
     import resource  # minor page faults per timed call (Unix only)
@@ -75,17 +75,6 @@ def pin_to_one_cpu() -> str:
         return f"pinning to CPU {cpu} requested but affinity is {now}"
     return f"pinned to logical CPU {cpu} with os.sched_setaffinity (of {len(allowed)} allowed)"
 
-
-def cpu_model() -> str:
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
-            for line in f:
-                key, _, value = line.partition(":")
-                if key.strip() in ("model name", "Hardware", "Processor", "cpu model"):
-                    return value.strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def machine_lines(pin_note: str) -> list[str]:
@@ -392,26 +381,6 @@ def render(args: argparse.Namespace, header: list[str], rows: list[Row], command
     out += ["", f"Total benchmark wall time: {elapsed:.1f} s.", ""]
     return "\n".join(out)
 
-
-def write_atomic(path: str, text: str) -> None:
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix="." + os.path.basename(path) + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="\n") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give it a normal file's mode
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -58,6 +58,17 @@ class ErrorSums:
 
     def add(self, reference: np.ndarray, estimate: np.ndarray) -> None:
         """Add the voxels of ``reference`` and ``estimate`` (same shape) finite in both."""
+        if reference.dtype.kind in "iu" and estimate.dtype.kind in "iu" and max(
+                reference.dtype.itemsize, estimate.dtype.itemsize) <= 2:
+            # 8- and 16-bit data: exact integer arithmetic, several times faster than float64
+            diff = np.abs(reference.astype(np.int32) - estimate.astype(np.int32))
+            if diff.size:
+                self.max_abs = max(self.max_abs, float(diff.max()))
+                self.squares += float(np.square(diff, dtype=np.int64).sum())
+                self.count += diff.size
+                self.low = min(self.low, float(reference.min()))
+                self.high = max(self.high, float(reference.max()))
+            return
         with np.errstate(invalid="ignore"):  # a signalling NaN warns when cast; it stays NaN
             ref, est = reference.astype(np.float64), estimate.astype(np.float64)
         finite = np.isfinite(ref) & np.isfinite(est)
