@@ -111,6 +111,8 @@ class LevelInfo:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> LevelInfo:
         psnr = data["psnr"]
+        if psnr is None:  # written by the first encoders of format 1 for an exact level
+            psnr = "inf"
         if isinstance(psnr, str) and psnr not in ("inf", "-inf"):
             raise ValueError(f"psnr {psnr!r} is neither a number nor 'inf' / '-inf'")
         return cls(int(data["level"]), tuple(int(n) for n in data["shape"]), int(data["stored_bytes"]),

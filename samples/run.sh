@@ -3,12 +3,13 @@
 # MRI (in the thesis' own VOL format) into a progressive Haar store, then stream it back
 # level by level, coarse first, printing bytes, time and error per level; also the exact
 # in-memory round trip of the MRI and of the synthetic CT phantom, and a contact sheet of
-# the levels rendered headless (.venv/contact-sheet-colin27.png).
+# the levels rendered headless (.venv/contact-sheet-colin27.png), and a Blender scene with
+# the sample refined to full resolution (.venv/colin27.blend: open it with blender).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
-.venv/bin/python -m pip install -q -e ".[io,render]"
+.venv/bin/python -m pip install -q -e ".[io,render,blender]"
 # EGL on Mesa llvmpipe for the headless renderer (no display, no GPU needed)
 missing=$(for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
 if [ -n "$missing" ]; then
@@ -21,4 +22,7 @@ fi
 .venv/bin/haarvol stream .venv/colin27.zarr
 .venv/bin/haarvol render .venv/colin27.zarr --all-levels --azimuth 60 --elevation 15 -o .venv/contact-sheet-colin27.png
 echo "contact sheet of the levels: .venv/contact-sheet-colin27.png"
+# Blender (bpy as a module stands in for blender -b): refine the sample to full resolution
+# as a volume object and as a plane stack, and save the scene
+.venv/bin/python samples/stream_to_blend.py -- .venv/colin27.zarr --target both --save .venv/colin27.blend
 .venv/bin/haarvol transform phantom:128

@@ -1,0 +1,130 @@
+"""What headless scripts (``blender -b --python``, or ``python`` with the bpy module)
+need around the operators: a camera framing a volume, a small Cycles set-up that shows
+the data as it is, a render into a file, and the loop that streams synchronously.
+
+``samples/stream_to_blend.py``, the tests and the benchmark use these; nothing here is
+needed inside the UI.
+"""
+
+from __future__ import annotations
+
+import bpy
+import numpy as np
+from mathutils import Matrix
+
+from haarvol.scene import orbit_camera, volume_box_xyz
+
+from . import props, session
+from .targets import frame_to_world, planes
+
+
+def world_box(root) -> tuple[np.ndarray, np.ndarray]:
+    """The world bounding box of the root's whole volume."""
+    low, high = volume_box_xyz(props.get(root, "shape"), props.get(root, "spacing"))
+    m = np.array(frame_to_world(root))
+    corners = np.array([[x, y, z, 1.0] for x in (low[0], high[0]) for y in (low[1], high[1])
+                        for z in (low[2], high[2])]) @ m.T
+    return corners[:, :3].min(axis=0), corners[:, :3].max(axis=0)
+
+
+def frame_camera(scene, roots, *, azimuth: float = 60.0, elevation: float = 15.0, lens: float = 50.0):
+    """The scene camera (made if missing) orbiting the volume of a root (or of several);
+    returns it."""
+    roots = roots if isinstance(roots, (list, tuple)) else [roots]
+    camera = scene.camera
+    if camera is None or camera.type != "CAMERA":
+        data = bpy.data.cameras.new("HaarVol camera")
+        camera = bpy.data.objects.new("HaarVol camera", data)
+        scene.collection.objects.link(camera)
+        scene.camera = camera
+    camera.data.lens = lens
+    camera.data.sensor_fit = "AUTO"
+    boxes = [world_box(root) for root in roots]
+    low = np.min([b[0] for b in boxes], axis=0)
+    high = np.max([b[1] for b in boxes], axis=0)
+    fov = camera.data.angle
+    camera.matrix_world = Matrix(orbit_camera(low, high, azimuth=azimuth, elevation=elevation, fov=fov).tolist())
+    radius = float(np.linalg.norm(high - low))
+    camera.data.clip_start = radius * 1e-3
+    camera.data.clip_end = radius * 10.0
+    return camera
+
+
+def setup_render(scene, *, size: int = 64, samples: int = 16, background=(0.0, 0.0, 0.0)) -> None:
+    """Cycles on the CPU, no denoising, a plain background, the Standard view (values
+    shown as they are, so the transfer function's colours are what one sees), the
+    classic ray-marched volumes (the unbiased default is far slower for the same picture)."""
+    scene.render.engine = "CYCLES"
+    cycles = scene.cycles
+    cycles.device = "CPU"
+    cycles.samples = samples
+    cycles.use_denoising = False
+    cycles.seed = 0
+    if hasattr(cycles, "use_adaptive_sampling"):
+        cycles.use_adaptive_sampling = False
+    if hasattr(cycles, "volume_biased"):
+        cycles.volume_biased = True
+    scene.render.resolution_x = scene.render.resolution_y = size
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = False
+    scene.render.image_settings.file_format = "PNG"
+    scene.render.image_settings.color_mode = "RGB"
+    scene.view_settings.view_transform = "Standard"
+    scene.view_settings.look = "None"
+    world = scene.world or bpy.data.worlds.new("HaarVol world")
+    scene.world = world
+    if world.node_tree is None:
+        world.use_nodes = True
+    background_node = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None)
+    if background_node is not None:
+        background_node.inputs["Color"].default_value = (*background, 1.0)
+        background_node.inputs["Strength"].default_value = 1.0
+
+
+def render(scene, path: str, only=None) -> np.ndarray:
+    """Render the scene camera's view into ``path`` (PNG); returns the image as
+    float RGB ``(height, width, 3)`` in [0, 1], row 0 at the top. Plane stacks show
+    the stack facing the camera; ``only``: a root to render alone (the others' objects
+    are hidden from the render meanwhile)."""
+    roots = [o for o in scene.objects if props.is_root(o)]
+    hidden = []
+    for root in roots:
+        if only is not None and root != only:
+            for obj in [root, *root.children]:   # a hidden root keeps its plane stacks hidden too
+                if not obj.hide_render:
+                    obj.hide_render = True
+                    hidden.append(obj)
+        elif props.get(root, "target") == planes.KIND:
+            planes.set_facing(root, planes.camera_forward(scene))
+    scene.render.filepath = path
+    try:
+        bpy.ops.render.render(write_still=True, scene=scene.name)
+    finally:
+        for obj in hidden:
+            obj.hide_render = False
+    image = bpy.data.images.load(path, check_existing=False)
+    try:
+        w, h = image.size
+        pixels = np.empty(w * h * image.channels, np.float32)
+        image.pixels.foreach_get(pixels)
+        return pixels.reshape(h, w, image.channels)[::-1, :, :3].astype(np.float64)
+    finally:
+        bpy.data.images.remove(image)
+
+
+def stream(root, goal: session.Goal, *, budget: int | None = None, roi_object: str | None = None,
+           on_level=None) -> session.Session:
+    """Stream ``root`` to ``goal`` here and now; ``on_level(level)`` after each level
+    reaches the scene (e.g. to render it)."""
+    if budget is None:
+        budget = int(bpy.context.scene.haarvol.memory_budget_mib) * props.MIB
+    run = session.start(root, goal, budget=budget, roi_object=roi_object, use_timer=False)
+    shown = int(props.get(root, "level", -1))
+    while True:
+        more = run.tick(0.0, threads=False)          # one unit per tick: a level is seen as it lands
+        if run.level_shown != shown:
+            shown = run.level_shown
+            if on_level is not None:
+                on_level(shown)
+        if not more:
+            return run

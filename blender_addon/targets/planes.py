@@ -1,0 +1,323 @@
+"""The plane target: the thesis' 2-D texture stacks, one mesh of quads per axis.
+
+Each plane is a quad through the centres of one slice of the level, textured with that
+slice; a stack's slices share texture atlases (:func:`haarvol.scene.atlas_pages`, one
+image per page, padded so linear filtering never bleeds), so a level is a few images
+updated in place (``pixels.foreach_set``) rather than hundreds. The images hold the raw
+values (float, Non-Color); the material applies the transfer function: the colour
+ramp's opacity per voxel, corrected for the plane spacing
+(``1 - (1 - alpha) ** (step / unit)``), mixes a Transparent BSDF with an Emission of the
+ramp's colour: the over operator of the thesis' compositing.
+
+With three stacks (one per axis), the one facing the view most is shown and the others
+hidden (:func:`set_facing`, from the active 3D view or the scene camera), as the thesis
+switches stacks. Cycles' ``transparent_max_bounces`` is raised to the plane count + 8,
+and ``min_transparent_bounces`` with it (else Cycles ends paths through the stack at
+random: noise and a darker stack at few samples).
+
+Generated images are not saved with a .blend: before a save their pixels are written
+to the cache as OpenEXR (float, exact) under names used once (:func:`save_images`).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import bpy
+import numpy as np
+
+from haarvol.scene import (MAX_PLANES, atlas_pages, atlas_pixels, facing_axis, plane_opacity_exponent,
+                           region_key, stack_layout, transparent_bounces)
+
+from .. import props
+from . import Unit, attach, children, frame_to_world, level_dir, math_node, new_material, opacity_unit, remove_object, \
+    tf_group, transfer_function
+
+KIND = "PLANES"
+AXIS_NAMES = {0: "Z", 1: "Y", 2: "X"}
+AXIS_OF = {"Z": 0, "Y": 1, "X": 2}
+
+
+def stack_axes(root) -> tuple[int, ...]:
+    if props.get(root, "stacks", "THREE") == "ONE":
+        return (AXIS_OF[str(props.get(root, "axis", "Z"))],)
+    return (0, 1, 2)
+
+
+@dataclass
+class StackPending:
+    axis: int
+    layout: object
+    pages: list
+    pixels: list = field(default_factory=list)
+
+
+@dataclass
+class Pending:
+    level: int
+    stacks: list = field(default_factory=list)
+
+
+def material(root, tf, axis: int, page: int, image, exponent: float):
+    name = f"HaarVol Planes.{root.name}.{AXIS_NAMES[axis]}.p{page:02d}"
+    group = tf_group(root, tf)
+    mat = bpy.data.materials.get(name)
+    if mat is None or mat.node_tree is None or "Exponent" not in mat.node_tree.nodes:
+        mat = new_material(name)
+        nodes, links = mat.node_tree.nodes, mat.node_tree.links
+        out = nodes.new("ShaderNodeOutputMaterial")
+        out.location = (900, 0)
+        tex = nodes.new("ShaderNodeTexImage")
+        tex.name = tex.label = "Slices"
+        tex.interpolation = "Linear"
+        tex.extension = "EXTEND"
+        tex.location = (-700, 0)
+        split = nodes.new("ShaderNodeSeparateColor")
+        split.location = (-450, 0)
+        tf_node = nodes.new("ShaderNodeGroup")
+        tf_node.node_tree = group
+        tf_node.name = tf_node.label = "Transfer function"
+        tf_node.location = (-250, 0)
+        exponent_node = nodes.new("ShaderNodeValue")
+        exponent_node.name = exponent_node.label = "Exponent"
+        exponent_node.location = (-50, -250)
+        clear = math_node(nodes, "SUBTRACT", 1.0, location=(0, -50))          # 1 - alpha
+        power = math_node(nodes, "POWER", location=(200, -50))                # (1 - alpha) ** (step / unit)
+        opacity = math_node(nodes, "SUBTRACT", 1.0, location=(400, -50))      # the plane's opacity
+        opacity.name = opacity.label = "Plane opacity"
+        transparent = nodes.new("ShaderNodeBsdfTransparent")
+        transparent.location = (400, 150)
+        emission = nodes.new("ShaderNodeEmission")
+        emission.inputs["Strength"].default_value = 1.0
+        emission.location = (400, 300)
+        mix = nodes.new("ShaderNodeMixShader")
+        mix.location = (650, 100)
+        links.new(tex.outputs["Color"], split.inputs["Color"])
+        links.new(split.outputs["Red"], tf_node.inputs["Value"])
+        links.new(tf_node.outputs["Alpha"], clear.inputs[1])
+        links.new(clear.outputs[0], power.inputs[0])
+        links.new(exponent_node.outputs[0], power.inputs[1])
+        links.new(power.outputs[0], opacity.inputs[1])
+        links.new(opacity.outputs[0], mix.inputs["Fac"])
+        links.new(transparent.outputs[0], mix.inputs[1])
+        links.new(tf_node.outputs["Color"], emission.inputs["Color"])
+        links.new(emission.outputs[0], mix.inputs[2])
+        links.new(mix.outputs[0], out.inputs["Surface"])
+        if hasattr(mat, "surface_render_method"):
+            mat.surface_render_method = "DITHERED"   # EEVEE: order-independent, right for a stack
+        mat.use_backface_culling = False
+    mat.node_tree.nodes["Slices"].image = image
+    mat.node_tree.nodes["Exponent"].outputs[0].default_value = exponent
+    return mat
+
+
+def plane_count(root, n: int) -> int | None:
+    wanted = int(props.get(root, "planes", 0) or 0)
+    if wanted <= 0:
+        return None if n <= MAX_PLANES else MAX_PLANES
+    return wanted
+
+
+def plan(root, store, result, context) -> tuple[list, Pending]:
+    """Units: the atlas pixels of each stack (numpy), then one commit of them all."""
+    tf = transfer_function(root, result.data)
+    pending = Pending(result.level)
+    data = result.data if result.data.ndim == 3 else result.data[..., 0]
+    units = []
+    for axis in stack_axes(root):
+        def build(axis=axis):
+            layout = stack_layout(axis, data.shape, store.spacing, result.level, result.lo,
+                                  plane_count(root, data.shape[axis]))
+            tile_w, tile_h = data.shape[layout.u_axis], data.shape[layout.v_axis]
+            pages = atlas_pages(len(layout.indices), tile_w, tile_h)
+            stack = StackPending(axis, layout, pages, [atlas_pixels(data, layout, page) for page in pages])
+            pending.stacks.append(stack)
+
+        units.append(Unit(build, "export"))
+    # one load unit per stack (each a few hundred ms for a large level), then the level's bookkeeping
+    for axis in stack_axes(root):
+        units.append(Unit(lambda axis=axis: commit_stack(root, pending, tf, axis), "load"))
+    units.append(Unit(lambda: finish_level(root, pending), "load"))
+    return units, pending
+
+
+def _image(name: str, width: int, height: int):
+    image = bpy.data.images.get(name)
+    if image is None:
+        image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=True)
+        image.colorspace_settings.name = "Non-Color"
+    elif tuple(image.size) != (width, height):
+        image.scale(width, height)
+    return image
+
+
+def _mesh_data(stack: StackPending) -> tuple[np.ndarray, list, np.ndarray, np.ndarray]:
+    layout = stack.layout
+    n = len(layout.indices)
+    verts = np.zeros((n, 4, 3))
+    uvs = np.zeros((n, 4, 2))
+    material_index = np.zeros(n, np.int32)
+    u0, u1 = layout.u_range
+    v0, v1 = layout.v_range
+    ia, iu, iv = 2 - layout.axis, 2 - layout.u_axis, 2 - layout.v_axis   # zyx axis -> xyz index
+    for p, page in enumerate(stack.pages):
+        for slot, plane in enumerate(page.tiles):
+            a0, b0, a1, b1 = page.uv(slot)
+            for c, (u, v, tu, tv) in enumerate(((u0, v0, a0, b0), (u1, v0, a1, b0), (u1, v1, a1, b1),
+                                                (u0, v1, a0, b1))):
+                verts[plane, c, ia] = layout.positions[plane]
+                verts[plane, c, iu] = u
+                verts[plane, c, iv] = v
+                uvs[plane, c] = (tu, tv)
+            material_index[plane] = p
+    faces = [(4 * i, 4 * i + 1, 4 * i + 2, 4 * i + 3) for i in range(n)]
+    return verts.reshape(-1, 3), faces, uvs.reshape(-1, 2), material_index
+
+
+def commit_stack(root, pending: Pending, tf, axis: int) -> None:
+    """Show the level on the stack along ``axis``: its images in place, its quads."""
+    existing = {str(o[props.KEYS["axis"]]): o for o in children(root, "planes")}
+    for stack in [s for s in pending.stacks if s.axis == axis]:
+        name = AXIS_NAMES[stack.axis]
+        exponent = plane_opacity_exponent(stack.layout.step, opacity_unit(root))
+        materials = []
+        for p, (page, pixels) in enumerate(zip(stack.pages, stack.pixels)):
+            image = _image(f"{root.name}.planes.{name}.p{p:02d}", page.width, page.height)
+            image.pixels.foreach_set(pixels.ravel())
+            image.update()
+            image["haarvol_level"] = int(pending.level)
+            image["haarvol_saved"] = ""          # these pixels are not on disk yet
+            materials.append(material(root, tf, stack.axis, p, image, exponent))
+        obj = existing.get(name)
+        if obj is None:
+            mesh = bpy.data.meshes.new(f"{root.name}.planes.{name}")
+            obj = bpy.data.objects.new(f"{root.name}.planes.{name}", mesh)
+            attach(root, obj, "planes")
+            obj[props.KEYS["axis"]] = name
+        mesh = obj.data
+        verts, faces, uvs, material_index = _mesh_data(stack)
+        mesh.clear_geometry()
+        mesh.from_pydata(verts.tolist(), [], faces)
+        uv = mesh.uv_layers.new(name="UVMap")
+        uv.data.foreach_set("uv", uvs.astype(np.float32).ravel())
+        mesh.materials.clear()
+        for mat in materials:
+            mesh.materials.append(mat)
+        mesh.polygons.foreach_set("material_index", material_index)
+        mesh.update()
+        obj["haarvol_planes_step"] = float(stack.layout.step)
+        obj["haarvol_planes"] = len(stack.layout.indices)
+        obj["haarvol_level"] = int(pending.level)
+        # images of pages no longer used by this stack
+        for extra in range(len(stack.pages), 64):
+            image = bpy.data.images.get(f"{root.name}.planes.{name}.p{extra:02d}")
+            if image is None:
+                break
+            bpy.data.images.remove(image)
+        stack.pixels = []  # in the images now
+
+
+def finish_level(root, pending: Pending) -> None:
+    axes = {s.axis for s in pending.stacks}
+    for obj in children(root, "planes"):
+        if AXIS_OF.get(str(obj.get(props.KEYS["axis"], "")), -1) not in axes:
+            remove_object(obj)
+    most = max((int(o.get("haarvol_planes", 0)) for o in children(root, "planes")), default=0)
+    for scene in bpy.data.scenes:
+        if root.name in scene.objects and hasattr(scene, "cycles"):
+            scene.cycles.transparent_max_bounces = transparent_bounces(most, scene.cycles.transparent_max_bounces)
+            # below this many transparent bounces Cycles never ends a path at random: a stack is
+            # composited exactly instead of with noise (measured: 20 planes came out 15% dark)
+            scene.cycles.min_transparent_bounces = max(scene.cycles.min_transparent_bounces,
+                                                       scene.cycles.transparent_max_bounces)
+    props.put(root, "level", int(pending.level))
+    facing = root.get("haarvol_facing")
+    set_facing(root, axis=int(facing) if facing is not None else None)
+
+
+def stack_objects(root) -> dict[int, object]:
+    return {AXIS_OF[str(o[props.KEYS["axis"]])]: o for o in children(root, "planes")}
+
+
+def set_facing(root, forward_world=None, axis: int | None = None) -> int:
+    """Show the stack that faces a view looking along ``forward_world`` (or ``axis``),
+    hide the others; returns the axis shown. A root hidden from renders keeps all its
+    stacks hidden from renders."""
+    stacks = stack_objects(root)
+    if not stacks:
+        return -1
+    if forward_world is not None:
+        m = np.array(frame_to_world(root))[:3, :3]
+        axis = facing_axis(np.linalg.solve(m, np.asarray(forward_world, np.float64)))
+    if axis is None or axis not in stacks:
+        axis = 0 if 0 in stacks else next(iter(stacks))
+    for a, obj in stacks.items():
+        hidden = len(stacks) > 1 and a != axis
+        if obj.hide_render != (hidden or root.hide_render):
+            obj.hide_render = hidden or root.hide_render
+        if obj.hide_viewport != hidden:
+            obj.hide_viewport = hidden
+    root["haarvol_facing"] = int(axis)
+    return int(axis)
+
+
+def camera_forward(scene):
+    camera = scene.camera
+    if camera is None:
+        return None
+    m = np.array(camera.matrix_world)
+    return -m[:3, 2]
+
+
+def save_images(root, folder: str | None = None) -> list[str]:
+    """Write every plane image whose pixels are not on disk yet to the cache (OpenEXR,
+    one float32 channel, ZIP: exact, a tenth of RGBA's size; a new name per level and
+    region) and point the image at that file, so a saved .blend shows the level again."""
+    written = []
+    folder = folder or level_dir(root)
+    os.makedirs(folder, exist_ok=True)
+    roi = props.get(root, "roi") or []
+    key = region_key(props.get(root, "store", ""), roi[0::2], roi[1::2], props.get(root, "planes", 0))
+    images = []
+    for obj in children(root, "planes"):
+        for slot in obj.material_slots:
+            mat = slot.material
+            if mat is None or mat.node_tree is None or "Slices" not in mat.node_tree.nodes:
+                continue
+            image = mat.node_tree.nodes["Slices"].image
+            if image is not None and not image.get("haarvol_saved") and image not in images:
+                images.append(image)
+    if not images:
+        return written
+    settings_scene = bpy.data.scenes.new(".haarvol exr settings")   # save_render takes a scene's file settings
+    try:
+        settings = settings_scene.render.image_settings
+        settings.file_format = "OPEN_EXR"
+        settings.color_mode = "BW"
+        settings.color_depth = "32"
+        settings.exr_codec = "ZIP"
+        for image in images:
+            level = int(image.get("haarvol_level", -1))
+            path = os.path.join(folder, f"{image.name.replace('.', '_')}_{key}_L{level}.exr")
+            image.save_render(path, scene=settings_scene)
+            image.filepath_raw = path
+            image.source = "FILE"                # read back from the file from now on
+            image.colorspace_settings.name = "Non-Color"
+            image["haarvol_saved"] = path
+            written.append(path)
+    finally:
+        bpy.data.scenes.remove(settings_scene)
+    return written
+
+
+def files_in_use(root) -> set[str]:
+    out = set()
+    for obj in children(root, "planes"):
+        for slot in obj.material_slots:
+            mat = slot.material
+            if mat is not None and mat.node_tree is not None and "Slices" in mat.node_tree.nodes:
+                image = mat.node_tree.nodes["Slices"].image
+                if image is not None and image.filepath:
+                    out.add(os.path.abspath(bpy.path.abspath(image.filepath)))
+    return out

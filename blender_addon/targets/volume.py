@@ -1,0 +1,160 @@
+"""The volume target: each level as OpenVDB files (one per brick) on volume objects.
+
+A level is written with :func:`haarvol.io.openvdb.write_vdb` (raw values, float32, so
+the grid holds exactly the store's level; exact zeros are inactive background) under a
+name no other content ever gets (:func:`haarvol.scene.level_file_stem` + the level's
+sequence number), then the volume objects' file paths are switched to the new files:
+Blender never reloads a file rewritten in place. A level longer than the grid limit on
+an axis is split into bricks (:func:`haarvol.scene.split_bricks`), one volume object
+each, all with the same transform, so they line up exactly.
+
+The material is a Principled Volume driven by the grid through the transfer function:
+emission and absorption only (no scattering colour), extinction
+``sigma = -ln(1 - alpha) / unit`` per frame unit (Cycles measures a volume object's
+density in object space) where ``alpha`` is the ramp's opacity per full-resolution voxel, and emission ``sigma * colour``, the continuous form of the
+thesis' compositing, so that a Cycles render is the same picture as the plane stacks.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+
+import bpy
+
+from haarvol.io.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
+from haarvol.scene import level_file_stem, region_key, split_bricks
+
+from .. import props
+from . import Unit, attach, blend_path, children, level_dir, math_node, new_material, opacity_unit, remove_object, \
+    tf_group, transfer_function
+
+KIND = "VOLUME"
+
+
+@dataclass
+class Pending:
+    level: int
+    paths: list[str] = field(default_factory=list)
+    boxes: list = field(default_factory=list)
+
+
+def material(root, tf):
+    """``HaarVol Volume.<root>``: Attribute density -> TF -> Principled Volume."""
+    name = f"HaarVol Volume.{root.name}"
+    group = tf_group(root, tf)
+    mat = bpy.data.materials.get(name)
+    if mat is not None and mat.node_tree is not None and "Unit" in mat.node_tree.nodes:
+        mat.node_tree.nodes["Unit"].outputs[0].default_value = opacity_unit(root)
+        return mat
+    mat = new_material(name)
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    out = nodes.new("ShaderNodeOutputMaterial")
+    out.location = (900, 0)
+    attribute = nodes.new("ShaderNodeAttribute")
+    attribute.attribute_name = "density"
+    attribute.location = (-600, 0)
+    tf_node = nodes.new("ShaderNodeGroup")
+    tf_node.node_tree = group
+    tf_node.name = tf_node.label = "Transfer function"
+    tf_node.location = (-400, 0)
+    unit = nodes.new("ShaderNodeValue")
+    unit.name = unit.label = "Unit"
+    # Cycles integrates a volume object's density along the ray in object space (measured:
+    # scaling the object does not change its look), so the unit is in frame units
+    unit.outputs[0].default_value = opacity_unit(root)
+    unit.location = (-200, -250)
+    clear = math_node(nodes, "SUBTRACT", 1.0, location=(-200, -50))              # 1 - alpha
+    floor = math_node(nodes, "MAXIMUM", b=1e-4, location=(0, -50))              # alpha < 1
+    log = math_node(nodes, "LOGARITHM", b=2.718281828459045, location=(200, -50))  # ln(1 - alpha) <= 0
+    per_unit = math_node(nodes, "DIVIDE", location=(400, -50))
+    sigma = math_node(nodes, "MULTIPLY", b=-1.0, location=(600, -50))          # -ln(1 - alpha) / unit
+    sigma.name = sigma.label = "Extinction"
+    links.new(attribute.outputs["Fac"], tf_node.inputs["Value"])
+    links.new(tf_node.outputs["Alpha"], clear.inputs[1])
+    links.new(clear.outputs[0], floor.inputs[0])
+    links.new(floor.outputs[0], log.inputs[0])
+    links.new(log.outputs[0], per_unit.inputs[0])
+    links.new(unit.outputs[0], per_unit.inputs[1])
+    links.new(per_unit.outputs[0], sigma.inputs[0])
+    shader = nodes.new("ShaderNodeVolumePrincipled")
+    shader.location = (700, 200)
+    shader.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)            # no scattering
+    shader.inputs["Absorption Color"].default_value = (0.0, 0.0, 0.0, 1.0)  # extinction = density
+    shader.inputs["Density Attribute"].default_value = ""
+    links.new(sigma.outputs[0], shader.inputs["Density"])
+    links.new(sigma.outputs[0], shader.inputs["Emission Strength"])
+    links.new(tf_node.outputs["Color"], shader.inputs["Emission Color"])
+    links.new(shader.outputs["Volume"], out.inputs["Volume"])
+    return mat
+
+
+def store_identity(store) -> str:
+    """What changes when a store at the same place is encoded again (its metadata holds
+    every level's stored bytes and errors), so stale level files are never reused."""
+    import json
+
+    return json.dumps(store.meta.to_attrs(), sort_keys=True, default=str)
+
+
+def plan(root, store, result, context) -> tuple[list, Pending]:
+    """The units that show ``result`` (a LevelResult): one file write per brick, then the
+    commit. Files of this level and region written before are reused as they are."""
+    tf = transfer_function(root, result.data)
+    load_openvdb()  # here, on the main thread: finding Blender's bundled module calls bpy
+    lo = tuple(int(v) for v in result.lo)
+    hi = tuple(a + n for a, n in zip(lo, result.data.shape[:3]))
+    max_axis = int(props.get(root, "max_axis", 2048))
+    bricks = split_bricks(lo, hi, max_axis)
+    roi = props.get(root, "roi")
+    key = region_key(store.url, roi[0::2], roi[1::2], max_axis, store_identity(store))
+    folder = level_dir(root)
+    number = sequence_number(store.levels, result.level)
+    pending = Pending(result.level)
+    units = []
+    for b, (blo, bhi) in enumerate(bricks):
+        path = os.path.join(folder, level_file_name(level_file_stem(root.name, key, b, len(bricks)), number))
+        pending.paths.append(path)
+        pending.boxes.append((blo, bhi))
+        if os.path.exists(path):
+            continue
+        block = tuple(slice(a - o, b_ - o) for a, b_, o in zip(blo, bhi, lo))
+
+        def write(path=path, block=block, blo=blo):
+            write_vdb(path, result.data[block], spacing=store.spacing, level=result.level, lo=blo,
+                      source=store.url, levels=store.levels)
+
+        units.append(Unit(write, "export"))
+    units.append(Unit(lambda: commit_level(root, pending, tf), "load"))
+    return units, pending
+
+
+def commit_level(root, pending: Pending, tf) -> None:
+    mat = material(root, tf)
+    objects = children(root, "volume")
+    many = len(pending.paths) > 1
+    for extra in objects[len(pending.paths):]:
+        remove_object(extra)
+    objects = objects[:len(pending.paths)]
+    for b, path in enumerate(pending.paths):
+        name = f"{root.name}.volume" + (f".b{b:03d}" if many else "")
+        if b < len(objects):
+            obj = objects[b]
+            vol = obj.data
+        else:
+            vol = bpy.data.volumes.new(name)
+            obj = bpy.data.objects.new(name, vol)
+            attach(root, obj, "volume")
+        vol.filepath = blend_path(path)       # a new file: Blender loads it afresh
+        if not vol.grids.load():
+            raise RuntimeError(f"Blender could not load {path}: {vol.grids.error_message}")
+        if mat.name not in [m.name for m in vol.materials if m is not None]:
+            vol.materials.clear()
+            vol.materials.append(mat)
+        obj["haarvol_brick"] = [int(v) for v in pending.boxes[b][0] + pending.boxes[b][1]]
+    props.put(root, "level", int(pending.level))
+
+
+def files_in_use(root) -> set[str]:
+    return {os.path.abspath(bpy.path.abspath(o.data.filepath)) for o in children(root, "volume")
+            if o.data is not None and o.data.filepath}

@@ -1,0 +1,675 @@
+"""The Blender side of the tests: each ``case_*`` runs in its own process with bpy.
+
+    python tests/blender/bpy_cases.py CASE WORK_DIR '{"argument": ...}'
+
+(``conftest.run_bpy`` does this with ``BLENDER_USER_RESOURCES`` set to a temporary
+folder.) A case gets a clean factory scene with the add-on enabled from this checkout,
+does its work and returns a dict of what it saw, written to ``WORK_DIR/result.json``;
+the test asserts on it. Checks that need arrays are made here and returned as numbers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import traceback
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+assert os.environ.get("BLENDER_USER_RESOURCES"), "set BLENDER_USER_RESOURCES before importing bpy"
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+# haarvol is imported inside the cases: the extension case must get it from the installed zip
+
+ADDON = "blender_addon"
+
+
+def fresh(enable: bool = True):
+    """A factory scene (no objects) with the add-on enabled; the add-on's modules."""
+    import addon_utils
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if enable:
+        addon_utils.enable(ADDON, default_set=True)
+    import importlib
+
+    return {name: importlib.import_module(f"{ADDON}.{name}")
+            for name in ("session", "props", "operators", "headless", "targets", "targets.volume", "targets.planes")}
+
+
+def load(m, source: str, target: str = "VOLUME", **settings) -> object:
+    scene = bpy.context.scene
+    scene.haarvol.target = target
+    for key, value in settings.items():
+        setattr(scene.haarvol, key, value)
+    result = bpy.ops.haarvol.load_preview(source=source, mode="WAIT", new_object=True)
+    assert result == {"FINISHED"}, result
+    root = bpy.context.view_layer.objects.active
+    assert m["props"].is_root(root)
+    return root
+
+
+def grid_of(obj) -> dict:
+    vol = obj.data
+    assert vol.grids.load(), vol.grids.error_message
+    grid = vol.grids[0]
+    matrix = np.array(grid.matrix_object)
+    return {"name": grid.name, "voxel_xyz": [float(v) for v in np.linalg.norm(matrix[:3, :3], axis=0)],
+            "offset_xyz": [float(v) for v in matrix[:3, 3]], "file": bpy.path.abspath(vol.filepath),
+            "location": [float(v) for v in obj.location]}
+
+
+def vdb_values(path: str) -> tuple[np.ndarray, tuple]:
+    from haarvol.io.openvdb import read_vdb
+
+    grid = read_vdb(path)["density"]
+    return grid.data, grid.lo
+
+
+# --- cases ------------------------------------------------------------------------------
+
+
+def case_register_twice(work: Path) -> dict:
+    import addon_utils
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    import blender_addon
+
+    def state() -> dict:
+        draw_funcs = getattr(bpy.types.STATUSBAR_HT_header.draw, "_draw_funcs", [])
+        try:
+            bpy.ops.haarvol.load_preview.get_rna_type()
+            operator = True
+        except KeyError:
+            operator = False
+        return {"panel": hasattr(bpy.types, "HAARVOL_PT_main"), "operator": operator,
+                "settings": hasattr(bpy.types.Scene, "haarvol"),
+                "handlers": any(f.__name__ == "_save_pre" for f in bpy.app.handlers.save_pre),
+                "status_bar": any(getattr(f, "__name__", "") == "draw_status" for f in draw_funcs),
+                "watch_timer": bpy.app.timers.is_registered(blender_addon.operators.watch_views)}
+
+    seen = []
+    for _ in range(2):
+        blender_addon.register()
+        seen.append(("registered", state()))
+        blender_addon.unregister()
+        seen.append(("unregistered", state()))
+    for _ in range(2):
+        addon_utils.enable(ADDON, default_set=True)
+        seen.append(("enabled", state()))
+        addon_utils.disable(ADDON, default_set=True)
+        seen.append(("disabled", state()))
+    return {"seen": seen}
+
+
+def case_build_objects(work: Path, store: str, target: str) -> dict:
+    m = fresh()
+    root = load(m, store, target)
+    out = {"root": root.name, "type": root.type, "keys": sorted(root.keys()),
+           "level": root["haarvol_level"], "levels": root["haarvol_levels"],
+           "children": sorted((c.name, c.type, c.parent.name) for c in root.children)}
+    if target == "PLANES":
+        out["stacks"] = {c["haarvol_axis"]: {"faces": len(c.data.polygons), "materials": len(c.data.materials),
+                                             "hidden": c.hide_render} for c in root.children}
+        out["transparent_max_bounces"] = bpy.context.scene.cycles.transparent_max_bounces
+        out["min_transparent_bounces"] = bpy.context.scene.cycles.min_transparent_bounces
+    else:
+        out["grid"] = grid_of(root.children[0])
+        out["material"] = [mat.name for mat in root.children[0].data.materials]
+    return out
+
+
+def case_volume_levels(work: Path, store: str, max_axis: int = 2048) -> dict:
+    import haarvol
+
+    m = fresh()
+    root = load(m, store, "VOLUME", max_grid_axis=max_axis)
+    opened = haarvol.open(store)
+    levels = []
+    while True:
+        level = int(root["haarvol_level"])
+        expected = opened.read(level)
+        objects = m["targets"].children(root, "volume")
+        grids = [grid_of(o) for o in objects]
+        assembled = np.zeros(expected.shape, np.float64)
+        covered = np.zeros(expected.shape, np.int32)
+        for g in grids:
+            data, lo = vdb_values(g["file"])
+            box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
+            assembled[box] += data
+            covered[box] += 1
+        levels.append({"level": level, "grids": grids, "bricks": len(objects),
+                       "max_abs": float(np.abs(assembled - expected).max()),
+                       "covered_once": bool(np.all(covered == 1)), "shape": list(expected.shape),
+                       "brick_shapes": [list(vdb_values(g["file"])[0].shape) for g in grids],
+                       "bound_box": [[float(v) for v in c] for c in objects[0].bound_box]})
+        if level == 0:
+            break
+        assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+        assert int(root["haarvol_level"]) == level - 1
+    return {"levels": levels, "centre": list(root["haarvol_centre"]), "spacing": list(root["haarvol_spacing"])}
+
+
+def case_planes_levels(work: Path, store: str) -> dict:
+    import haarvol
+
+    from haarvol.scene import atlas_pages, atlas_pixels, stack_layout
+
+    m = fresh()
+    root = load(m, store, "PLANES")
+    opened = haarvol.open(store)
+    out = []
+    previous = {}
+    while True:
+        level = int(root["haarvol_level"])
+        data = opened.read(level)
+        stacks = {}
+        for obj in m["targets"].children(root, "planes"):
+            axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
+            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            pages = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis])
+            worst = 0.0
+            changed = False
+            for p, page in enumerate(pages):
+                image = obj.data.materials[p].node_tree.nodes["Slices"].image
+                pixels = np.empty(image.size[0] * image.size[1] * 4, np.float32)
+                image.pixels.foreach_get(pixels)
+                want = atlas_pixels(data, layout, page)
+                worst = max(worst, float(np.abs(pixels - want.ravel()).max()) if pixels.size == want.size else 1e9)
+                key = (obj.name, p)
+                changed = changed or key not in previous or previous[key].shape != pixels.shape or \
+                    not np.array_equal(previous[key], pixels)
+                previous[key] = pixels
+            verts = np.array([v.co for v in obj.data.vertices])
+            stacks[obj["haarvol_axis"]] = {
+                "max_abs": worst, "changed": changed, "faces": len(obj.data.polygons),
+                "planes_expected": len(layout.indices),
+                "axis_positions": sorted({round(float(v), 6) for v in verts[:, 2 - axis]}),
+                "positions_expected": [round(float(v), 6) for v in sorted(layout.positions)],
+                "extent_xyz": [[float(v) for v in verts.min(axis=0)], [float(v) for v in verts.max(axis=0)]],
+                "step": float(obj["haarvol_planes_step"]), "step_expected": float(layout.step)}
+        out.append({"level": level, "stacks": stacks,
+                    "bounces": bpy.context.scene.cycles.transparent_max_bounces})
+        if level == 0:
+            break
+        assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+    return {"levels": out}
+
+
+def case_render_levels(work: Path, store: str, target: str, size: int = 64, samples: int = 16) -> dict:
+    m = fresh()
+    headless = m["headless"]
+    scene = bpy.context.scene
+    root = load(m, store, target)
+    headless.setup_render(scene, size=size, samples=samples)
+    headless.frame_camera(scene, root)
+    images = {}
+
+    def shoot(level: int) -> None:
+        images[level] = headless.render(scene, str(work / f"{target}_{level}.png"))
+
+    shoot(int(root["haarvol_level"]))
+    run = headless.stream(root, m["session"].Goal("level", 0), on_level=shoot)
+    assert run.state == "done", (run.state, run.error)
+    reference = images[0]
+    return {"levels": sorted(images, reverse=True),
+            "mean": {str(k): float(v.mean()) for k, v in images.items()},
+            "lit_fraction": {str(k): float((v.max(axis=2) > 0.05).mean()) for k, v in images.items()},
+            "rmse": {str(k): float(np.sqrt(np.mean((v - reference) ** 2))) for k, v in images.items()}}
+
+
+def case_cancel(work: Path, store: str, target: str, during_commit: bool = False) -> dict:
+    import haarvol
+
+    m = fresh()
+    session = m["session"]
+    root = load(m, store, target)
+    levels = int(root["haarvol_levels"])
+    assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}   # target level 0
+    run = session.get(root.name)
+    assert bpy.app.timers.is_registered(session.timer_tick)
+    session.SLICE_SECONDS = 0.0   # one unit per timer call, so that a small store takes many
+    ticks = 0
+    # drive the timer callback by hand (timers never fire in module mode) until the first level
+    # below the preview is in, then into the next level, and cancel there
+    while not 0 <= run.level_shown <= levels - 1 and ticks < 10000:
+        session.timer_tick()
+        ticks += 1
+    for _ in range(10000):
+        if during_commit and run._committing:
+            break
+        if not during_commit and run.state == "refining" and run._units == [] and run.level_shown == levels - 1 \
+                and run._seen is not None and run._seen.level == levels - 1 and ticks > 3:
+            break
+        session.timer_tick()
+        ticks += 1
+    state_before = run.state
+    committing = bool(run._committing)
+    assert bpy.ops.haarvol.cancel() == {"FINISHED"}
+    shown = int(root["haarvol_level"])
+    out = {"ticks": ticks, "state_before": state_before, "state": run.state, "shown": shown,
+           "session_level": run.level_shown, "committing_at_cancel": committing, "slices": len(run.slices)}
+    opened = haarvol.open(store)
+    if target == "VOLUME":
+        worst = 0.0
+        for obj in m["targets"].children(root, "volume"):
+            data, lo = vdb_values(grid_of(obj)["file"])
+            expected = opened.read(shown)
+            box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
+            worst = max(worst, float(np.abs(expected[box] - data).max()))
+        out["max_abs"] = worst
+    else:
+        out["stack_levels"] = sorted({int(o["haarvol_level"]) for o in m["targets"].children(root, "planes")})
+    # and it goes on from there
+    assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+    out["after"] = int(root["haarvol_level"])
+    return out
+
+
+def case_save_reopen(work: Path, store: str, target: str) -> dict:
+    import haarvol
+
+    m = fresh()
+    root = load(m, store, target, preset="CT")
+    assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+    name = root.name
+    before = {k: (root[k].to_list() if hasattr(root[k], "to_list") else root[k]) for k in root.keys()}
+    blend = work / "scene.blend"
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(blend)) == {"FINISHED"}
+    bpy.ops.wm.open_mainfile(filepath=str(blend))
+    root = bpy.data.objects[name]
+    after = {k: (root[k].to_list() if hasattr(root[k], "to_list") else root[k]) for k in root.keys()}
+    opened = haarvol.open(store)
+    level = int(root["haarvol_level"])
+    out = {"before": before, "after": after, "level": level}
+    if target == "VOLUME":
+        g = grid_of(m["targets"].children(root, "volume")[0])
+        data, _ = vdb_values(g["file"])
+        out["reopened_max_abs"] = float(np.abs(data - opened.read(level)).max())
+        out["file_beside_blend"] = os.path.commonpath([g["file"], str(work)]) == str(work)
+    else:
+        from haarvol.scene import atlas_pages, atlas_pixels, stack_layout
+
+        data = opened.read(level)
+        worst = 0.0
+        files = []
+        for obj in m["targets"].children(root, "planes"):
+            axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
+            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            (page,) = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis])
+            image = obj.data.materials[0].node_tree.nodes["Slices"].image
+            files.append(bpy.path.abspath(image.filepath))
+            pixels = np.empty(image.size[0] * image.size[1] * 4, np.float32)
+            image.pixels.foreach_get(pixels)
+            want = atlas_pixels(data, layout, page)
+            worst = max(worst, float(np.abs(pixels - want.ravel()).max()) if pixels.size == want.size else 1e9)
+        out["image_files"] = files
+        out["images_exist"] = all(os.path.isfile(f) for f in files)
+        out["images_max_abs"] = worst
+    result = bpy.ops.haarvol.refine_one(mode="WAIT")
+    out["continued"] = sorted(result)
+    out["level_after"] = int(root["haarvol_level"])
+    if target == "VOLUME":
+        g = grid_of(m["targets"].children(root, "volume")[0])
+        data, _ = vdb_values(g["file"])
+        out["continued_max_abs"] = float(np.abs(data - opened.read(out["level_after"])).max())
+    return out
+
+
+def case_install_zip(work: Path, zip_path: str, store: str, fresh_process: bool = False) -> dict:
+    import addon_utils
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    if fresh_process:
+        addon_utils.enable("bl_ext.user_default.haarvol", default_set=True)
+    else:
+        result = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default",
+                                                          enable_on_install=True)
+        assert result == {"FINISHED"}, result
+    module = sys.modules.get("bl_ext.user_default.haarvol")
+    out = {"module": getattr(module, "__name__", None),
+           "module_file": getattr(module, "__file__", None),
+           "haarvol_file": sys.modules["haarvol"].__file__ if "haarvol" in sys.modules else None,
+           "enabled": "bl_ext.user_default.haarvol" in bpy.context.preferences.addons.keys(),
+           "panel": hasattr(bpy.types, "HAARVOL_PT_main"),
+           "panel_module": getattr(getattr(bpy.types, "HAARVOL_PT_main", None), "__module__", None),
+           "blender_addon_loaded": "blender_addon" in sys.modules}
+    ops = []
+    for name in ("load_preview", "refine_one", "refine_to_target", "cancel", "clear_cache", "inspect"):
+        try:
+            getattr(bpy.ops.haarvol, name).get_rna_type()
+            ops.append(name)
+        except KeyError:
+            pass
+    out["operators"] = ops
+    bpy.context.scene.haarvol.target = "VOLUME"
+    out["load"] = sorted(bpy.ops.haarvol.load_preview(source=store, mode="WAIT", new_object=True))
+    root = bpy.context.view_layer.objects.active
+    out["level"] = int(root["haarvol_level"])
+    out["children"] = [c.type for c in root.children]
+    return out
+
+
+def case_errors(work: Path, store: str) -> dict:
+    import shutil
+
+    m = fresh()
+    out = {}
+    try:
+        bpy.ops.haarvol.load_preview(source=str(work / "no_such_volume.nii"), mode="WAIT")
+        out["missing"] = "no error"
+    except RuntimeError as exc:
+        out["missing"] = str(exc)
+    try:
+        bpy.ops.haarvol.refine_one(mode="WAIT")
+        out["no_root"] = "no error"
+    except RuntimeError as exc:
+        out["no_root"] = str(exc)
+    # a store whose finest detail chunks are corrupt: the preview loads, level 0 fails
+    broken = work / "broken.zarr"
+    shutil.copytree(store, broken)
+    damaged = 0
+    for chunk in (broken / "levels" / "1").rglob("*"):
+        if chunk.is_file() and chunk.name != "zarr.json":
+            raw = bytearray(chunk.read_bytes())
+            raw[len(raw) // 2] ^= 0xFF
+            chunk.write_bytes(bytes(raw))
+            damaged += 1
+    out["damaged"] = damaged
+    root = load(m, str(broken), "VOLUME")
+    levels = int(root["haarvol_levels"])
+    for _ in range(levels - 1):
+        bpy.ops.haarvol.refine_one(mode="WAIT")
+    out["shown_before"] = int(root["haarvol_level"])
+    try:
+        bpy.ops.haarvol.refine_one(mode="WAIT")
+        out["corrupt"] = "no error"
+    except RuntimeError as exc:
+        out["corrupt"] = str(exc)
+    out["shown_after"] = int(root["haarvol_level"])
+    out["root_error"] = root.get("haarvol_error", "")
+    run = m["session"].get(root.name)
+    out["session_state"] = run.state
+    out["grid_loads"] = bool(root.children[0].data.grids.load())
+    # through the timer the error ends the session and stays on the root for the panel
+    bpy.ops.haarvol.refine_one(mode="TIMER")
+    out["timer_registered"] = bpy.app.timers.is_registered(m["session"].timer_tick)
+    answers = []
+    for _ in range(1000):
+        answers.append(m["session"].timer_tick())
+        if answers[-1] is None:    # the callback asks Blender to stop calling it
+            break
+    out["timer_state"] = m["session"].get(root.name).state
+    out["timer_answers"] = [a is None for a in answers]
+    return out
+
+
+def case_auto_level(work: Path, store: str) -> dict:
+    import math
+
+    m = fresh()
+    ops, headless = m["operators"], m["headless"]
+    scene = bpy.context.scene
+    root = load(m, store, "VOLUME")
+    camera = headless.frame_camera(scene, root, azimuth=30, elevation=20)
+    scene.render.resolution_x = scene.render.resolution_y = 64
+    far = ops.view_params(bpy.context, True)
+    level_far = ops.view_level(root, far)
+    # closer and a bigger image: finer
+    scene.render.resolution_x = scene.render.resolution_y = 2048
+    camera.location = camera.location * 0.5
+    bpy.context.view_layer.update()
+    near = ops.view_params(bpy.context, True)
+    level_near = ops.view_level(root, near)
+    scene.haarvol.level_mode = "AUTO"
+    scene.haarvol.use_camera = True
+    scene.render.resolution_x = scene.render.resolution_y = 64
+    camera.location = camera.location * 2.0
+    bpy.context.view_layer.update()
+    assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+    after_far = int(root["haarvol_level"])
+    no_more = m["operators"].auto_refine(bpy.context, root, ops.view_params(bpy.context, True), use_timer=False)
+    # zooming in starts a refinement (the persistent timer's job in the UI)
+    scene.render.resolution_x = scene.render.resolution_y = 2048
+    camera.location = camera.location * 0.5
+    bpy.context.view_layer.update()
+    started = m["operators"].auto_refine(bpy.context, root, ops.view_params(bpy.context, True), use_timer=False)
+    if started is not None:
+        m["session"].run(started)
+    after_near = int(root["haarvol_level"])
+    # a tiny budget keeps the level coarse, with a warning
+    scene.haarvol.memory_budget_mib = 16
+    root2 = load(m, store, "VOLUME")
+    run = m["session"].start(root2, m["session"].Goal("level", 0), budget=2000, use_timer=False)
+    m["session"].run(run)
+    return {"level_far": level_far, "level_near": level_near, "after_far": after_far,
+            "no_more_when_not_closer": no_more is None, "started_when_closer": started is not None,
+            "after_near": after_near, "budget_level": int(root2["haarvol_level"]), "budget_warning": run.warning,
+            "levels": int(root["haarvol_levels"]), "camera_angle": math.degrees(camera.data.angle)}
+
+
+def case_facing(work: Path, store: str) -> dict:
+    import math
+
+    m = fresh()
+    headless, planes = m["headless"], m["targets.planes"]
+    scene = bpy.context.scene
+    root = load(m, store, "PLANES")
+    out = {}
+    for label, az, el in (("from_x", 0.0, 0.0), ("from_y", 90.0, 0.0), ("from_z", 0.0, 89.0), ("az_30", 30.0, 10.0)):
+        headless.frame_camera(scene, root, azimuth=az, elevation=el)
+        bpy.context.view_layer.update()
+        axis = planes.set_facing(root, planes.camera_forward(scene))
+        out[label] = {"axis": axis, "shown": sorted(o["haarvol_axis"] for o in m["targets"].children(root, "planes")
+                                                    if not o.hide_render)}
+    # the root turned 90 degrees about z: a camera on world x looks along the volume's y
+    root.rotation_euler = (0.0, 0.0, math.radians(90.0))
+    bpy.context.view_layer.update()
+    headless.frame_camera(scene, root, azimuth=0.0, elevation=0.0)
+    bpy.context.view_layer.update()
+    out["rotated"] = planes.set_facing(root, planes.camera_forward(scene))
+    # render_pre does the same switch before a final render
+    root.rotation_euler = (0.0, 0.0, 0.0)
+    headless.frame_camera(scene, root, azimuth=0.0, elevation=89.0)
+    bpy.context.view_layer.update()
+    handler = next(f for f in bpy.app.handlers.render_pre if f.__name__ == "_render_pre")
+    handler(scene)
+    out["render_pre"] = int(root["haarvol_facing"])
+    return out
+
+
+def case_clear_cache(work: Path, store: str) -> dict:
+    fresh()
+    cache = work / "cache"
+    scene = bpy.context.scene
+    scene.haarvol.target = "VOLUME"
+    assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", cache_dir=str(cache)) == {"FINISHED"}
+    root = bpy.context.view_layer.objects.active
+    bpy.ops.haarvol.refine_one(mode="WAIT")
+    files_before = sorted(p.name for p in (cache / "levels").iterdir())
+    in_use = [os.path.basename(bpy.path.abspath(c.data.filepath)) for c in root.children]
+    assert bpy.ops.haarvol.clear_cache() == {"FINISHED"}
+    files_after = sorted(p.name for p in (cache / "levels").iterdir())
+    assert bpy.ops.haarvol.clear_cache(keep_in_use=False) == {"FINISHED"}
+    files_all = sorted(p.name for p in (cache / "levels").iterdir())
+    return {"before": files_before, "after": files_after, "in_use": in_use, "after_all": files_all}
+
+
+def case_open_blend(work: Path, blend: str) -> dict:
+    fresh()
+    bpy.ops.wm.open_mainfile(filepath=blend)
+    roots = [o for o in bpy.data.objects if "haarvol_source" in o.keys()]
+    out = {"roots": {}}
+    for root in roots:
+        kids = list(root.children)
+        loaded = [c.data.grids.load() for c in kids if c.type == "VOLUME"]
+        images = []
+        for c in kids:
+            if c.type == "MESH":
+                for mat in c.data.materials:
+                    image = mat.node_tree.nodes["Slices"].image
+                    images.append(bool(image.filepath) and os.path.isfile(bpy.path.abspath(image.filepath)))
+        out["roots"][root.name] = {"target": root["haarvol_target"], "level": int(root["haarvol_level"]),
+                                   "children": len(kids), "grids_loaded": loaded, "images_on_disk": images}
+    out["camera"] = bpy.context.scene.camera is not None
+    return out
+
+
+class RecordingLayout:
+    """Stands in for ``UILayout`` (draw() never runs headless): records what a panel draws
+    and checks that every property and operator it names exists."""
+
+    def __init__(self, log: list) -> None:
+        self.log = log
+
+    def _sub(self, *args, **kwargs):
+        return RecordingLayout(self.log)
+
+    box = column = row = split = _sub
+
+    def prop(self, data, name, **kwargs):
+        assert name in data.bl_rna.properties, f"no property {name!r} on {data}"
+        self.log.append(("prop", name))
+
+    def label(self, text="", **kwargs):
+        self.log.append(("label", text))
+
+    def operator(self, idname, **kwargs):
+        module, name = idname.split(".")
+        getattr(getattr(bpy.ops, module), name).get_rna_type()   # KeyError if it does not exist
+        self.log.append(("operator", idname))
+
+    def progress(self, factor=0.0, type="BAR", text=""):
+        assert 0.0 <= factor <= 1.0
+        self.log.append(("progress", text))
+
+    def template_color_ramp(self, data, name, **kwargs):
+        assert name in data.bl_rna.properties
+        self.log.append(("ramp", name))
+
+
+def case_panel_draw(work: Path, store: str) -> dict:
+    m = fresh()
+    panel_module = __import__(f"{ADDON}.panel", fromlist=["x"])
+    scene = bpy.context.scene
+
+    def draw() -> list:
+        log = []
+        fake = type("FakePanel", (), {})()
+        fake.layout = RecordingLayout(log)
+        panel_module.HAARVOL_PT_main.draw(fake, bpy.context)
+        return log
+
+    empty = draw()
+    scene.haarvol.source = store          # the update callback inspects the source
+    with_source = draw()
+    scene.haarvol.target = "PLANES"
+    scene.haarvol.stacks = "ONE"
+    scene.haarvol.preset = "CUSTOM"
+    scene.haarvol.level_mode = "AUTO"
+    root = load(m, store, "PLANES", preset="CUSTOM")
+    bpy.ops.haarvol.refine_one(mode="TIMER")
+    m["session"].SLICE_SECONDS = 0.0
+    m["session"].timer_tick()
+    loaded = draw()
+    debug = {"active": getattr(bpy.context.active_object, "name", None),
+             "ramp": m["targets"].ramp_node(root) is not None, "preset": scene.haarvol.preset}
+    status = []
+    fake = type("FakeHeader", (), {})()
+    fake.layout = RecordingLayout(status)
+    panel_module.draw_status(fake, bpy.context)
+    scene.haarvol.source = str(work / "missing.nii")
+    missing = draw()
+    return {"empty": empty, "with_source": with_source, "loaded": loaded, "status": status, "missing": missing,
+            "root": root.name, "debug": debug}
+
+
+def case_region_and_custom_ramp(work: Path, store: str) -> dict:
+    import haarvol
+
+    m = fresh()
+    scene = bpy.context.scene
+    # a cube over part of the volume, placed in world space after the preview set the frame up
+    root = load(m, store, "VOLUME", preset="CUSTOM")
+    frame = np.array(m["targets"].frame_to_world(root))
+    bpy.ops.mesh.primitive_cube_add(size=1.0)
+    cube = bpy.context.active_object
+    # the cube covers frame x 3..10, y 6..15, z 8..20 (spacing units)
+    low, high = np.array([3.0, 6.0, 8.0]), np.array([10.0, 15.0, 20.0])
+    from mathutils import Matrix
+
+    cube.matrix_world = Matrix(frame) @ Matrix.LocRotScale((low + high) / 2, None, high - low)
+    bpy.context.view_layer.update()
+    scene.haarvol.roi_object = cube
+    ramp = m["targets"].ramp_node(root).color_ramp
+    ramp.elements[-1].color = (0.2, 0.4, 0.6, 0.5)      # the user's edit
+    bpy.context.view_layer.objects.active = root
+    assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT") == {"FINISHED"}   # the same root, the region
+    assert bpy.context.view_layer.objects.active == root
+    roi = list(root["haarvol_roi"])
+    assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+    opened = haarvol.open(store)
+    region = [(roi[0], roi[1]), (roi[2], roi[3]), (roi[4], roi[5])]
+    data, lo = vdb_values(grid_of(m["targets"].children(root, "volume")[0])["file"])
+    expected = opened.read(0, roi=region)
+    last = m["targets"].ramp_node(root).color_ramp.elements[-1]
+    return {"roi": roi, "level": int(root["haarvol_level"]), "lo": list(lo), "shape": list(data.shape),
+            "max_abs": float(np.abs(data - expected).max()) if data.shape == expected.shape else -1.0,
+            "ramp_kept": [round(v, 4) for v in last.color]}
+
+
+def case_async_file(work: Path, source: str) -> dict:
+    m = fresh()
+    session = m["session"]
+    scene = bpy.context.scene
+    scene.haarvol.target = "VOLUME"
+    result = bpy.ops.haarvol.load_preview(source=source, mode="TIMER", cache_dir=str(work / "cache"))
+    root = bpy.context.view_layer.objects.active
+    run = session.get(root.name)
+    session.SLICE_SECONDS = 0.0      # one unit per call: every phase shows
+    states = []
+    for _ in range(20000):
+        states.append(run.state)
+        if session.timer_tick() is None:
+            break
+    return {"result": sorted(result), "states": sorted(set(states)), "state": run.state, "error": run.error,
+            "level": int(root["haarvol_level"]), "levels": int(root["haarvol_levels"]),
+            "store": root["haarvol_store"], "encoded_into_cache": str(work / "cache") in root["haarvol_store"],
+            "encode_thread": run._encode_thread is not None, "longest_slice": max(run.slices)}
+
+
+def case_watch_views(work: Path, store: str) -> dict:
+    m = fresh()
+    headless = m["headless"]
+    scene = bpy.context.scene
+    root = load(m, store, "PLANES")
+    headless.frame_camera(scene, root, azimuth=0.0, elevation=0.0)
+    bpy.context.view_layer.update()
+    interval = m["operators"].watch_views()           # no 3D view here: it falls back to the camera
+    return {"interval": interval, "facing": int(root["haarvol_facing"]),
+            "shown": sorted(o["haarvol_axis"] for o in m["targets"].children(root, "planes") if not o.hide_viewport)}
+
+
+def main() -> int:
+    case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
+    try:
+        result = globals()[f"case_{case}"](work, **arguments)
+    except BaseException:
+        traceback.print_exc()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)  # noqa: SLF001 - no Blender teardown after a failure
+    (work / "result.json").write_text(json.dumps(result, default=str))
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
+if __name__ == "__main__":
+    main()

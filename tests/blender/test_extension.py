@@ -1,0 +1,83 @@
+"""Packaging: the extension zip builds without a Blender binary, installs with
+``bpy.ops.extensions.package_install_files`` and registers from there."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+ADDON = REPO / "blender_addon"
+
+
+@pytest.fixture(scope="module")
+def extension_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("extension")
+    result = subprocess.run([sys.executable, str(ADDON / "build.py"), "--output-dir", str(out / "dist"),
+                             "--wheel-dir", str(out / "wheels")], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
+    (zip_path,) = (out / "dist").glob("haarvol-*.zip")
+    return zip_path
+
+
+def test_the_zip_holds_the_extension_and_its_wheels(extension_zip: Path) -> None:
+    tag = f"py{sys.version_info[0]}{sys.version_info[1]}"
+    assert extension_zip.name.startswith("haarvol-0.1.0-" + tag)
+    with zipfile.ZipFile(extension_zip) as archive:
+        names = set(archive.namelist())
+        manifest = tomllib.loads(archive.read("blender_manifest.toml").decode())
+    for name in ("__init__.py", "props.py", "panel.py", "operators.py", "session.py", "targets/volume.py",
+                 "targets/planes.py"):
+        assert name in names
+    assert "build.py" not in names and not any(n.startswith("dist/") for n in names)
+    assert manifest["id"] == "haarvol" and manifest["type"] == "add-on"
+    assert set(manifest["permissions"]) == {"files", "network"}
+    assert manifest["blender_version_min"] == ("4.2.0" if sys.version_info[:2] == (3, 11) else "5.1.0")
+    wheels = manifest["wheels"]
+    assert {w.removeprefix("./") for w in wheels} == {n for n in names if n.endswith(".whl")}
+    projects = {re.split("-", Path(w).name)[0].lower() for w in wheels}
+    assert {"haarvol", "zarr", "numcodecs", "google_crc32c", "fsspec", "aiohttp"} <= projects
+    assert "numpy" not in projects                      # Blender provides numpy
+    haarvol_wheel = next(w for w in wheels if Path(w).name.startswith("haarvol-"))
+    assert f"cp{sys.version_info[0]}{sys.version_info[1]}" in haarvol_wheel   # with its C kernel, for this Python
+
+
+def test_the_checked_in_manifest_is_the_python_311_one() -> None:
+    manifest = tomllib.loads((ADDON / "blender_manifest.toml").read_text())
+    assert manifest["blender_version_min"] == "4.2.0"
+    assert set(manifest["permissions"]) == {"files", "network"}
+    assert any(Path(w).name.startswith("haarvol-") for w in manifest["wheels"])
+    assert all("cp313" not in w for w in manifest["wheels"])
+
+
+def test_imports_inside_the_extension_are_relative_and_bpy_stays_inside_it() -> None:
+    for path in ADDON.rglob("*.py"):
+        if path.name == "build.py":
+            continue
+        text = path.read_text()
+        assert not re.search(r"^\s*(from|import)\s+blender_addon\b", text, re.M), path
+    for folder in ("core", "io"):
+        for path in (REPO / folder).rglob("*.py"):
+            assert not re.search(r"^\s*(import bpy|from bpy)", path.read_text(), re.M), path
+
+
+def test_the_zip_installs_and_registers_from_the_extension(bpy_case, extension_zip, aniso, tmp_path) -> None:
+    user = tmp_path / "user"
+    out = bpy_case("install_zip", zip_path=str(extension_zip), store=aniso.url, _user=str(user))
+    assert out["module"] == "bl_ext.user_default.haarvol" and out["enabled"]
+    assert out["panel"] and out["panel_module"].startswith("bl_ext.user_default.haarvol")
+    assert not out["blender_addon_loaded"]              # nothing came from the checkout
+    assert "extensions" in out["haarvol_file"]          # haarvol came from the bundled wheel
+    assert out["operators"] == ["load_preview", "refine_one", "refine_to_target", "cancel", "clear_cache",
+                                "inspect"]
+    assert out["load"] == ["FINISHED"] and out["level"] == aniso.levels and out["children"] == ["VOLUME"]
+    # a new Blender process enables the installed extension again
+    again = bpy_case("install_zip", zip_path=str(extension_zip), store=aniso.url, _user=str(user),
+                     fresh_process=True)
+    assert again["enabled"] and again["panel"] and again["level"] == aniso.levels
