@@ -28,11 +28,15 @@ MODES = [("AUTO", "Auto", "The timer in the UI; at once in background mode"),
 _info: dict[str, object] = {}
 
 
-def inspect_cached(source: str, refresh: bool = False):
-    """The :class:`haarvol.scene.SourceInfo` of a source (or the error text), cached."""
+def inspect_cached(source: str, refresh: bool = False, compute: bool = True):
+    """The :class:`haarvol.scene.SourceInfo` of a source (or the error text), cached;
+    ``compute=False`` (the panel's draw) only looks in the cache: no file or network
+    access while Blender draws."""
     source = bpy.path.abspath(source) if source and "://" not in source else source
     if not source:
         return None
+    if not compute and source not in _info:
+        return "not inspected yet: press Inspect Source"
     if refresh or source not in _info:
         try:
             _info[source] = inspect_source(source)

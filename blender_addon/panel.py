@@ -29,12 +29,12 @@ class HAARVOL_PT_main(bpy.types.Panel):
         layout = self.layout
         settings = context.scene.haarvol
         layout.prop(settings, "source")
-        info = operators.inspect_cached(settings.source)
+        info = operators.inspect_cached(settings.source, compute=False)
         box = layout.box()
         if info is None:
             box.label(text="Choose a store, a URL or a volume file", icon="INFO")
         elif isinstance(info, str):
-            box.label(text=info, icon="ERROR")
+            box.label(text=info, icon="INFO" if info.startswith("not inspected") else "ERROR")
         else:
             assert isinstance(info, SourceInfo)
             for i, line in enumerate(info.lines()):

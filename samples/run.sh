@@ -11,7 +11,9 @@ python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e ".[io,render,blender]"
 # EGL on Mesa llvmpipe for the headless renderer (no display, no GPU needed)
-missing=$(for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
+# and the X/GL libraries the bpy module links against (it opens no display)
+missing=$(for p in libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libx11-6 libxrender1 libxfixes3 libxi6 \
+        libxkbcommon0 libxext6 libsm6 libgl1; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
 if [ -n "$missing" ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing
 fi
@@ -24,5 +26,6 @@ fi
 echo "contact sheet of the levels: .venv/contact-sheet-colin27.png"
 # Blender (bpy as a module stands in for blender -b): refine the sample to full resolution
 # as a volume object and as a plane stack, and save the scene
-.venv/bin/python samples/stream_to_blend.py -- .venv/colin27.zarr --target both --save .venv/colin27.blend
+BLENDER_USER_RESOURCES=.venv/blender-user \
+    .venv/bin/python samples/stream_to_blend.py -- .venv/colin27.zarr --target both --save .venv/colin27.blend
 .venv/bin/haarvol transform phantom:128

@@ -70,6 +70,18 @@ def test_each_refinement_halves_the_voxels_and_loads_the_store_level(bpy_case, a
     assert len(files) == len(levels)   # a new file name for every level
 
 
+def test_a_store_over_http_streams_the_same_levels(bpy_case, aniso) -> None:
+    from haarvol.serve import serve_in_thread
+
+    server, url = serve_in_thread(aniso.url)
+    try:
+        out = bpy_case("volume_levels", store=url)
+    finally:
+        server.shutdown()
+    assert [item["level"] for item in out["levels"]] == list(range(aniso.levels, -1, -1))
+    assert all(item["max_abs"] == 0.0 for item in out["levels"])
+
+
 def test_bricks_split_long_axes_and_line_up(bpy_case, aniso) -> None:
     out = bpy_case("volume_levels", store=aniso.url, max_axis=16)
     finest = out["levels"][-1]
