@@ -1,12 +1,61 @@
 """Suite-wide policy: with HAARVOL_STRICT_SKIPS=1 (set by tests/run.sh, hence CI) a
 skip is a failure unless the test is marked ``gpu``; every other dependency is
-installed by the test command, so any other skip means a test silently did not run."""
+installed by the test command, so any other skip means a test silently did not run.
+Also the runner of memory-measuring scripts in a fresh process (:func:`fresh_process`)."""
 
 from __future__ import annotations
 
+import json
 import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+from typing import Callable
 
 import pytest
+
+# defined for every script fresh_process runs: the peak resident set so far (KiB) and
+# VmHWM, the peak of this process's own address space, as a cross-check
+_PEAK_HELPERS = textwrap.dedent(
+    r'''
+    import resource
+
+    def rss_kib():
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+
+    def hwm_kib():
+        try:
+            with open("/proc/self/status") as handle:
+                return int(handle.read().split("VmHWM:")[1].split()[0])
+        except (OSError, IndexError, ValueError):
+            return None
+    '''
+)
+
+
+@pytest.fixture
+def fresh_process(tmp_path: Path) -> Callable[..., dict]:
+    """``run(script, *args, timeout=...)``: run ``script`` (Python source, with
+    ``rss_kib()`` and ``hwm_kib()`` defined) in a fresh interpreter and return the JSON
+    object its last output line holds.
+
+    The interpreter is started through ``/bin/sh -c '"$0" "$@"; exit $?'``: the shell
+    forks it (the trailing ``exit`` stops it from exec'ing the last command). Linux carries
+    ``ru_maxrss`` across ``execve``, so a child that ``subprocess`` execs directly would
+    report at least pytest's own peak; a child forked by a small shell starts from the
+    shell's (about 1 MiB).
+    """
+
+    def run(script: str, *args: object, timeout: float = 600) -> dict:
+        path = tmp_path / f"fresh-{len(list(tmp_path.glob('fresh-*.py')))}.py"
+        path.write_text(_PEAK_HELPERS + textwrap.dedent(script))
+        command = ["/bin/sh", "-c", '"$0" "$@"; exit $?', sys.executable, str(path), *map(str, args)]
+        result = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+        assert result.returncode == 0, f"{path.name} {args} failed:\n{result.stdout}\n{result.stderr}"
+        return json.loads(result.stdout.strip().splitlines()[-1])
+
+    return run
 
 
 @pytest.hookimpl(hookwrapper=True)

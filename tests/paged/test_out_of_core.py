@@ -1,14 +1,9 @@
 """Out-of-core: write and read a 512 MiB VOL file within a 32 MiB page budget.
 
-Each phase runs in a fresh subprocess (a small script written into ``tmp_path`` and run
-with ``sys.executable``) so that ``ru_maxrss`` is the peak of that process alone. It is
-started through ``/bin/sh``, which forks it: Linux carries ``ru_maxrss`` across
-``execve``, so a child that ``subprocess`` starts directly (vfork + exec) reports at
-least the *parent's* peak - pytest's, 60 MiB or more after the hypothesis tests - while a
-child forked by a small shell starts from the shell's (about 1 MiB). The script also
-reports ``VmHWM`` from ``/proc/self/status`` (the peak of its own address space only) as
-a cross-check. The script measures its own baseline (interpreter + numpy + haarvol imported, before any
-work), then
+Each phase runs in a fresh interpreter (the ``fresh_process`` fixture of
+tests/conftest.py) so that ``ru_maxrss`` is the peak of that process alone, with ``VmHWM``
+as a cross-check. The script measures its own baseline (interpreter + numpy + haarvol
+imported, before any work), then
 
 * ``write``: streams the volume slab by slab along haarvol's x axis (the file's slowest
   axis, so every slab is one contiguous run of the file) through ``create_vol`` with a
@@ -38,11 +33,10 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
@@ -56,21 +50,11 @@ ABSOLUTE_BOUND = 160 * MiB
 
 SCRIPT = textwrap.dedent(
     r'''
-    import json, resource, sys, time
+    import json, sys, time
     import numpy as np
     import haarvol
     from haarvol.io.vol import create_vol, open_vol
     from haarvol.source import VolumeProxy
-
-    def rss_kib():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-
-    def hwm_kib():
-        try:
-            with open("/proc/self/status") as handle:
-                return int(handle.read().split("VmHWM:")[1].split()[0])
-        except (OSError, IndexError, ValueError):
-            return None
 
     mode, path, budget = sys.argv[1], sys.argv[2], int(sys.argv[3])
     Z, Y, X = (int(n) for n in sys.argv[4].split(","))
@@ -150,13 +134,8 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def _run(script: Path, mode: str, path: Path) -> dict:
-    # through a shell that forks (no exec of the last command: "; exit"), see the module docstring
-    command = ["/bin/sh", "-c", '"$0" "$@"; exit $?', sys.executable, str(script), mode, str(path), str(BUDGET),
-               ",".join(map(str, SHAPE))]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert result.returncode == 0, f"{mode} failed:\n{result.stdout}\n{result.stderr}"
-    report = json.loads(result.stdout.strip().splitlines()[-1])
+def _run(fresh_process: Callable[..., dict], mode: str, path: Path) -> dict:
+    report = fresh_process(SCRIPT, mode, path, BUDGET, ",".join(map(str, SHAPE)), timeout=300)
     baseline, peak = report["baseline_kib"] * 1024, report["peak_kib"] * 1024
     summary = (f"{mode}: baseline RSS {baseline / MiB:.1f} MiB, peak {peak / MiB:.1f} MiB "
                f"(+{(peak - baseline) / MiB:.1f} MiB; allowed +{ALLOWANCE / MiB:.0f} MiB and < "
@@ -174,18 +153,17 @@ def _run(script: Path, mode: str, path: Path) -> dict:
     return report
 
 
-def test_write_and_read_a_512_mib_vol_file_within_a_32_mib_budget(tmp_path: Path) -> None:
+def test_write_and_read_a_512_mib_vol_file_within_a_32_mib_budget(tmp_path: Path,
+                                                                 fresh_process: Callable[..., dict]) -> None:
     need = FILE_BYTES + 64 * MiB
     free = shutil.disk_usage(tmp_path).free
     if free < need:
         pytest.fail(f"{tmp_path}: {free / MiB:.0f} MiB free, the out-of-core test needs {need / MiB:.0f} MiB "
                     "(a 512 MiB VOL file); free disk space or point --basetemp elsewhere")
-    script = tmp_path / "out_of_core.py"
-    script.write_text(SCRIPT)
     path = tmp_path / "big.vols"
     started = time.perf_counter()
 
-    written = _run(script, "write", path)
+    written = _run(fresh_process, "write", path)
     assert path.stat().st_size == FILE_BYTES
     assert not list(tmp_path.glob(".big.vols.*"))  # the temporary name is gone after the commit
     assert written["evictions"] > 0 and written["bytes_written"] >= FILE_BYTES
@@ -193,7 +171,7 @@ def test_write_and_read_a_512_mib_vol_file_within_a_32_mib_budget(tmp_path: Path
         assert handle.read(17) == b"VOLS\n" + (1024).to_bytes(4, "big") + (1024).to_bytes(4, "big") + (
             512).to_bytes(4, "big")
 
-    read = _run(script, "read", path)
+    read = _run(fresh_process, "read", path)
     assert read["voxels"] >= SHAPE[0] * SHAPE[1] * SHAPE[2]
     pages = -(-FILE_BYTES // MiB)
     # the x slabs read each page once (cold cache, sequential); a y or z slab or section touches every page

@@ -2,11 +2,8 @@
 
 The source is written slab by slab (8 x planes at a time, the file's slowest axis) with
 ``create_vol``; its voxels are a function of the coordinates, :func:`voxels`, so any box
-of it can be recomputed without the file. The encode runs in a fresh subprocess started
-through ``/bin/sh -c '"$0" "$@"; exit $?'``: the shell forks the interpreter (the
-``; exit`` keeps it from exec-ing it in place), so the child's ``ru_maxrss`` is its own;
-a child that ``subprocess`` execs directly would report at least the parent's peak
-(pytest's), as Linux carries ``ru_maxrss`` across exec. The
+of it can be recomputed without the file. The encode runs in a fresh interpreter (the
+``fresh_process`` fixture of tests/conftest.py), so its ``ru_maxrss`` is its own. The
 script measures its baseline after importing numpy, zarr, numcodecs and haarvol, then
 encodes with ``tracemalloc`` running and reports ``ru_maxrss``, ``VmHWM`` and the peak
 of traced allocations (numpy reports its buffers to tracemalloc).
@@ -33,13 +30,11 @@ every level's refinement against ``haarvol.forward`` / ``haarvol.inverse`` of th
 from __future__ import annotations
 
 import itertools
-import json
 import shutil
-import subprocess
-import sys
 import textwrap
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import pytest
@@ -71,19 +66,9 @@ def voxels(z0: int, z1: int, y0: int, y1: int, x0: int, x1: int) -> np.ndarray:
 
 SCRIPT = textwrap.dedent(
     r'''
-    import json, resource, sys, time, tracemalloc
+    import json, sys, time, tracemalloc
     import numpy as np, numcodecs, zarr
     import haarvol, haarvol.encoder
-
-    def rss_kib():
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
-
-    def hwm_kib():
-        try:
-            with open("/proc/self/status") as handle:
-                return int(handle.read().split("VmHWM:")[1].split()[0])
-        except (OSError, IndexError, ValueError):
-            return None
 
     source, store, budget, levels = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     baseline = rss_kib()
@@ -105,7 +90,7 @@ def write_source(path: Path) -> None:
             writer.write_box((0, 0, x0), voxels(0, SHAPE[0], 0, SHAPE[1], x0, min(SHAPE[2], x0 + 8)))
 
 
-def test_encode_a_source_several_times_the_budget(tmp_path: Path) -> None:
+def test_encode_a_source_several_times_the_budget(tmp_path: Path, fresh_process: Callable[..., dict]) -> None:
     need = 3 * SOURCE_BYTES
     if shutil.disk_usage(tmp_path).free < need:
         pytest.fail(f"{tmp_path}: the out-of-core test needs {need / MiB:.0f} MiB of free disk")
@@ -114,14 +99,8 @@ def test_encode_a_source_several_times_the_budget(tmp_path: Path) -> None:
     write_source(source)
     written = time.perf_counter() - started
     assert source.stat().st_size == 17 + SOURCE_BYTES
-    script = tmp_path / "encode.py"
-    script.write_text(SCRIPT)
     store = tmp_path / "big.zarr"
-    command = ["/bin/sh", "-c", '"$0" "$@"; exit $?', sys.executable, str(script), str(source), str(store),
-               str(BUDGET), str(LEVELS)]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, f"encode failed:\n{result.stdout}\n{result.stderr}"
-    report = json.loads(result.stdout.strip().splitlines()[-1])
+    report = fresh_process(SCRIPT, source, store, BUDGET, LEVELS)
     baseline, peak = report["baseline_kib"] * 1024, report["peak_kib"] * 1024
     extra = peak - baseline
     summary = (f"source {SOURCE_BYTES / MiB:.1f} MiB, budget {BUDGET / MiB:.0f} MiB, brick {report['brick']}: "
