@@ -59,7 +59,9 @@ def _save_pre(filepath="", *_args) -> None:
 
 
 @persistent
-def _load_post(*_args) -> None:
+def _load_pre(*_args) -> None:
+    # before the open file's objects are freed: no session may touch them, or an object
+    # of the same name in the file being opened, again
     session.clear()
 
 
@@ -73,7 +75,7 @@ def _render_pre(scene, *_args) -> None:
             planes.set_facing(root, forward)
 
 
-_HANDLERS = ((bpy.app.handlers.save_pre, _save_pre), (bpy.app.handlers.load_post, _load_post),
+_HANDLERS = ((bpy.app.handlers.save_pre, _save_pre), (bpy.app.handlers.load_pre, _load_pre),
              (bpy.app.handlers.render_pre, _render_pre), (bpy.app.handlers.frame_change_pre, _render_pre))
 
 

@@ -13,6 +13,12 @@ session; scripts and tests call :func:`run` (the same ticks, back to back) or
 stops after the unit under way; the scene keeps the last level committed. An error
 ends the session with a message (shown in the panel and status bar, and reported by
 the operator watching the session) and leaves the scene at the last level committed.
+
+A level's scene update (its "load" units) always runs to its end within one tick, so
+nothing from outside (a cancel, the deletion of the object, opening another .blend:
+all run between timer calls) ever meets half a level. Deleting the object ends its
+session quietly; loading a file ends every session (:func:`clear`, from ``load_pre``).
+The timer unregisters itself once no session runs.
 """
 
 from __future__ import annotations
@@ -116,20 +122,10 @@ class Session:
                 f"{self.bytes_fetched / 1e6:.2f} MB")
 
     def cancel(self) -> None:
-        """Stop after the unit under way. A level whose scene update has begun is
-        finished first (a few main-thread units), so the scene shows one level."""
+        """Stop after the unit under way (a level's scene update never spans ticks, so
+        the scene shows the last level committed, whole)."""
         if not self.running:
             return
-        if self._committing and self.root is not None:
-            try:
-                while self._units:
-                    if self._units[0].kind == "load":
-                        self._run_unit(self.root)
-                    else:
-                        self._units.pop(0)
-            except Exception as exc:  # noqa: BLE001
-                self._fail(exc)
-                return
         self.state = "cancelled"
         self._drop()
 
@@ -156,7 +152,8 @@ class Session:
         self._threads = threads
         try:
             while self.running:
-                if not self._unit() or time.perf_counter() - began >= seconds:
+                # a commit begun goes on to its end: see the module's docstring
+                if not self._unit() or (time.perf_counter() - began >= seconds and not self._committing):
                     break
         except Exception as exc:  # noqa: BLE001 - every error reaches the user as a message
             self._fail(exc)
@@ -166,8 +163,12 @@ class Session:
     def _unit(self) -> bool:
         """One unit of work; False when waiting on a worker thread (end the slice)."""
         root = self.root
-        if root is None:
-            raise HaarvolError(f"the object {self.root_name!r} was deleted")
+        if root is None:  # deleted while streaming: nothing to show it in, no error
+            self.state = "cancelled"
+            self.warning = f"the object {self.root_name!r} was deleted: streaming stopped"
+            self._drop()
+            _sessions.pop(self.root_name, None)
+            return False
         if self.state == "starting":
             self._start_encode(root, self._threads)
         elif self.state == "encoding":
@@ -395,7 +396,15 @@ def timer_tick() -> float | None:
         if session.running:
             busy = session.tick(SLICE_SECONDS) or busy
     _redraw()
-    return 0.0 if busy else None
+    if busy:
+        return 0.0
+    _stop_timer()  # as returning None does, and for callers that are not the timer system
+    return None
+
+
+def _stop_timer() -> None:
+    if bpy.app.timers.is_registered(timer_tick):
+        bpy.app.timers.unregister(timer_tick)
 
 
 def _redraw() -> None:
@@ -425,12 +434,12 @@ def cancel_all() -> int:
         if session.running:
             session.cancel()
             count += 1
+    _stop_timer()
     return count
 
 
 def clear() -> None:
+    """End every session and forget them (another file is opened, the add-on goes)."""
     cancel_all()
     _sessions.clear()
     _stores.clear()
-    if bpy.app.timers.is_registered(timer_tick):
-        bpy.app.timers.unregister(timer_tick)

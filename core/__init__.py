@@ -9,17 +9,20 @@ from ._version import __version__
 from .errors import HaarvolError
 from .haar import Decomposition, compiled_kernel_available, forward, inverse
 from .plan import Plan, max_levels, plan
+from .verify import verify  # eager: the function must shadow its module haarvol.verify (numpy only)
 
 
-def open(url: str, *, cache_bytes: int = 256 << 20):  # noqa: A001 - the public name the issues ask for
-    """Open a haarvol store (folder, ``file://``, ``http(s)://``, ``s3://``) for progressive reading."""
+def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0):  # noqa: A001
+    """Open a haarvol store (folder, ``file://``, ``http(s)://``, ``s3://``) for progressive reading;
+    remote fetches time out after ``timeout`` seconds and are retried ``retries`` times."""
     from .stream import open_store
 
-    return open_store(url, cache_bytes=cache_bytes)
+    return open_store(url, cache_bytes=cache_bytes, retries=retries, timeout=timeout)
 
 
 def encode(source, store, **options):
-    """Encode a volume into a store; see :func:`haarvol.encoder.encode`."""
+    """Encode a volume into a store (``max_error=E``: every voxel within E, the lossy
+    mode); see :func:`haarvol.encoder.encode`."""
     from .encoder import encode as _encode
 
     return _encode(source, store, **options)
@@ -36,4 +39,5 @@ __all__ = [
     "plan",
     "open",
     "encode",
+    "verify",
 ]

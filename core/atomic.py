@@ -8,7 +8,7 @@ import tempfile
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_path", "atomic_write_text"]
+__all__ = ["atomic_path", "atomic_write_text", "directory_mode"]
 
 
 @contextlib.contextmanager
@@ -40,6 +40,11 @@ def _umask() -> int:
     except OSError:
         pass
     return 0o022
+
+
+def directory_mode() -> int:
+    """The mode ``mkdir`` gives a new folder under the current umask."""
+    return 0o777 & ~_umask()
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:

@@ -6,7 +6,7 @@ import argparse
 import math
 import sys
 import time
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
@@ -15,6 +15,9 @@ from .errors import HaarvolError
 from .haar import Decomposition, compiled_kernel_available, forward, inverse
 from .metrics import LevelFigures, error_stats, expand
 from .plan import MODES, max_levels
+
+if TYPE_CHECKING:
+    from .store import StoreMeta
 
 __all__ = ["main", "level_figures"]
 
@@ -119,6 +122,15 @@ def _is_store(path: str) -> bool:
     return (Path(path.removeprefix("file://")) / "zarr.json").is_file()
 
 
+def _values_line(meta: StoreMeta) -> str:
+    """How a store's values relate to the source: exact, or within the lossy mode's bound."""
+    q = meta.quantizer
+    if q is None:
+        return "values: exact (lossless)" if meta.mode == "lossless" else "values: float64 averages (average mode)"
+    return (f"values: lossy, every voxel within max error {q.max_error:g} (step {q.step:g}, {q.index_dtype} "
+            f"indices, {q.exceptions:,} voxels stored exactly)")
+
+
 def _store_info(args: argparse.Namespace) -> int:
     import json
 
@@ -134,6 +146,7 @@ def _store_info(args: argparse.Namespace) -> int:
     print(f"shape (z, y, x{', c' if meta.channels > 1 else ''}): {meta.shape}  dtype: {meta.dtype}  "
           f"spacing: {meta.spacing}  mode: {meta.mode}")
     print(f"levels: {meta.levels}  brick: {meta.brick}  codec: {meta.codec.to_dict()}")
+    print(_values_line(meta))
     raw = math.prod(meta.shape) * meta.dtype.itemsize
     print("| level | shape | stored bytes | cumulative | bits/voxel | max abs err | RMSE | PSNR dB |")
     print("|---|---|---|---|---|---|---|---|")
@@ -187,13 +200,14 @@ def _convert(args: argparse.Namespace) -> int:
 
 def _encode(args: argparse.Namespace) -> int:
     from .encoder import encode
-    from .store import StoreCodec
+    from .store import CoefCodec, StoreCodec
     from .volumeops import stderr_progress
 
     start = time.perf_counter()
     meta = encode(args.source, args.store, levels=args.levels, mode=args.mode, chunk=args.chunk,
                   budget=args.memory_budget, workers=args.workers, scheduler=args.scheduler,
-                  overwrite=args.overwrite, codec=StoreCodec(),
+                  overwrite=args.overwrite, resume=args.resume, max_error=args.max_error,
+                  codec=CoefCodec() if args.codec == "coef" else StoreCodec(),
                   progress=stderr_progress("encode", 0, 1) if sys.stderr.isatty() else None)
     seconds = time.perf_counter() - start
     raw = math.prod(meta.shape) * meta.dtype.itemsize
@@ -201,6 +215,7 @@ def _encode(args: argparse.Namespace) -> int:
     print(f"encoded {args.source} -> {args.store}: {meta.levels} levels, brick {meta.brick}, "
           f"{stored:,} bytes ({100 * stored / raw:.1f}% of {raw:,} raw) in {seconds:.2f} s "
           f"({raw / seconds / 1e6:.1f} MB/s)")
+    print(_values_line(meta))
     return 0
 
 
@@ -213,6 +228,7 @@ def _stream(args: argparse.Namespace) -> int:
     request = store.request(args.level, roi=args.roi)
     print(f"opened {args.store} in {opened:.4f} s: {store.levels} levels, shape {store.shape}; "
           f"streaming to level {request.level}, region {list(zip(request.lo, request.hi))}")
+    print(_values_line(store.meta))
     print("| level | shape | bytes fetched | chunks | seconds | max abs err | RMSE | PSNR dB |")
     print("|---|---|---|---|---|---|---|---|")
     for result in store.refine(request):
@@ -237,7 +253,8 @@ def _decode(args: argparse.Namespace) -> int:
     scale = 1 << result.level
     spacing = tuple(s * scale for s in store.spacing)
     target = convert(ArraySource(result.data, spacing=spacing, name=args.store), args.output)
-    print(f"wrote level {result.level} {result.data.shape} to {target} ({result.bytes_fetched:,} bytes fetched)")
+    print(f"wrote level {result.level} {result.data.shape} to {target} ({result.bytes_fetched:,} bytes fetched); "
+          f"{_values_line(store.meta)}")
     return 0
 
 
@@ -254,6 +271,24 @@ def _serve(args: argparse.Namespace) -> int:
     finally:
         server.server_close()
     return 0
+
+
+def _verify(args: argparse.Namespace) -> int:
+    import json
+
+    from .verify import verify
+
+    report = verify(args.store)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        unfinished = " (the encode did not finish)" if report.status == "incomplete" else ""
+        print(f"{report.url}: {report.status}: {report.arrays_checked} arrays, {report.chunks_checked} of "
+              f"{report.chunks_expected} chunks verified ({report.bytes_checked:,} bytes), "
+              f"{report.chunks_missing} missing{unfinished}")
+        for problem in report.problems:
+            print(f"  {problem.key}: {problem.what}")
+    return {"ok": 0, "damaged": 1, "incomplete": 3}[report.status]
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -303,6 +338,13 @@ def _parser() -> argparse.ArgumentParser:
     encode.add_argument("--workers", type=int, default=None, help="encode on a local Dask cluster of N processes")
     encode.add_argument("--scheduler", default=None, help="encode on the Dask scheduler at ADDRESS")
     encode.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    encode.add_argument("--codec", choices=("blosc", "coef"), default="blosc",
+                        help="chunk codec: blosc (Blosc zstd, fast to decode; default) or coef (context-adaptive "
+                             "range coding: 5-30%% smaller, about 10x slower to decode; docs/BENCHMARKS.md section 7)")
+    encode.add_argument("--max-error", type=float, default=None, metavar="E",
+                        help="lossy: every voxel of the reconstruction within E of the source (default: exact)")
+    encode.add_argument("--resume", action="store_true",
+                        help="finish an interrupted encode of STORE (same source and options); byte-identical result")
     encode.set_defaults(run=_encode)
 
     stream = commands.add_parser("stream", help="stream a store level by level, printing bytes, time and error",
@@ -324,6 +366,31 @@ def _parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
     serve.set_defaults(run=_serve)
+
+    verify = commands.add_parser("verify", help="check every chunk and the metadata of a store; exit 0 ok, "
+                                 "1 damaged, 3 incomplete", description="Verify STORE (a folder or a URL): "
+                                 "every checksum, chunk and level's metadata; report what is damaged.")
+    verify.add_argument("store")
+    verify.add_argument("--json", action="store_true", help="print the report as JSON")
+    verify.set_defaults(run=_verify)
+
+    # `haarvol bench`: haarvol.bench and its heavy backends load only when it runs
+    def _bench(args: argparse.Namespace) -> int:
+        from .bench import run as run_bench
+
+        run_bench(args.output, quick=args.quick, only=args.only)
+        return 0
+
+    bench = commands.add_parser(
+        "bench", help="measure every benchmark figure into one markdown report with PNG plots",
+        description="Rate/distortion, speed/error, the transform, out-of-core encoding, rendering, Blender, "
+                    "the coefficient codec and the error-bounded lossy mode, each compared side by side in one "
+                    "run; plots are written beside the report.")
+    bench.add_argument("--quick", action="store_true", help="every section on tiny inputs (about a minute)")
+    bench.add_argument("-o", "--output", default="docs/BENCHMARKS.md", help="the report (default docs/BENCHMARKS.md)")
+    bench.add_argument("--only", nargs="+", default=None, metavar="SECTION",
+                       help="run only these sections: rate speed transform outofcore render blender codec lossy")
+    bench.set_defaults(run=_bench)
 
     # `haarvol render` (haarvol[render]): the work is in haarvol.render.command, imported
     # only when the command runs, so the other commands never load moderngl or Pillow and

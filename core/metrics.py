@@ -48,13 +48,19 @@ def expand(approx: np.ndarray, shape: tuple[int, ...], factors: tuple[int, ...])
 @dataclass
 class ErrorSums:
     """Running sums from which :class:`ErrorStats` follow; sums of parts (bricks, slabs)
-    merge exactly in a fixed order, so serial and distributed runs agree to the bit."""
+    merge exactly in a fixed order, so serial and distributed runs agree to the bit.
+
+    ``squares`` is the sum of ``(error * 2**-scale_exp)**2``: ``scale_exp`` stays 0 unless
+    an error exceeds 2**500 (float64 data near its range limits), where plain squares
+    would overflow; scaling by powers of two is exact, so ordinary data keep exact sums.
+    """
 
     max_abs: float = 0.0
     squares: float = 0.0
     count: int = 0
     low: float = math.inf
     high: float = -math.inf
+    scale_exp: int = 0
 
     def add(self, reference: np.ndarray, estimate: np.ndarray) -> None:
         """Add the voxels of ``reference`` and ``estimate`` (same shape) finite in both."""
@@ -64,7 +70,7 @@ class ErrorSums:
             diff = np.abs(reference.astype(np.int32) - estimate.astype(np.int32))
             if diff.size:
                 self.max_abs = max(self.max_abs, float(diff.max()))
-                self.squares += float(np.square(diff, dtype=np.int64).sum())
+                self.squares += math.ldexp(float(np.square(diff, dtype=np.int64).sum()), -2 * self.scale_exp)
                 self.count += diff.size
                 self.low = min(self.low, float(reference.min()))
                 self.high = max(self.high, float(reference.max()))
@@ -76,28 +82,41 @@ class ErrorSums:
             ref, est = ref[finite], est[finite]
         if ref.size == 0:
             return
-        diff = np.abs(ref - est)
-        self.max_abs = max(self.max_abs, float(diff.max()))
+        with np.errstate(over="ignore"):  # an error beyond float64's range is inf, and says so
+            diff = np.abs(ref - est)
+        largest = float(diff.max())
+        self._rescale(math.frexp(largest)[1] if math.isfinite(largest) and largest > 2.0**500 else 0)
+        self.max_abs = max(self.max_abs, largest)
         # numpy's pairwise sum, not a BLAS dot product, whose rounding depends on threads
-        self.squares += float(np.square(diff).sum())
+        with np.errstate(over="ignore"):
+            self.squares += float(np.square(np.ldexp(diff, -self.scale_exp)).sum())
         self.count += diff.size
         self.low, self.high = min(self.low, float(ref.min())), max(self.high, float(ref.max()))
 
+    def _rescale(self, scale_exp: int) -> None:
+        if scale_exp > self.scale_exp:
+            self.squares = math.ldexp(self.squares, 2 * (self.scale_exp - scale_exp))
+            self.scale_exp = scale_exp
+
     def merge(self, other: ErrorSums) -> None:
+        self._rescale(other.scale_exp)
         self.max_abs = max(self.max_abs, other.max_abs)
-        self.squares += other.squares
+        self.squares += math.ldexp(other.squares, 2 * (other.scale_exp - self.scale_exp))
         self.count += other.count
         self.low, self.high = min(self.low, other.low), max(self.high, other.high)
 
     def stats(self) -> ErrorStats:
-        rmse = math.sqrt(self.squares / self.count) if self.count else 0.0
-        peak = self.high - self.low if self.count else 0.0
-        if rmse == 0.0:
+        # in units of 2**scale_exp, where neither the mean square nor the peak overflows
+        scaled_rmse = math.sqrt(self.squares / self.count) if self.count else 0.0
+        scaled_peak = math.ldexp(self.high, -self.scale_exp) - math.ldexp(self.low, -self.scale_exp) \
+            if self.count else 0.0
+        rmse = math.ldexp(scaled_rmse, self.scale_exp) if math.isfinite(scaled_rmse) else math.inf
+        if scaled_rmse == 0.0:
             psnr = math.inf
-        elif peak == 0.0:
+        elif scaled_peak == 0.0 or not math.isfinite(scaled_rmse):
             psnr = -math.inf
         else:
-            psnr = 20.0 * math.log10(peak / rmse)
+            psnr = 20.0 * math.log10(scaled_peak / scaled_rmse)
         return ErrorStats(self.max_abs, rmse, psnr)
 
 

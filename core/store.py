@@ -8,25 +8,32 @@ the chunk, never a chunk of fill values, and every chunk fetched is counted.
 
 from __future__ import annotations
 
+import http.client
 import itertools
 import json
 import math
+import random
 import threading
+import time
+import urllib.parse
 from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence, TypeVar
 
 import numpy as np
 
+from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
 from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
 from .plan import Plan, plan
+from .quantize import Quantizer
 
-__all__ = ["FORMAT_VERSION", "StoreCodec", "LevelInfo", "StoreMeta", "ChunkReader", "array_path", "zigzag",
-           "unzigzag", "ByteStore", "open_byte_store"]
+__all__ = ["FORMAT_VERSION", "StoreCodec", "CoefCodec", "codec_from_dict", "LevelInfo", "StoreMeta", "ChunkReader",
+           "array_path", "zigzag", "unzigzag", "ByteStore", "open_byte_store"]
 
 FORMAT_VERSION = 1
 ATTRIBUTE = "haarvol"
+T = TypeVar("T")
 
 
 def array_path(level: int, key: str | None) -> str:
@@ -50,7 +57,7 @@ def unzigzag(stored: np.ndarray, detail_dtype: np.dtype) -> np.ndarray:
 class StoreCodec:
     """How chunks are compressed: Blosc (zstd, byte shuffle) then a crc32c checksum.
 
-    Chosen by measurement on the Colin27 MRI (``docs/BENCHMARKS-stream.md``): with the
+    Chosen by measurement on the Colin27 MRI (now ``docs/BENCHMARKS.md``, section 1): with the
     zigzag map of detail coefficients, Blosc-zstd with byte shuffle made the whole
     store 17% smaller than the same codec on the raw volume; plain zstd, bit shuffle
     and lz4 did worse.
@@ -87,6 +94,20 @@ class StoreCodec:
 
         return [BloscCodec(cname=self.cname, clevel=self.clevel, shuffle=self.shuffle, typesize=itemsize),
                 Crc32cCodec()]
+
+    def zarr_serializer(self) -> Any:
+        return "auto"  # zarr's bytes codec, little-endian
+
+
+def codec_from_dict(data: Any) -> StoreCodec | CoefCodec:
+    """The codec a store's metadata names: ``blosc+crc32c`` (every store before
+    ``haarvol-coef`` existed) or ``haarvol-coef``."""
+    name = data.get("name") if isinstance(data, dict) else None
+    if name == CODEC_NAME:
+        return CoefCodec.from_dict(data)
+    if name == "blosc+crc32c":
+        return StoreCodec.from_dict(data)
+    raise FormatError(f"codec {data!r}: expected name 'blosc+crc32c' or {CODEC_NAME!r}")
 
 
 @dataclass(frozen=True)
@@ -131,17 +152,19 @@ class StoreMeta:
     mode: str
     approx_dtype: np.dtype
     detail_dtype: np.dtype
-    codec: StoreCodec
+    codec: StoreCodec | CoefCodec
     brick: int
     chunks: tuple[tuple[int, ...], ...]  # chunk shape of level k's subbands at [k - 1]; approx last
     level_info: tuple[LevelInfo, ...] = ()  # coarsest first
     complete: bool = False
     source: str = ""
     format_version: int = FORMAT_VERSION
+    quantizer: Quantizer | None = None  # error-bounded lossy store: the coefficients code its indices
 
     @property
     def plan(self) -> Plan:
-        return plan(self.shape, self.levels, self.dtype, mode=self.mode,  # type: ignore[arg-type]
+        coded = self.dtype if self.quantizer is None else self.quantizer.index_dtype
+        return plan(self.shape, self.levels, coded, mode=self.mode,  # type: ignore[arg-type]
                     channel_axis=-1 if self.channels > 1 else None)
 
     @property
@@ -157,6 +180,7 @@ class StoreMeta:
         return self.chunks[-1] if key is None else self.chunks[level - 1]
 
     def to_attrs(self) -> dict[str, Any]:
+        lossy = {} if self.quantizer is None else {"quantizer": self.quantizer.to_dict()}
         return {
             "format_version": self.format_version,
             "source": self.source,
@@ -173,6 +197,7 @@ class StoreMeta:
             "chunks": [list(c) for c in self.chunks],
             "level_info": [i.to_dict() for i in self.level_info],
             "complete": self.complete,
+            **lossy,
         }
 
     @classmethod
@@ -196,13 +221,14 @@ class StoreMeta:
                 mode=str(data["mode"]),
                 approx_dtype=_dtype(data["approx_dtype"], "approx_dtype"),
                 detail_dtype=_dtype(data["detail_dtype"], "detail_dtype"),
-                codec=StoreCodec.from_dict(data["codec"]),
+                codec=codec_from_dict(data["codec"]),
                 brick=_int(data["brick"], "brick"),
                 chunks=tuple(_int_tuple(c, "chunks") for c in data["chunks"]),
                 level_info=_level_infos(data["level_info"]),
                 complete=_bool(data["complete"], "complete"),
                 source=str(data.get("source", "")),
                 format_version=version,
+                quantizer=Quantizer.from_dict(data["quantizer"]) if "quantizer" in data else None,
             )
         except KeyError as exc:
             raise FormatError(f"{where}: field {exc.args[0]} is missing") from None
@@ -220,6 +246,10 @@ class StoreMeta:
             raise FormatError(f"{where}: field channels: {self.channels} does not match shape {list(self.shape)}")
         if len(self.spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in self.spacing):
             raise FormatError(f"{where}: field spacing: expected three positive numbers, found {self.spacing}")
+        q = self.quantizer
+        if q is not None and (q.source_dtype != self.dtype.newbyteorder("=") or self.mode != "lossless"):
+            raise FormatError(f"{where}: field quantizer: source dtype {q.source_dtype} in {self.mode} mode; "
+                              f"expected the store's dtype {self.dtype} in lossless mode")
         try:
             p = self.plan
         except (InvalidInputError, ValueError) as exc:
@@ -258,7 +288,7 @@ def _level_infos(value: Any) -> tuple[LevelInfo, ...]:
             infos.append(LevelInfo.from_dict(entry))
         except KeyError as exc:
             raise FormatError(f"field level_info: entry {i} has no {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(Infinity)
             raise FormatError(f"field level_info: entry {i} is malformed: {exc}") from None
     return tuple(infos)
 
@@ -291,13 +321,38 @@ def _dtype(value: Any, name: str) -> np.dtype:
 
 
 class ByteStore:
-    """Read-only key -> bytes over a folder or an fsspec URL; ``None`` for a missing key."""
+    """Read-only key -> bytes over a folder or a URL; ``None`` for a missing key.
 
-    def __init__(self, url: str) -> None:
+    ``http(s)://`` is fetched with :mod:`http.client` (a connect and read ``timeout`` in
+    seconds, a whole-body deadline of ``4 * timeout``, the body checked against its
+    Content-Length); other URLs go through fsspec. A remote fetch that fails
+    transiently (connection error, timeout, 5xx, short body, or a body that fails its
+    check in :meth:`get_checked`) is retried up to ``retries`` times with exponential
+    backoff from ``backoff`` seconds, capped at 2 s, with full jitter; then it is a
+    :class:`NetworkError` naming the URL, the attempts and the last cause. A 404 is a
+    missing key at once; other 4xx are errors at once.
+    """
+
+    def __init__(self, url: str, *, retries: int = 3, timeout: float = 10.0, backoff: float = 0.05) -> None:
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise InvalidInputError(f"retries must be a non-negative integer, got {retries!r}")
+        if not (isinstance(timeout, (int, float)) and 0 < timeout < math.inf):
+            raise InvalidInputError(f"timeout must be a positive number of seconds, got {timeout!r}")
+        if not (isinstance(backoff, (int, float)) and 0 <= backoff < math.inf):
+            raise InvalidInputError(f"backoff must be a non-negative number of seconds, got {backoff!r}")
         self.url = url.rstrip("/")
+        self.retries, self.timeout, self.backoff = retries, float(timeout), float(backoff)
+        self.retried = 0  # fetches repeated after a transient failure (figures for the tests and docs)
+        self._count_lock = threading.Lock()
+        self._rng = random.Random()
         self._fs = None
         self._root: Path | None = None
-        if "://" in url and not url.startswith("file://"):
+        self._http: urllib.parse.SplitResult | None = None
+        if url.startswith(("http://", "https://")):
+            self._http = urllib.parse.urlsplit(self.url)
+            if not self._http.hostname:
+                raise InvalidInputError(f"{url}: no host in the URL")
+        elif "://" in url and not url.startswith("file://"):
             try:
                 import fsspec
             except ImportError:
@@ -307,38 +362,138 @@ class ByteStore:
             self._root = Path(url.removeprefix("file://"))
 
     def get(self, key: str) -> bytes | None:
+        """The bytes of ``key``, or ``None`` if the store has no such key."""
+        found = self.get_checked(key, lambda raw: None)
+        return None if found is None else found[0]
+
+    def get_checked(self, key: str, check: Callable[[bytes], T]) -> tuple[bytes, T] | None:
+        """``(raw, check(raw))`` for ``key``, or ``None`` if missing. A remote body that
+        ``check`` rejects with a :class:`FormatError` (a chunk damaged in transit) is
+        fetched again within the retry budget before the error is raised."""
         if self._root is not None:
             try:
-                return (self._root / key).read_bytes()
+                raw = (self._root / key).read_bytes()
             except FileNotFoundError:
                 return None
             except OSError as exc:
                 raise FormatError(f"{self.url}/{key}: cannot read ({exc.strerror})") from exc
+            return raw, check(raw)
+        where = f"{self.url}/{key}"
+        last: BaseException | None = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._pause(attempt)
+            try:
+                raw = self._fetch(key)
+            except _Transient as exc:
+                last = exc.__cause__ or exc
+                continue
+            if raw is None:
+                return None
+            try:
+                return raw, check(raw)
+            except FormatError as exc:
+                last = exc
+        if isinstance(last, FormatError):  # the same damage on every fetch: the stored bytes are bad
+            raise FormatError(f"{last} (fetched {self.retries + 1} times)") from None
+        raise NetworkError(f"{where}: cannot fetch after {self.retries + 1} attempts: "
+                           f"{type(last).__name__}: {last}") from last
+
+    def _pause(self, attempt: int) -> None:
+        with self._count_lock:
+            self.retried += 1
+            delay = self._rng.uniform(0, min(2.0, self.backoff * 2 ** (attempt - 1)))
+        time.sleep(delay)
+
+    def _fetch(self, key: str) -> bytes | None:
+        """One try; :class:`_Transient` for a failure worth retrying."""
+        if self._http is not None:
+            return self._fetch_http(key)
         try:
             return self._fs.cat_file(f"{self._fs_root}/{key}")
         except FileNotFoundError:
             return None
-        except Exception as exc:  # aiohttp, botocore, socket errors: one clear error instead
-            raise NetworkError(f"{self.url}/{key}: cannot fetch: {type(exc).__name__}: {exc}") from exc
+        except Exception as exc:  # aiohttp, botocore, socket errors: retried, then one clear error
+            raise _Transient() from exc
+
+    def _fetch_http(self, key: str) -> bytes | None:
+        parts = self._http
+        assert parts is not None
+        path = urllib.parse.quote(f"{parts.path}/{key}")
+        connection_type = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
+        deadline = time.monotonic() + 4 * self.timeout  # a server trickling bytes must not hold a read forever
+        try:
+            connection = connection_type(parts.hostname, parts.port, timeout=self.timeout)
+        except ValueError as exc:  # a bad port in the URL: not worth retrying
+            raise NetworkError(f"{self.url}/{key}: {exc}") from None
+        try:
+            connection.request("GET", path, headers={"Accept-Encoding": "identity"})
+            response = connection.getresponse()
+            if response.status == 404:
+                return None
+            if response.status >= 500:
+                raise _Transient() from NetworkError(f"HTTP {response.status} {response.reason}")
+            if response.status != 200:
+                raise _Refused(f"{self.url}/{key}: HTTP {response.status} {response.reason}")
+            declared = response.getheader("Content-Length")
+            body = bytearray()
+            while True:
+                if time.monotonic() > deadline:
+                    raise _Transient() from TimeoutError(f"body not received within {4 * self.timeout:g} s")
+                piece = response.read1(1 << 16)
+                if not piece:
+                    break
+                body += piece
+            if declared is not None and (not declared.strip().isdigit() or int(declared) != len(body)):
+                raise _Transient() from NetworkError(f"body of {len(body)} bytes, Content-Length {declared!r}")
+            return bytes(body)
+        except _Refused as exc:  # a NetworkError, hence an OSError: not to be retried as one
+            raise NetworkError(str(exc)) from None
+        except (OSError, http.client.HTTPException) as exc:  # refused, reset, timed out, truncated, malformed
+            raise _Transient() from exc
+        finally:
+            connection.close()
 
     def __repr__(self) -> str:
         return f"ByteStore({self.url!r})"
 
 
-def open_byte_store(url: str | Path) -> ByteStore:
-    return ByteStore(str(url))
+class _Transient(Exception):
+    """One fetch failed in a way worth retrying; the cause is in ``__cause__``."""
+
+
+class _Refused(Exception):
+    """The server answered with an error that retrying will not change (403, 416, ...)."""
+
+
+def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0) -> ByteStore:
+    return ByteStore(str(url), retries=retries, timeout=timeout)
+
+
+MAX_METADATA_BYTES = 1 << 20  # a store's zarr.json documents are a few kB
+
+
+def _parse_json(raw: bytes, where: str) -> Any:
+    """A metadata document; FormatError for anything that is not modest, valid JSON (a
+    FormatError makes a remote fetch retry, in case the body was damaged in transit)."""
+    if len(raw) > MAX_METADATA_BYTES:
+        raise FormatError(f"{where}: {len(raw)} bytes, more than the {MAX_METADATA_BYTES} a metadata "
+                          "document may hold")
+    try:
+        return json.loads(raw)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise FormatError(f"{where}: not valid JSON: {exc}") from None
+    except (ValueError, RecursionError) as exc:  # an integer of over 4300 digits; nesting too deep
+        raise FormatError(f"{where}: not valid JSON: {type(exc).__name__}: {exc}") from None
 
 
 def read_group_meta(store: ByteStore) -> StoreMeta:
     """Parse the root ``zarr.json``'s haarvol attributes; clear errors for bad metadata."""
-    raw = store.get("zarr.json")
     where = f"{store.url}/zarr.json"
-    if raw is None:
+    found = store.get_checked("zarr.json", lambda raw: _parse_json(raw, where))
+    if found is None:
         raise FormatError(f"{where}: missing; not a zarr v3 store")
-    try:
-        document = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FormatError(f"{where}: not valid JSON: {exc}") from None
+    document = found[1]
     if not isinstance(document, dict) or document.get("zarr_format") != 3 or document.get("node_type") != "group":
         raise FormatError(f"{where}: expected a zarr v3 group")
     return StoreMeta.from_attrs(document.get("attributes"), where)
@@ -367,24 +522,28 @@ class ChunkReader:
         self.stats = FetchStats()
         self._cache: OrderedDict[tuple[str, tuple[int, ...]], np.ndarray] = OrderedDict()
         self._cached = 0
+        self.peak_cached = 0  # the most bytes held after an insertion: <= max(cache_bytes, one chunk)
         self._lock = threading.Lock()
         self._arrays: dict[str, dict[str, Any]] = {}
 
     def array_meta(self, path: str) -> dict[str, Any]:
         if path not in self._arrays:
-            raw = self.store.get(f"{path}/zarr.json")
             where = f"{self.store.url}/{path}/zarr.json"
-            if raw is None:
+            found = self.store.get_checked(f"{path}/zarr.json", lambda raw: _parse_json(raw, where))
+            if found is None:
                 raise FormatError(f"{where}: missing (the array {path} is not in the store)")
             try:
-                document = json.loads(raw)
-            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-                raise FormatError(f"{where}: not valid JSON: {exc}") from None
-            info = _check_array_meta(document, where)
+                info = _check_array_meta(found[1], where)
+            except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
+                if isinstance(exc, FormatError):
+                    raise
+                # a field of the wrong JSON type (null, a number for an object, Infinity for a length)
+                raise FormatError(f"{where}: malformed array metadata: {type(exc).__name__}: {exc}") from None
             level, key = _level_key(path)
             if tuple(info["chunks"]) != tuple(self.meta.chunk_shape(level, key)):
                 raise FormatError(f"{where}: field chunk_shape {info['chunks']} differs from the group's "
                                   f"chunks {list(self.meta.chunk_shape(level, key))}")
+            _check_array_against_group(self.meta, level, key, info, where)
             self._arrays[path] = info
         return self._arrays[path]
 
@@ -403,10 +562,10 @@ class ChunkReader:
         if len(index) != len(shape) or any(not 0 <= i < -(-n // c) for i, n, c in zip(index, shape, chunk_shape)):
             raise InvalidInputError(f"{path}: chunk {index} is outside the chunk grid")
         key_name = f"{path}/c/" + "/".join(str(i) for i in index)
-        raw = self.store.get(key_name)
-        if raw is None:
+        found = self.store.get_checked(key_name, lambda raw: _decode_chunk(raw, info, f"{self.store.url}/{key_name}"))
+        if found is None:
             raise FormatError(f"{self.store.url}/{key_name}: chunk missing (the store is damaged or incomplete)")
-        decoded = _decode_chunk(raw, info, f"{self.store.url}/{key_name}")
+        raw, decoded = found
         crop = tuple(slice(0, min(c, n - i * c)) for i, n, c in zip(index, shape, chunk_shape))
         data = decoded[crop]
         data = unzigzag(data, self.meta.detail_dtype) if info["zigzag"] else data
@@ -414,11 +573,13 @@ class ChunkReader:
             self.stats.chunks_read += 1
             self.stats.bytes_fetched += len(raw)
             self.stats.keys.append(key_name)
+            previous = self._cache.pop(cache_key, None)  # another thread fetched it meanwhile
+            self._cached += data.nbytes - (0 if previous is None else previous.nbytes)
             self._cache[cache_key] = data
-            self._cached += data.nbytes
             while self._cached > self.cache_bytes and len(self._cache) > 1:
                 _, old = self._cache.popitem(last=False)
                 self._cached -= old.nbytes
+            self.peak_cached = max(self.peak_cached, self._cached)
         return data
 
     def chunk_indices(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> list[tuple[int, ...]]:
@@ -464,6 +625,23 @@ def _level_key(path: str) -> tuple[int, str | None]:
     return int(level), key
 
 
+def _check_array_against_group(meta: StoreMeta, level: int, key: str | None, info: dict[str, Any], where: str
+                               ) -> None:
+    """An array's shape, data type and zigzag flag are those the group's metadata implies:
+    a wrong one would decode to wrong voxels, or to a cropped volume, without any error."""
+    shape = meta.plan.approx_shape(meta.levels) if key is None else meta.plan.subband_shapes(level)[key]
+    if tuple(info["shape"]) != tuple(shape):
+        raise FormatError(f"{where}: field shape {info['shape']} differs from the group's {list(shape)}")
+    stored = meta.stored_dtype(key)
+    if info["dtype"].newbyteorder("=") != stored.newbyteorder("="):
+        raise FormatError(f"{where}: field data_type {info['dtype']} differs from the group's {stored}")
+    if info["dtype"].byteorder == ">":  # haarvol writes little-endian (docs/FORMAT.md); also catches endian: null
+        raise FormatError(f"{where}: field codecs: the bytes codec must be little-endian")
+    zigzag = stored != (meta.approx_dtype if key is None else meta.detail_dtype)
+    if info["zigzag"] != zigzag:
+        raise FormatError(f"{where}: field attributes.zigzag {info['zigzag']} differs from the group's {zigzag}")
+
+
 def _check_array_meta(document: Any, where: str) -> dict[str, Any]:
     """The parts of an array's zarr.json the reader relies on, checked."""
     try:
@@ -482,12 +660,19 @@ def _check_array_meta(document: Any, where: str) -> dict[str, Any]:
     separator = encoding.get("configuration", {}).get("separator", "/")
     if encoding.get("name") != "default" or separator != "/":
         raise FormatError(f"{where}: field chunk_key_encoding: expected default with '/' separator")
-    names = [c.get("name") for c in codecs]
-    if names != ["bytes", "blosc", "crc32c"]:
-        raise FormatError(f"{where}: field codecs: expected bytes, blosc, crc32c, found {names}")
-    endian = codecs[0].get("configuration", {}).get("endian", "little")
+    names = [c.get("name") if isinstance(c, dict) else None for c in codecs]
+    coef = None
+    if names == [CODEC_NAME, "crc32c"]:
+        try:
+            coef = CoefCodec(**(codecs[0].get("configuration") or {}))
+        except (TypeError, InvalidInputError) as exc:
+            raise FormatError(f"{where}: field codecs: {CODEC_NAME} configuration: {exc}") from None
+    elif names != ["bytes", "blosc", "crc32c"]:
+        raise FormatError(f"{where}: field codecs: expected bytes, blosc, crc32c or {CODEC_NAME}, crc32c, "
+                          f"found {names}")
+    endian = "little" if coef is not None else codecs[0].get("configuration", {}).get("endian", "little")
     return {"shape": shape, "chunks": chunks, "dtype": dtype.newbyteorder("<" if endian == "little" else ">"),
-            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False))}
+            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False)), "coef": coef}
 
 
 def _crc32c(data: bytes) -> int:
@@ -510,6 +695,8 @@ def _decode_chunk(raw: bytes, info: dict[str, Any], where: str) -> np.ndarray:
     computed = _crc32c(body)
     if computed != stored:
         raise FormatError(f"{where}: corrupt chunk: stored crc32c {stored:#010x}, computed {computed:#010x}")
+    if info["coef"] is not None:
+        return decode_chunk(body, tuple(info["chunks"]), info["dtype"], where, info["coef"])
     try:
         decoded = numcodecs.Blosc().decode(body)
     except Exception as exc:  # blosc raises RuntimeError/ValueError variants

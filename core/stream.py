@@ -17,10 +17,12 @@ from typing import Iterator, Sequence
 
 import numpy as np
 
+from .coefcodec import prediction, predicts
 from .errors import FormatError, InvalidInputError, LevelError
 from .haar import from_work_domain, inverse_cycle_block
 from .lod import box_at_level, level_for_budget, level_for_camera
 from .plan import subband_keys
+from .quantize import apply_exceptions, read_exceptions
 from .store import ChunkReader, LevelInfo, StoreMeta, open_byte_store, read_group_meta
 
 __all__ = ["HaarStore", "open_store", "Request", "LevelResult", "Refinement", "StepReport"]
@@ -63,15 +65,16 @@ class StepReport:
 class HaarStore:
     """A haarvol store opened for reading (a folder, ``file://``, ``http(s)://``, ``s3://``)."""
 
-    def __init__(self, url: str, *, cache_bytes: int = 256 << 20) -> None:
+    def __init__(self, url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> None:
         self.url = str(url)
-        self.bytes = open_byte_store(self.url)
+        self.bytes = open_byte_store(self.url, retries=retries, timeout=timeout)
         self.meta: StoreMeta = read_group_meta(self.bytes)
         if not self.meta.complete:
             raise FormatError(f"{self.url}/zarr.json: field complete is false: the store is incomplete "
                               "(its encode did not finish)")
         self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes)
         self.plan = self.meta.plan
+        self._exceptions: tuple[np.ndarray, np.ndarray] | None = None
 
     levels = property(lambda self: self.meta.levels)
     shape = property(lambda self: self.meta.shape)
@@ -80,6 +83,13 @@ class HaarStore:
 
     def level_shape(self, level: int) -> tuple[int, ...]:
         return self.plan.approx_shape(level)
+
+    def exceptions(self) -> tuple[np.ndarray, np.ndarray]:
+        """A lossy store's exactly stored voxels, ``(flat positions, value bits)``; fetched once."""
+        if self._exceptions is None:
+            quantizer = self.meta.quantizer
+            self._exceptions = read_exceptions(self.reader, 0 if quantizer is None else quantizer.exceptions)
+        return self._exceptions
 
     def level_info(self, level: int) -> LevelInfo:
         return next(i for i in self.meta.level_info if i.level == level)
@@ -142,9 +152,11 @@ class HaarStore:
         return result.data
 
 
-def open_store(url: str, *, cache_bytes: int = 256 << 20) -> HaarStore:
-    """Open a store; metadata is read now, voxels only when refined."""
-    return HaarStore(str(url), cache_bytes=cache_bytes)
+def open_store(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> HaarStore:
+    """Open a store; metadata is read now, voxels only when refined. A remote fetch is
+    retried ``retries`` times after a transient failure; ``timeout`` (seconds) bounds
+    connecting and each read."""
+    return HaarStore(str(url), cache_bytes=cache_bytes, retries=retries, timeout=timeout)
 
 
 class Refinement:
@@ -155,11 +167,13 @@ class Refinement:
         self.request = request
         meta = store.meta
         self._channels = request.channels or (tuple(range(meta.channels)) if meta.channels > 1 else None)
-        # the block needed at each level, from the region upward
+        # the block each level's result covers, from the region upward
         self._boxes = []
         lo, hi = request.lo, request.hi
         for level in range(meta.levels + 1):
             self._boxes.append(box_at_level(lo, hi, level, store.level_shape(level)[:3]))
+        self._predict = predicts(meta.codec, meta.mode)
+        self._held = self._working_boxes() if self._predict else self._boxes
         self._started = time.perf_counter()
         self._fetched0 = store.reader.stats.bytes_fetched
         self._chunks0 = store.reader.stats.chunks_read
@@ -174,9 +188,22 @@ class Refinement:
     def done(self) -> bool:
         return self._finished
 
+    def _working_boxes(self) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
+        """The blocks held when the store predicts details: a detail's prediction reads the
+        approximation one voxel either side (inside its brick share), so each level's block
+        is the next finer one's halved plus one voxel around (clipped to the level), and
+        only its outer voxel ring is reconstructed wrong, outside what the finer level needs."""
+        work = list(self._boxes)
+        for level in range(self.request.level + 1, self.store.meta.levels + 1):
+            shape = self.store.level_shape(level)[:3]
+            lo, hi = work[level - 1]
+            work[level] = (tuple(max(0, a // 2 - 1) for a in lo),
+                           tuple(min(n, -(-b // 2) + 1) for b, n in zip(hi, shape)))
+        return work
+
     def _box_parts(self, level: int, key: str | None) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """The box of an array (approx at ``level``, or a subband of ``level``) the block needs."""
-        lo, hi = self._boxes[level]
+        lo, hi = self._held[level]
         if key is None:
             return lo, hi
         parent = self.store.level_shape(level - 1)[:3]
@@ -203,7 +230,7 @@ class Refinement:
 
     def _slabs(self, level: int) -> list[tuple[int, int]]:
         """Even-aligned z ranges of the parent block, each about ``_SLAB_VOXELS``."""
-        lo, hi = self._boxes[level]
+        lo, hi = self._held[level]
         parent_shape = self.store.level_shape(level - 1)[:3]
         z0, z1 = 2 * lo[0], min(2 * hi[0], parent_shape[0])
         plane = max(1, (min(2 * hi[1], parent_shape[1]) - 2 * lo[1]) * (min(2 * hi[2], parent_shape[2]) - 2 * lo[2]))
@@ -229,7 +256,14 @@ class Refinement:
     def _result(self, level: int, block: np.ndarray) -> LevelResult:
         stats = self.store.reader.stats
         target_lo, target_hi = self._boxes[level]
+        work_lo, _ = self._held[level]
+        block = block[tuple(slice(a - w, b - w) for a, b, w in zip(target_lo, target_hi, work_lo))]
         data = from_work_domain(block, self.store.plan)
+        quantizer = self.store.meta.quantizer
+        if quantizer is not None:  # lossy: indices (coarse levels: their averages) -> source values
+            data = quantizer.dequantize(data)
+            if level == 0:
+                apply_exceptions(data, *self.store.exceptions(), self.store.shape, target_lo, self._channels)
         return LevelResult(level, data, target_lo, stats.bytes_fetched - self._fetched0,
                            stats.chunks_read - self._chunks0, time.perf_counter() - self._started,
                            self.store.level_info(level))
@@ -242,9 +276,8 @@ class Refinement:
             details = {}
             for key in subband_keys(3):
                 details[key] = yield from self._fetch(level, key)
-            lo, _ = self._boxes[level]
+            lo, hi = self._held[level]
             parent_shape = self.store.level_shape(level - 1)[:3]
-            _, hi = self._boxes[level]
             out_hi = tuple(min(2 * h, n) for h, n in zip(hi, parent_shape))
             out_lo = tuple(2 * l for l in lo)
             channels = block.shape[3:]
@@ -254,14 +287,28 @@ class Refinement:
                 a1 = a0 + (e - s + 1) // 2
                 d1 = a0 + (e - s) // 2
                 sub = {k: v[a0 : (d1 if k[0] == "d" else a1)] for k, v in details.items()}
+                if self._predict:  # stored: detail - P, with P from this level's approximation
+                    sub = self._add_prediction(level, block, lo, a0, sub)
                 shape = (e - s,) + parent.shape[1:]
                 parent[s - out_lo[0] : e - out_lo[0]] = inverse_cycle_block(block[a0:a1], sub, self.store.plan, shape)
                 self._done_units += 1
                 yield None
-            want_lo, want_hi = self._boxes[level - 1]
+            want_lo, want_hi = self._held[level - 1]
             crop = tuple(slice(w - o, w - o + (b - w)) for w, b, o in zip(want_lo, want_hi, out_lo))
             block = parent[crop]
             yield self._result(level - 1, block)
+
+    def _add_prediction(self, level: int, block: np.ndarray, lo: tuple[int, ...], row: int,
+                        residuals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """The details of a slab: ``residuals`` (from block row ``row``) plus their
+        prediction from ``block``, the level's approximation over the working box at ``lo``
+        (rows one either side of the slab included), modulo the detail dtype's width."""
+        meta = self.store.meta
+        rows = max(0, row - 1), min(block.shape[0], row + max(len(v) for v in residuals.values()) + 1)
+        approx, approx_lo = block[rows[0] : rows[1]], (lo[0] + rows[0],) + lo[1:]
+        extent = self.store.level_shape(level)[:3]
+        return {key: v + prediction(approx, approx_lo, key, (lo[0] + row,) + lo[1:], v.shape[:3],
+                                    meta.brick >> level, extent, v.dtype) for key, v in residuals.items()}
 
     def step(self) -> StepReport:
         """Do one unit of work (one chunk fetched, or one slab of one inverse cycle)."""

@@ -8,9 +8,10 @@ cd "$(dirname "$0")/.."
 
 # a C compiler for the fused kernel; EGL on Mesa llvmpipe for the headless renderers
 # (moderngl, pyvista); vdb_print, an independent OpenVDB reader the export tests use
-# and the X/GL libraries the bpy module links against (it opens no display)
+# and the X/GL libraries the bpy module links against (it opens no display); mricron-data
+# for the inia19 float32 macaque T1 that the lossy-mode tests read
 APT_PACKAGES="build-essential libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libopenvdb-tools
-    libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxext6 libsm6 libgl1"
+    libx11-6 libxrender1 libxfixes3 libxi6 libxkbcommon0 libxext6 libsm6 libgl1 mricron-data"
 missing=$(for p in $APT_PACKAGES; do dpkg -s "$p" >/dev/null 2>&1 || echo "$p"; done)
 if [ -n "$missing" ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends $missing

@@ -10,6 +10,8 @@ the test asserts on it. Checks that need arrays are made here and returned as nu
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import sys
@@ -225,8 +227,6 @@ def case_render_levels(work: Path, store: str, target: str, size: int = 64, samp
 
 
 def case_cancel(work: Path, store: str, target: str, during_commit: bool = False) -> dict:
-    import haarvol
-
     m = fresh()
     session = m["session"]
     root = load(m, store, target)
@@ -235,40 +235,102 @@ def case_cancel(work: Path, store: str, target: str, during_commit: bool = False
     run = session.get(root.name)
     assert bpy.app.timers.is_registered(session.timer_tick)
     session.SLICE_SECONDS = 0.0   # one unit per timer call, so that a small store takes many
-    ticks = 0
+    ticks = committing_between_ticks = 0
     # drive the timer callback by hand (timers never fire in module mode) until the first level
-    # below the preview is in, then into the next level, and cancel there
+    # below the preview is in, then into the next level, and cancel there (during_commit: when
+    # level 0's scene update is the next unit; it never spans two timer calls)
     while not 0 <= run.level_shown <= levels - 1 and ticks < 10000:
         session.timer_tick()
+        committing_between_ticks += run._committing
         ticks += 1
     for _ in range(10000):
-        if during_commit and run._committing:
+        if during_commit and run._units and run._units[0].kind == "load":
             break
         if not during_commit and run.state == "refining" and run._units == [] and run.level_shown == levels - 1 \
                 and run._seen is not None and run._seen.level == levels - 1 and ticks > 3:
             break
         session.timer_tick()
+        committing_between_ticks += run._committing
         ticks += 1
     state_before = run.state
-    committing = bool(run._committing)
     assert bpy.ops.haarvol.cancel() == {"FINISHED"}
     shown = int(root["haarvol_level"])
     out = {"ticks": ticks, "state_before": state_before, "state": run.state, "shown": shown,
-           "session_level": run.level_shown, "committing_at_cancel": committing, "slices": len(run.slices)}
-    opened = haarvol.open(store)
-    if target == "VOLUME":
-        worst = 0.0
-        for obj in m["targets"].children(root, "volume"):
-            data, lo = vdb_values(grid_of(obj)["file"])
-            expected = opened.read(shown)
-            box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
-            worst = max(worst, float(np.abs(expected[box] - data).max()))
-        out["max_abs"] = worst
-    else:
-        out["stack_levels"] = sorted({int(o["haarvol_level"]) for o in m["targets"].children(root, "planes")})
+           "session_level": run.level_shown, "committing_between_ticks": committing_between_ticks,
+           "slices": len(run.slices), "timer": bpy.app.timers.is_registered(session.timer_tick),
+           **shown_against_store(m, root, store, target, shown)}
     # and it goes on from there
     assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
     out["after"] = int(root["haarvol_level"])
+    return out
+
+
+def shown_against_store(m, root, store: str, target: str, level: int, objects=None) -> dict:
+    """What the objects show against the store's level: the largest difference of the
+    volume grids, or the levels of the plane stacks (all one level, or half-updated)."""
+    import haarvol
+
+    if target == "VOLUME":
+        expected = haarvol.open(store).read(level)
+        worst = 0.0
+        for obj in objects if objects is not None else m["targets"].children(root, "volume"):
+            data, lo = vdb_values(grid_of(obj)["file"])
+            box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
+            worst = max(worst, float(np.abs(expected[box] - data).max()))
+        return {"max_abs": worst}
+    objects = objects if objects is not None else m["targets"].children(root, "planes")
+    return {"stack_levels": sorted({int(o["haarvol_level"]) for o in objects})}
+
+
+def case_stream_faults(work: Path, store: str, target: str) -> dict:
+    """A stream interrupted four ways while it refines (the timer driven by hand, one unit
+    per call): cancelled, its object deleted, another .blend opened, the home file read.
+    Each time: what was logged, the timer, the registry, what the objects show."""
+    other = work / "other.blend"
+    out = {}
+    for fault in ("cancel", "delete", "open_mainfile", "read_homefile"):
+        m = fresh()
+        session = m["session"]
+        if fault == "open_mainfile":
+            bpy.ops.wm.save_as_mainfile(filepath=str(other))   # an empty scene to open later
+        root = load(m, store, target)
+        name, levels = root.name, int(root["haarvol_levels"])
+        log = io.StringIO()
+        with contextlib.redirect_stderr(log), contextlib.redirect_stdout(log):
+            assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
+            run = session.get(name)
+            session.SLICE_SECONDS = 0.0
+            ticks = 0
+            while not (run.level_shown == levels - 1 and run._units) and ticks < 10000:  # into level 0
+                session.timer_tick()
+                ticks += 1
+            state_before, shown = run.state, int(root["haarvol_level"])
+            parts = [o.name for o in m["targets"].children(root)]
+            if fault == "cancel":
+                assert bpy.ops.haarvol.cancel() == {"FINISHED"}
+            elif fault == "delete":
+                bpy.data.objects.remove(root, do_unlink=True)
+            elif fault == "open_mainfile":
+                bpy.ops.wm.open_mainfile(filepath=str(other))
+            else:
+                bpy.ops.wm.read_homefile(use_empty=True)
+            for _ in range(3):     # a timer Blender still held would fire again: harmless
+                session.timer_tick()
+        left = bpy.data.objects.get(name)
+        seen = {"ticks": ticks, "state_before": state_before, "state": run.state, "warning": run.warning,
+                "shown_before": shown, "log": log.getvalue(), "timer": bpy.app.timers.is_registered(session.timer_tick),
+                "running": len(session.running()), "registry": sorted(session._sessions),
+                "object_left": left is not None, "parts_left": [p for p in parts if p in bpy.data.objects]}
+        if fault == "cancel":
+            seen.update(shown_after=int(left["haarvol_level"]), **shown_against_store(m, left, store, target, shown))
+        elif fault == "delete":   # the parts stay (unparented), showing the level they showed, whole
+            seen.update(shown_against_store(m, None, store, target, shown,
+                                            [bpy.data.objects[p] for p in parts if p in bpy.data.objects]))
+        else:                     # the new file streams as usual
+            again = load(m, store, target)
+            assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+            seen.update(reloaded_level=int(again["haarvol_level"]))
+        out[fault] = seen
     return out
 
 

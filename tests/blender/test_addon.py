@@ -141,10 +141,10 @@ def test_cancel_midway_leaves_a_consistent_scene(bpy_case, aniso, target, during
     out = bpy_case("cancel", store=aniso.url, target=target, during_commit=during_commit)
     assert out["state_before"] == "refining" and out["state"] == "cancelled"
     assert out["shown"] == out["session_level"]
-    if during_commit:   # cancelled while level 0 was going into the scene: that level is finished first
-        assert out["committing_at_cancel"] and out["shown"] == 0
-    else:               # cancelled while level 0 was being reconstructed: level 1 stays
-        assert out["shown"] == aniso.levels - 1
+    # cancelled while level 0 was being reconstructed, or with its scene update next: level 1 stays
+    assert out["shown"] == aniso.levels - 1
+    assert out["committing_between_ticks"] == 0   # a level's scene update never spans two timer calls
+    assert out["timer"] is False                  # nothing runs: no timer left
     if target == "VOLUME":
         assert out["max_abs"] == 0.0       # the files shown are the level the root says
     else:

@@ -260,6 +260,11 @@ def test_nothing_outside_the_store_nor_any_listing_is_served(hostile_store) -> N
         "/leak.txt", "/relative-leak.txt", "/levels/outdir", "/levels/outdir/", "/levels/outdir/f.txt",
         "/approx/c/9/9", "/loop-a",  # symlinks out of the store, and a symlink loop
         "/%00", "/zarr.json%00", "/" + "a" * 5000,  # malformed names: an answer, not a dropped connection
+        "/%252e%252e/secret.txt", "/%252E%252E%252Fsecret.txt", "/approx/%252e%252e%252f%252e%252e%252fsecret.txt",
+        "/..\\secret.txt", "/approx\\..\\..\\secret.txt", "/%5c..%5csecret.txt", "/..%5c..%5csecret.txt",
+        "/.%2e/secret.txt", "/%2e./secret.txt", "/approx/./../../secret.txt", "/approx/c/0/../../../../secret.txt",
+        "/file:" + str(secret), "/%2F" + str(secret).lstrip("/"), "/leak.txt?x=1", "/leak.txt#frag",
+        "/zarr.json/../../secret.txt", "/levels/outdir/../../secret.txt",
     ]
     for method in ("GET", "HEAD"):
         for target in targets:
@@ -281,10 +286,40 @@ def test_writes_are_refused(hostile_store, method) -> None:
 
 def test_other_methods_are_not_served(hostile_store) -> None:
     port, _, _ = hostile_store
-    for method in ("OPTIONS", "TRACE"):
+    for method in ("OPTIONS", "TRACE", "CONNECT", "PROPFIND", "MKCOL", "COPY", "MOVE", "LOCK", "BREW"):
         status, body = request(port, method, "/zarr.json")
         assert status in (405, 501), (method, status)
         assert b'"haarvol"' not in body
+
+
+def test_serve_binds_loopback_by_default(store) -> None:
+    """``haarvol serve`` (a real process) and make_server both bind 127.0.0.1 unless told otherwise."""
+    import inspect
+    import select
+    import subprocess
+    import sys
+
+    from haarvol.serve import make_server
+
+    assert inspect.signature(make_server).parameters["host"].default == "127.0.0.1"
+    server = make_server(store, port=0)
+    try:
+        assert server.server_address[0] == "127.0.0.1"
+    finally:
+        server.server_close()
+    process = subprocess.Popen([sys.executable, "-m", "haarvol.cli", "serve", str(store), "--port", "0"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert select.select([process.stdout], [], [], 30)[0], "haarvol serve printed nothing in 30 s"
+        line = process.stdout.readline()  # printed once the socket is bound
+        assert line.startswith(f"serving {store} read-only at http://127.0.0.1:"), line
+        port = int(line.rsplit(":", 1)[1].split("/")[0])
+        status, body = request(port, "GET", "/zarr.json")
+        assert status == 200 and body == (store / "zarr.json").read_bytes()
+        assert request(port, "PUT", "/zarr.json", body=b"x")[0] == 405
+    finally:
+        process.kill()
+        process.communicate(timeout=10)
 
 
 def test_a_missing_or_corrupt_chunk_over_http_is_an_error_naming_it(tmp_path) -> None:

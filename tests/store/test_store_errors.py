@@ -193,6 +193,32 @@ def test_array_metadata_damage_names_the_array(store) -> None:
             haarvol.open(str(path)).read(1)
 
 
+ARRAY_DAMAGE = [
+    # (array, change, the field the message names): each would decode wrong voxels or a cropped
+    # volume if the reader trusted it
+    ("levels/2/add", lambda d: d.__setitem__("data_type", "uint32"), "data_type"),
+    ("levels/1/aad", lambda d: d.__setitem__("data_type", "int16"), "data_type"),  # same size: decodes
+    ("approx", lambda d: d.__setitem__("data_type", "int8"), "data_type"),
+    ("levels/1/ddd", lambda d: d.__setitem__("shape", [10, 9, 5]), "shape"),  # still inside its chunks
+    ("approx", lambda d: d.__setitem__("shape", [5, 5, 4]), "shape"),
+    ("levels/1/aad", lambda d: d["attributes"].__setitem__("zigzag", False), "zigzag"),
+    ("levels/2/ddd", lambda d: d["codecs"][0]["configuration"].__setitem__("endian", None), "little-endian"),
+    ("levels/2/ddd", lambda d: d["codecs"][0]["configuration"].__setitem__("endian", "big"), "little-endian"),
+    ("levels/2/ddd", lambda d: d.__setitem__("chunk_key_encoding", None), "malformed array metadata"),
+    ("levels/2/ddd", lambda d: d.__setitem__("chunk_grid", []), "malformed array metadata"),
+]
+
+
+@pytest.mark.parametrize("array, change, field", ARRAY_DAMAGE, ids=[f"{a}-{f}" for a, _, f in ARRAY_DAMAGE])
+def test_array_metadata_that_would_decode_wrong_voxels(store, array: str, change, field: str) -> None:
+    path, _ = store
+    document = json.loads((path / array / "zarr.json").read_text())
+    change(document)
+    (path / array / "zarr.json").write_text(json.dumps(document))
+    with pytest.raises(FormatError, match=rf"{array}/zarr\.json: .*{field}"):
+        haarvol.open(str(path)).read(0)
+
+
 # --- chunks --------------------------------------------------------------------------------
 
 

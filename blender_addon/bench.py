@@ -1,0 +1,68 @@
+"""The Blender side of ``haarvol bench``'s Blender section, run in a child process by
+``haarvol.bench.blender`` (``python -m blender_addon.bench STORE TARGET CACHE``, with the
+repository on ``PYTHONPATH``): it prints one JSON line of timings. Benchmark tooling,
+not part of the extension (``build.py`` does not bundle it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from typing import Any
+
+import addon_utils  # importable once the package's ``import bpy`` put Blender's modules on the path
+import bpy
+
+from . import session
+
+
+def measure(store: str, target: str, cache: str) -> dict[str, Any]:
+    """One Load Preview then Refine to Target, inside this (bpy) process; the add-on's
+    timer callback is called back to back, as Blender's event loop would."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable(__package__, default_set=True)
+    bpy.context.scene.haarvol.target = target
+    began = time.perf_counter()
+    slices = []
+
+    def drive() -> None:
+        while True:
+            t0 = time.perf_counter()
+            again = session.timer_tick()
+            slices.append(time.perf_counter() - t0)
+            if again is None:
+                return
+
+    assert bpy.ops.haarvol.load_preview(source=store, mode="TIMER", cache_dir=cache) == {"FINISHED"}
+    root = bpy.context.view_layer.objects.active
+    run = session.get(root.name)
+    drive()
+    preview = time.perf_counter() - began
+    assert run.state == "done", (run.state, run.error)
+    preview_level = int(root["haarvol_level"])
+    levels = {}
+
+    def record(level: int, t: Any, offset: float) -> None:
+        levels[level] = {"in_scene": t.committed_at + offset, "fetch": t.fetch, "reconstruct": t.reconstruct,
+                         "export": t.export, "load": t.load, "bytes": t.bytes_fetched}
+
+    record(preview_level, run.timings[preview_level], 0.0)
+    assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
+    run = session.get(root.name)
+    refine_began = time.perf_counter()
+    drive()
+    assert run.state == "done", (run.state, run.error)
+    for level, t in run.timings.items():
+        if t.committed_at and level != preview_level:
+            record(level, t, refine_began - began)   # in the scene at: since Load Preview was called
+    return {"preview": preview, "preview_level": preview_level, "levels": levels,
+            "final_level": int(root["haarvol_level"]), "warning": run.warning, "longest_slice": max(slices),
+            "bpy": bpy.app.version_string}
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 4:
+        sys.exit(f"usage: python -m {__package__}.bench STORE TARGET CACHE")
+    print(json.dumps(measure(*sys.argv[1:4])), flush=True)
+    os._exit(0)   # bpy's own teardown is slow and may print; the result is out

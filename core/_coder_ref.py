@@ -1,0 +1,157 @@
+"""A pure-Python decoder of the ``haarvol-coef`` range-coded payload, written from
+``docs/FORMAT.md`` alone: it checks that the document specifies the bit stream, and it
+reads stores where the compiled :mod:`haarvol._coder` is missing (slowly: about a
+microsecond per binary decision). Same interface as ``_coder.decode``."""
+
+from __future__ import annotations
+
+from typing import Any
+
+N_ACT, N_NONZERO, N_UNARY, N_MANT, N_MANT2, N_SIGN = 32, 4, 24, 65, 130, 27
+MAG_CAP = 65535
+# predictor -> the two neighbour axes (0 = x/W, 1 = y/N, 2 = z/U), None where absent
+PRED_AXES = ((None, None), (0, 1), (0, 2), (1, 2), (0, None), (1, None), (2, None))
+
+
+class _Stream:
+    """The range decoder with the two-rate probabilities of every context."""
+
+    def __init__(self, data: memoryview, rate_fast: int, rate_slow: int) -> None:
+        if len(data) < 5 or data[0] != 0:
+            raise ValueError("the coded stream is shorter than 5 bytes or does not start with 0")
+        self.data, self.pos = data, 5
+        self.code = int.from_bytes(bytes(data[1:5]), "big")
+        self.range = 0xFFFFFFFF
+        self.rates = rate_fast, rate_slow
+        self.overrun = False
+
+    def _normalise(self) -> None:
+        while self.range < 1 << 24:
+            self.range = (self.range << 8) & 0xFFFFFFFF
+            if self.pos < len(self.data):
+                byte = self.data[self.pos]
+                self.pos += 1
+            else:
+                byte, self.overrun = 0, True
+            self.code = ((self.code << 8) | byte) & 0xFFFFFFFF
+
+    def bit(self, prob: list[int]) -> int:
+        bound = (self.range >> 16) * ((prob[0] + prob[1]) >> 1)
+        fast, slow = self.rates
+        if self.code < bound:
+            self.range = bound
+            prob[0] += (65536 - prob[0]) >> fast
+            prob[1] += (65536 - prob[1]) >> slow
+            bit = 0
+        else:
+            self.code -= bound
+            self.range -= bound
+            prob[0] -= prob[0] >> fast
+            prob[1] -= prob[1] >> slow
+            bit = 1
+        self._normalise()
+        return bit
+
+    def direct(self) -> int:
+        self.range >>= 1
+        bit = 0
+        if self.code >= self.range:
+            self.code -= self.range
+            bit = 1
+        self._normalise()
+        return bit
+
+
+def _contexts(count: int) -> list[list[int]]:
+    return [[32768, 32768] for _ in range(count)]
+
+
+def decode(coded: Any, dst: Any, shape: tuple[int, int, int], itemsize: int, is_signed: int, predictor: int,
+           rate_fast: int, rate_slow: int) -> None:
+    """Fill ``dst`` (a writable buffer of ``nz * ny * nx`` items) from ``coded``."""
+    nz, ny, nx = shape
+    bits = itemsize * 8
+    if itemsize not in (1, 2, 4, 8):
+        raise ValueError("itemsize must be 1, 2, 4 or 8")
+    letter = {1: "b", 2: "h", 4: "i", 8: "q"}[itemsize]
+    out = memoryview(dst).cast("B").cast(letter if is_signed else letter.upper())
+    if len(out) != nz * ny * nx:
+        raise ValueError("the buffer does not hold nz * ny * nx items")
+    if not 0 <= predictor < len(PRED_AXES):
+        raise ValueError(f"predictor {predictor} is not in 0..{len(PRED_AXES) - 1}")
+    stream = _Stream(memoryview(coded).cast("B"), rate_fast, rate_slow)
+    unary = [[_contexts(N_UNARY) for _ in range(N_NONZERO)] for _ in range(N_ACT)]
+    mant = [_contexts(N_MANT) for _ in range(N_ACT // 4)]
+    mant2 = [_contexts(N_MANT2) for _ in range(N_ACT // 4)]
+    sign, row = _contexts(N_SIGN), _contexts(2)
+    steps = (1, nx, nx * ny)
+    mask, half = (1 << bits) - 1, 1 << (bits - 1)
+    mags: dict[tuple[int, int, int], int] = {}  # m of coded positions (absent: 0)
+    signs: dict[tuple[int, int, int], int] = {}
+
+    def m(z: int, y: int, x: int) -> int:
+        return mags.get((z, y, x), 0) if 0 <= x < nx and 0 <= y < ny else 0
+
+    def s(z: int, y: int, x: int) -> int:
+        return signs.get((z, y, x), 0)
+
+    def predict(i: int, pos: tuple[int, int, int]) -> int:
+        p, q = PRED_AXES[predictor]
+        has_p = p is not None and pos[p] > 0
+        has_q = q is not None and pos[q] > 0
+        if has_p and has_q:
+            a, b, c = out[i - steps[p]], out[i - steps[q]], out[i - steps[p] - steps[q]]
+            lo, hi = min(a, b), max(a, b)
+            return lo if c >= hi else hi if c <= lo else a + b - c
+        if has_p:
+            return out[i - steps[p]]
+        if has_q:
+            return out[i - steps[q]]
+        return 0
+
+    def put(i: int, value: int) -> None:
+        value &= mask
+        out[i] = (value ^ half) - half if is_signed else value
+
+    zero_row = 0
+    i = 0
+    for z in range(nz):
+        for y in range(ny):
+            zero_row = stream.bit(row[zero_row])
+            for x in range(nx):
+                pos = (x, y, z)
+                if zero_row:
+                    put(i, predict(i, pos))
+                    i += 1
+                    continue
+                a = (2 * (m(z, y, x - 1) + m(z, y - 1, x) + m(z - 1, y, x)) + m(z, y - 1, x - 1) + m(z, y - 1, x + 1)
+                     + m(z - 1, y, x - 1) + m(z - 1, y, x + 1) + m(z - 1, y - 1, x) + m(z - 1, y + 1, x))
+                b = a.bit_length()
+                q = a if a < 2 else min(N_ACT - 1, 2 * b - 2 + ((a >> (b - 2)) & 1))
+                bins = unary[q][(m(z, y, x - 1) != 0) + (m(z, y - 1, x) != 0) + (m(z - 1, y, x) != 0)]
+                k = 0
+                while k < bits and stream.bit(bins[min(k, N_UNARY - 1)]):
+                    k += 1
+                u = 0
+                if k >= 1:
+                    u = 1
+                    if k >= 2:
+                        u = (u << 1) | stream.bit(mant[q >> 2][k])
+                        if k >= 3:
+                            u = (u << 1) | stream.bit(mant2[q >> 2][2 * k + (u & 1)])
+                        for _ in range(k - 3):
+                            u = (u << 1) | stream.direct()
+                r = u
+                if u and stream.bit(sign[9 * (s(z - 1, y, x) + 1) + 3 * (s(z, y, x - 1) + 1) + (s(z, y - 1, x) + 1)]):
+                    r = -u
+                r = ((r & mask) ^ half) - half
+                put(i, predict(i, pos) + r)
+                mags[(z, y, x)] = min(abs(r), MAG_CAP)
+                signs[(z, y, x)] = (r > 0) - (r < 0)
+                i += 1
+        if stream.overrun:
+            break
+    if stream.overrun:
+        raise ValueError(f"the coded stream of {len(stream.data)} bytes ends before its last coefficient")
+    if stream.pos != len(stream.data):
+        raise ValueError(f"the coded stream has {len(stream.data) - stream.pos} bytes after its last coefficient")

@@ -1,0 +1,99 @@
+"""Section 6: the Blender add-on's streaming, timed as its UI runs it (the bpy module,
+no display): time to the first volume in the scene, and each level's time split into
+fetch, reconstruct, export and Blender load. Each run is a fresh child process running
+``blender_addon/bench.py`` (core/ never imports bpy)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from .report import NOT_INSTALLED, Context, Section, Table, save_plot
+
+__all__ = ["run"]
+
+REPO = Path(__file__).resolve().parents[2]   # blender_addon/ sits beside core/ in the source tree
+
+
+def run_child(store: Path, target: str) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory(prefix="haarvol-bench-blender-") as cache:
+        path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
+        env = dict(os.environ, BLENDER_USER_RESOURCES=os.path.join(cache, "user"), PYTHONPATH=path)
+        command = [sys.executable, "-m", "blender_addon.bench", str(store), target, cache]
+        result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
+        if result.returncode != 0:
+            raise RuntimeError(f"Blender child {command} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
+        return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def run(ctx: Context) -> Section:
+    section = Section("6. Blender")
+    if importlib.util.find_spec("bpy") is None:
+        section.text(f"Not measured: bpy {NOT_INSTALLED} (`pip install 'haarvol[blender]'`).", "")
+        return section
+    if not (REPO / "blender_addon" / "bench.py").is_file():
+        section.text(f"Not measured: the add-on's source ({REPO / 'blender_addon'}) is not beside this haarvol.", "")
+        return section
+    section.text(
+        "The add-on in a fresh bpy process per run (Blender as a Python module, no display, factory settings): "
+        "*Load Preview* then *Refine to Target* (level 0), both with `mode='TIMER'`, the add-on's "
+        "`bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene at*: seconds "
+        "from calling Load Preview until the level was in the scene. Per level: *fetch* and *reconstruct* are "
+        "`Refinement.step()` calls that read chunks or ran an inverse cycle, *export* the .vdb writes (volume "
+        "target) or texture packing (plane stacks) in a worker thread, *Blender load* the main-thread commit. "
+        "The longest timer slice is how long the UI could not respond. Level files go to a fresh cache folder "
+        "per run; the plane target keeps to the add-on's default memory budget.",
+        "")
+    plot: dict[str, dict[str, Any]] = {}
+    for volume in ctx.volumes:
+        store = ctx.store(volume)
+        for target in ("VOLUME", "PLANES"):
+            ctx.log(f"[6] {volume.name} {target}")
+            r = run_child(store, target)
+            label = f"L{r['preview_level']} (preview)"
+            table = Table(["level", "in the scene at s", "MB fetched", "fetch ms", "reconstruct ms", "export ms",
+                           "Blender load ms"])
+            for level, t in sorted(r["levels"].items(), key=lambda kv: -int(kv[0])):
+                name = label if int(level) == r["preview_level"] else f"L{level}"
+                table.add(name, t["in_scene"], t["bytes"] / 1e6, t["fetch"] * 1e3, t["reconstruct"] * 1e3,
+                          t["export"] * 1e3, t["load"] * 1e3)
+            table.ratio("in the scene at s", label)
+            note = (f"First volume in the scene after **{r['preview'] * 1e3:.0f} ms**; finest level reached: "
+                    f"{r['final_level']}; longest timer slice {r['longest_slice'] * 1e3:.0f} ms; bpy {r['bpy']}."
+                    + (f" Budget: {r['warning']}." if r["warning"] else ""))
+            section.table(f"{volume.name}, {target.lower()} target", table, note)
+            plot[f"{volume.name.split(' (')[0]}, {target.lower()}"] = r
+
+    def draw(axes: list[Any]) -> None:
+        ax = axes[0]
+        names, bottoms = [], []
+        x = 0
+        for case, r in plot.items():
+            for level, t in sorted(r["levels"].items(), key=lambda kv: -int(kv[0])):
+                bottom = 0.0
+                for part, colour in zip(("fetch", "reconstruct", "export", "load"),
+                                        ("tab:blue", "tab:green", "tab:orange", "tab:red")):
+                    ax.bar(x, t[part] * 1e3, 0.8, bottom=bottom, color=colour, label=part if x == 0 else None)
+                    bottom += t[part] * 1e3
+                names.append(f"{case}\nL{level}")
+                bottoms.append(bottom)
+                x += 1
+            x += 1
+            names.append("")
+        ax.set_xticks(range(len(names)))
+        ax.set_xticklabels(names, fontsize=5, rotation=90)
+        ax.set_yscale("symlog", linthresh=1.0)
+        ax.set_ylabel("ms per level")
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.legend(fontsize=7)
+
+    save_plot(ctx, section, "bench-blender.png", draw, panels=1,
+              title="Blender: each level's time, fetch / reconstruct / export / load")
+    return section
+

@@ -1,0 +1,298 @@
+"""Section 7: coefficient coding: the ``haarvol-coef`` store codec against the lossless
+anchors, and its speed against Blosc on the same chunks.
+
+Per sample: bits per voxel in JPEG-LS, JPEG 2000 and HTJ2K slice by slice, zstd-3 on
+the raw volume, each store codec of :data:`~haarvol.bench.rate.STORE_CODECS` (whole
+stores, every chunk, checksum and header counted) and ``haarvol-coef`` without its
+cross-level prediction (issue #10, part 2). Then the decode / encode speed of the store
+codecs on every chunk of the same stores, from memory.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..coefcodec import CoefCodec, encode_chunk
+from ..store import StoreCodec, _check_array_meta, _decode_chunk
+from .rate import STORE_CODECS, coef_label, slices_coded, whole_coded
+from .report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+
+__all__ = ["run", "speed_rows", "DEVELOPMENT"]
+
+MRICRON = Path("/usr/share/mricron/templates")   # apt-get install mricron-data
+JPEG_LS = "JPEG-LS, z slices"
+# measured while the codec was built (Colin27, 4 levels, every subband coded whole); quoted, not re-measured
+DEVELOPMENT = """\
+Tried while building the codec (bits per voxel; Colin27 with 4 levels, each subband coded whole,
+unless the row says otherwise; quoted from the codec's development, not re-measured by this run):
+
+| change | before | after | kept |
+|---|---|---|---|
+| adaptation rates (fast, slow): (4, 7) -> (5, 8); (3, 6), (4, 6), (5, 7), (6, 6) gave 2.693..2.718 | 2.696 | 2.692 | yes |
+| activity weights: three other neighbourhoods (larger, heavier, with the x-2 voxel) | 2.692 | 2.692..2.697 | no |
+| per-chunk predictor: none / in-plane MED only -> the best of 7 (MED in each axis plane, one neighbour) | 2.692 | 2.630 | yes |
+| zero-row flags (chunk padding, background): the emri_small store (1 level, 128^3 chunks for 5x32x32 bands) | 9.151 | 7.529 | yes |
+| mantissa: second bit with a context, both by activity group (ch2better: 1.104 -> 1.092) | 2.628 | 2.617 | yes |
+| unary bins also by the non-zero count of W, N, U; sign also by U's sign (ch2better: 1.092 -> 1.069) | 2.617 | 2.592 | yes |
+| cross-level prediction (`predict`): the per-sample tables' two `store: haarvol-coef` rows | | | yes, measured above |
+| reference: the coder (before row flags) on the voxels directly, in-plane MED, no levels | | 2.388 | (JPEG-LS: 2.509) |
+"""
+
+
+def _nibabel_anatomical() -> Path:
+    import nibabel
+
+    return Path(nibabel.__file__).parent / "tests/data/anatomical.nii"
+
+
+def _emri_small() -> Path:
+    from pydicom.data import get_testdata_file
+
+    return Path(get_testdata_file("emri_small.dcm"))
+
+
+# real scans of the full run besides the bench volumes: (name, slug, locate, note); mricron-data's
+# ch2.nii.gz holds the same voxels as Colin27, its inia19 macaque T1 is float32 with non-integer values
+REAL_SAMPLES: list[tuple[str, str, Callable[[], Path], str]] = [
+    ("ch2better T1 MRI 0.5 mm", "ch2better", lambda: MRICRON / "ch2better.nii.gz", "uint8, apt mricron-data"),
+    ("nibabel anatomical.nii", "anatomical", _nibabel_anatomical, "int16 MRI, nibabel's test data"),
+    ("pydicom emri_small.dcm", "emri", _emri_small, "uint16 12-bit MR, pydicom-data"),
+]
+
+
+def _volume(ctx: Context, name: str, slug: str, data: np.ndarray, description: str) -> Volume:
+    """A sample as a bench :class:`Volume` (its ``.npy`` in the work folder), so that
+    :meth:`Context.store` encodes it once for every section."""
+    path = ctx.work / f"{slug}.npy"
+    np.save(path, data)
+    return Volume(name, slug, str(path), data, description)
+
+
+def samples(ctx: Context) -> tuple[list[Volume], list[str]]:
+    """The bench volumes, a noisy CT phantom and (full run) the real scans found here;
+    and a line for each real scan not found."""
+    from ..io import open_volume
+    from ..phantom import shepp_logan
+
+    edge = 64 if ctx.quick else 256
+    found = [*ctx.volumes, _volume(ctx, f"CT phantom {edge}³ + noise", f"noisy{edge}",
+                                   shepp_logan((edge,) * 3, noise_hu=10.0), "int16, Gaussian noise sigma 10 HU")]
+    missing = []
+    for name, slug, locate, note in [] if ctx.quick else REAL_SAMPLES:
+        try:
+            path = locate()
+        except (ImportError, OSError) as exc:
+            missing.append(f"{name}: not found here ({exc})")
+            continue
+        if not path.is_file():
+            missing.append(f"{name}: not found here ({path})")
+            continue
+        found.append(_volume(ctx, name, slug, np.ascontiguousarray(open_volume(str(path))[...]), note))
+    return found, missing
+
+
+def _anchors(data: np.ndarray, codecs: Any) -> dict[str, tuple[int, float, bool] | str]:
+    """(bytes, seconds, exact) of the volume in the lossless anchors."""
+    names = (JPEG_LS, "JPEG 2000 reversible, z slices", "HTJ2K reversible, z slices", "zstd level 3, whole volume")
+    if codecs is None:
+        return {name: NOT_INSTALLED for name in names}
+    return {
+        names[0]: slices_coded(data, lambda p: codecs.jpegls_encode(p, level=0), codecs.jpegls_decode),
+        names[1]: slices_coded(data, lambda p: codecs.jpeg2k_encode(p, reversible=True), codecs.jpeg2k_decode),
+        names[2]: slices_coded(data, lambda p: codecs.htj2k_encode(p, reversible=True), codecs.htj2k_decode),
+        names[3]: whole_coded(data, lambda a: codecs.zstd_encode(a, level=3), codecs.zstd_decode),
+    }
+
+
+def _coef_codec() -> tuple[str, CoefCodec]:
+    return next((label, codec) for label, codec in STORE_CODECS if isinstance(codec, CoefCodec))
+
+
+def _without_prediction() -> list[tuple[str, CoefCodec]]:
+    """The store's ``haarvol-coef`` without the cross-level prediction, if it predicts:
+    the row that shows what the prediction saves."""
+    _, coef = _coef_codec()
+    plain = replace(coef, predict=False)
+    return [(coef_label(plain), plain)] if coef.predict else []
+
+
+def size_table(ctx: Context, volume: Volume, codecs: Any) -> tuple[Table, dict[str, float], int]:
+    """The lossless sizes of one sample: the table, bits per voxel by row, and levels."""
+    import haarvol
+
+    n = volume.data.size
+    table = Table(["method", "bytes", "bits/voxel", "exact round trip"])
+    bits: dict[str, float] = {}
+    for name, result in _anchors(volume.data, codecs).items():
+        if isinstance(result, str):
+            table.add(name, result, None, None)
+            continue
+        nbytes, _, exact = result
+        table.add(name, nbytes, nbytes * 8 / n, exact)
+        bits[name] = nbytes * 8 / n
+    levels = 0
+    for label, codec in [*STORE_CODECS, *_without_prediction()]:
+        store = haarvol.open(str(ctx.store(volume, codec)))
+        nbytes, levels = sum(i.stored_bytes for i in store.meta.level_info), store.meta.levels
+        exact = bool(np.array_equal(store.read(0), volume.data))
+        table.add(f"store: {label}", nbytes, nbytes * 8 / n, exact)
+        bits[f"store: {label}"] = nbytes * 8 / n
+    if JPEG_LS in bits:
+        table.ratio("bits/voxel", JPEG_LS)
+    table.ratio("bits/voxel", f"store: {STORE_CODECS[0][0]}")
+    return table, bits, levels
+
+
+def _chunks(store: Path) -> list[tuple[bytes, dict[str, Any], str]]:
+    """Every chunk file of the store, read into memory, with its array's metadata."""
+    out = []
+    for meta in sorted(store.rglob("zarr.json")):
+        document = json.loads(meta.read_text())
+        if document.get("node_type") != "array":
+            continue
+        info = _check_array_meta(document, str(meta))
+        out += [(f.read_bytes(), info, str(f)) for f in sorted((meta.parent / "c").rglob("*")) if f.is_file()]
+    return out
+
+
+def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
+    """The best (CPU seconds, wall seconds) of ``repeats`` runs. CPU time is the figure
+    reported: a shared machine's wall time also measures the neighbours."""
+    cpu = wall = float("inf")
+    for _ in range(max(1, repeats)):
+        c0, w0 = time.process_time(), time.perf_counter()
+        fn()
+        cpu, wall = min(cpu, time.process_time() - c0), min(wall, time.perf_counter() - w0)
+    return cpu, wall
+
+
+def _encoder(codec: StoreCodec | CoefCodec) -> Callable[[np.ndarray], bytes]:
+    """What the store's serializer and compressor do to one chunk (without the checksum)."""
+    if isinstance(codec, CoefCodec):
+        return lambda a: encode_chunk(a, codec)
+    import numcodecs
+
+    blosc = numcodecs.Blosc(cname=codec.cname, clevel=codec.clevel, shuffle=getattr(numcodecs.Blosc,
+                                                                                    codec.shuffle.upper()))
+    return lambda a: blosc.encode(a.tobytes())
+
+
+def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
+    """Decode and encode speed of each store codec on every chunk of the volume's store
+    (read into memory first: no I/O timed), in MB/s of coefficients, CPU time."""
+    table = Table(["codec", "chunks", "bits/voxel", "decode MB/s", "decode MB/s (wall)", "encode MB/s",
+                   "decoded Mvoxel/s", "network it keeps up with, Mbit/s"])
+    for label, codec in STORE_CODECS:
+        chunks = _chunks(ctx.store(volume, codec))
+        decoded = [_decode_chunk(raw, info, where) for raw, info, where in chunks]
+        # the arrays' coefficients (edge chunks are decoded whole, padding included, by both codecs)
+        coefficient_bytes = sum(int(np.prod(info["shape"])) * info["dtype"].itemsize
+                                for info in {id(info): info for _, info, _ in chunks}.values())
+        compressed = sum(len(raw) for raw, _, _ in chunks)
+        dec_cpu, dec_wall = _best(lambda: [_decode_chunk(raw, info, where) for raw, info, where in chunks], repeats)
+        encode = _encoder(codec)
+        enc_cpu, _ = _best(lambda: [encode(a) for a in decoded], repeats)
+        table.add(label, len(chunks), compressed * 8 / volume.data.size, coefficient_bytes / dec_cpu / 1e6,
+                  coefficient_bytes / dec_wall / 1e6, coefficient_bytes / enc_cpu / 1e6,
+                  volume.data.size / dec_cpu / 1e6, compressed * 8 / dec_cpu / 1e6)
+    table.ratio("decode MB/s", STORE_CODECS[0][0])
+    table.ratio("encode MB/s", STORE_CODECS[0][0])
+    return table
+
+
+def findings(sizes: dict[str, dict[str, float]], speed: Table, name: str) -> list[str]:
+    """The section's summary sentences, computed from its own figures."""
+    label, _ = _coef_codec()
+    blosc, coef = f"store: {STORE_CODECS[0][0]}", f"store: {label}"
+    vs_blosc = {s: b[coef] / b[blosc] for s, b in sizes.items()}
+    lines = [f"- {label} stores are {min(vs_blosc.values()):.3g}-{max(vs_blosc.values()):.3g}× the size of the "
+             "Blosc stores (" + ", ".join(f"{s} {r:.3g}×" for s, r in vs_blosc.items()) + ")."]
+    if all(JPEG_LS in b for b in sizes.values()):
+        wins = [s for s, b in sizes.items() if b[coef] <= b[JPEG_LS]]
+        missed = ", ".join(f"{s} {b[coef] / b[JPEG_LS]:.3g}×" for s, b in sizes.items() if s not in wins)
+        lines.append(f"- At or below JPEG-LS slice coding (the target) on: {', '.join(wins) or 'none'}"
+                     + (f"; above it on {missed}." if missed else "."))
+    for plain_label, _ in _without_prediction():
+        vs_plain = {s: b[coef] / b[f"store: {plain_label}"] for s, b in sizes.items()}
+        lines.append("- With the cross-level prediction (`predict`, the default) the store is "
+                     + ", ".join(f"{r:.3g}× on {s}" for s, r in vs_plain.items())
+                     + " the size of the same codec without it.")
+    rows = {row[0]: dict(zip(speed.columns, row)) for row in speed.rows}
+    b, c = rows[STORE_CODECS[0][0]], rows[label]
+    # the reader fetches, then decodes, chunk after chunk: seconds per voxel = bits / R + 1 / decode rate
+    saved = b["bits/voxel"] - c["bits/voxel"]
+    extra = 1 / (c["decoded Mvoxel/s"] * 1e6) - 1 / (b["decoded Mvoxel/s"] * 1e6)
+    if saved <= 0:
+        verdict = "it is never faster end to end (its chunks are not smaller)"
+    elif extra <= 0:
+        verdict = "it is faster end to end on any network"
+    else:
+        verdict = f"it is faster end to end only on networks slower than about {saved / extra / 1e6:.0f} Mbit/s"
+    lines.append(f"- On {name}, {label} decodes {c['decode MB/s']:.0f} MB/s of coefficients on one core "
+                 f"({b['decode MB/s']:.0f} MB/s for Blosc), enough for a "
+                 f"{c['network it keeps up with, Mbit/s']:.0f} Mbit/s network; with haarvol's serial reader (fetch, "
+                 f"then decode) {verdict}.")
+    return lines
+
+
+def run(ctx: Context) -> Section:
+    section = Section("7. Coefficient coding")
+    section.text(
+        "Lossless size of each sample: the anchors slice by slice along z (int16 offset to uint16, losslessly) "
+        "and zstd-3 on the raw volume (`imagecodecs`), each decoded and compared; whole stores of each store "
+        "codec written by `haarvol.encode` with its default levels and bricks (every chunk, its checksum and its "
+        "header counted; read back at level 0 and compared). The `haarvol-coef` row without `(predict)` is the "
+        "same codec with `predict=False`: its detail arrays hold the details themselves instead of the residuals "
+        "of the cross-level prediction from the level's approximation (issue #10 part 2).",
+        "")
+    codecs = optional("imagecodecs")
+    volumes, missing = samples(ctx)
+    sizes: dict[str, dict[str, float]] = {}
+    for volume in volumes:
+        ctx.log(f"[7] {volume.name}")
+        table, bits, levels = size_table(ctx, volume, codecs)
+        sizes[volume.name] = bits
+        shape = "×".join(map(str, volume.data.shape))
+        section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} levels: lossless size", table)
+    if missing:
+        section.text("Samples not measured: " + "; ".join(missing) + ".", "")
+    speeds = []
+    for volume in (volumes[0], volumes[len(ctx.volumes)]):   # the MRI and the noisy phantom
+        ctx.log(f"[7] speed, {volume.name}")
+        speeds.append((volume.name, speed_rows(ctx, volume, 1 if ctx.quick else 3)))
+    section.text("**Findings (computed from this run's figures)**", "",
+                 *findings(sizes, speeds[0][1], speeds[0][0]), "")
+    section.text(DEVELOPMENT)
+    section.text(
+        "Speed on the same chunks: every chunk of the store decoded from memory (checksum included) and re-encoded; "
+        "MB/s of coefficients in CPU time, best of "
+        f"{1 if ctx.quick else 3} (the wall-clock column shows the machine's load); the last column is the "
+        "compressed bitrate one core consumes, i.e. the network speed below which fetching, not decoding, bounds "
+        "reading. The cross-level prediction the reader adds back after decoding (`predict`) is not timed here.",
+        "")
+    for name, table in speeds:
+        section.table(f"{name} — decode and encode speed", table)
+
+    def draw(axes: list[Any]) -> None:
+        ax = axes[0]
+        methods = list(dict.fromkeys(m for b in sizes.values() for m in b))
+        width = 0.8 / len(methods)
+        for i, method in enumerate(methods):
+            xs = [j + (i - (len(methods) - 1) / 2) * width for j in range(len(sizes))]
+            ax.bar(xs, [b.get(method, 0.0) for b in sizes.values()], width, label=method)
+        ax.set_xticks(range(len(sizes)))
+        ax.set_xticklabels(list(sizes), fontsize=7)
+        ax.set_yscale("log")
+        ax.set_ylabel("bits per voxel (lossless)")
+        ax.grid(True, axis="y", alpha=0.3)
+        ax.legend(fontsize=6)
+
+    save_plot(ctx, section, "bench-codec.png", draw, panels=1,
+              title="Lossless bits per voxel: haarvol stores against the slice and generic codecs")
+    return section

@@ -1,0 +1,82 @@
+"""Runs the sections in order, prints each as it finishes and writes the report (and
+its plots, beside it) atomically at the end."""
+
+from __future__ import annotations
+
+import importlib
+import re
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable, Sequence
+
+from ..atomic import atomic_write_text
+from ..errors import InvalidInputError
+from .data import load_volumes
+from .machine import Load, machine_lines
+from .report import Context, Section
+
+__all__ = ["SECTIONS", "DEFAULT_REPORT", "run"]
+
+# section key -> module of haarvol.bench with a run(ctx) -> Section, in report order
+SECTIONS = {"rate": "rate", "speed": "speed", "transform": "transform", "outofcore": "outofcore",
+            "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy"}
+DEFAULT_REPORT = Path("docs") / "BENCHMARKS.md"
+READING = re.compile(r"<!-- reading -->\n(.*?)<!-- /reading -->", re.S)
+NO_READING = ("*No reading has been written for this report yet: it is kept from the previous report at the "
+              "same path, between the `reading` markers.*\n")
+
+
+def run(output: str | Path = DEFAULT_REPORT, *, quick: bool = False, only: Sequence[str] | None = None,
+        log: Callable[[str], None] | None = None, command: str | None = None) -> Path:
+    """Run the sections (``only``: a subset of :data:`SECTIONS` keys) and write the report."""
+    log = log or (lambda text: print(text, file=sys.stderr, flush=True))
+    keys = list(SECTIONS) if not only else list(only)
+    unknown = [k for k in keys if k not in SECTIONS]
+    if unknown:
+        raise InvalidInputError(f"bench sections {unknown}: expected some of {list(SECTIONS)}")
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    command = command or shlex.join(["haarvol", "bench", *sys.argv[2:]])
+    load = Load()
+    started = time.perf_counter()
+    sections: list[Section] = []
+    with tempfile.TemporaryDirectory(prefix="haarvol-bench-") as folder:
+        work = Path(folder)
+        volumes = load_volumes(work, quick)
+        ctx = Context(quick, output.parent, work, volumes, log)
+        for key in keys:
+            t0 = time.perf_counter()
+            section = importlib.import_module(f"{__package__}.{SECTIONS[key]}").run(ctx)
+            section.text(f"*Section time: {time.perf_counter() - t0:.0f} s.*", "")
+            print("\n".join([f"## {section.title}", "", *section.lines]), flush=True)
+            sections.append(section)
+    elapsed = time.perf_counter() - started
+    old = output.read_text() if output.is_file() else ""
+    kept = READING.search(old)
+    lines = [
+        "# haarvol benchmarks" + (" (quick run: tiny inputs, for checking the command)" if quick else ""),
+        "",
+        "<!-- reading -->",
+        (kept.group(1) if kept else NO_READING).rstrip("\n"),
+        "<!-- /reading -->",
+        "",
+        "Every comparison below was measured side by side in this one run. A ratio column "
+        "`<column> ÷ <row>` divides each row's figure by that of the row named (the baseline, same table).",
+        "",
+        *machine_lines(command),
+        load.line(elapsed),
+        f"- Total run time: {elapsed:.0f} s",
+        "",
+        "## Volumes",
+        "",
+        *[f"- **{v.name}**: {v.description}." for v in volumes],
+        "",
+    ]
+    for section in sections:
+        lines += [f"## {section.title}", "", *section.lines]
+    atomic_write_text(output, "\n".join(lines).rstrip("\n") + "\n")
+    log(f"wrote {output} and {sum(len(s.plots) for s in sections)} plots beside it ({elapsed:.0f} s)")
+    return output

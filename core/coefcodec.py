@@ -1,0 +1,262 @@
+"""The ``haarvol-coef`` chunk codec: context-adaptive range coding of coefficients.
+
+Each chunk is coded on its own (region-of-interest reading fetches arbitrary chunks):
+a causal predictor chosen per chunk (none, a median edge detector in one axis plane, or
+the previous voxel along one axis), then every residual's bit length in an adaptive
+unary code whose probabilities depend on the magnitudes of its already-coded 3-D
+neighbours, its mantissa and its sign, through a binary range coder (the compiled
+:mod:`haarvol._coder`). Integers of every width code exactly; float coefficients (the
+``average`` mode) and chunks that would grow are stored by a fallback inside the same
+codec. With ``predict`` the detail arrays hold residuals of a cross-level prediction
+(:func:`prediction`) instead of the details. ``docs/FORMAT.md`` ("The haarvol-coef codec")
+specifies the bytes.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+
+from . import _coder_ref
+from .errors import FormatError, InvalidInputError, MissingDependencyError
+
+try:  # the compiled coder; without it stores of this codec are read by the slow reference decoder
+    from . import _coder
+except ImportError:  # pragma: no cover - exercised where no compiler was available
+    _coder = None
+
+__all__ = ["CODEC_NAME", "CoefCodec", "encode_chunk", "decode_chunk", "prediction", "predicts"]
+
+CODEC_NAME = "haarvol-coef"
+CHUNK_VERSION = 1
+# the chunk's second byte: how its payload is stored
+METHOD_CODED, METHOD_RAW, METHOD_BLOSC = 0, 1, 2
+_PREDICTORS = 7
+
+
+@dataclass(frozen=True)
+class CoefCodec:
+    """The ``haarvol-coef`` codec's parameters: the two adaptation rates of every
+    probability (each bin's estimate is the mean of one moving ``1/2**rate_fast`` and one
+    ``1/2**rate_slow`` of the way to each coded bit). (5, 8) measured best of
+    (3..6, 6..8) on the Colin27 MRI (``docs/BENCHMARKS.md``, section 7). Detail coefficients
+    are coded signed (``zigzag`` is false: the map would only hide their sign from the
+    sign contexts). ``predict``: the detail arrays of a lossless-mode store hold
+    ``detail - P`` (:func:`prediction`), which the reader adds back; stores written before
+    the field existed read as ``predict=False``."""
+
+    rate_fast: int = 5
+    rate_slow: int = 8
+    predict: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("rate_fast", "rate_slow"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 15:
+                raise InvalidInputError(f"codec {name} {value!r} is not an integer in 1..15")
+        if not isinstance(self.predict, bool):
+            raise InvalidInputError(f"codec predict {self.predict!r} is not true or false")
+
+    @property
+    def zigzag(self) -> bool:
+        return False
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": CODEC_NAME, "rate_fast": self.rate_fast, "rate_slow": self.rate_slow,
+                "predict": self.predict}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> CoefCodec:
+        if not isinstance(data, dict) or data.get("name") != CODEC_NAME:
+            raise FormatError(f"codec {data!r}: expected name {CODEC_NAME!r}")
+        try:  # no "predict" key: a store written before prediction existed
+            return cls(**{k: data[k] for k in ("rate_fast", "rate_slow") if k in data},
+                       predict=data.get("predict", False))
+        except InvalidInputError as exc:
+            raise FormatError(f"codec {data!r}: {exc}") from None
+
+    def zarr_serializer(self) -> Any:
+        return _zarr_codec_class()(rate_fast=self.rate_fast, rate_slow=self.rate_slow)
+
+    def zarr_compressors(self, itemsize: int) -> list[Any]:
+        """After the serializer: only the checksum (the serializer compresses)."""
+        from zarr.codecs import Crc32cCodec
+
+        return [Crc32cCodec()]
+
+
+def predicts(codec: Any, mode: str) -> bool:
+    """Whether a store of ``codec`` in ``mode`` holds prediction residuals: only integer
+    details are predicted (the ``average`` mode's float64 details never are, whatever
+    ``predict`` says: a float sum would not undo exactly)."""
+    return isinstance(codec, CoefCodec) and codec.predict and mode == "lossless"
+
+
+def prediction(approx: np.ndarray, approx_lo: Sequence[int], key: str, lo: Sequence[int], shape: Sequence[int],
+               share: int, extent: Sequence[int], dtype: np.dtype) -> np.ndarray:
+    """The cross-level prediction ``P`` of subband ``key`` at the level's spatial box
+    ``[lo, lo + shape)``, from ``approx``: the level's approximation over
+    ``[approx_lo, approx_lo + approx.shape[:3])`` (work-domain integers, channels last).
+
+    For each 'd' axis in turn (z, y, x), with the neighbours of ``i`` clamped into its
+    brick share (``[j * share, min((j + 1) * share, extent))``, ``j = i // share``) so that
+    ``P`` depends on the brick's own approximation only: ``l = X[i-1] - X[i]``,
+    ``r = X[i] - X[i+1]``, ``X[i] <- sign(l) * min(|l + r|, 4 * min(|l|, |r|))`` where ``l``
+    and ``r`` have the same non-zero sign, else 0 (4 times the Haar detail of the linear
+    interpolation, slope-limited as in the monotonised central limiter: no prediction at
+    an extremum, noise or a brick share's edge). ``P = (X + 2**(2n-1)) >> 2n`` for ``n``
+    'd' axes, all in 64-bit two's complement that wraps, then wrapped to ``dtype``.
+    Neighbours outside ``approx`` are clamped into it (the caller crops what they reach).
+    """
+    pred = approx.astype(np.int64)
+    n = 0
+    for axis, letter in enumerate(key):
+        wanted = np.arange(lo[axis], lo[axis] + shape[axis])
+        centre = pred.take(wanted - approx_lo[axis], axis=axis)
+        if letter == "a":
+            pred = centre
+            continue
+        n += 1
+        first = wanted // share * share
+        last = np.minimum(first + share, extent[axis]) - 1
+        top = approx.shape[axis] - 1
+        left = pred.take(np.clip(np.maximum(wanted - 1, first) - approx_lo[axis], 0, top), axis=axis) - centre
+        right = centre - pred.take(np.clip(np.minimum(wanted + 1, last) - approx_lo[axis], 0, top), axis=axis)
+        sign = np.sign(left)
+        limited = np.minimum(np.abs(left + right), 4 * np.minimum(np.abs(left), np.abs(right)))
+        pred = np.where((sign == np.sign(right)) & (sign != 0), sign * limited, 0)
+    pred += np.int64(1 << (2 * n - 1))
+    pred >>= 2 * n
+    return pred.astype(dtype)
+
+
+def _require_coder() -> Any:
+    if _coder is None:
+        raise MissingDependencyError(f"writing {CODEC_NAME} chunks needs the compiled extension haarvol._coder; "
+                                     "reinstall haarvol where a C compiler is available")
+    return _coder
+
+
+def _as_3d(shape: tuple[int, ...]) -> tuple[int, int, int]:
+    """A chunk's ``(z, y, x[, c])`` shape as the coder's ``(nz, ny, nx)``: channels are
+    interleaved along x (one channel per chunk in haarvol stores)."""
+    dims = (1,) * (3 - len(shape)) + tuple(shape)
+    return dims[0], dims[1], math.prod(dims[2:])
+
+
+def _blosc() -> Any:
+    import numcodecs
+
+    return numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
+
+
+def encode_chunk(chunk: np.ndarray, codec: CoefCodec = CoefCodec()) -> bytes:
+    """The coded bytes of a whole chunk (without the crc32c the store appends)."""
+    data = np.ascontiguousarray(chunk, dtype=chunk.dtype.newbyteorder("="))
+    if data.size == 0:
+        raise InvalidInputError("an empty chunk cannot be coded")
+    raw = data.astype(data.dtype.newbyteorder("<"), copy=False).tobytes()
+    if data.dtype.kind == "f":
+        return bytes([CHUNK_VERSION, METHOD_BLOSC]) + _blosc().encode(raw)
+    if data.dtype.kind not in "iu":
+        raise InvalidInputError(f"{CODEC_NAME} codes integer or float chunks, not {data.dtype}")
+    predictor, coded = _require_coder().encode(data, _as_3d(data.shape), data.dtype.itemsize,
+                                               data.dtype.kind == "i", codec.rate_fast, codec.rate_slow)
+    if len(coded) + 1 >= len(raw):  # incompressible (e.g. full-range noise): stored as it is
+        return bytes([CHUNK_VERSION, METHOD_RAW]) + raw
+    return bytes([CHUNK_VERSION, METHOD_CODED, predictor]) + coded
+
+
+def decode_chunk(body: bytes, shape: tuple[int, ...], dtype: np.dtype, where: str,
+                 codec: CoefCodec = CoefCodec()) -> np.ndarray:
+    """The chunk of ``shape`` and ``dtype`` coded in ``body``; a :class:`FormatError`
+    naming ``where`` for any malformed byte string, never a crash or a wrong size."""
+    dtype = np.dtype(dtype).newbyteorder("=")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if len(body) < 2 or body[0] != CHUNK_VERSION:
+        found = body[0] if body else "nothing"
+        raise FormatError(f"{where}: {CODEC_NAME} chunk header: expected version {CHUNK_VERSION}, found {found}")
+    method = body[1]
+    if method == METHOD_RAW or method == METHOD_BLOSC:
+        payload = body[2:]
+        if method == METHOD_BLOSC:
+            try:
+                payload = _blosc().decode(payload)
+            except Exception as exc:  # blosc raises RuntimeError/ValueError variants
+                raise FormatError(f"{where}: cannot decompress the chunk's Blosc payload: {exc}") from None
+        if len(payload) != nbytes:
+            raise FormatError(f"{where}: chunk payload is {len(payload)} bytes, expected {nbytes} "
+                              f"({list(shape)} x {dtype})")
+        return np.frombuffer(payload, dtype.newbyteorder("<")).reshape(shape).astype(dtype)
+    if method != METHOD_CODED:
+        raise FormatError(f"{where}: {CODEC_NAME} chunk header: unknown method {method} (expected 0, 1 or 2)")
+    if dtype.kind not in "iu":
+        raise FormatError(f"{where}: a range-coded chunk cannot hold {dtype}")
+    if len(body) < 3 or body[2] >= _PREDICTORS:
+        found = body[2] if len(body) > 2 else "nothing"
+        raise FormatError(f"{where}: {CODEC_NAME} chunk header: predictor expected in 0..{_PREDICTORS - 1}, "
+                          f"found {found}")
+    out = np.empty(shape, dtype)
+    try:
+        (_coder_ref if _coder is None else _coder).decode(memoryview(body)[3:], out, _as_3d(tuple(shape)),
+                                                          dtype.itemsize, dtype.kind == "i", body[2],
+                                                          codec.rate_fast, codec.rate_slow)
+    except ValueError as exc:
+        raise FormatError(f"{where}: corrupt {CODEC_NAME} chunk: {exc}") from None
+    return out
+
+
+@functools.cache
+def _zarr_codec_class() -> type:
+    """The zarr v3 array -> bytes codec, registered with zarr-python under
+    :data:`CODEC_NAME` (also reachable through the ``zarr.codecs`` entry point)."""
+    try:
+        from zarr.abc.codec import ArrayBytesCodec
+        from zarr.registry import register_codec
+    except ImportError:
+        raise MissingDependencyError(f"writing {CODEC_NAME} stores needs zarr; pip install haarvol[io]") from None
+
+    @dataclass(frozen=True)
+    class CoefZarrCodec(ArrayBytesCodec):
+        """``haarvol-coef`` inside zarr-python: chunk arrays <-> :func:`encode_chunk` bytes."""
+
+        is_fixed_size = False
+        rate_fast: int = 5
+        rate_slow: int = 8
+
+        @classmethod
+        def from_dict(cls, data: dict[str, Any]) -> CoefZarrCodec:
+            config = data.get("configuration") or {}
+            codec = CoefCodec(**{k: config[k] for k in ("rate_fast", "rate_slow") if k in config})
+            return cls(rate_fast=codec.rate_fast, rate_slow=codec.rate_slow)
+
+        def to_dict(self) -> dict[str, Any]:
+            return {"name": CODEC_NAME, "configuration": {"rate_fast": self.rate_fast, "rate_slow": self.rate_slow}}
+
+        async def _decode_single(self, chunk_bytes: Any, chunk_spec: Any) -> Any:
+            dtype = chunk_spec.dtype.to_native_dtype()
+            data = decode_chunk(chunk_bytes.to_bytes(), tuple(chunk_spec.shape), dtype, "zarr chunk",
+                                CoefCodec(self.rate_fast, self.rate_slow))
+            return chunk_spec.prototype.nd_buffer.from_ndarray_like(data)
+
+        async def _encode_single(self, chunk_array: Any, chunk_spec: Any) -> Any:
+            coded = encode_chunk(np.asarray(chunk_array.as_ndarray_like()), CoefCodec(self.rate_fast, self.rate_slow))
+            return chunk_spec.prototype.buffer.from_bytes(coded)
+
+        def compute_encoded_size(self, input_byte_length: int, chunk_spec: Any) -> int:
+            raise NotImplementedError  # variable-size output, like every compressor
+
+    CoefZarrCodec.__module__ = __name__
+    register_codec(CODEC_NAME, CoefZarrCodec)
+    return CoefZarrCodec
+
+
+def __getattr__(name: str) -> Any:
+    # zarr is imported only when the codec class is asked for (PEP 562)
+    if name == "CoefZarrCodec":
+        return _zarr_codec_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

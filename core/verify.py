@@ -1,0 +1,147 @@
+"""``haarvol verify``: check a store end to end and say what is damaged.
+
+Every array's ``zarr.json`` is checked against the group metadata, every chunk is
+fetched, checksummed and decoded (through the reader's own decoding, one chunk at a
+time, so memory stays at one chunk whatever the store's size), and ``level_info`` is
+checked against the plan and against the bytes actually stored per level.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from .errors import FormatError, HaarvolError
+from .plan import subband_keys
+from .store import ChunkReader, StoreMeta, _decode_chunk, array_path, open_byte_store, read_group_meta
+
+__all__ = ["Problem", "VerifyReport", "verify"]
+
+
+@dataclass(frozen=True)
+class Problem:
+    """One defect: the key (``zarr.json``, ``levels/2/dad/c/0/0/0``, ...) and what is wrong."""
+
+    key: str
+    what: str
+
+
+@dataclass(frozen=True)
+class VerifyReport:
+    """What :func:`verify` found. ``status``: ``ok``, ``damaged`` (any problem) or
+    ``incomplete`` (no problem, but the store says its encode did not finish)."""
+
+    url: str
+    complete: bool
+    problems: tuple[Problem, ...]
+    arrays_checked: int = 0
+    chunks_expected: int = 0
+    chunks_checked: int = 0   # present, checksum and decoded size verified
+    chunks_missing: int = 0   # damage in a complete store, expected in an incomplete one
+    bytes_checked: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.complete and not self.problems
+
+    @property
+    def status(self) -> str:
+        return "damaged" if self.problems else ("ok" if self.complete else "incomplete")
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["problems"] = [asdict(p) for p in self.problems]
+        out.update(ok=self.ok, status=self.status)
+        return out
+
+
+def verify(url: str, *, retries: int = 3, timeout: float = 10.0) -> VerifyReport:
+    """Check the store at ``url`` (a folder or a URL); never raises for a damaged store."""
+    try:
+        store = open_byte_store(url, retries=retries, timeout=timeout)
+    except HaarvolError as exc:
+        return VerifyReport(str(url), False, (Problem("", str(exc)),))
+    try:
+        meta = read_group_meta(store)
+    except HaarvolError as exc:
+        return VerifyReport(store.url, False, (Problem("zarr.json", str(exc)),))
+    reader = ChunkReader(store, meta, cache_bytes=0)
+    problems: list[Problem] = []
+    counts = {"arrays_checked": 0, "chunks_expected": 0, "chunks_checked": 0, "chunks_missing": 0,
+              "bytes_checked": 0}
+    # stored chunk bytes per level_info level; None where damage (already reported) hides the count
+    level_bytes: dict[int, int | None] = {}
+    arrays = [(meta.levels, None)] + [(k, key) for k in range(meta.levels, 0, -1) for key in subband_keys(3)]
+    for level, key in arrays:
+        info_level = level if key is None else level - 1  # level_info counts level k+1's subbands at k
+        stored = _check_array(reader, meta, level, key, problems, counts)
+        before = level_bytes.get(info_level, 0)
+        level_bytes[info_level] = None if stored is None or before is None else before + stored
+    if meta.complete:
+        _check_level_info(meta, level_bytes, problems)
+    return VerifyReport(store.url, meta.complete, tuple(problems), **counts)
+
+
+def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | None, problems: list[Problem],
+                 counts: dict[str, int]) -> int | None:
+    """Check one array's metadata and chunks; the bytes its chunks hold, None if damaged."""
+    path = array_path(level, key)
+    try:
+        info = reader.array_meta(path)  # parsed, checked, compared with the group's chunks, shape, dtype
+        _check_codecs(reader, meta, key, path)
+    except HaarvolError as exc:
+        problems.append(Problem(f"{path}/zarr.json", str(exc)))
+        return None
+    counts["arrays_checked"] += 1
+    stored: int | None = 0
+    grid = [range(-(-n // c)) for n, c in zip(info["shape"], info["chunks"])]
+    for index in itertools.product(*grid):
+        chunk_key = f"{path}/c/" + "/".join(str(i) for i in index)
+        where = f"{reader.store.url}/{chunk_key}"
+        counts["chunks_expected"] += 1
+        try:
+            found = reader.store.get_checked(chunk_key, lambda raw, where=where: _decode_chunk(raw, info, where))
+        except HaarvolError as exc:
+            problems.append(Problem(chunk_key, str(exc)))
+            stored = None
+            continue
+        if found is None:
+            counts["chunks_missing"] += 1
+            if meta.complete:
+                problems.append(Problem(chunk_key, f"{where}: chunk missing from a complete store"))
+                stored = None
+            continue
+        counts["chunks_checked"] += 1
+        counts["bytes_checked"] += len(found[0])
+        stored = None if stored is None else stored + len(found[0])
+    return stored
+
+
+def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: str) -> None:
+    """The array's codecs are those the group's codec writes (shape, data type and zigzag
+    flag are checked by the reader itself). The ``bytes`` serializer is left to the
+    reader ("auto"; zarr writes it without ``endian`` for one-byte types)."""
+    raw = reader.store.get(f"{path}/zarr.json")
+    codecs = json.loads(raw)["codecs"] if raw is not None else [None]
+    serializer = meta.codec.zarr_serializer()
+    expected = [c.to_dict() for c in meta.codec.zarr_compressors(meta.stored_dtype(key).itemsize)]
+    found = codecs[1:]
+    if serializer != "auto":
+        expected, found = [serializer.to_dict()] + expected, codecs
+    if found != expected:
+        raise FormatError(f"{reader.store.url}/{path}/zarr.json: field codecs: the group's codec writes "
+                          f"{expected!r}, found {found!r}")
+
+
+def _check_level_info(meta: StoreMeta, level_bytes: dict[int, int | None], problems: list[Problem]) -> None:
+    # the order L..0 is checked when the metadata is parsed; shapes and bytes here
+    for info in meta.level_info:
+        field = f"field level_info: level {info.level}"
+        if tuple(info.shape) != tuple(meta.plan.approx_shape(info.level)):
+            problems.append(Problem("zarr.json", f"{field}: shape {list(info.shape)}, the plan gives "
+                                                 f"{list(meta.plan.approx_shape(info.level))}"))
+        if level_bytes.get(info.level) is not None and info.stored_bytes != level_bytes[info.level]:
+            problems.append(Problem("zarr.json", f"{field}: stored_bytes {info.stored_bytes}, the store holds "
+                                                 f"{level_bytes[info.level]} bytes of chunks"))
