@@ -10,11 +10,15 @@ from __future__ import annotations
 
 import itertools
 import json
+import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import numpy as np
+
 from .errors import FormatError, HaarvolError
 from .plan import subband_keys
+from .quantize import EXCEPTIONS_PATH, read_exceptions
 from .store import ChunkReader, StoreMeta, _decode_chunk, array_path, open_byte_store, read_group_meta
 
 __all__ = ["Problem", "VerifyReport", "verify"]
@@ -81,6 +85,7 @@ def verify(url: str, *, retries: int = 3, timeout: float = 10.0) -> VerifyReport
         level_bytes[info_level] = None if stored is None or before is None else before + stored
     if meta.complete:
         _check_level_info(meta, level_bytes, problems)
+        _check_exceptions(reader, meta, problems, counts)
     return VerifyReport(store.url, meta.complete, tuple(problems), **counts)
 
 
@@ -133,6 +138,24 @@ def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: s
     if found != expected:
         raise FormatError(f"{reader.store.url}/{path}/zarr.json: field codecs: the group's codec writes "
                           f"{expected!r}, found {found!r}")
+
+
+def _check_exceptions(reader: ChunkReader, meta: StoreMeta, problems: list[Problem], counts: dict[str, int]) -> None:
+    """A lossy store's exactly stored voxels: present, checksummed, decodable, in order."""
+    count = 0 if meta.quantizer is None else meta.quantizer.exceptions
+    if not count:
+        return
+    before = reader.stats.chunks_read
+    try:
+        positions, _ = read_exceptions(reader, count)
+    except HaarvolError as exc:
+        problems.append(Problem(EXCEPTIONS_PATH, str(exc)))
+        return
+    counts["chunks_checked"] += reader.stats.chunks_read - before
+    voxels = math.prod(meta.shape)
+    if positions.size and (np.any(positions[1:] <= positions[:-1]) or int(positions[-1]) >= voxels):
+        problems.append(Problem(EXCEPTIONS_PATH, f"{reader.store.url}/{EXCEPTIONS_PATH}: positions are not "
+                                                 f"increasing voxel indices below {voxels}"))
 
 
 def _check_level_info(meta: StoreMeta, level_bytes: dict[int, int | None], problems: list[Problem]) -> None:

@@ -210,3 +210,23 @@ def test_verify_memory_is_one_chunk_at_a_time(phantom_store) -> None:
     assert peak < 1 << 20 < decoded, (peak, decoded)
     print(f"\nverify: {report.chunks_checked} chunks, {report.bytes_checked} bytes stored, {decoded} bytes of "
           f"decoded details; tracemalloc peak {peak} bytes")
+
+
+def test_a_lossy_stores_exceptions_are_verified(tmp_path) -> None:
+    """The exactly stored voxels of a lossy store (NaN payloads here) are checked like chunks."""
+    data = np.random.default_rng(5).normal(0, 10, (12, 14, 10)).astype(np.float32)
+    data.reshape(-1).view(np.uint32)[[5, 100, 1000]] = 0x7FC0_1234
+    np.save(tmp_path / "f.npy", data)
+    path = tmp_path / "lossy.zarr"
+    haarvol.encode(tmp_path / "f.npy", path, levels=1, max_error=0.1)
+    report = haarvol.verify(str(path))
+    assert report.ok, report.problems
+    exception_chunks = sorted((path / "exceptions" / "c").rglob("*"))
+    chunk = next(p for p in exception_chunks if p.is_file())
+    raw = bytearray(chunk.read_bytes())
+    raw[len(raw) // 2] ^= 0x10
+    chunk.write_bytes(bytes(raw))
+    problem = only_problem(haarvol.verify(str(path)))
+    assert problem.key == "exceptions" and "exceptions/c/0/0" in problem.what
+    chunk.unlink()
+    assert "missing" in only_problem(haarvol.verify(str(path))).what
