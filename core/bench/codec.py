@@ -21,6 +21,7 @@ import numpy as np
 from ..coefcodec import CoefCodec, encode_chunk
 from ..store import StoreCodec, _check_array_meta, _decode_chunk
 from .rate import STORE_CODECS, coef_label, slices_coded, whole_coded
+from .data import save_source
 from .report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
 
 __all__ = ["run", "speed_rows", "DEVELOPMENT"]
@@ -60,18 +61,10 @@ def _emri_small() -> Path:
 # real scans of the full run besides the bench volumes: (name, slug, locate, note); mricron-data's
 # ch2.nii.gz holds the same voxels as Colin27, its inia19 macaque T1 is float32 with non-integer values
 REAL_SAMPLES: list[tuple[str, str, Callable[[], Path], str]] = [
-    ("ch2better T1 MRI 0.5 mm", "ch2better", lambda: MRICRON / "ch2better.nii.gz", "uint8, apt mricron-data"),
-    ("nibabel anatomical.nii", "anatomical", _nibabel_anatomical, "int16 MRI, nibabel's test data"),
-    ("pydicom emri_small.dcm", "emri", _emri_small, "uint16 12-bit MR, pydicom-data"),
+    ("ch2better T1 MRI 0.5 mm", "ch2better", lambda: MRICRON / "ch2better.nii.gz", "apt package mricron-data"),
+    ("nibabel anatomical.nii", "anatomical", _nibabel_anatomical, "nibabel's test data, an MRI"),
+    ("pydicom emri_small.dcm", "emri", _emri_small, "pydicom-data's 12-bit MR"),
 ]
-
-
-def _volume(ctx: Context, name: str, slug: str, data: np.ndarray, description: str) -> Volume:
-    """A sample as a bench :class:`Volume` (its ``.npy`` in the work folder), so that
-    :meth:`Context.store` encodes it once for every section."""
-    path = ctx.work / f"{slug}.npy"
-    np.save(path, data)
-    return Volume(name, slug, str(path), data, description)
 
 
 def samples(ctx: Context) -> tuple[list[Volume], list[str]]:
@@ -81,8 +74,9 @@ def samples(ctx: Context) -> tuple[list[Volume], list[str]]:
     from ..phantom import shepp_logan
 
     edge = 64 if ctx.quick else 256
-    found = [*ctx.volumes, _volume(ctx, f"CT phantom {edge}³ + noise", f"noisy{edge}",
-                                   shepp_logan((edge,) * 3, noise_hu=10.0), "int16, Gaussian noise sigma 10 HU")]
+    noisy = Volume(f"CT phantom {edge}³ + noise", f"noisy{edge}", "", shepp_logan((edge,) * 3, noise_hu=10.0),
+                   f"`haarvol.phantom.shepp_logan` with Gaussian noise sigma 10 HU, {edge}³ int16")
+    found = [*ctx.volumes, save_source(ctx.work, noisy)]
     missing = []
     for name, slug, locate, note in [] if ctx.quick else REAL_SAMPLES:
         try:
@@ -93,7 +87,8 @@ def samples(ctx: Context) -> tuple[list[Volume], list[str]]:
         if not path.is_file():
             missing.append(f"{name}: not found here ({path})")
             continue
-        found.append(_volume(ctx, name, slug, np.ascontiguousarray(open_volume(str(path))[...]), note))
+        data = np.ascontiguousarray(open_volume(str(path))[...])
+        found.append(save_source(ctx.work, Volume(name, slug, "", data, f"`{path}`: {note}")))
     return found, missing
 
 
@@ -253,6 +248,10 @@ def run(ctx: Context) -> Section:
         "")
     codecs = optional("imagecodecs")
     volumes, missing = samples(ctx)
+    section.text("Samples besides the two volumes above:", "",
+                 *[f"- **{v.name}**: {v.description}." for v in volumes[len(ctx.volumes):]], "")
+    if missing:
+        section.text("Samples not measured: " + "; ".join(missing) + ".", "")
     sizes: dict[str, dict[str, float]] = {}
     for volume in volumes:
         ctx.log(f"[7] {volume.name}")
@@ -260,8 +259,6 @@ def run(ctx: Context) -> Section:
         sizes[volume.name] = bits
         shape = "×".join(map(str, volume.data.shape))
         section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} levels: lossless size", table)
-    if missing:
-        section.text("Samples not measured: " + "; ".join(missing) + ".", "")
     speeds = []
     for volume in (volumes[0], volumes[len(ctx.volumes)]):   # the MRI and the noisy phantom
         ctx.log(f"[7] speed, {volume.name}")

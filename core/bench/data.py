@@ -15,7 +15,7 @@ from ..io.vol import create_vol
 from ..phantom import AIR_HU, _ELLIPSOIDS, shepp_logan
 from .report import Volume
 
-__all__ = ["SAMPLE", "SAMPLE_VOLS", "load_volumes", "write_ct_vols", "phantom_hu"]
+__all__ = ["SAMPLE", "SAMPLE_VOLS", "load_volumes", "save_source", "write_ct_vols", "phantom_hu"]
 
 MiB = 1 << 20
 SAMPLES = Path(__file__).resolve().parents[2] / "samples" / "data"
@@ -44,11 +44,15 @@ def load_volumes(work: Path, quick: bool) -> list[Volume]:
                f"`phantom:{edge}` (`haarvol.phantom.shepp_logan` through `haarvol.io.open_volume`): "
                f"{edge}³ int16 HU"),
     ]
-    for volume in volumes:
-        path = work / f"{volume.slug}.npy"
-        np.save(path, volume.data)
-        volume.source = str(path)
-    return volumes
+    return [save_source(work, volume) for volume in volumes]
+
+
+def save_source(work: Path, volume: Volume) -> Volume:
+    """Write the volume's voxels to ``work/<slug>.npy`` and make that its ``source``."""
+    path = work / f"{volume.slug}.npy"
+    np.save(path, volume.data)
+    volume.source = str(path)
+    return volume
 
 
 def phantom_hu(n: int, x0: int, x1: int) -> np.ndarray:
