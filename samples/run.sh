@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The main job on the bundled samples, the thesis' pipeline: encode the real Colin27 T1
 # MRI (in the thesis' own VOL format) into a progressive Haar store, then stream it back
-# level by level, coarse first, printing bytes, time and error per level; also the exact
+# level by level, coarse first, printing bytes, time and error per level (and again in the
+# error-bounded lossy mode, every voxel within 2 of the scan); also the exact
 # in-memory round trip of the MRI and of the synthetic CT phantom, and a contact sheet of
 # the levels rendered headless (.venv/contact-sheet-colin27.png), and a Blender scene with
 # the sample refined to full resolution (.venv/colin27.blend: open it with blender).
@@ -20,8 +21,12 @@ fi
 .venv/bin/haarvol transform samples/data/colin27_t1.nii.gz
 .venv/bin/haarvol info samples/data/colin27_t1.vols
 .venv/bin/haarvol encode samples/data/colin27_t1.vols .venv/colin27.zarr --overwrite
+.venv/bin/haarvol verify .venv/colin27.zarr
 .venv/bin/haarvol info .venv/colin27.zarr
 .venv/bin/haarvol stream .venv/colin27.zarr
+# the error-bounded lossy mode: every voxel within 2 of the scan, levels still coarse to fine
+.venv/bin/haarvol encode samples/data/colin27_t1.vols .venv/colin27-lossy.zarr --max-error 2 --overwrite
+.venv/bin/haarvol stream .venv/colin27-lossy.zarr
 .venv/bin/haarvol render .venv/colin27.zarr --all-levels --azimuth 60 --elevation 15 -o .venv/contact-sheet-colin27.png
 echo "contact sheet of the levels: .venv/contact-sheet-colin27.png"
 # Blender (bpy as a module stands in for blender -b): refine the sample to full resolution
