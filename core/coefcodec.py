@@ -46,8 +46,10 @@ class CoefCodec:
     (3..6, 6..8) on the Colin27 MRI (``docs/BENCHMARKS.md``, section 7). Detail coefficients
     are coded signed (``zigzag`` is false: the map would only hide their sign from the
     sign contexts). ``predict``: the detail arrays of a lossless-mode store hold
-    ``detail - P`` (:func:`prediction`), which the reader adds back; stores written before
-    the field existed read as ``predict=False``."""
+    ``detail - P`` (:func:`prediction`), which the reader adds back; it made the stores of
+    Colin27 and ch2better 7% smaller and the noisy CT phantom's 0.3% larger
+    (``docs/FORMAT.md``, "Cross-level prediction"). Stores written before the field
+    existed read as ``predict=False``."""
 
     rate_fast: int = 5
     rate_slow: int = 8
@@ -73,6 +75,9 @@ class CoefCodec:
     def from_dict(cls, data: dict[str, Any]) -> CoefCodec:
         if not isinstance(data, dict) or data.get("name") != CODEC_NAME:
             raise FormatError(f"codec {data!r}: expected name {CODEC_NAME!r}")
+        from .store import refuse_unknown_parameters  # here: haarvol.store imports this module
+
+        refuse_unknown_parameters(data, ("rate_fast", "rate_slow", "predict"))
         try:  # no "predict" key: a store written before prediction existed
             return cls(**{k: data[k] for k in ("rate_fast", "rate_slow") if k in data},
                        predict=data.get("predict", False))
@@ -110,28 +115,56 @@ def prediction(approx: np.ndarray, approx_lo: Sequence[int], key: str, lo: Seque
     interpolation, slope-limited as in the monotonised central limiter: no prediction at
     an extremum, noise or a brick share's edge). ``P = (X + 2**(2n-1)) >> 2n`` for ``n``
     'd' axes, all in 64-bit two's complement that wraps, then wrapped to ``dtype``.
-    Neighbours outside ``approx`` are clamped into it (the caller crops what they reach).
+    Positions with a neighbour outside ``approx`` get 0 (the caller crops what they reach).
     """
-    pred = approx.astype(np.int64)
-    n = 0
+    # approximations of up to 16 bits never leave int32 (|P * 4**m| < 2**22): same values, half the bytes
+    work = np.int32 if approx.dtype.itemsize <= 2 else np.int64
+    crop = tuple(slice(lo[a] - approx_lo[a], lo[a] - approx_lo[a] + shape[a]) if letter == "a" else slice(None)
+                 for a, letter in enumerate(key))
+    pred = approx[crop].astype(work)
     for axis, letter in enumerate(key):
-        wanted = np.arange(lo[axis], lo[axis] + shape[axis])
-        centre = pred.take(wanted - approx_lo[axis], axis=axis)
-        if letter == "a":
-            pred = centre
-            continue
-        n += 1
-        first = wanted // share * share
-        last = np.minimum(first + share, extent[axis]) - 1
-        top = approx.shape[axis] - 1
-        left = pred.take(np.clip(np.maximum(wanted - 1, first) - approx_lo[axis], 0, top), axis=axis) - centre
-        right = centre - pred.take(np.clip(np.minimum(wanted + 1, last) - approx_lo[axis], 0, top), axis=axis)
-        sign = np.sign(left)
-        limited = np.minimum(np.abs(left + right), 4 * np.minimum(np.abs(left), np.abs(right)))
-        pred = np.where((sign == np.sign(right)) & (sign != 0), sign * limited, 0)
-    pred += np.int64(1 << (2 * n - 1))
-    pred >>= 2 * n
+        if letter == "d":
+            pred = _limited_difference(pred, axis, lo[axis] - approx_lo[axis], shape[axis], approx_lo[axis], share,
+                                       extent[axis])
+    m = key.count("d")
+    pred += work(1 << (2 * m - 1))
+    pred >>= 2 * m
     return pred.astype(dtype)
+
+
+def _limited_difference(x: np.ndarray, axis: int, start: int, n: int, origin: int, share: int, extent: int
+                        ) -> np.ndarray:
+    """One axis of :func:`prediction`: the limited ``X[i-1] - X[i+1]`` at local positions
+    ``[start, start + n)`` along ``axis`` (global ``origin + i``); 0 where a neighbour is
+    clamped (a brick share's edge gives ``l = 0`` or ``r = 0``; the edge of ``x`` is the
+    caller's to crop). In place where it can: a level holds millions of coefficients."""
+    out_shape = list(x.shape)
+    out_shape[axis] = n
+    out = np.zeros(out_shape, x.dtype)
+    inner = max(start, 1), min(start + n, x.shape[axis] - 1)  # positions with both neighbours in x
+    if inner[1] > inner[0]:
+        def along(a: int, b: int) -> tuple[slice, ...]:
+            return (slice(None),) * axis + (slice(a, b),)
+
+        before, centre, after = (x[along(inner[0] + d, inner[1] + d)] for d in (-1, 0, 1))
+        left = before - centre
+        right = centre - after
+        total = left + right  # X[i-1] - X[i+1]
+        same = ((left ^ right) >= 0) & (left != 0) & (right != 0)  # one sign, neither 0
+        negative = left < 0
+        np.abs(left, out=left)
+        np.abs(right, out=right)
+        np.minimum(left, right, out=left)
+        left <<= 2  # 4 * min(|l|, |r|), wrapping as a product would
+        np.abs(total, out=total)
+        np.minimum(total, left, out=total)
+        np.negative(total, out=total, where=negative)
+        total *= same
+        out[along(inner[0] - start, inner[1] - start)] = total
+    g = origin + start + np.arange(n)
+    edges = np.flatnonzero((g % share == 0) | (g % share == share - 1) | (g == extent - 1))
+    out[(slice(None),) * axis + (edges,)] = 0
+    return out
 
 
 def _require_coder() -> Any:

@@ -53,6 +53,15 @@ def unzigzag(stored: np.ndarray, detail_dtype: np.dtype) -> np.ndarray:
     return ((stored >> 1).view(detail_dtype)) ^ -(signed & 1)
 
 
+def refuse_unknown_parameters(data: dict[str, Any], known: Sequence[str]) -> None:
+    """A codec parameter this haarvol does not know may change the bit stream (as
+    ``predict`` did): refuse the store rather than read it wrong."""
+    unknown = sorted(set(data) - {"name", *known})
+    if unknown:
+        raise FormatError(f"codec {data!r}: field(s) {', '.join(unknown)} unknown to this haarvol (it knows "
+                          f"{', '.join(known)}); the store was written by a newer version: upgrade haarvol")
+
+
 @dataclass(frozen=True)
 class StoreCodec:
     """How chunks are compressed: Blosc (zstd, byte shuffle) then a crc32c checksum.
@@ -83,7 +92,9 @@ class StoreCodec:
     def from_dict(cls, data: dict[str, Any]) -> StoreCodec:
         if not isinstance(data, dict) or data.get("name") != "blosc+crc32c":
             raise FormatError(f"codec {data!r}: expected name 'blosc+crc32c'")
-        fields = {k: data[k] for k in ("cname", "clevel", "shuffle", "zigzag") if k in data}
+        known = ("cname", "clevel", "shuffle", "zigzag")
+        refuse_unknown_parameters(data, known)
+        fields = {k: data[k] for k in known if k in data}
         try:
             return cls(**fields)
         except (TypeError, InvalidInputError) as exc:

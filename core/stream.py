@@ -173,7 +173,8 @@ class Refinement:
         for level in range(meta.levels + 1):
             self._boxes.append(box_at_level(lo, hi, level, store.level_shape(level)[:3]))
         self._predict = predicts(meta.codec, meta.mode)
-        self._held = self._working_boxes() if self._predict else self._boxes
+        # the approximation held at each level, and the details needed (more when predicting)
+        self._held, self._needed = self._working_boxes() if self._predict else (self._boxes, self._boxes)
         self._started = time.perf_counter()
         self._fetched0 = store.reader.stats.bytes_fetched
         self._chunks0 = store.reader.stats.chunks_read
@@ -188,22 +189,33 @@ class Refinement:
     def done(self) -> bool:
         return self._finished
 
-    def _working_boxes(self) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
-        """The blocks held when the store predicts details: a detail's prediction reads the
-        approximation one voxel either side (inside its brick share), so each level's block
-        is the next finer one's halved plus one voxel around (clipped to the level), and
-        only its outer voxel ring is reconstructed wrong, outside what the finer level needs."""
-        work = list(self._boxes)
+    def _working_boxes(self) -> tuple[list, list]:
+        """The blocks held, and the detail boxes needed, when the store predicts: the details
+        are needed over the next finer block halved, and the prediction of a detail reads the
+        approximation one voxel either side inside its brick share, so the approximation is
+        held one voxel further where an end of the detail range is not a share's edge (the
+        block never leaves the region's bricks); only that outer voxel is then
+        reconstructed wrong, outside what the finer level needs."""
+        held, needed = list(self._boxes), list(self._boxes)
         for level in range(self.request.level + 1, self.store.meta.levels + 1):
-            shape = self.store.level_shape(level)[:3]
-            lo, hi = work[level - 1]
-            work[level] = (tuple(max(0, a // 2 - 1) for a in lo),
-                           tuple(min(n, -(-b // 2) + 1) for b, n in zip(hi, shape)))
-        return work
+            share = self.store.meta.brick >> level
+            shape, parent = self.store.level_shape(level)[:3], self.store.level_shape(level - 1)[:3]
+            lo, hi = held[level - 1]
+            lo, hi = tuple(a // 2 for a in lo), tuple(-(-b // 2) for b in hi)
+            needed[level] = lo, hi
+            box = [], []
+            for a, b, n, p in zip(lo, hi, shape, parent):
+                c = min(b, p // 2)  # the detail range along this axis is [a, c)
+                box[0].append(a - 1 if c > a and a % share else a)
+                box[1].append(max(b, c + 1) if c > a and c % share and c < n else b)
+            held[level] = tuple(box[0]), tuple(box[1])
+        return held, needed
 
-    def _box_parts(self, level: int, key: str | None) -> tuple[tuple[int, ...], tuple[int, ...]]:
-        """The box of an array (approx at ``level``, or a subband of ``level``) the block needs."""
-        lo, hi = self._held[level]
+    def _box_parts(self, level: int, key: str | None, boxes: list | None = None
+                   ) -> tuple[tuple[int, ...], tuple[int, ...]]:
+        """The box of an array (approx at ``level``, or a subband of ``level``) of the block
+        held (or of ``boxes``) at that level."""
+        lo, hi = (self._held if boxes is None else boxes)[level]
         if key is None:
             return lo, hi
         parent = self.store.level_shape(level - 1)[:3]
@@ -223,7 +235,7 @@ class Refinement:
             units += len(reader.chunk_indices(meta.levels, None, lo, hi))
         for level in range(meta.levels, self.request.level, -1):
             for key in subband_keys(3):
-                for lo, hi in self._channel_boxes(*self._box_parts(level, key)):
+                for lo, hi in self._channel_boxes(*self._box_parts(level, key, self._needed)):
                     units += len(reader.chunk_indices(level, key, lo, hi))
             units += len(self._slabs(level))
         return units
@@ -238,10 +250,12 @@ class Refinement:
         return [(s, min(s + step, z1)) for s in range(z0, z1, step)]
 
     def _fetch(self, level: int, key: str | None) -> Iterator[None]:
-        """Yield after each chunk fetched; return the assembled box."""
+        """Yield after each chunk fetched; return the assembled box (of the held block;
+        details outside the needed box are 0)."""
         reader = self.store.reader
         parts = []
-        for lo, hi in self._channel_boxes(*self._box_parts(level, key)):
+        boxes = self._held if key is None else self._needed
+        for lo, hi in self._channel_boxes(*self._box_parts(level, key, boxes)):
             steps = reader.read_box_steps(level, key, lo, hi)
             while True:
                 try:
@@ -251,7 +265,13 @@ class Refinement:
                     break
                 self._done_units += 1
                 yield None
-        return parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+        data = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
+        if boxes is self._held:
+            return data
+        (lo, hi), (need_lo, _) = self._box_parts(level, key), self._box_parts(level, key, boxes)
+        held = np.zeros(tuple(b - a for a, b in zip(lo, hi)) + data.shape[3:], data.dtype)
+        held[tuple(slice(n - a, n - a + m) for n, a, m in zip(need_lo, lo, data.shape))] = data
+        return held
 
     def _result(self, level: int, block: np.ndarray) -> LevelResult:
         stats = self.store.reader.stats

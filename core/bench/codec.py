@@ -201,6 +201,38 @@ def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
     return table
 
 
+def _level_seconds(path: Path) -> dict[int, float]:
+    """Seconds per level of one cold full read (fetch, decode, prediction, inverse)."""
+    import haarvol
+
+    store = haarvol.open(str(path), cache_bytes=0)
+    out, previous = {}, 0.0
+    for result in store.refine(store.request(0)):
+        out[result.level] = result.seconds - previous
+        previous = result.seconds
+    return out
+
+
+def prediction_read_rows(ctx: Context, volume: Volume, repeats: int) -> Table | None:
+    """Read time per level of the ``haarvol-coef`` store with and without the cross-level
+    prediction (the reader adds it back before each inverse cycle); None if it does not predict."""
+    plain = _without_prediction()
+    if not plain:
+        return None
+    (plain_label, plain_codec), (label, codec) = plain[0], _coef_codec()
+    runs = {name: [_level_seconds(ctx.store(volume, c)) for _ in range(repeats)]
+            for name, c in ((plain_label, plain_codec), (label, codec))}
+    best = {name: {level: min(run[level] for run in r) for level in r[0]} for name, r in runs.items()}
+    levels = sorted(best[label], reverse=True)
+    columns = [f"level {level}, ms" for level in levels]
+    table = Table(["store", *columns])
+    for name in (plain_label, label):
+        table.add(name, *(1e3 * best[name][level] for level in levels))
+    for column in columns:
+        table.ratio(column, plain_label)
+    return table
+
+
 def findings(sizes: dict[str, dict[str, float]], speed: Table, name: str) -> list[str]:
     """The section's summary sentences, computed from its own figures."""
     label, _ = _coef_codec()
@@ -258,7 +290,7 @@ def run(ctx: Context) -> Section:
         table, bits, levels = size_table(ctx, volume, codecs)
         sizes[volume.name] = bits
         shape = "×".join(map(str, volume.data.shape))
-        section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} levels: lossless size", table)
+        section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} level{'s' * (levels != 1)}: lossless size", table)
     speeds = []
     for volume in (volumes[0], volumes[len(ctx.volumes)]):   # the MRI and the noisy phantom
         ctx.log(f"[7] speed, {volume.name}")
@@ -275,6 +307,11 @@ def run(ctx: Context) -> Section:
         "")
     for name, table in speeds:
         section.table(f"{name} — decode and encode speed", table)
+    reads = prediction_read_rows(ctx, volumes[0], 1 if ctx.quick else 3)
+    if reads is not None:
+        section.text("What the prediction costs the reader: seconds per level of a cold full read of the local "
+                     f"store (fetch, decode, prediction, inverse; best of {1 if ctx.quick else 3}, wall clock).", "")
+        section.table(f"{volumes[0].name} — read time per level, with and without the prediction", reads)
 
     def draw(axes: list[Any]) -> None:
         ax = axes[0]

@@ -5,7 +5,7 @@ of :data:`~haarvol.bench.rate.STORE_CODECS` (the compression ratio counts every 
 the store, metadata included; decoding is the progressive read of level 0), SZ3 in
 absolute-error mode and ZFP in fixed-accuracy mode with tolerance ``E`` (both from
 ``imagecodecs``, on float32; integer volumes are cast). Every codec's actual maximum
-error is measured on every voxel. Single-threaded, one run each.
+error is measured on every voxel. One run each, wall time.
 """
 
 from __future__ import annotations
@@ -138,8 +138,8 @@ def run(ctx: Context) -> Section:
         "`haarvol.encode(..., max_error=E)` in each store codec against SZ3 (absolute error bound) and ZFP "
         "(fixed accuracy, tolerance E), both from `imagecodecs` on a float32 copy, at the same bound E. "
         "Compression ratio = source bytes / compressed bytes (haarvol: every file of the store, metadata "
-        "included); MB/s of source bytes, one run each, single-threaded; decoding haarvol is the progressive "
-        "read of level 0. The measured max error is over every voxel, in float64; *within E* checks it "
+        "included); MB/s of source bytes in wall time, one run each; decoding haarvol is opening the store and "
+        "reading level 0. The measured max error is over every voxel, in float64; *within E* checks it "
         "against the bound.",
         "")
     rows = measure(cases(ctx), ctx.work, progress=ctx.log)

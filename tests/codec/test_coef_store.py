@@ -46,7 +46,7 @@ def test_the_store_records_the_codec_and_its_parameters(ct) -> None:
     meta = haarvol.open(str(coef)).meta
     assert meta.codec == CoefCodec()
     group = json.loads((coef / "zarr.json").read_text())["attributes"]["haarvol"]
-    assert group["codec"] == {"name": CODEC_NAME, "rate_fast": 5, "rate_slow": 8}
+    assert group["codec"] == {"name": CODEC_NAME, "rate_fast": 5, "rate_slow": 8, "predict": True}
     for path in ("approx", "levels/1/aad", "levels/3/ddd"):
         array = json.loads((coef / path / "zarr.json").read_text())
         assert [c["name"] for c in array["codecs"]] == [CODEC_NAME, "crc32c"]
@@ -76,12 +76,16 @@ def test_streaming_and_rois_are_bit_exact_and_smaller_than_blosc(ct) -> None:
     assert coef_bytes < blosc_bytes  # the sizes on real scans: docs/BENCHMARKS.md section 7
 
 
-def test_zarr_python_reads_the_arrays_through_the_registered_codec(ct) -> None:
+def test_zarr_python_reads_the_arrays_through_the_registered_codec(ct, tmp_path: Path) -> None:
     data, coef, _ = ct
     dec = haarvol.forward(data, 3)
-    np.testing.assert_array_equal(zarr.open_array(str(coef), path="levels/1/dad", mode="r")[...],
-                                  dec.details[0]["dad"])
     np.testing.assert_array_equal(zarr.open_array(str(coef), path="approx", mode="r")[...], dec.approx)
+    # without the cross-level prediction a detail array holds the details themselves
+    # (with it, the residuals: tests/codec/test_prediction.py)
+    plain = tmp_path / "plain.zarr"
+    haarvol.encode(coef.parent / "ct.npy", plain, levels=3, chunk=16, codec=CoefCodec(predict=False))
+    np.testing.assert_array_equal(zarr.open_array(str(plain), path="levels/1/dad", mode="r")[...],
+                                  dec.details[0]["dad"])
 
 
 def test_a_fresh_interpreter_finds_the_codec_through_its_entry_point(ct) -> None:

@@ -163,7 +163,7 @@ def test_codec_parameters_are_validated_and_round_trip_through_the_metadata() ->
     codec = CoefCodec(4, 9)
     assert codec_from_dict(codec.to_dict()) == codec
     assert codec_from_dict(StoreCodec().to_dict()) == StoreCodec()
-    assert codec.to_dict() == {"name": CODEC_NAME, "rate_fast": 4, "rate_slow": 9}
+    assert codec.to_dict() == {"name": CODEC_NAME, "rate_fast": 4, "rate_slow": 9, "predict": True}
     for bad in (0, 16, 2.0, True):
         with pytest.raises(InvalidInputError, match="rate_fast"):
             CoefCodec(rate_fast=bad)  # type: ignore[arg-type]
@@ -220,3 +220,13 @@ def test_without_the_compiled_coder_chunks_still_decode_and_encoding_says_why(mo
         decode_chunk(body[:-2], chunk.shape, chunk.dtype, "c/0/0/0")
     with pytest.raises(MissingDependencyError, match="haarvol._coder"):
         encode_chunk(chunk)
+
+
+def test_a_codec_parameter_from_a_newer_haarvol_is_refused_not_ignored() -> None:
+    """An unknown parameter may change the bit stream (as ``predict`` did): refuse the store."""
+    for codec in (CoefCodec(), StoreCodec()):
+        document = {**codec.to_dict(), "future_transform": 1}
+        with pytest.raises(FormatError, match="future_transform unknown to this haarvol"):
+            codec_from_dict(document)
+    old = {k: v for k, v in CoefCodec().to_dict().items() if k != "predict"}  # written before prediction
+    assert codec_from_dict(old) == CoefCodec(predict=False)

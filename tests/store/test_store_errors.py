@@ -347,9 +347,11 @@ def test_store_codec_from_dict_errors(data, message) -> None:
         StoreCodec.from_dict(data)
 
 
-def test_store_codec_from_dict_defaults_missing_fields() -> None:
+def test_store_codec_from_dict_defaults_missing_fields_and_refuses_unknown_ones() -> None:
     assert StoreCodec.from_dict({"name": "blosc+crc32c"}) == StoreCodec()
-    assert StoreCodec.from_dict({"name": "blosc+crc32c", "clevel": 1, "extra": 5}) == StoreCodec(clevel=1)
+    assert StoreCodec.from_dict({"name": "blosc+crc32c", "clevel": 1}) == StoreCodec(clevel=1)
+    with pytest.raises(FormatError, match="field.s. extra unknown"):
+        StoreCodec.from_dict({"name": "blosc+crc32c", "clevel": 1, "extra": 5})
 
 
 def test_store_meta_round_trip(template) -> None:
