@@ -22,7 +22,8 @@ __all__ = ["SECTIONS", "DEFAULT_REPORT", "run"]
 
 # section key -> module of haarvol.bench with a run(ctx) -> Section, in report order
 SECTIONS = {"rate": "rate", "speed": "speed", "transform": "transform", "outofcore": "outofcore",
-            "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy"}
+            "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy", "read": "read",
+            "export": "export"}
 DEFAULT_REPORT = Path("docs") / "BENCHMARKS.md"
 READING = re.compile(r"<!-- reading -->\n(.*?)<!-- /reading -->", re.S)
 NO_READING = ("*No reading has been written for this report yet: it is kept from the previous report at the "

@@ -18,9 +18,11 @@ import numpy as np
 import pytest
 
 SECTIONS = ["1. Rate against distortion", "2. Speed against error", "3. The transform", "4. Out-of-core encoding",
-            "5. Rendering", "6. Blender", "7. Coefficient coding", "8. Error-bounded lossy mode"]
+            "5. Rendering", "6. Blender", "7. Coefficient coding", "8. Error-bounded lossy mode", "9. Paged access",
+            "10. Scene exports"]
 PLOTS = ["bench-rate-distortion.png", "bench-speed-error.png", "bench-transform.png", "bench-outofcore.png",
-         "bench-render.png", "bench-blender.png", "bench-codec.png", "bench-lossy.png"]
+         "bench-render.png", "bench-blender.png", "bench-codec.png", "bench-lossy.png", "bench-read.png",
+         "bench-export.png"]
 NUMBER = re.compile(r"^[−-]?[\d,]*\.?\d+(?:e[+-]?\d+)?×?$")
 
 
@@ -204,3 +206,44 @@ def test_lossy_section_keeps_every_bound(report: tuple[Path, str]) -> None:
             assert cells["within E"] == "yes" and number(cells["measured max error"]) <= bound, (heading, row)
             assert number(cells["compression ratio"]) > 1, (heading, row)
     assert f"kept within E in {len(found) * 4} of {len(found) * 4} runs" in body
+
+
+def test_paged_access_section_against_memmap(report: tuple[Path, str]) -> None:
+    body = section(report[1], SECTIONS[8])
+    found = headed_tables(body)
+    speeds = [(h, header, rows) for h, header, rows in found if h.startswith("Colin27 T1 MRI, OS cache")]
+    assert speeds and speeds[0][0] == "Colin27 T1 MRI, OS cache warm", [h for h, _, _ in found]
+    for heading, header, rows in speeds:
+        labels = [row[0] for row in rows]
+        assert labels[0] == "np.memmap" and any(label.startswith("haarvol, cold") for label in labels), heading
+        assert labels[-1] == "numpy.fromfile (file order)", heading
+        for row in rows[:-1]:   # every reader but fromfile, every pattern: a positive rate
+            assert all(number(row[i]) > 0 for i, c in enumerate(header) if c.endswith(" MB/s")), (heading, row)
+    (heading, header, rows), = [t for t in found if t[0].startswith("Colin27 T1 MRI: what haarvol")]
+    by_pattern = {row[0]: dict(zip(header, row)) for row in rows}
+    assert list(by_pattern) == ["x slabs", "y slabs", "z slabs", "random 64³ boxes", "whole volume"]
+    size = (Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols").stat().st_size
+    for pattern in ("x slabs", "whole volume"):   # contiguous: each page read once, the header's page too
+        assert number(by_pattern[pattern]["MB read"]) == pytest.approx(size / 1e6, rel=1e-3), pattern
+    # a y slab touches every page and the budget holds about a quarter of them: pages are read again
+    assert number(by_pattern["y slabs"]["read per byte delivered"]) > 2
+
+
+def test_scene_exports_section_reads_every_file_back(report: tuple[Path, str]) -> None:
+    body = section(report[1], SECTIONS[9])
+    found = headed_tables(body)
+    assert [h.split(":")[0] for h, _, _ in found] == ["Level 1", "Level 0"], [h for h, _, _ in found]
+    for heading, header, rows in found:
+        by_label = {row[0]: dict(zip(header, row)) for row in rows}
+        assert list(by_label) == ["raw level (.npy)", "OpenVDB, raw values", "OpenVDB, window 0..255, tolerance 0.05",
+                                  "USD stage (.usda) over the level's .vdb", "TIFF stack (zip)", "PNG z slices",
+                                  "pyvista ImageData (.vti)"], heading
+        voxels = int(heading.split(", ")[-1].split()[0].replace(",", ""))
+        assert number(by_label["raw level (.npy)"]["file bytes"]) > voxels   # uint8 voxels and the .npy header
+        for label, row in by_label.items():
+            assert row["read back"] in ("equal", "within 1e-6", "valid"), (heading, label, row["read back"])
+            assert number(row["ms"]) > 0 and number(row["file bytes"]) > 0, (heading, label)
+            if label.startswith("OpenVDB"):
+                active = number(row["active voxels"])
+                assert 0 < active <= voxels
+                assert number(row["% active"]) == pytest.approx(100 * active / voxels, rel=1e-3)
