@@ -129,7 +129,7 @@ def level_table(volume: Volume, run: Run, raw_label: str, raw_seconds: float, ra
 
 
 def run(ctx: Context) -> Section:
-    import fsspec
+    from ..store import open_byte_store
 
     section = Section("2. Speed against error")
     repeat = 2 if ctx.quick else 3
@@ -140,8 +140,9 @@ def run(ctx: Context) -> Section:
         "inverse Haar cycle; *total* is the wall time from before `haarvol.open` to that level in hand. "
         f"One untimed warm-up, then the run with the median total of {repeat}; local runs read the store "
         "folder with the OS page cache warm. HTTP: `haarvol.serve.serve_in_thread(store)` on 127.0.0.1 "
-        "(fsspec/aiohttp client). The baselines read the raw volume whole: `numpy.load` of the `.npy` (page "
-        "cache warm), and its download from a plain `http.server` with the same fsspec client.",
+        "(haarvol's HTTP client, `http.client` with retries and timeouts). The baselines read the raw volume "
+        "whole: `numpy.load` of the `.npy` (page cache warm), and its download from a plain `http.server` with "
+        "the same client.",
         "")
     plot: dict[str, dict[str, Any]] = {}
     for volume in ctx.volumes:
@@ -152,12 +153,12 @@ def run(ctx: Context) -> Section:
         np.load(raw)   # warm the page cache, as the store's files are
         local_raw = median_of(lambda: np.load(raw), repeat)
         local = median_run(str(store), repeat)
-        fs = fsspec.filesystem("http")
         with plain_http_server(raw.parent) as base:
-            url = f"{base}/{raw.name}"
-            if len(fs.cat_file(url)) != raw_bytes:   # warm-up, and a check of the baseline itself
-                raise AssertionError(f"{url}: downloaded size differs from {raw_bytes}")
-            http_raw = median_of(lambda: fs.cat_file(url), repeat)
+            client = open_byte_store(base)
+            downloaded = client.get(raw.name)   # warm-up, and a check of the baseline itself
+            if downloaded is None or len(downloaded) != raw_bytes:
+                raise AssertionError(f"{base}/{raw.name}: downloaded size differs from {raw_bytes}")
+            http_raw = median_of(lambda: client.get(raw.name), repeat)
         with store_server(store) as url:
             remote = median_run(url, repeat)
         section.table(f"{volume.name} — local", level_table(volume, local, "raw .npy, numpy.load", local_raw,
