@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 import haarvol
+from haarvol.bench.speed import plain_http_server
 from haarvol.io.registry import open_volume
 from haarvol.serve import StoreRequestHandler, serve_in_thread
 
@@ -95,22 +96,8 @@ def served(store):
 @pytest.fixture(scope="module")
 def raw_server():
     """A plain http.server over the sample folder, to download the raw volume for comparison."""
-
-    class Quiet(http.server.SimpleHTTPRequestHandler):
-        def log_message(self, format, *args) -> None:  # noqa: A002
-            pass
-
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0),
-                                             functools.partial(Quiet, directory=str(SAMPLE.parent)))
-    server.daemon_threads = True
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-        thread.join(10)
+    with plain_http_server(SAMPLE.parent) as base:
+        yield base
 
 
 def test_server_binds_loopback_on_a_free_port(served) -> None:
