@@ -558,18 +558,23 @@ def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = Non
     if is_store(str(source)):
         return str(source)
     from .encoder import encode
-    from .errors import FormatError
+    from .errors import FormatError, HaarvolError
     from .stream import open_store
 
     target = cached_store_path(source, cache_dir)
+    options = {} if levels is None else {"levels": levels}
     if (target / "zarr.json").is_file():
         try:
             open_store(str(target))
             return str(target)
         except FormatError:
-            pass  # an interrupted encode: encode again
+            pass
+        try:  # an interrupted encode (Blender closed, a crash): finish what it wrote
+            encode(source, target, resume=True, progress=progress, **options)
+            return str(target)
+        except HaarvolError:
+            pass  # damaged, or other options: encode again
     target.parent.mkdir(parents=True, exist_ok=True)
-    options = {} if levels is None else {"levels": levels}
     encode(source, target, overwrite=True, progress=progress, **options)
     return str(target)
 

@@ -271,3 +271,39 @@ def test_sources_are_inspected_and_encoded_once(tmp_path: Path) -> None:
     assert ensure_store(str(path), cache, levels=1) != url
     with pytest.raises(Exception):
         inspect_source(str(tmp_path / "missing.nii"))
+
+
+def test_an_interrupted_cache_encode_is_resumed_not_redone(tmp_path: Path) -> None:
+    """Blender closed (here: SIGKILL) while it encoded a source into its cache: the next
+    ensure_store finishes that store in place (the same folder) instead of starting over."""
+    import signal
+
+    from haarvol.encoder import JOURNAL
+
+    rng = np.random.default_rng(4)
+    shape = (48, 48, 2560)  # ten bricks of 256 along x, whatever the machine's memory budget
+    z, y, x = np.ogrid[: shape[0], : shape[1], : shape[2]]
+    data = ((x // 7 + y + z) % 200 + rng.integers(0, 4, shape)).astype(np.uint8)
+    path = tmp_path / "volume.npy"
+    np.save(path, data)
+    cache = tmp_path / "cache"
+    target = cached_store_path(str(path), cache)
+    journal = target / JOURNAL / "bricks"
+    child = subprocess.Popen([sys.executable, "-c", "import sys, haarvol.scene as s; "
+                              "s.ensure_store(sys.argv[1], sys.argv[2], levels=2)", str(path), str(cache)],
+                             stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while child.poll() is None and time.monotonic() < deadline:
+        if journal.is_dir() and len(list(journal.glob("*.npz"))) >= 2:
+            break
+        time.sleep(0.001)
+    assert child.poll() is None, f"the encode ended before it could be killed: {child.stderr.read().decode()}"
+    child.send_signal(signal.SIGKILL)
+    child.wait(timeout=60)
+    child.stderr.close()
+    assert haarvol.verify(str(target)).status == "incomplete"
+    folder = target.stat().st_ino
+    assert ensure_store(str(path), cache, levels=2) == str(target)
+    assert target.stat().st_ino == folder          # finished in place: resumed, not encoded again
+    assert haarvol.verify(str(target)).status == "ok"
+    assert np.array_equal(haarvol.open(str(target)).read(0), data)
