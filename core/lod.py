@@ -6,9 +6,12 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
+import numpy as np
+
 from .errors import InvalidInputError
 
-__all__ = ["pixel_footprint", "level_for_pixel", "level_for_camera", "level_for_budget", "box_at_level"]
+__all__ = ["pixel_footprint", "level_for_pixel", "level_for_camera", "level_for_budget", "box_at_level",
+           "slice_indices"]
 
 
 def pixel_footprint(distance: float, fov_y_degrees: float, viewport_pixels: int) -> float:
@@ -56,3 +59,13 @@ def level_for_budget(lo: Sequence[int], hi: Sequence[int], levels: int, shapes: 
         if math.prod(max(0, y - x) for x, y in zip(a, b)) <= voxel_budget:
             return level
     return levels
+
+
+def slice_indices(n: int, planes: int | None) -> np.ndarray:
+    """Which of ``n`` slices a stack of ``planes`` shows: all of them (``None`` or at
+    least ``n``), else ``planes`` evenly chosen, each the middle one of its share."""
+    if planes is None or planes >= n:
+        return np.arange(n)
+    if planes < 1:
+        raise InvalidInputError(f"the number of planes must be at least 1, got {planes}")
+    return np.floor((np.arange(planes) + 0.5) * n / planes).astype(np.int64)

@@ -30,7 +30,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel
+from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
 from .paged import default_budget
 
 __all__ = [
@@ -320,12 +320,7 @@ def stack_layout(axis: int, block_shape: Sequence[int], spacing: Sequence[float]
         raise InvalidInputError(f"axis must be 0 (z), 1 (y) or 2 (x), got {axis}")
     shape = [int(n) for n in block_shape[:3]]
     n = shape[axis]
-    if planes is None or planes >= n:
-        indices = np.arange(n)
-    else:
-        if planes < 1:
-            raise InvalidInputError(f"a stack needs at least one plane, got {planes}")
-        indices = np.floor((np.arange(planes) + 0.5) * n / planes).astype(np.int64)
+    indices = slice_indices(n, planes)
     scale = float(1 << level)
     s = [float(v) * scale for v in spacing]
     offset = [(scale - 1.0) / 2.0 * float(v) for v in spacing]

@@ -18,6 +18,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import InvalidInputError, UnsupportedDtypeError
+from ..lod import slice_indices
 from .camera import Frame
 from .transfer import auto_window
 
@@ -228,12 +229,7 @@ def stack_slices(frame: Frame, prepared: Prepared, planes: int | None = None) ->
     pitch = prepared.tex_extent[axis] / n
     centres = (np.arange(n) + 0.5) * pitch
     valid = int(np.count_nonzero(centres <= prepared.box[axis] + 1e-9 * pitch)) or 1
-    if planes is None or planes >= valid:
-        indices = np.arange(valid)
-    else:
-        if planes < 1:
-            raise InvalidInputError(f"the number of planes must be at least 1, got {planes}")
-        indices = np.floor((np.arange(planes) + 0.5) * valid / planes).astype(np.int64)
+    indices = slice_indices(valid, planes)
     step = pitch * valid / len(indices)
     positions = centres[indices]
     if frame.orthographic:
