@@ -286,21 +286,13 @@ def apply_exceptions(block: np.ndarray, flat: np.ndarray, bits: np.ndarray, shap
 def read_exceptions(reader: Any, count: int) -> tuple[np.ndarray, np.ndarray]:
     """``(flat positions, bits)`` of a store's ``count`` exceptions, through a
     :class:`haarvol.store.ChunkReader`'s byte store (verified, counted in its stats)."""
-    from .store import _check_array_meta, _decode_chunk
+    from .store import _decode_chunk, read_array_meta
 
     if count == 0:
         return np.empty(0, np.uint64), np.empty(0, np.uint64)
     store = reader.store
     where = f"{store.url}/{EXCEPTIONS_PATH}/zarr.json"
-    raw = store.get(f"{EXCEPTIONS_PATH}/zarr.json")
-    if raw is None:
-        raise FormatError(f"{where}: missing, but the quantizer records {count} exceptions")
-    import json
-
-    try:
-        info = _check_array_meta(json.loads(raw), where)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise FormatError(f"{where}: not valid JSON: {exc}") from None
+    info = read_array_meta(store, EXCEPTIONS_PATH)
     if info["shape"] != [2, count] or info["dtype"] != np.dtype("<u8") or info["chunks"][0] != 2:
         raise FormatError(f"{where}: expected a uint64 array of shape [2, {count}] in chunks of two rows, found "
                           f"{info['dtype']} {info['shape']} chunks {info['chunks']}")

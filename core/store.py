@@ -498,6 +498,22 @@ def _parse_json(raw: bytes, where: str) -> Any:
         raise FormatError(f"{where}: not valid JSON: {type(exc).__name__}: {exc}") from None
 
 
+def read_array_meta(store: ByteStore, path: str) -> dict[str, Any]:
+    """The parts of the array ``path``'s zarr.json the reader relies on, fetched, parsed
+    and checked; a FormatError naming the file for anything else."""
+    where = f"{store.url}/{path}/zarr.json"
+    found = store.get_checked(f"{path}/zarr.json", lambda raw: _parse_json(raw, where))
+    if found is None:
+        raise FormatError(f"{where}: missing (the array {path} is not in the store)")
+    try:
+        return _check_array_meta(found[1], where)
+    except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
+        if isinstance(exc, FormatError):
+            raise
+        # a field of the wrong JSON type (null, a number for an object, Infinity for a length)
+        raise FormatError(f"{where}: malformed array metadata: {type(exc).__name__}: {exc}") from None
+
+
 def read_group_meta(store: ByteStore) -> StoreMeta:
     """Parse the root ``zarr.json``'s haarvol attributes; clear errors for bad metadata."""
     where = f"{store.url}/zarr.json"
@@ -540,16 +556,7 @@ class ChunkReader:
     def array_meta(self, path: str) -> dict[str, Any]:
         if path not in self._arrays:
             where = f"{self.store.url}/{path}/zarr.json"
-            found = self.store.get_checked(f"{path}/zarr.json", lambda raw: _parse_json(raw, where))
-            if found is None:
-                raise FormatError(f"{where}: missing (the array {path} is not in the store)")
-            try:
-                info = _check_array_meta(found[1], where)
-            except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
-                if isinstance(exc, FormatError):
-                    raise
-                # a field of the wrong JSON type (null, a number for an object, Infinity for a length)
-                raise FormatError(f"{where}: malformed array metadata: {type(exc).__name__}: {exc}") from None
+            info = read_array_meta(self.store, path)
             level, key = _level_key(path)
             if tuple(info["chunks"]) != tuple(self.meta.chunk_shape(level, key)):
                 raise FormatError(f"{where}: field chunk_shape {info['chunks']} differs from the group's "
@@ -683,7 +690,8 @@ def _check_array_meta(document: Any, where: str) -> dict[str, Any]:
                           f"found {names}")
     endian = "little" if coef is not None else codecs[0].get("configuration", {}).get("endian", "little")
     return {"shape": shape, "chunks": chunks, "dtype": dtype.newbyteorder("<" if endian == "little" else ">"),
-            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False)), "coef": coef}
+            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False)), "coef": coef,
+            "codecs": codecs}
 
 
 def _crc32c(data: bytes) -> int:

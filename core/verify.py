@@ -9,12 +9,8 @@ checked against the plan and against the bytes actually stored per level.
 from __future__ import annotations
 
 import itertools
-import json
-import math
 from dataclasses import asdict, dataclass
 from typing import Any
-
-import numpy as np
 
 from .errors import FormatError, HaarvolError
 from .plan import subband_keys
@@ -95,7 +91,7 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     path = array_path(level, key)
     try:
         info = reader.array_meta(path)  # parsed, checked, compared with the group's chunks, shape, dtype
-        _check_codecs(reader, meta, key, path)
+        _check_codecs(reader, meta, key, path, info["codecs"])
     except HaarvolError as exc:
         problems.append(Problem(f"{path}/zarr.json", str(exc)))
         return None
@@ -124,12 +120,11 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     return stored
 
 
-def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: str) -> None:
-    """The array's codecs are those the group's codec writes (shape, data type and zigzag
-    flag are checked by the reader itself). The ``bytes`` serializer is left to the
-    reader ("auto"; zarr writes it without ``endian`` for one-byte types)."""
-    raw = reader.store.get(f"{path}/zarr.json")
-    codecs = json.loads(raw)["codecs"] if raw is not None else [None]
+def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: str, codecs: list[Any]) -> None:
+    """The array's codecs (as its zarr.json lists them) are those the group's codec writes
+    (shape, data type and zigzag flag are checked by the reader itself). The ``bytes``
+    serializer is left to the reader ("auto"; zarr writes it without ``endian`` for
+    one-byte types)."""
     serializer = meta.codec.zarr_serializer()
     expected = [c.to_dict() for c in meta.codec.zarr_compressors(meta.stored_dtype(key).itemsize)]
     found = codecs[1:]
@@ -141,21 +136,18 @@ def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: s
 
 
 def _check_exceptions(reader: ChunkReader, meta: StoreMeta, problems: list[Problem], counts: dict[str, int]) -> None:
-    """A lossy store's exactly stored voxels: present, checksummed, decodable, in order."""
+    """A lossy store's exactly stored voxels: present, checksummed, decodable, in order
+    (the reader's own checks, :func:`haarvol.quantize.read_exceptions`)."""
     count = 0 if meta.quantizer is None else meta.quantizer.exceptions
     if not count:
         return
     before = reader.stats.chunks_read
     try:
-        positions, _ = read_exceptions(reader, count)
+        read_exceptions(reader, count)
     except HaarvolError as exc:
         problems.append(Problem(EXCEPTIONS_PATH, str(exc)))
         return
     counts["chunks_checked"] += reader.stats.chunks_read - before
-    voxels = math.prod(meta.shape)
-    if positions.size and (np.any(positions[1:] <= positions[:-1]) or int(positions[-1]) >= voxels):
-        problems.append(Problem(EXCEPTIONS_PATH, f"{reader.store.url}/{EXCEPTIONS_PATH}: positions are not "
-                                                 f"increasing voxel indices below {voxels}"))
 
 
 def _check_level_info(meta: StoreMeta, level_bytes: dict[int, int | None], problems: list[Problem]) -> None:
