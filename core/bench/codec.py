@@ -23,6 +23,7 @@ from ..store import StoreCodec, _check_array_meta, _decode_chunk
 from .rate import STORE_CODECS, coef_label, slices_coded, whole_coded
 from .data import save_source
 from .report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+from .speed import timed_refinement
 
 __all__ = ["run", "speed_rows", "DEVELOPMENT"]
 
@@ -201,18 +202,6 @@ def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
     return table
 
 
-def _level_seconds(path: Path) -> dict[int, float]:
-    """Seconds per level of one cold full read (fetch, decode, prediction, inverse)."""
-    import haarvol
-
-    store = haarvol.open(str(path), cache_bytes=0)
-    out, previous = {}, 0.0
-    for result in store.refine(store.request(0)):
-        out[result.level] = result.seconds - previous
-        previous = result.seconds
-    return out
-
-
 def prediction_read_rows(ctx: Context, volume: Volume, repeats: int) -> Table | None:
     """Read time per level of the ``haarvol-coef`` store with and without the cross-level
     prediction (the reader adds it back before each inverse cycle); None if it does not predict."""
@@ -220,7 +209,9 @@ def prediction_read_rows(ctx: Context, volume: Volume, repeats: int) -> Table | 
     if not plain:
         return None
     (plain_label, plain_codec), (label, codec) = plain[0], _coef_codec()
-    runs = {name: [_level_seconds(ctx.store(volume, c)) for _ in range(repeats)]
+    # a level's time: its step()s, fetching and reconstructing (section 2's timing)
+    runs = {name: [{t.level: t.fetch + t.reconstruct for t in timed_refinement(str(ctx.store(volume, c))).levels}
+                   for _ in range(repeats)]
             for name, c in ((plain_label, plain_codec), (label, codec))}
     best = {name: {level: min(run[level] for run in r) for level in r[0]} for name, r in runs.items()}
     levels = sorted(best[label], reverse=True)
