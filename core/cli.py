@@ -192,7 +192,8 @@ def _convert(args: argparse.Namespace) -> int:
     proxy = open_volume(args.source, budget=args.memory_budget)
     progress = stderr_progress("convert", 256 << 20, proxy.nbytes)
     start = time.perf_counter()
-    target = convert(proxy.source, args.destination, budget=args.memory_budget, progress=progress)
+    target = convert(proxy.source, args.destination, budget=args.memory_budget, progress=progress,
+                     source_paths=[args.source])
     seconds = time.perf_counter() - start
     print(f"wrote {target} ({proxy.nbytes:,} bytes of voxels in {seconds:.2f} s)")
     return 0

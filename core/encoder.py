@@ -405,9 +405,8 @@ def encode(
     if resume and files.exists():
         done = _prepare_resume(files, job, boxes)
     else:
-        if files.exists() and not overwrite:
-            hint = " or resume=True (--resume) to finish it" if _incomplete(store) else ""
-            raise InvalidInputError(f"{store}: already exists; pass overwrite=True (--overwrite) to replace it{hint}")
+        if files.exists():
+            _refuse_replacing(files, overwrite)
         _create(files, meta, full)
         done = {}
     fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, progress)
@@ -454,11 +453,29 @@ def _group_document(meta: StoreMeta) -> bytes:
     return written["zarr.json"].to_bytes()
 
 
-def _incomplete(store: str) -> bool:
+def _refuse_replacing(files: _Files, overwrite: bool) -> None:
+    """Refuse an existing target unless the user asked to replace it and it is a haarvol
+    store (or an empty folder): nothing else a user owns is ever deleted."""
+    if _is_empty_folder(files):
+        if overwrite:
+            return
+        raise InvalidInputError(f"{files.url}: already exists (an empty folder); pass overwrite=True "
+                                "(--overwrite) to encode into it")
     try:
-        return not read_group_meta(open_byte_store(store)).complete
-    except (FormatError, OSError):
-        return False
+        complete = read_group_meta(open_byte_store(files.url)).complete
+    except (FormatError, OSError) as error:
+        raise InvalidInputError(f"{files.url}: already exists and is not a haarvol store ({error}); haarvol "
+                                "replaces only stores it made, so choose another path") from None
+    if not overwrite:
+        hint = "" if complete else " or resume=True (--resume) to finish it"
+        raise InvalidInputError(f"{files.url}: already exists; pass overwrite=True (--overwrite) to replace it{hint}")
+
+
+def _is_empty_folder(files: _Files) -> bool:
+    if files.fs is not None:
+        return files.fs.isdir(files.path()) and not files.fs.ls(files.path())
+    path = Path(files.root)
+    return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
 
 
 def _create(files: _Files, meta: StoreMeta, full: Any) -> None:

@@ -4,13 +4,15 @@ conversion between formats."""
 from __future__ import annotations
 
 import math
+import os
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 
+from .errors import InvalidInputError
 from .paged import default_budget
 from .source import VolumeSource, iter_slabs
 
@@ -63,9 +65,12 @@ def value_range(source: VolumeSource, *, budget: int | None = None, progress: Pr
 
 
 def convert(source: VolumeSource, destination: str | Path, *, budget: int | None = None,
-            progress: Progress | None = None) -> Path:
-    """Copy ``source`` to ``destination`` (format by extension), slab by slab."""
+            progress: Progress | None = None, source_paths: Sequence[str | Path] = ()) -> Path:
+    """Copy ``source`` to ``destination`` (format by extension), slab by slab; refuses a
+    destination that is one of the source's files (``source.name`` and ``source_paths``)."""
     from .io.writers import create_writer
+
+    _refuse_writing_over_source([source.name, *source_paths], destination)
 
     if str(destination).lower().endswith((".tif", ".tiff")):  # written page by page
         from .io.stack import write_tiff_stack
@@ -82,6 +87,18 @@ def convert(source: VolumeSource, destination: str | Path, *, budget: int | None
             if progress:
                 progress(done, len(boxes))
     return Path(destination)
+
+
+def _refuse_writing_over_source(source_paths: Sequence[str | Path], destination: str | Path) -> None:
+    """A conversion never rewrites its own source: the writer would read the voxels it is
+    replacing, and the user's file is theirs."""
+    target = Path(destination)
+    written = [target] + ([target.with_suffix(".raw")] if target.suffix.lower() == ".hdr" else [])
+    for path in written:
+        for source_path in source_paths:
+            if os.path.exists(path) and os.path.exists(source_path) and os.path.samefile(path, source_path):
+                raise InvalidInputError(f"{destination}: would overwrite the source file {source_path}; "
+                                        "write the conversion to another path")
 
 
 def stderr_progress(label: str, min_total_bytes: int, total_bytes: int) -> Progress | None:

@@ -94,3 +94,17 @@ def test_convert_to_a_tiff_stack_streams_pages_and_keeps_spacing(tmp_path: Path,
     copy = open_volume(tmp_path / "c.tif")
     assert copy.shape == source.shape and copy.spacing == source.spacing
     np.testing.assert_array_equal(copy[...], source[...])
+
+
+@pytest.mark.parametrize("name, destination", [("a.hdr", "a.hdr"), ("a.vols", "a.vols"), ("a.npy", "a.npy"),
+                                               ("a.nii", "./a.nii"), ("a.npy", "link.npy")])
+def test_convert_never_writes_over_its_source(tmp_path: Path, monkeypatch, capsys, name: str,
+                                              destination: str) -> None:
+    """``convert a.hdr a.hdr`` (or through a symlink) would rewrite the user's own file."""
+    monkeypatch.chdir(tmp_path)
+    convert(open_volume(SAMPLES / "colin27_t1.vols").source, tmp_path / name)
+    (tmp_path / "link.npy").symlink_to(tmp_path / name)
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file() and not p.is_symlink()}
+    assert main(["convert", name, destination]) == 2
+    assert "would overwrite the source file" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file() and not p.is_symlink()} == before

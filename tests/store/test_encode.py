@@ -401,3 +401,36 @@ def test_psnr_of_minus_infinity_survives_the_store(tmp_path: Path) -> None:
     stored = haarvol.open(str(tmp_path / "f.zarr")).level_info(1)
     assert stored.rmse == pytest.approx(stats.rmse)
     assert stored.psnr == stats.psnr
+
+
+@pytest.mark.parametrize("kind", ["nifti file", "folder of notes", "other zarr group"])
+def test_overwrite_replaces_only_a_haarvol_store(tmp_path: Path, kind: str) -> None:
+    """``overwrite=True`` deletes only what haarvol made: a NIfTI file, a folder holding
+    the user's notes or someone else's zarr group at the target survive, byte for byte."""
+    data = shepp_logan((19, 22, 17))
+    source = tmp_path / "a.npy"
+    np.save(source, data)
+    target = tmp_path / "target"
+    if kind == "nifti file":
+        target.write_bytes(b"\x5c\x01" + bytes(346))
+    else:
+        target.mkdir()
+        (target / "notes.txt").write_text("my notes")
+        if kind == "other zarr group":
+            (target / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {}}')
+    before = {p: p.read_bytes() for p in [target, *target.rglob("*")] if p.is_file()}
+    for overwrite in (False, True):
+        with pytest.raises(InvalidInputError, match=r"not a haarvol store.*choose another path") as caught:
+            haarvol.encode(source, target, levels=1, overwrite=overwrite)
+        assert "--overwrite" not in str(caught.value)
+    assert {p: p.read_bytes() for p in [target, *target.rglob("*")] if p.is_file()} == before
+    assert not list(tmp_path.glob(".target.*"))  # no skeleton left beside it
+
+
+def test_overwrite_encodes_into_an_empty_folder(tmp_path: Path) -> None:
+    data = shepp_logan((19, 22, 17))
+    source = tmp_path / "a.npy"
+    np.save(source, data)
+    (tmp_path / "empty").mkdir()
+    meta = haarvol.encode(source, tmp_path / "empty", levels=1, overwrite=True)
+    check_store(tmp_path / "empty", data, 1, meta)
