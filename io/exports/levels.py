@@ -17,8 +17,8 @@ With ``all_levels`` a TIFF and a slice folder are written per level:
 :func:`add_export_command` registers ``haarvol export`` on the CLI's subparsers.
 """
 
-from __future__ import annotations
 
+from __future__ import annotations
 import argparse
 import math
 import sys
@@ -26,14 +26,16 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
-
 import numpy as np
-
 from .errors import InvalidInputError
+
 
 __all__ = ["LevelExport", "ExportReport", "export", "parse_roi", "add_export_command", "run_export", "argparse_type"]
 
+
 Progress = Callable[[int, int], None]
+
+
 _AXES = {"z": 0, "y": 1, "x": 2, "0": 0, "1": 1, "2": 2}
 
 
@@ -63,17 +65,6 @@ class ExportReport:
     usd: Path | None = None
     seconds: float = 0.0
     refine_seconds: float = 0.0
-
-
-def parse_roi(text: str) -> tuple[tuple[int, int], ...]:
-    """``"z0:z1,y0:y1,x0:x1"`` (full-resolution voxels) -> ``((z0, z1), (y0, y1), (x0, x1))``."""
-    try:
-        parts = [tuple(int(v) for v in part.split(":")) for part in text.split(",")]
-    except ValueError:
-        raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 (integers)") from None
-    if len(parts) != 3 or any(len(p) != 2 or p[1] <= p[0] or p[0] < 0 for p in parts):
-        raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 with 0 <= start < stop")
-    return tuple(parts)  # type: ignore[return-value]
 
 
 def _window(window: Sequence[float] | None) -> tuple[float, float] | None:
@@ -248,97 +239,3 @@ def _store_stem(url: str) -> str:
     for suffix in (".zarr", ".haarvol"):
         stem = stem.removesuffix(suffix)
     return stem or "volume"
-
-
-# --- the command ---------------------------------------------------------------------
-
-
-def argparse_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
-    """An argparse type from a parser raising InvalidInputError (argparse prints the message)."""
-
-    def convert(text: str) -> Any:
-        try:
-            return parse(text)
-        except InvalidInputError as exc:
-            raise argparse.ArgumentTypeError(str(exc)) from None
-
-    convert.__name__ = parse.__name__
-    return convert
-
-
-def _numbers(count: int, separator: str, what: str) -> Callable[[str], tuple[float, ...]]:
-    def parse(text: str) -> tuple[float, ...]:
-        try:
-            values = tuple(float(v) for v in text.split(separator))
-        except ValueError:
-            values = ()
-        if len(values) != count or not all(math.isfinite(v) for v in values):
-            raise InvalidInputError(f"{what} {text!r}: expected {count} numbers separated by {separator!r}")
-        return values
-
-    parse.__name__ = what
-    return parse
-
-
-def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
-    """Register ``haarvol export`` on ``subparsers`` (from ``add_subparsers``); the
-    parser's ``run`` default is :func:`run_export`."""
-    parser = subparsers.add_parser(
-        "export", help="export levels of a store as OpenVDB, USD, a TIFF stack or slice images",
-        description="Export --level L (or --all-levels) of STORE, optionally a --roi, to any combination of "
-                    "--vdb DIR, --usd FILE, --tiff FILE and --slices DIR. Level files are numbered from the "
-                    "coarsest (name_0001.vdb) to full resolution.")
-    parser.add_argument("store", help="a haarvol store (folder or URL)")
-    which = parser.add_mutually_exclusive_group(required=True)
-    which.add_argument("--level", type=int, help="the level to export (0 = full resolution)")
-    which.add_argument("--all-levels", action="store_true", help="every level, coarsest first")
-    parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
-                        help="a region in full-resolution voxels")
-    parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR")
-    parser.add_argument("--usd", metavar="FILE", help="write a USD stage (.usda/.usd/.usdc) referencing the .vdb "
-                                                      "files (written beside it without --vdb)")
-    parser.add_argument("--tiff", metavar="FILE", help="write a multi-page TIFF (one z page per slice)")
-    parser.add_argument("--slices", metavar="DIR", help="write one image per slice into DIR")
-    parser.add_argument("--slice-axis", choices=("z", "y", "x"), default="z", help="the axis slices cut (default z)")
-    parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
-                        help="slice image format (default png)")
-    parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
-    parser.add_argument("--window", type=argparse_type(_numbers(2, ":", "window")), default=None, metavar="LOW:HIGH",
-                        help="map VDB values to (v - LOW) / (HIGH - LOW), clipped to 0..1 "
-                             "(negative LOW: --window=-1000:3000)")
-    parser.add_argument("--tolerance", type=float, default=0.0,
-                        help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
-    parser.add_argument("--origin", type=argparse_type(_numbers(3, ",", "origin")), default=(0.0, 0.0, 0.0),
-                        metavar="Z,Y,X", help="world position of voxel 0's centre (default 0,0,0)")
-    parser.add_argument("--meters-per-unit", type=float, default=0.001,
-                        help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
-    progress = parser.add_mutually_exclusive_group()
-    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
-                          help="show a progress bar on stderr (default: when stderr is a terminal)")
-    progress.add_argument("--no-progress", dest="progress", action="store_false")
-    parser.set_defaults(run=run_export)
-    return parser
-
-
-def run_export(args: argparse.Namespace) -> int:
-    """Run a parsed ``haarvol export``; prints one row per level written."""
-    from .volumeops import stderr_progress
-
-    show = sys.stderr.isatty() if args.progress is None else args.progress
-    report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,
-                    usd=args.usd, tiff=args.tiff, slices=args.slices, name=args.name, window=args.window,
-                    tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,
-                    slice_format=args.slice_format, meters_per_unit=args.meters_per_unit,
-                    progress=stderr_progress("export", 0, 1) if show else None)
-    print(f"exported {report.store}: {len(report.levels)} level(s) in {report.seconds:.2f} s")
-    print("| level | shape | files | bytes | active voxels | seconds |")
-    print("|---|---|---|---|---|---|")
-    for item in report.levels:
-        files = [str(p) for p in (item.vdb.path if item.vdb else None, item.tiff,
-                                  item.slices.folder if item.slices else None) if p is not None]
-        active = f"{item.vdb.active_voxels:,}" if item.vdb else "-"
-        print(f"| {item.level} | {'x'.join(map(str, item.shape))} | {', '.join(files)} | {item.file_bytes:,} | "
-              f"{active} | {item.seconds:.3f} |")
-    if report.usd is not None:
-        print(f"USD stage: {report.usd}")
-    return 0

@@ -1,0 +1,78 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+import numpy as np
+from .errors import InvalidInputError
+
+
+def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
+    """Register ``haarvol export`` on ``subparsers`` (from ``add_subparsers``); the
+    parser's ``run`` default is :func:`run_export`."""
+    parser = subparsers.add_parser(
+        "export", help="export levels of a store as OpenVDB, USD, a TIFF stack or slice images",
+        description="Export --level L (or --all-levels) of STORE, optionally a --roi, to any combination of "
+                    "--vdb DIR, --usd FILE, --tiff FILE and --slices DIR. Level files are numbered from the "
+                    "coarsest (name_0001.vdb) to full resolution.")
+    parser.add_argument("store", help="a haarvol store (folder or URL)")
+    which = parser.add_mutually_exclusive_group(required=True)
+    which.add_argument("--level", type=int, help="the level to export (0 = full resolution)")
+    which.add_argument("--all-levels", action="store_true", help="every level, coarsest first")
+    parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
+                        help="a region in full-resolution voxels")
+    parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR")
+    parser.add_argument("--usd", metavar="FILE", help="write a USD stage (.usda/.usd/.usdc) referencing the .vdb "
+                                                      "files (written beside it without --vdb)")
+    parser.add_argument("--tiff", metavar="FILE", help="write a multi-page TIFF (one z page per slice)")
+    parser.add_argument("--slices", metavar="DIR", help="write one image per slice into DIR")
+    parser.add_argument("--slice-axis", choices=("z", "y", "x"), default="z", help="the axis slices cut (default z)")
+    parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
+                        help="slice image format (default png)")
+    parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
+    parser.add_argument("--window", type=argparse_type(_numbers(2, ":", "window")), default=None, metavar="LOW:HIGH",
+                        help="map VDB values to (v - LOW) / (HIGH - LOW), clipped to 0..1 "
+                             "(negative LOW: --window=-1000:3000)")
+    parser.add_argument("--tolerance", type=float, default=0.0,
+                        help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
+    parser.add_argument("--origin", type=argparse_type(_numbers(3, ",", "origin")), default=(0.0, 0.0, 0.0),
+                        metavar="Z,Y,X", help="world position of voxel 0's centre (default 0,0,0)")
+    parser.add_argument("--meters-per-unit", type=float, default=0.001,
+                        help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
+    progress = parser.add_mutually_exclusive_group()
+    progress.add_argument("--progress", dest="progress", action="store_true", default=None,
+                          help="show a progress bar on stderr (default: when stderr is a terminal)")
+    progress.add_argument("--no-progress", dest="progress", action="store_false")
+    parser.set_defaults(run=run_export)
+    return parser
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """Run a parsed ``haarvol export``; prints one row per level written."""
+    from .volumeops import stderr_progress
+
+    show = sys.stderr.isatty() if args.progress is None else args.progress
+    report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,
+                    usd=args.usd, tiff=args.tiff, slices=args.slices, name=args.name, window=args.window,
+                    tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,
+                    slice_format=args.slice_format, meters_per_unit=args.meters_per_unit,
+                    progress=stderr_progress("export", 0, 1) if show else None)
+    print(f"exported {report.store}: {len(report.levels)} level(s) in {report.seconds:.2f} s")
+    print("| level | shape | files | bytes | active voxels | seconds |")
+    print("|---|---|---|---|---|---|")
+    for item in report.levels:
+        files = [str(p) for p in (item.vdb.path if item.vdb else None, item.tiff,
+                                  item.slices.folder if item.slices else None) if p is not None]
+        active = f"{item.vdb.active_voxels:,}" if item.vdb else "-"
+        print(f"| {item.level} | {'x'.join(map(str, item.shape))} | {', '.join(files)} | {item.file_bytes:,} | "
+              f"{active} | {item.seconds:.3f} |")
+    if report.usd is not None:
+        print(f"USD stage: {report.usd}")
+    return 0

@@ -1,0 +1,77 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import argparse
+import math
+import sys
+import time
+from typing import TYPE_CHECKING, Sequence
+import numpy as np
+from . import __version__
+from .errors import HaarvolError
+from .haar import Decomposition, compiled_kernel_available, forward, inverse
+from .metrics import LevelFigures, error_stats, expand
+from .plan import MODES, max_levels
+
+
+def level_figures(data: np.ndarray, decomposition: Decomposition) -> list[LevelFigures]:
+    """Bytes, reconstruction seconds and voxel error of every level, coarsest first."""
+    p = decomposition.plan
+    figures = []
+    cumulative = 0
+    for level in range(p.levels, -1, -1):
+        added = p.approx_nbytes(p.levels) if level == p.levels else p.detail_nbytes(level + 1)
+        cumulative += added
+        start = time.perf_counter()
+        approx = inverse(decomposition, level)
+        seconds = time.perf_counter() - start
+        factors = tuple(1 << level if axis in p.axes else 1 for axis in range(len(p.shape)))
+        stats = error_stats(data, expand(approx, p.shape, factors))
+        figures.append(LevelFigures(level, p.approx_shape(level), added, cumulative, seconds, stats))
+    return figures
+
+
+def _format_table(figures: list[LevelFigures], raw_nbytes: int, voxels: int) -> str:
+    rows = [
+        "| level | shape | bytes added | cumulative bytes | bits/voxel | % of raw | reconstruct s | max abs err | RMSE | PSNR dB |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for f in figures:
+        psnr = "inf" if math.isinf(f.error.psnr) else f"{f.error.psnr:.2f}"
+        rows.append(
+            f"| {f.level} | {'x'.join(map(str, f.shape))} | {f.level_nbytes:,} | {f.cumulative_nbytes:,} | "
+            f"{8 * f.cumulative_nbytes / voxels:.3f} | {100 * f.cumulative_nbytes / raw_nbytes:.1f} | "
+            f"{f.seconds:.4f} | {f.error.max_abs:.6g} | {f.error.rmse:.6g} | {psnr} |"
+        )
+    return "\n".join(rows)
+
+
+def _transform(args: argparse.Namespace) -> int:
+    from .io.registry import open_volume
+
+    volume = open_volume(args.source)
+    data = volume[...]
+    levels = max_levels(data.shape) if args.levels is None else args.levels
+    print(f"source: {args.source} ({volume.source.format})")
+    print(f"shape (z, y, x): {data.shape}  dtype: {data.dtype}  spacing (dz, dy, dx): {volume.spacing}")
+    print(f"levels: {levels}  mode: {args.mode}  kernel: {'compiled' if compiled_kernel_available() else 'numpy'}")
+    start = time.perf_counter()
+    decomposition = forward(data, levels, mode=args.mode)
+    seconds = time.perf_counter() - start
+    p = decomposition.plan
+    print(f"forward: {seconds:.4f} s ({data.nbytes / seconds / 1e6:.0f} MB/s); "
+          f"coefficients: approx {p.approx_dtype}, details {p.detail_dtype} (uncompressed)")
+    figures = level_figures(data, decomposition)
+    print(_format_table(figures, data.nbytes, data.size))
+    restored = inverse(decomposition, 0)
+    exact = restored.dtype == data.dtype and np.array_equal(
+        restored.view(np.uint8).ravel(), np.ascontiguousarray(data).view(np.uint8).ravel()
+    )
+    if args.mode == "lossless":
+        print(f"round trip: {'exact, bit for bit' if exact else 'NOT EXACT'}")
+        return 0 if exact else 1
+    stats = figures[-1].error
+    print(f"round trip (average mode, float64): max abs error {stats.max_abs:.3g}, RMSE {stats.rmse:.3g}")
+    return 0

@@ -1,0 +1,121 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import io
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+import numpy as np
+from .atomic import atomic_path, directory_mode
+from .coefcodec import prediction, predicts
+from .errors import FormatError, InvalidInputError, MissingDependencyError
+from .haar import decompose, inverse, to_work_domain
+from .metrics import ErrorSums, level_error_sums
+from .paged import default_budget
+from .plan import MODES, max_levels, plan, subband_keys
+from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
+from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+
+
+@dataclass(frozen=True)
+class EncodeJob:
+    """What every brick task needs: picklable, so it travels to Dask workers."""
+
+    source: str
+    store: str
+    meta: StoreMeta
+    fine: tuple[bool, ...]  # per level 1..L, then the approximation: written by bricks?
+    budget: int
+
+
+@dataclass
+class BrickResult:
+    lo: tuple[int, ...]
+    coarse: dict[tuple[int, str | None], np.ndarray] = field(default_factory=dict)
+    partials: list[ErrorSums] = field(default_factory=list)  # per level 0..L
+    # lossy stores: the brick's exceptions, (flat position in the volume, value bits) per column
+    exceptions: np.ndarray = field(default_factory=lambda: np.empty((2, 0), np.uint64))
+
+
+def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
+    """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest."""
+    import zarr
+
+    from .io.registry import open_source
+
+    meta = job.meta
+    files = _Files(job.store)
+    source = open_source(job.source, budget=job.budget // 4)
+    arrays: dict[str, Any] = {}
+
+    def array(level: int, key: str | None) -> Any:
+        path = array_path(level, key)
+        if path not in arrays:
+            arrays[path] = zarr.open_array(job.store, path=path, mode="r+")
+        return arrays[path]
+
+    results = []
+    channel_axis = -1 if meta.channels > 1 else None
+    try:
+        # every chunk is written, all-zero ones too: a missing chunk must mean damage
+        with zarr.config.set({"array.write_empty_chunks": True}):
+            for lo, hi in boxes:
+                data = source.read_box(lo, hi)
+                coded, exceptions = data, (np.empty(0, np.int64), np.empty(0, np.uint64))
+                if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
+                    coded, *exceptions = meta.quantizer.quantize(data)
+                    meta.quantizer.check_exceptions(exceptions[0].size, data.size, f"{job.source} brick at {lo}")
+                p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis,
+                         allow_excess=True)
+                dec = decompose(coded, p)
+                result = BrickResult(lo)
+                result.exceptions = np.stack([volume_positions(exceptions[0], data.shape, lo, meta.shape),
+                                              exceptions[1]])
+                # every level's approximation: for the error figures, and what predicts its details
+                approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
+                predict = predicts(meta.codec, meta.mode)
+                pieces: list[tuple[int, str | None, np.ndarray]] = [(meta.levels, None, dec.approx)]
+                for level, bands in enumerate(dec.details, start=1):
+                    approx = to_work_domain(approximations[level], p) if predict else None
+                    for key, band in bands.items():
+                        if approx is not None:  # the brick is one share of every level: clamped at its edges
+                            band = band - prediction(approx, (0, 0, 0), key, (0, 0, 0), band.shape[:3],
+                                                     meta.brick >> level, approx.shape[:3], band.dtype)
+                        pieces.append((level, key, band))
+                for level, key, band in pieces:
+                    stored = band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
+                    fine = job.fine[-1] if key is None else job.fine[level - 1]
+                    if not fine:
+                        result.coarse[(level, key)] = np.ascontiguousarray(stored)
+                    elif band.size:
+                        start = [a >> level for a in lo]
+                        region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
+                        array(level, key)[region] = stored
+                # against the source: a lossy store reports its true error, level 0 included
+                result.partials = [level_error_sums(data, _reconstruct(meta.quantizer, coded_level, level, exceptions),
+                                                    level) for level, coded_level in enumerate(approximations)]
+                # the journal entry only once the brick's chunks are on disk: a brick
+                # missing from the journal is encoded again by a resume, its chunks rewritten
+                files.sync(brick_chunk_keys(meta, job.fine, lo, hi))
+                files.put(_journal_key(lo), _pack(result))
+                results.append(result)
+    finally:
+        source.close()
+    return results
+
+
+def _reconstruct(quantizer: Quantizer | None, coded: np.ndarray, level: int, exceptions: Sequence[np.ndarray]
+                 ) -> np.ndarray:
+    """A brick's level ``level`` (``coded``, as the inverse transform returns it) in source
+    values (what the reader returns for it)."""
+    if quantizer is None:
+        return coded
+    return quantizer.reconstruct(coded, *exceptions) if level == 0 else quantizer.dequantize(coded)

@@ -1,0 +1,99 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import io
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+import numpy as np
+from .atomic import atomic_path, directory_mode
+from .coefcodec import prediction, predicts
+from .errors import FormatError, InvalidInputError, MissingDependencyError
+from .haar import decompose, inverse, to_work_domain
+from .metrics import ErrorSums, level_error_sums
+from .paged import default_budget
+from .plan import MODES, max_levels, plan, subband_keys
+from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
+from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+
+
+JOURNAL = ".haarvol-encode"  # inside the store while it is incomplete; not a zarr node
+
+
+def _journal_key(lo: Sequence[int]) -> str:
+    return f"{JOURNAL}/bricks/" + "-".join(map(str, lo)) + ".npz"
+
+
+def _pack(result: "BrickResult") -> bytes:
+    """A brick's journal entry: its coarse coefficients and its error sums, exactly
+    (float64 holds every field bit for bit, the integer sums of 8/16-bit data included)."""
+    sums = np.array([[s.max_abs, s.squares, s.count, s.low, s.high, s.scale_exp] for s in result.partials],
+                    np.float64)
+    arrays = {f"coarse/{level}/{key or 'approx'}": band for (level, key), band in result.coarse.items()}
+    buffer = io.BytesIO()
+    np.savez(buffer, partials=sums, exceptions=result.exceptions, **arrays)
+    return buffer.getvalue()
+
+
+def _unpack(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys: set) -> "BrickResult | None":
+    """The entry back; None for one that is not readable or not of this store (encode it again)."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as entry:
+            sums = entry["partials"]
+            exceptions = entry["exceptions"]
+            coarse = {}
+            for name in entry.files:
+                if name.startswith("coarse/"):
+                    _, level, key = name.split("/")
+                    coarse[(int(level), None if key == "approx" else key)] = entry[name]
+    except (OSError, ValueError, KeyError, EOFError):
+        return None
+    if sums.shape != (meta.levels + 1, 6) or set(coarse) != coarse_keys or exceptions.dtype != np.uint64 \
+            or exceptions.ndim != 2 or exceptions.shape[0] != 2:
+        return None
+    partials = [ErrorSums(float(m), float(q), int(c), float(low), float(high), int(e))
+                for m, q, c, low, high, e in sums]
+    return BrickResult(lo, coarse, partials, exceptions)
+
+
+_RESUMED_FIELDS = ("format_version", "source", "shape", "dtype", "channels", "spacing", "levels", "mode",
+                   "approx_dtype", "detail_dtype", "codec", "brick", "chunks", "quantizer")
+
+
+def _prepare_resume(files: _Files, job: EncodeJob, boxes: list) -> dict[tuple[int, ...], BrickResult]:
+    """Check that the store is this encode's, interrupted; clean what a kill left; the
+    bricks its journal records."""
+    meta, store = job.meta, job.store
+    recorded = read_group_meta(open_byte_store(store))
+    if recorded.complete:
+        raise InvalidInputError(f"{store}: the store is complete (zarr.json says complete=true): nothing to "
+                                "resume; nothing was changed")
+    mine, theirs = meta.to_attrs(), recorded.to_attrs()
+    differ = [f"field {name} is {theirs.get(name)!r} in the store, this encode gives {mine.get(name)!r}"
+              for name in _RESUMED_FIELDS if mine.get(name) != theirs.get(name)]  # .get: "quantizer" only if lossy
+    if differ:
+        raise InvalidInputError(f"{store}/zarr.json: cannot resume: {'; '.join(differ)}; pass the source and "
+                                "options of the interrupted encode, or overwrite=True (--overwrite) to start again")
+    files.remove_partials()
+    coarse = set(_coarse_arrays(meta, job.fine))
+    done = {}
+    for lo, hi in boxes:
+        data = files.get(_journal_key(lo))
+        result = None if data is None else _unpack(data, lo, meta, coarse)
+        if result is None:  # its chunks may be half-written (zarr versions that write in place)
+            files.remove(brick_chunk_keys(meta, job.fine, lo, hi))
+        else:
+            done[lo] = result
+    for level, key in coarse:  # written whole by the coordinator, again
+        files.remove_tree(f"{array_path(level, key)}/c")
+    if files.fs is None:
+        os.makedirs(files.path(f"{JOURNAL}/bricks"), exist_ok=True)  # gone if the kill hit the commit
+    return done

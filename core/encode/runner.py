@@ -1,0 +1,228 @@
+"""The brick encoder: source -> Haar store, out-of-core, serially or on Dask.
+
+With ``L`` levels the transform is local to ``2**L``-aligned blocks, so the volume is cut
+into bricks of ``S = 2**L * m`` voxels per axis; each brick is transformed on its own
+(bit-identical to the whole-volume transform) and its share of every fine level is
+exactly one chunk, written by whoever encoded the brick. Levels whose share per brick
+would be smaller than :data:`MIN_FINE_CHUNK` are "coarse": bricks return those
+(small) coefficients and the coordinator writes them, so no two writers ever touch
+one chunk. The error of every level against the full-resolution data is summed per
+brick, in brick order, so serial and distributed runs write identical stores.
+
+Crash safety (``docs/FORMAT.md``, "Interrupted encodes"): the store appears atomically
+with ``complete=false``; every finished brick is recorded in a journal inside the store
+(:data:`JOURNAL`) after its chunks are synced; ``resume=True`` encodes only the bricks the
+journal lacks. The root ``zarr.json`` saying ``complete=true``, written last through a
+temporary name, is the commit point: no reader sees a level before all chunks are written.
+"""
+
+
+from __future__ import annotations
+import io
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+import numpy as np
+from .atomic import atomic_path, directory_mode
+from .coefcodec import prediction, predicts
+from .errors import FormatError, InvalidInputError, MissingDependencyError
+from .haar import decompose, inverse, to_work_domain
+from .metrics import ErrorSums, level_error_sums
+from .paged import default_budget
+from .plan import MODES, max_levels, plan, subband_keys
+from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
+from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+
+
+__all__ = ["encode", "default_levels", "choose_brick", "EncodeJob", "brick_boxes", "brick_chunk_keys",
+           "MIN_FINE_CHUNK", "JOURNAL"]
+
+
+def encode(
+    source: str | Path,
+    store: str | Path,
+    *,
+    levels: int | None = None,
+    mode: str = "lossless",
+    chunk: int | None = None,
+    budget: int | None = None,
+    codec: StoreCodec = StoreCodec(),
+    workers: int | None = None,
+    scheduler: str | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    max_error: float | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> StoreMeta:
+    """Encode ``source`` (any path :func:`haarvol.io.open_volume` reads) into a store.
+
+    Serial by default; ``workers=N`` starts a local Dask cluster of N processes on
+    127.0.0.1, ``scheduler=ADDRESS`` uses a running one (every worker must reach the
+    source and the store: a shared filesystem or an fsspec URL such as ``s3://``).
+    ``resume=True`` finishes an interrupted encode of the same source and options
+    (a fresh encode where there is no store): the bricks its journal records are kept,
+    the rest are encoded, and the store is byte-identical to an uninterrupted run.
+    ``max_error=E`` (> 0) stores values quantised so that every voxel of the
+    reconstruction is within ``E`` of the source (:mod:`haarvol.quantize`); levels still
+    stream coarse to fine. ``E`` below the source's resolution (< 1 for integers) is lossless.
+    """
+    import zarr
+
+    from .io.registry import open_source
+
+    if mode not in MODES:
+        raise InvalidInputError(f"mode must be one of {MODES}, got {mode!r}")
+    budget = budget or default_budget()
+    store = str(store)
+    src = open_source(source, budget=budget // 4)
+    try:
+        shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, tuple(src.spacing)
+    finally:
+        src.close()
+    quantizer = None if max_error is None else _quantizer(str(source), dtype, max_error, budget)
+    if quantizer is not None and mode != "lossless":
+        raise InvalidInputError(f"max_error needs mode 'lossless' (the transform of the indices), not {mode!r}")
+    spatial = shape[:3]
+    levels = default_levels(spatial) if levels is None else levels
+    full = plan(shape, levels, dtype if quantizer is None else quantizer.index_dtype, mode=mode,
+                channel_axis=-1 if channels > 1 else None)
+    voxel_bytes = dtype.itemsize * channels
+    brick = choose_brick(levels, voxel_bytes, budget, chunk)
+    channel_chunk = (1,) if channels > 1 else ()
+    fine = tuple((brick >> k) >= MIN_FINE_CHUNK for k in range(1, levels + 1)) + ((brick >> levels) >= MIN_FINE_CHUNK,)
+    chunks = []
+    for k in list(range(1, levels + 1)) + [levels]:
+        level_shape = full.approx_shape(k)[:3]
+        edge = brick >> k
+        chunks.append(tuple(edge if edge >= MIN_FINE_CHUNK else max(1, min(COARSE_CHUNK, n)) for n in level_shape)
+                      + channel_chunk)
+    meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
+                     brick, tuple(chunks), source=str(source), quantizer=quantizer)
+
+    files = _Files(store)
+    boxes = brick_boxes(spatial, brick)
+    job = EncodeJob(str(source), store, meta, fine, budget)
+    if resume and files.exists():
+        done = _prepare_resume(files, job, boxes)
+    else:
+        if files.exists():
+            _refuse_replacing(files, overwrite)
+        _create(files, meta, full)
+        done = {}
+    fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, progress)
+    done.update((result.lo, result) for result in fresh)
+    results = [done[lo] for lo, _ in boxes]  # brick order, however the bricks ran
+    group = zarr.open_group(store, mode="r+")
+    with zarr.config.set({"array.write_empty_chunks": True}):
+        _write_coarse(group, meta, fine, results)
+        if quantizer is not None:
+            quantizer = _write_exceptions(group, files, meta, results)
+    final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True)
+    files.sync([name for level, key in _coarse_arrays(meta, fine) for name in _chunk_files(files, level, key)])
+    # the journal goes first: a kill from here to the commit leaves an incomplete store
+    # whose resume encodes every brick again (still right, only slower), never a
+    # complete store with a journal in it
+    files.remove_tree(JOURNAL)
+    files.put("zarr.json", _group_document(final))  # the commit point
+    return final
+
+
+def _quantizer(source: str, dtype: np.dtype, max_error: float, budget: int) -> Quantizer | None:
+    """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
+    the source's value range, which costs one extra read of the source."""
+    from .io.registry import open_source
+    from .volumeops import value_range
+
+    if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
+        return None
+    src = open_source(source, budget=budget // 4)
+    try:
+        found = value_range(src, budget=budget // 4)
+    finally:
+        src.close()
+    return Quantizer.for_source(dtype, max_error, (min(found.minimum), max(found.maximum)))
+
+
+def _run(job: EncodeJob, boxes: list, workers: int | None, scheduler: str | None,
+         progress: Callable[[int, int], None] | None) -> list[BrickResult]:
+    if not boxes:  # a resume whose journal holds every brick
+        return []
+    if workers is None and scheduler is None:
+        results = []
+        for done, box in enumerate(boxes, start=1):
+            results += encode_bricks(job, [box])
+            if progress:
+                progress(done, len(boxes))
+        return results
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise MissingDependencyError("distributed encoding needs dask.distributed; pip install haarvol[dask]") from None
+    groups = [boxes[i : i + 4] for i in range(0, len(boxes), 4)]
+    cluster = None
+    if scheduler is None:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, scheduler_kwargs={"dashboard_address": "127.0.0.1:0"})
+    client = Client(scheduler or cluster)
+    try:
+        futures = client.map(encode_bricks, [job] * len(groups), groups, pure=False)
+        order = {f.key: i for i, f in enumerate(futures)}
+        collected: list[list[BrickResult] | None] = [None] * len(groups)
+        for done, future in enumerate(as_completed(futures), start=1):
+            collected[order[future.key]] = future.result()
+            if progress:
+                progress(done, len(groups))
+        return [r for group in collected for r in group or []]
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: list[BrickResult]) -> None:
+    for level, key in _coarse_arrays(meta, fine):
+        target = group[array_path(level, key)]
+        whole = np.zeros(target.shape, target.dtype)
+        for result in results:
+            band = result.coarse[(level, key)]
+            start = [a >> level for a in result.lo]
+            whole[tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))] = band
+        target[...] = whole
+
+
+def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: _Files) -> tuple[LevelInfo, ...]:
+    info = []
+    for level in range(meta.levels, -1, -1):
+        sums = ErrorSums()
+        for result in results:  # in brick order, whatever order the bricks ran in
+            sums.merge(result.partials[level])
+        stats = sums.stats()
+        prefix = "approx" if level == meta.levels else f"levels/{level + 1}"
+        info.append(LevelInfo(level, full.approx_shape(level), files.stored_bytes(prefix), stats.max_abs,
+                              stats.rmse, stats.psnr))
+    return tuple(info)
+
+
+def _write_exceptions(group: Any, files: _Files, meta: StoreMeta, results: list[BrickResult]) -> Quantizer:
+    """Write a lossy store's exceptions, sorted by position, as the array ``exceptions``;
+    return the quantiser recording their count."""
+    table = np.concatenate([result.exceptions for result in results], axis=1)
+    table = table[:, np.argsort(table[0], kind="stable")]
+    count = table.shape[1]
+    if count:
+        target = group.create_array(EXCEPTIONS_PATH, shape=table.shape, dtype=np.uint64,
+                                    chunks=(2, min(EXCEPTION_CHUNK, count)), fill_value=0, overwrite=True,
+                                    serializer=meta.codec.zarr_serializer(), compressors=meta.codec.zarr_compressors(8),
+                                    attributes={"zigzag": False})
+        target[...] = table
+        if files.fs is None:
+            root = Path(files.path(EXCEPTIONS_PATH))
+            files.sync([str(p.relative_to(files.root)) for p in root.rglob("*") if p.is_file()])
+    assert meta.quantizer is not None
+    return replace(meta.quantizer, exceptions=count)

@@ -1,0 +1,122 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import io
+import math
+import os
+import shutil
+import tempfile
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable, Sequence
+import numpy as np
+from .atomic import atomic_path, directory_mode
+from .coefcodec import prediction, predicts
+from .errors import FormatError, InvalidInputError, MissingDependencyError
+from .haar import decompose, inverse, to_work_domain
+from .metrics import ErrorSums, level_error_sums
+from .paged import default_budget
+from .plan import MODES, max_levels, plan, subband_keys
+from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
+from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+
+
+def _group_document(meta: StoreMeta) -> bytes:
+    """The root ``zarr.json`` of a store with ``meta``, as zarr-python writes it."""
+    import zarr
+    from zarr.storage import MemoryStore
+
+    written: dict[str, Any] = {}
+    zarr.open_group(MemoryStore(written), mode="w", attributes={ATTRIBUTE: meta.to_attrs()})
+    return written["zarr.json"].to_bytes()
+
+
+def _refuse_replacing(files: _Files, overwrite: bool) -> None:
+    """Refuse an existing target unless the user asked to replace it and it is a haarvol
+    store (or an empty folder): nothing else a user owns is ever deleted."""
+    if _is_empty_folder(files):
+        if overwrite:
+            return
+        raise InvalidInputError(f"{files.url}: already exists (an empty folder); pass overwrite=True "
+                                "(--overwrite) to encode into it")
+    try:
+        complete = read_group_meta(open_byte_store(files.url)).complete
+    except (FormatError, OSError) as error:
+        raise InvalidInputError(f"{files.url}: already exists and is not a haarvol store ({error}); haarvol "
+                                "replaces only stores it made, so choose another path") from None
+    if not overwrite:
+        hint = "" if complete else " or resume=True (--resume) to finish it"
+        raise InvalidInputError(f"{files.url}: already exists; pass overwrite=True (--overwrite) to replace it{hint}")
+
+
+def _is_empty_folder(files: _Files) -> bool:
+    if files.fs is not None:
+        return files.fs.isdir(files.path()) and not files.fs.ls(files.path())
+    path = Path(files.root)
+    return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+
+
+def _create(files: _Files, meta: StoreMeta, full: Any) -> None:
+    """Create the store's skeleton (root and array ``zarr.json``, an empty journal) so
+    that it appears at once: built in a temporary folder beside the store and renamed
+    into place (replacing an old store, which is moved aside first, then deleted). An
+    object store has no rename: the array metadata is uploaded first, the root last."""
+    import zarr
+
+    if files.fs is not None:
+        if files.exists():
+            files.remove_tree("")
+        with tempfile.TemporaryDirectory(prefix="haarvol-skeleton-") as temp:
+            _skeleton(zarr, temp, meta, full)
+            local = sorted(str(p.relative_to(temp)) for p in Path(temp).rglob("*") if p.is_file())
+            for key in sorted(local, key=lambda k: k == "zarr.json"):  # the root last
+                files.fs.put_file(os.path.join(temp, key), files.path(key))
+        return
+    target = Path(files.root)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    for stale in target.parent.glob(f".{target.name}.*.partial"):  # left by a killed creation
+        shutil.rmtree(stale, ignore_errors=True)
+    temp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+    os.chmod(temp, directory_mode())  # mkdtemp's 0700 is for the temporary only
+    _skeleton(zarr, str(temp), meta, full)
+    old = None
+    if os.path.lexists(target):
+        old = target.parent / f".{target.name}.{uuid.uuid4().hex}.partial"
+        os.rename(target, old)
+    os.rename(temp, target)
+    if old is not None:
+        if old.is_dir() and not old.is_symlink():
+            shutil.rmtree(old)
+        else:
+            old.unlink()
+
+
+def _skeleton(zarr: Any, url: str, meta: StoreMeta, full: Any) -> None:
+    group = zarr.open_group(url, mode="w")
+    group.attrs[ATTRIBUTE] = meta.to_attrs()
+    for level, key in [(meta.levels, None)] + [(k, key) for k in range(1, meta.levels + 1) for key in subband_keys(3)]:
+        stored = meta.stored_dtype(key)
+        shape_k = full.approx_shape(level) if key is None else full.subband_shapes(level)[key]
+        group.create_array(
+            array_path(level, key), shape=shape_k, dtype=stored, chunks=meta.chunk_shape(level, key),
+            serializer=meta.codec.zarr_serializer(), compressors=meta.codec.zarr_compressors(stored.itemsize),
+            fill_value=0,
+            attributes={"zigzag": key is not None and stored.kind == "u"},
+        )
+    os.makedirs(os.path.join(url, JOURNAL, "bricks"))
+
+
+def _coarse_arrays(meta: StoreMeta, fine: tuple[bool, ...]) -> list[tuple[int, str | None]]:
+    keys = [(meta.levels, None)] + [(k, key) for k in range(1, meta.levels + 1) for key in subband_keys(3)]
+    return [(level, key) for level, key in keys if not (fine[-1] if key is None else fine[level - 1])]
+
+
+def _chunk_files(files: _Files, level: int, key: str | None) -> list[str]:
+    if files.fs is not None:
+        return []
+    root = Path(files.path(f"{array_path(level, key)}/c"))
+    return [str(p.relative_to(files.root)) for p in root.rglob("*") if p.is_file()] if root.is_dir() else []

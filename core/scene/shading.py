@@ -1,0 +1,55 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+import numpy as np
+from .errors import InvalidInputError
+from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
+from .paged import default_budget
+
+
+def ramp_points(table: np.ndarray, max_points: int = 32, tolerance: float = 1e-4) -> list[tuple[float, ...]]:
+    """Control points ``(t, r, g, b, a)`` of a piecewise-linear colour ramp (Blender's holds
+    at most 32) that reproduces the transfer ``table`` (n x 4, evenly spaced over ``t``
+    in ``[0, 1]``) within ``tolerance`` where it can: the table's corners, then the
+    points that most reduce the error until ``max_points``."""
+    table = np.asarray(table, np.float64)
+    if table.ndim != 2 or table.shape[1] != 4 or len(table) < 2:
+        raise InvalidInputError(f"a transfer table must be (n >= 2, 4), got {table.shape}")
+    if max_points < 2:
+        raise InvalidInputError(f"a ramp needs at least 2 points, got {max_points}")
+    n = len(table)
+    t = np.linspace(0.0, 1.0, n)
+    keep = {0, n - 1}
+    while len(keep) < max_points:
+        idx = sorted(keep)
+        approx = np.stack([np.interp(t, t[idx], table[idx, c]) for c in range(4)], axis=1)
+        error = np.abs(approx - table).max(axis=1)
+        worst = int(np.argmax(error))
+        if error[worst] <= tolerance:
+            break
+        keep.add(worst)
+    return [(float(t[i]), *(float(v) for v in table[i])) for i in sorted(keep)]
+
+
+def extinction_scale(alpha: np.ndarray | float, unit: float) -> np.ndarray:
+    """Extinction (per frame unit) of a medium whose slab ``unit`` thick has opacity
+    ``alpha``: ``-ln(1 - alpha) / unit`` (alpha kept below 1)."""
+    if not unit > 0:
+        raise InvalidInputError(f"the opacity unit must be positive, got {unit}")
+    a = np.clip(np.asarray(alpha, np.float64), 0.0, 0.9999)
+    return -np.log1p(-a) / unit
+
+
+def plane_opacity_exponent(step: float, unit: float) -> float:
+    """``step / unit``: a plane standing for a slab ``step`` thick has opacity
+    ``1 - (1 - alpha) ** (step / unit)`` (:func:`haarvol.render.transfer.correct_opacity`)."""
+    if not (step > 0 and unit > 0):
+        raise InvalidInputError(f"plane step and opacity unit must be positive, got {step}, {unit}")
+    return float(step / unit)

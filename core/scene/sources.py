@@ -1,0 +1,139 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+import numpy as np
+from .errors import InvalidInputError
+from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
+from .paged import default_budget
+
+
+def is_store(source: str) -> bool:
+    """A URL (``http(s)://``, ``s3://``...) or a folder with a ``zarr.json``: a store;
+    anything else is a volume file to encode first."""
+    text = str(source)
+    if "://" in text and not text.startswith("file://"):
+        return True
+    return (Path(text.removeprefix("file://")) / "zarr.json").is_file()
+
+
+@dataclass(frozen=True)
+class LevelSummary:
+    level: int
+    shape: tuple[int, ...]
+    stored_bytes: int | None
+    psnr: float | None
+    rmse: float | None
+
+
+@dataclass(frozen=True)
+class SourceInfo:
+    """What a source is, for a panel: shape ``(z, y, x)``, spacing, dtype, levels, and for a
+    store each level's stored bytes and error against full resolution."""
+
+    source: str
+    kind: str                   # "store" or the file format
+    shape: tuple[int, ...]
+    spacing: tuple[float, float, float]
+    dtype: str
+    levels: int
+    per_level: tuple[LevelSummary, ...]   # coarsest first; bytes and error only for a store
+
+    def lines(self) -> list[str]:
+        z, y, x = self.shape[:3]
+        dz, dy, dx = self.spacing
+        out = [f"{self.kind}: {x} x {y} x {z} voxels (x, y, z), {self.dtype}",
+               f"spacing {dx:g} x {dy:g} x {dz:g}, {self.levels} levels"]
+        for item in self.per_level:
+            text = f"L{item.level}: {item.shape[2]}x{item.shape[1]}x{item.shape[0]}"
+            if item.stored_bytes is not None:
+                psnr = "exact" if item.psnr is not None and math.isinf(item.psnr) else f"{item.psnr:.1f} dB"
+                text += f", {_human(item.stored_bytes)}, PSNR {psnr}"
+            out.append(text)
+        return out
+
+
+def _human(n: float) -> str:
+    for unit in ("B", "kB", "MB", "GB"):
+        if abs(n) < 1000 or unit == "GB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000.0
+    return f"{n:.1f} GB"
+
+
+def inspect_source(source: str) -> SourceInfo:
+    """Read a store's metadata or a volume file's header (no voxels)."""
+    from .plan import plan
+
+    text = str(source)
+    if is_store(text):
+        from .stream import open_store
+
+        store = open_store(text)
+        per_level = tuple(LevelSummary(i.level, tuple(i.shape), i.stored_bytes, i.psnr, i.rmse)
+                          for i in store.meta.level_info)
+        return SourceInfo(text, "store", tuple(store.shape), tuple(store.spacing), str(store.meta.dtype),
+                          store.levels, per_level)
+    from .encoder import default_levels
+    from .io.registry import open_source
+
+    src = open_source(text)
+    try:
+        shape, spacing, dtype = tuple(src.shape), tuple(float(s) for s in src.spacing), str(src.dtype)
+        kind = str(getattr(src, "format", "") or Path(text).suffix.lstrip(".") or "volume")
+    finally:
+        src.close()
+    levels = default_levels(shape[:3])
+    p = plan(shape, levels, dtype, channel_axis=-1 if len(shape) == 4 else None)
+    per_level = tuple(LevelSummary(k, tuple(p.approx_shape(k)), None, None, None) for k in range(levels, -1, -1))
+    return SourceInfo(text, kind, shape, spacing, dtype, levels, per_level)  # type: ignore[arg-type]
+
+
+def cached_store_path(source: str, cache_dir: str | Path) -> Path:
+    """Where the store encoded from a volume file goes in a cache folder: the file's
+    name and a hash of its absolute path, size and modification time, so an edited
+    file is encoded again."""
+    text = str(source)
+    path = Path(text)
+    if path.exists():
+        st = path.stat()
+        ident = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        stem = path.name.split(".")[0] or "volume"
+    else:
+        ident, stem = text, "".join(c if c.isalnum() else "_" for c in text)
+    key = hashlib.sha1(ident.encode()).hexdigest()[:10]
+    return Path(cache_dir) / "stores" / f"{stem}_{key}.zarr"
+
+
+def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> str:
+    """The store to read ``source`` from: itself if it is one, else a store encoded once
+    into the cache folder (reused while the file is unchanged)."""
+    if is_store(str(source)):
+        return str(source)
+    from .encoder import encode
+    from .errors import FormatError, HaarvolError
+    from .stream import open_store
+
+    target = cached_store_path(source, cache_dir)
+    options = {} if levels is None else {"levels": levels}
+    if (target / "zarr.json").is_file():
+        try:
+            open_store(str(target))
+            return str(target)
+        except FormatError:
+            pass
+        try:  # an interrupted encode (Blender closed, a crash): finish what it wrote
+            encode(source, target, resume=True, progress=progress, **options)
+            return str(target)
+        except HaarvolError:
+            pass  # damaged, or other options: encode again
+    target.parent.mkdir(parents=True, exist_ok=True)
+    encode(source, target, overwrite=True, progress=progress, **options)
+    return str(target)

@@ -1,0 +1,129 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+import numpy as np
+from .errors import InvalidInputError
+from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
+from .paged import default_budget
+
+
+def facing_axis(forward_frame: Sequence[float]) -> int:
+    """The haarvol axis (0 z, 1 y, 2 x) whose stack of planes faces a view looking along
+    ``forward_frame`` (frame xyz) most: the thesis' switch between three stacks."""
+    f = np.abs(np.asarray(forward_frame, np.float64))
+    if f.shape != (3,) or not np.any(f > 0):
+        raise InvalidInputError(f"a view direction must be three numbers, not all zero, got {tuple(forward_frame)}")
+    return 2 - int(np.argmax(f))  # xyz index -> zyx axis
+
+
+@dataclass(frozen=True)
+class StackLayout:
+    """Planes of a stack along haarvol axis ``axis`` through a level block."""
+
+    axis: int                   # 0 z, 1 y, 2 x
+    indices: np.ndarray         # the block slice each plane shows
+    positions: np.ndarray       # frame coordinate of each plane along the axis (a voxel centre)
+    step: float                 # frame distance between neighbouring planes
+    u_axis: int                 # haarvol axis along the image's width
+    v_axis: int                 # haarvol axis along the image's height
+    u_range: tuple[float, float]  # frame extent of the quads (voxel cell edges)
+    v_range: tuple[float, float]
+
+
+def stack_layout(axis: int, block_shape: Sequence[int], spacing: Sequence[float], level: int,
+                 lo: Sequence[int] = (0, 0, 0), planes: int | None = None) -> StackLayout:
+    """Where the planes of a stack go: through the centres of the block's slices along
+    ``axis`` (all of them, or ``planes`` evenly chosen), each a quad over the cells of
+    the other two axes. The image width follows x (y for the x stack), its height z
+    (y for the z stack), so the quads' frame axes are x/y, x/z and y/z."""
+    if axis not in (0, 1, 2):
+        raise InvalidInputError(f"axis must be 0 (z), 1 (y) or 2 (x), got {axis}")
+    shape = [int(n) for n in block_shape[:3]]
+    n = shape[axis]
+    indices = slice_indices(n, planes)
+    scale = float(1 << level)
+    s = [float(v) * scale for v in spacing]
+    offset = [(scale - 1.0) / 2.0 * float(v) for v in spacing]
+    centre = lambda ax, i: offset[ax] + (int(lo[ax]) + np.asarray(i, np.float64)) * s[ax]  # noqa: E731
+    positions = centre(axis, indices)
+    step = s[axis] * n / len(indices)
+    u_axis, v_axis = {0: (2, 1), 1: (2, 0), 2: (1, 0)}[axis]
+    edge = lambda ax: (float(centre(ax, 0) - s[ax] / 2), float(centre(ax, shape[ax] - 1) + s[ax] / 2))  # noqa: E731
+    return StackLayout(axis, indices, positions, float(step), u_axis, v_axis, edge(u_axis), edge(v_axis))
+
+
+@dataclass(frozen=True)
+class AtlasPage:
+    """One texture holding tiles of slices, ``cols`` by ``rows``, each padded by one
+    pixel on every side (a copy of its edge) so that linear filtering never bleeds."""
+
+    tiles: tuple[int, ...]      # the planes (indices into the stack) on this page, row-major from the bottom
+    cols: int
+    rows: int
+    tile_w: int                 # slice pixels, without padding
+    tile_h: int
+    width: int
+    height: int
+
+    def uv(self, slot: int) -> tuple[float, float, float, float]:
+        """``(u0, v0, u1, v1)`` of the slice (inside its padding) in tile ``slot``."""
+        col, row = slot % self.cols, slot // self.cols
+        x0, y0 = col * (self.tile_w + 2) + 1, row * (self.tile_h + 2) + 1
+        return (x0 / self.width, y0 / self.height, (x0 + self.tile_w) / self.width, (y0 + self.tile_h) / self.height)
+
+
+def atlas_pages(planes: int, tile_w: int, tile_h: int, max_side: int = MAX_TEXTURE_SIDE) -> list[AtlasPage]:
+    """Pack ``planes`` tiles of ``tile_w x tile_h`` slice pixels into as few nearly square
+    pages as keep each side at most ``max_side``."""
+    pw, ph = tile_w + 2, tile_h + 2
+    if planes < 1 or tile_w < 1 or tile_h < 1:
+        raise InvalidInputError(f"an atlas needs planes and tiles of at least 1, got {planes}, {tile_w}x{tile_h}")
+    if pw > max_side or ph > max_side:
+        raise InvalidInputError(f"a {tile_w}x{tile_h} slice does not fit a {max_side}-pixel texture: load a "
+                                "coarser level or a region, or use the volume target")
+    max_cols, max_rows = max_side // pw, max_side // ph
+    per_page = max_cols * max_rows
+    pages = []
+    for start in range(0, planes, per_page):
+        count = min(per_page, planes - start)
+        cols = min(max_cols, max(1, math.ceil(math.sqrt(count * ph / pw))))
+        rows = -(-count // cols)
+        if rows > max_rows:
+            rows = max_rows
+            cols = -(-count // rows)
+        pages.append(AtlasPage(tuple(range(start, start + count)), cols, rows, tile_w, tile_h, cols * pw, rows * ph))
+    return pages
+
+
+def slice_image(block: np.ndarray, layout: StackLayout, plane: int) -> np.ndarray:
+    """The ``(height, width)`` image of one plane: rows follow ``v_axis`` upward (row 0
+    at the bottom, as Blender stores pixels), columns ``u_axis``."""
+    index = int(layout.indices[plane])
+    taken = np.take(block, index, axis=layout.axis)          # the two remaining axes, in zyx order
+    remaining = [a for a in (0, 1, 2) if a != layout.axis]
+    # taken's axes are (remaining[0], remaining[1]); rows must be v_axis, columns u_axis
+    return taken if (remaining[0], remaining[1]) == (layout.v_axis, layout.u_axis) else taken.T
+
+
+def atlas_pixels(block: np.ndarray, layout: StackLayout, page: AtlasPage) -> np.ndarray:
+    """The page's pixels, ``(height, width, 4)`` float32 rows bottom-up: each slice's
+    values (unchanged, float32) in R, G and B, alpha 1, tiles padded by their edges."""
+    data = np.asarray(block)
+    out = np.zeros((page.height, page.width, 4), np.float32)
+    out[..., 3] = 1.0
+    for slot, plane in enumerate(page.tiles):
+        image = slice_image(data, layout, plane).astype(np.float32)
+        if image.shape != (page.tile_h, page.tile_w):
+            raise InvalidInputError(f"slice {plane} is {image.shape}, the page expects {(page.tile_h, page.tile_w)}")
+        padded = np.pad(image, 1, mode="edge")
+        col, row = slot % page.cols, slot // page.cols
+        y0, x0 = row * (page.tile_h + 2), col * (page.tile_w + 2)
+        out[y0:y0 + page.tile_h + 2, x0:x0 + page.tile_w + 2, :3] = padded[..., None]
+    return out

@@ -1,0 +1,267 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from __future__ import annotations
+import http.client
+import itertools
+import json
+import math
+import random
+import threading
+import time
+import urllib.parse
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence, TypeVar
+import numpy as np
+from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
+from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
+from .plan import Plan, plan
+from .quantize import Quantizer
+
+
+T = TypeVar("T")
+
+
+class ByteStore:
+    """Read-only key -> bytes over a folder or a URL; ``None`` for a missing key.
+
+    ``http(s)://`` is fetched with :mod:`http.client` (a connect and read ``timeout`` in
+    seconds, a whole-body deadline of ``4 * timeout``, the body checked against its
+    Content-Length); other URLs go through fsspec. A remote fetch that fails
+    transiently (connection error, timeout, 5xx, short body, or a body that fails its
+    check in :meth:`get_checked`) is retried up to ``retries`` times with exponential
+    backoff from ``backoff`` seconds, capped at 2 s, with full jitter; then it is a
+    :class:`NetworkError` naming the URL, the attempts and the last cause. A 404 is a
+    missing key at once; other 4xx are errors at once.
+    """
+
+    def __init__(self, url: str, *, retries: int = 3, timeout: float = 10.0, backoff: float = 0.05) -> None:
+        if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
+            raise InvalidInputError(f"retries must be a non-negative integer, got {retries!r}")
+        if not (isinstance(timeout, (int, float)) and 0 < timeout < math.inf):
+            raise InvalidInputError(f"timeout must be a positive number of seconds, got {timeout!r}")
+        if not (isinstance(backoff, (int, float)) and 0 <= backoff < math.inf):
+            raise InvalidInputError(f"backoff must be a non-negative number of seconds, got {backoff!r}")
+        self.url = url.rstrip("/")
+        self.retries, self.timeout, self.backoff = retries, float(timeout), float(backoff)
+        self.retried = 0  # fetches repeated after a transient failure (figures for the tests and docs)
+        self._count_lock = threading.Lock()
+        self._rng = random.Random()
+        self._fs = None
+        self._root: Path | None = None
+        self._http: urllib.parse.SplitResult | None = None
+        if url.startswith(("http://", "https://")):
+            self._http = urllib.parse.urlsplit(self.url)
+            if not self._http.hostname:
+                raise InvalidInputError(f"{url}: no host in the URL")
+        elif "://" in url and not url.startswith("file://"):
+            try:
+                import fsspec
+            except ImportError:
+                raise MissingDependencyError(f"{url}: remote stores need fsspec; pip install haarvol[io]") from None
+            self._fs, self._fs_root = fsspec.core.url_to_fs(self.url)
+        else:
+            self._root = Path(url.removeprefix("file://"))
+
+    def get(self, key: str) -> bytes | None:
+        """The bytes of ``key``, or ``None`` if the store has no such key."""
+        found = self.get_checked(key, lambda raw: None)
+        return None if found is None else found[0]
+
+    def get_checked(self, key: str, check: Callable[[bytes], T]) -> tuple[bytes, T] | None:
+        """``(raw, check(raw))`` for ``key``, or ``None`` if missing. A remote body that
+        ``check`` rejects with a :class:`FormatError` (a chunk damaged in transit) is
+        fetched again within the retry budget before the error is raised."""
+        if self._root is not None:
+            try:
+                raw = (self._root / key).read_bytes()
+            except FileNotFoundError:
+                return None
+            except OSError as exc:
+                raise FormatError(f"{self.url}/{key}: cannot read ({exc.strerror})") from exc
+            return raw, check(raw)
+        where = f"{self.url}/{key}"
+        last: BaseException | None = None
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._pause(attempt)
+            try:
+                raw = self._fetch(key)
+            except _Transient as exc:
+                last = exc.__cause__ or exc
+                continue
+            if raw is None:
+                return None
+            try:
+                return raw, check(raw)
+            except FormatError as exc:
+                last = exc
+        if isinstance(last, FormatError):  # the same damage on every fetch: the stored bytes are bad
+            raise FormatError(f"{last} (fetched {self.retries + 1} times)") from None
+        raise NetworkError(f"{where}: cannot fetch after {self.retries + 1} attempts: "
+                           f"{type(last).__name__}: {last}") from last
+
+    def _pause(self, attempt: int) -> None:
+        with self._count_lock:
+            self.retried += 1
+            delay = self._rng.uniform(0, min(2.0, self.backoff * 2 ** (attempt - 1)))
+        time.sleep(delay)
+
+    def _fetch(self, key: str) -> bytes | None:
+        """One try; :class:`_Transient` for a failure worth retrying."""
+        if self._http is not None:
+            return self._fetch_http(key)
+        try:
+            return self._fs.cat_file(f"{self._fs_root}/{key}")
+        except FileNotFoundError:
+            return None
+        except Exception as exc:  # aiohttp, botocore, socket errors: retried, then one clear error
+            raise _Transient() from exc
+
+    def _fetch_http(self, key: str) -> bytes | None:
+        parts = self._http
+        assert parts is not None
+        path = urllib.parse.quote(f"{parts.path}/{key}")
+        connection_type = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
+        deadline = time.monotonic() + 4 * self.timeout  # a server trickling bytes must not hold a read forever
+        try:
+            connection = connection_type(parts.hostname, parts.port, timeout=self.timeout)
+        except ValueError as exc:  # a bad port in the URL: not worth retrying
+            raise NetworkError(f"{self.url}/{key}: {exc}") from None
+        try:
+            connection.request("GET", path, headers={"Accept-Encoding": "identity"})
+            response = connection.getresponse()
+            if response.status == 404:
+                return None
+            if response.status >= 500:
+                raise _Transient() from NetworkError(f"HTTP {response.status} {response.reason}")
+            if response.status != 200:
+                raise _Refused(f"{self.url}/{key}: HTTP {response.status} {response.reason}")
+            declared = response.getheader("Content-Length")
+            body = bytearray()
+            while True:
+                if time.monotonic() > deadline:
+                    raise _Transient() from TimeoutError(f"body not received within {4 * self.timeout:g} s")
+                piece = response.read1(1 << 16)
+                if not piece:
+                    break
+                body += piece
+            if declared is not None and (not declared.strip().isdigit() or int(declared) != len(body)):
+                raise _Transient() from NetworkError(f"body of {len(body)} bytes, Content-Length {declared!r}")
+            return bytes(body)
+        except _Refused as exc:  # a NetworkError, hence an OSError: not to be retried as one
+            raise NetworkError(str(exc)) from None
+        except (OSError, http.client.HTTPException) as exc:  # refused, reset, timed out, truncated, malformed
+            raise _Transient() from exc
+        finally:
+            connection.close()
+
+    def __repr__(self) -> str:
+        return f"ByteStore({self.url!r})"
+
+
+class _Transient(Exception):
+    """One fetch failed in a way worth retrying; the cause is in ``__cause__``."""
+
+
+class _Refused(Exception):
+    """The server answered with an error that retrying will not change (403, 416, ...)."""
+
+
+def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0) -> ByteStore:
+    return ByteStore(str(url), retries=retries, timeout=timeout)
+
+
+class _Files:
+    """Plain files of a store (a folder or an fsspec URL) beside what zarr writes: the
+    journal, the root metadata, clean-up. ``put`` is atomic: a temporary name renamed
+    over the key on a filesystem, one whole-object PUT on an object store."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.fs = None
+        if "://" in url and not url.startswith("file://"):
+            import fsspec
+
+            self.fs, self.root = fsspec.core.url_to_fs(url)
+        else:
+            self.root = url.removeprefix("file://")
+
+    def path(self, key: str = "") -> str:
+        return f"{self.root.rstrip('/')}/{key}" if key else self.root
+
+    def exists(self, key: str = "") -> bool:
+        return self.fs.exists(self.path(key)) if self.fs is not None else os.path.exists(self.path(key))
+
+    def get(self, key: str) -> bytes | None:
+        try:
+            if self.fs is not None:
+                return self.fs.cat_file(self.path(key))
+            return Path(self.path(key)).read_bytes()
+        except FileNotFoundError:
+            return None
+
+    def put(self, key: str, data: bytes) -> None:
+        if self.fs is not None:
+            self.fs.pipe_file(self.path(key), data)
+            return
+        target = Path(self.path(key))
+        target.parent.mkdir(parents=True, exist_ok=True)
+        with atomic_path(target) as temp:  # fsynced before the rename
+            temp.write_bytes(data)
+
+    def sync(self, keys: Sequence[str]) -> None:
+        """Flush written files to the disk (a filesystem's page cache would lose them
+        in a power cut after the journal said they were there); object stores need not."""
+        if self.fs is None and keys:
+            # in parallel: the filesystem's journal commits concurrent fsyncs together
+            # (7 files: 4 ms instead of 30 ms on ext4 here)
+            with ThreadPoolExecutor(min(16, len(keys))) as pool:
+                list(pool.map(_fsync, [self.path(key) for key in keys]))
+
+    def remove(self, keys: Sequence[str]) -> None:
+        for key in keys:
+            try:
+                if self.fs is not None:
+                    self.fs.rm_file(self.path(key))
+                else:
+                    os.unlink(self.path(key))
+            except FileNotFoundError:
+                pass
+
+    def remove_tree(self, key: str) -> None:
+        if self.fs is not None:
+            if self.fs.exists(self.path(key)):
+                self.fs.rm(self.path(key), recursive=True)
+        else:
+            shutil.rmtree(self.path(key), ignore_errors=True)
+
+    def remove_partials(self) -> int:
+        """Delete the temporaries a killed write left (zarr's and ours: ``*.partial``)."""
+        if self.fs is not None:
+            return 0
+        stale = [p for p in Path(self.root).rglob("*.partial") if p.is_file()]
+        for p in stale:
+            p.unlink()
+        return len(stale)
+
+    def stored_bytes(self, prefix: str) -> int:
+        """Bytes of the chunk files under ``prefix`` (array metadata left out)."""
+        if self.fs is not None:
+            if not self.fs.exists(self.path(prefix)):
+                return 0
+            sizes = self.fs.du(self.path(prefix), total=False)
+            return sum(int(n) for name, n in sizes.items() if not name.endswith("/zarr.json"))
+        root = Path(self.path(prefix))
+        return sum(f.stat().st_size for f in root.rglob("*") if f.is_file() and f.name != "zarr.json")
+
+
+def _fsync(path: str) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -1,0 +1,249 @@
+"""The multiresolution store: a Zarr v3 group of Haar levels (``docs/FORMAT.md``).
+
+Writing goes through zarr-python; reading goes through :class:`ChunkReader`, which
+fetches each chunk's bytes itself (from a folder or any fsspec URL), verifies the
+chunk's crc32c and decodes it, so that a missing or corrupt chunk is an error naming
+the chunk, never a chunk of fill values, and every chunk fetched is counted.
+"""
+
+
+from __future__ import annotations
+import http.client
+import itertools
+import json
+import math
+import random
+import threading
+import time
+import urllib.parse
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence, TypeVar
+import numpy as np
+from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
+from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
+from .plan import Plan, plan
+from .quantize import Quantizer
+
+
+__all__ = ["FORMAT_VERSION", "StoreCodec", "CoefCodec", "codec_from_dict", "LevelInfo", "StoreMeta", "ChunkReader",
+           "array_path", "zigzag", "unzigzag", "ByteStore", "open_byte_store"]
+
+
+FORMAT_VERSION = 1
+
+
+ATTRIBUTE = "haarvol"
+
+
+def array_path(level: int, key: str | None) -> str:
+    """Name of the approximation (``key=None``) or of a detail subband inside the group."""
+    return "approx" if key is None else f"levels/{level}/{key}"
+
+
+@dataclass(frozen=True)
+class LevelInfo:
+    """A level's stored bytes and its error against the full-resolution data."""
+
+    level: int
+    shape: tuple[int, ...]
+    stored_bytes: int
+    max_abs: float
+    rmse: float
+    psnr: float
+
+    def to_dict(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["shape"] = list(self.shape)
+        # JSON has no infinities: "inf" (an exact level) and "-inf" (a constant reference
+        # with a non-zero error) are written as strings
+        out["psnr"] = ("inf" if self.psnr > 0 else "-inf") if math.isinf(self.psnr) else self.psnr
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LevelInfo:
+        psnr = data["psnr"]
+        if psnr is None:  # written by the first encoders of format 1 for an exact level
+            psnr = "inf"
+        if isinstance(psnr, str) and psnr not in ("inf", "-inf"):
+            raise ValueError(f"psnr {psnr!r} is neither a number nor 'inf' / '-inf'")
+        return cls(int(data["level"]), tuple(int(n) for n in data["shape"]), int(data["stored_bytes"]),
+                   float(data["max_abs"]), float(data["rmse"]), float(psnr))
+
+
+@dataclass(frozen=True)
+class StoreMeta:
+    """Everything the ``haarvol`` attribute of a store's root group says."""
+
+    shape: tuple[int, ...]
+    dtype: np.dtype
+    channels: int
+    spacing: tuple[float, float, float]
+    levels: int
+    mode: str
+    approx_dtype: np.dtype
+    detail_dtype: np.dtype
+    codec: StoreCodec | CoefCodec
+    brick: int
+    chunks: tuple[tuple[int, ...], ...]  # chunk shape of level k's subbands at [k - 1]; approx last
+    level_info: tuple[LevelInfo, ...] = ()  # coarsest first
+    complete: bool = False
+    source: str = ""
+    format_version: int = FORMAT_VERSION
+    quantizer: Quantizer | None = None  # error-bounded lossy store: the coefficients code its indices
+
+    @property
+    def plan(self) -> Plan:
+        coded = self.dtype if self.quantizer is None else self.quantizer.index_dtype
+        return plan(self.shape, self.levels, coded, mode=self.mode,  # type: ignore[arg-type]
+                    channel_axis=-1 if self.channels > 1 else None)
+
+    @property
+    def spatial_shape(self) -> tuple[int, int, int]:
+        return tuple(self.shape[:3])  # type: ignore[return-value]
+
+    def stored_dtype(self, key: str | None) -> np.dtype:
+        if key is None or not self.codec.zigzag or self.mode != "lossless":
+            return self.approx_dtype if key is None else self.detail_dtype
+        return np.dtype(f"u{self.detail_dtype.itemsize}")
+
+    def chunk_shape(self, level: int, key: str | None) -> tuple[int, ...]:
+        return self.chunks[-1] if key is None else self.chunks[level - 1]
+
+    def to_attrs(self) -> dict[str, Any]:
+        lossy = {} if self.quantizer is None else {"quantizer": self.quantizer.to_dict()}
+        return {
+            "format_version": self.format_version,
+            "source": self.source,
+            "shape": list(self.shape),
+            "dtype": self.dtype.str,
+            "channels": self.channels,
+            "spacing": list(self.spacing),
+            "levels": self.levels,
+            "mode": self.mode,
+            "approx_dtype": self.approx_dtype.str,
+            "detail_dtype": self.detail_dtype.str,
+            "codec": self.codec.to_dict(),
+            "brick": self.brick,
+            "chunks": [list(c) for c in self.chunks],
+            "level_info": [i.to_dict() for i in self.level_info],
+            "complete": self.complete,
+            **lossy,
+        }
+
+    @classmethod
+    def from_attrs(cls, attrs: Any, where: str) -> StoreMeta:
+        if not isinstance(attrs, dict) or ATTRIBUTE not in attrs:
+            raise FormatError(f"{where}: not a haarvol store (no '{ATTRIBUTE}' attribute in zarr.json)")
+        data = attrs[ATTRIBUTE]
+        version = data.get("format_version") if isinstance(data, dict) else None
+        if not isinstance(version, int):
+            raise FormatError(f"{where}: field format_version: expected an integer, found {version!r}")
+        if version > FORMAT_VERSION:
+            raise FormatError(f"{where}: field format_version: store format {version} is newer than this "
+                              f"haarvol reads ({FORMAT_VERSION}); upgrade haarvol")
+        try:
+            meta = cls(
+                shape=_int_tuple(data["shape"], "shape"),
+                dtype=_dtype(data["dtype"], "dtype"),
+                channels=_int(data["channels"], "channels"),
+                spacing=_float_tuple(data["spacing"], "spacing"),  # type: ignore[arg-type]
+                levels=_int(data["levels"], "levels"),
+                mode=str(data["mode"]),
+                approx_dtype=_dtype(data["approx_dtype"], "approx_dtype"),
+                detail_dtype=_dtype(data["detail_dtype"], "detail_dtype"),
+                codec=codec_from_dict(data["codec"]),
+                brick=_int(data["brick"], "brick"),
+                chunks=tuple(_int_tuple(c, "chunks") for c in data["chunks"]),
+                level_info=_level_infos(data["level_info"]),
+                complete=_bool(data["complete"], "complete"),
+                source=str(data.get("source", "")),
+                format_version=version,
+                quantizer=Quantizer.from_dict(data["quantizer"]) if "quantizer" in data else None,
+            )
+        except KeyError as exc:
+            raise FormatError(f"{where}: field {exc.args[0]} is missing") from None
+        except (TypeError, ValueError) as exc:
+            if isinstance(exc, FormatError):
+                raise FormatError(f"{where}: {exc}") from None
+            raise FormatError(f"{where}: malformed haarvol attributes: {exc}") from None
+        meta._validate(where)
+        return meta
+
+    def _validate(self, where: str) -> None:
+        if len(self.shape) not in (3, 4) or any(n <= 0 for n in self.shape):
+            raise FormatError(f"{where}: field shape: expected 3 or 4 positive lengths, found {list(self.shape)}")
+        if (self.shape[3] if len(self.shape) == 4 else 1) != self.channels:
+            raise FormatError(f"{where}: field channels: {self.channels} does not match shape {list(self.shape)}")
+        if len(self.spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in self.spacing):
+            raise FormatError(f"{where}: field spacing: expected three positive numbers, found {self.spacing}")
+        q = self.quantizer
+        if q is not None and (q.source_dtype != self.dtype.newbyteorder("=") or self.mode != "lossless"):
+            raise FormatError(f"{where}: field quantizer: source dtype {q.source_dtype} in {self.mode} mode; "
+                              f"expected the store's dtype {self.dtype} in lossless mode")
+        try:
+            p = self.plan
+        except (InvalidInputError, ValueError) as exc:
+            raise FormatError(f"{where}: fields shape/dtype/levels/mode are inconsistent: {exc}") from None
+        if (p.approx_dtype, p.detail_dtype) != (self.approx_dtype, self.detail_dtype):
+            raise FormatError(
+                f"{where}: fields approx_dtype/detail_dtype: expected {p.approx_dtype}/{p.detail_dtype} for "
+                f"{self.dtype} in {self.mode} mode, found {self.approx_dtype}/{self.detail_dtype}"
+            )
+        if len(self.chunks) != self.levels + 1 or any(len(c) != len(self.shape) or min(c) < 1 for c in self.chunks):
+            raise FormatError(f"{where}: field chunks: expected {self.levels + 1} chunk shapes of "
+                              f"{len(self.shape)} positive lengths, found {[list(c) for c in self.chunks]}")
+        if self.complete and [i.level for i in self.level_info] != list(range(self.levels, -1, -1)):
+            raise FormatError(f"{where}: field level_info: expected levels {self.levels}..0, "
+                              f"found {[i.level for i in self.level_info]}")
+
+
+def _bool(value: Any, name: str) -> bool:
+    if not isinstance(value, bool):
+        raise FormatError(f"field {name}: expected true or false, found {value!r}")
+    return value
+
+
+def _float_tuple(value: Any, name: str) -> tuple[float, ...]:
+    if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
+        raise FormatError(f"field {name}: expected a list of numbers, found {value!r}")
+    return tuple(float(v) for v in value)
+
+
+def _level_infos(value: Any) -> tuple[LevelInfo, ...]:
+    if not isinstance(value, list):
+        raise FormatError(f"field level_info: expected a list, found {value!r}")
+    infos = []
+    for i, entry in enumerate(value):
+        try:
+            infos.append(LevelInfo.from_dict(entry))
+        except KeyError as exc:
+            raise FormatError(f"field level_info: entry {i} has no {exc.args[0]!r}") from None
+        except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: int(Infinity)
+            raise FormatError(f"field level_info: entry {i} is malformed: {exc}") from None
+    return tuple(infos)
+
+
+def _int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise FormatError(f"field {name}: expected a non-negative integer, found {value!r}")
+    return value
+
+
+def _int_tuple(value: Any, name: str) -> tuple[int, ...]:
+    if not isinstance(value, list):
+        raise FormatError(f"field {name}: expected a list of integers, found {value!r}")
+    return tuple(_int(v, name) for v in value)
+
+
+def _dtype(value: Any, name: str) -> np.dtype:
+    if not isinstance(value, str):  # np.dtype(None) would be float64
+        raise FormatError(f"field {name}: {value!r} is not a dtype string")
+    try:
+        dt = np.dtype(value)
+    except TypeError:
+        raise FormatError(f"field {name}: {value!r} is not a dtype") from None
+    if dt.kind not in "iuf":
+        raise FormatError(f"field {name}: {dt} is not an integer or float dtype")
+    return dt
