@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
+from haarvol.scene.frames.cameras import orbit_camera
+from haarvol.scene.frames.frames import volume_box_xyz
 from mathutils import Matrix
-
-from haarvol.scene import orbit_camera, volume_box_xyz
 
 from . import props, session
 from .targets import frame_to_world, planes

@@ -13,10 +13,10 @@ import shutil
 import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
-
 from haarvol.errors import HaarvolError
-from haarvol.scene import inspect_source, level_box_xyz, level_for_view, view_from_camera, \
-    view_from_viewport
+from haarvol.scene.frames.frames import level_box_xyz
+from haarvol.scene.frames.sources import inspect_source
+from haarvol.scene.frames.views import level_for_view, view_from_camera, view_from_viewport
 
 from . import props, session
 from .targets import children, frame_to_world, planes, remove_object, volume
@@ -29,7 +29,7 @@ _info: dict[str, object] = {}
 
 
 def inspect_cached(source: str, refresh: bool = False, compute: bool = True):
-    """The :class:`haarvol.scene.SourceInfo` of a source (or the error text), cached;
+    """The :class:`haarvol.scene.sources.SourceInfo` of a source (or the error text), cached;
     ``compute=False`` (the panel's draw) only looks in the cache: no file or network
     access while Blender draws."""
     source = bpy.path.abspath(source) if source and "://" not in source else source

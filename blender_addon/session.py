@@ -2,7 +2,7 @@
 
 A :class:`Session` takes one root object from where it is to a goal level: it encodes a
 volume file into the cache first when needed, opens the store, asks for the region at
-the goal level (:meth:`haarvol.stream.HaarStore.request`) and refines coarse to fine
+the goal level (:meth:`haarvol.stream.refine.HaarStore.request`) and refines coarse to fine
 with ``Refinement.step()``; each level finer than the one shown becomes a list of
 units from the target (file writes, texture packing, then one commit). :meth:`tick`
 does units until a time slice (~50 ms) is used up, so the viewport stays interactive.
@@ -30,12 +30,13 @@ import traceback
 from dataclasses import dataclass, field
 
 import bpy
-import numpy as np
-
 import haarvol
+import numpy as np
 from haarvol.errors import HaarvolError
-from haarvol.scene import (automatic_level, ensure_store, fit_scale, is_store, level_box_xyz, level_for_memory,
-                           level_for_view, planes_bytes, roi_from_points_xyz, volume_box_xyz)
+from haarvol.scene.frames.frames import fit_scale, level_box_xyz, volume_box_xyz
+from haarvol.scene.frames.limits import planes_bytes
+from haarvol.scene.frames.sources import ensure_store, is_store
+from haarvol.scene.frames.views import automatic_level, level_for_memory, level_for_view, roi_from_points_xyz
 
 from . import props
 from .targets import frame_to_world, planes, volume
@@ -69,7 +70,7 @@ class LevelTiming:
 class Goal:
     kind: str                    # "preview", "one" (one level finer), "level", "auto"
     level: int | None = None
-    view: object = None          # haarvol.scene.ViewParams for "auto"
+    view: object = None          # haarvol.scene.views.ViewParams for "auto"
 
 
 @dataclass
@@ -361,7 +362,7 @@ def _sub(hi, lo):
 
 
 def _level_box(lo, hi, level, shape):
-    from haarvol.lod import box_at_level
+    from haarvol.stream.refine.lod import box_at_level
 
     return box_at_level(lo, hi, level, shape)
 

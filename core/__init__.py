@@ -5,25 +5,25 @@ spacing is ``(dz, dy, dx)``. See :mod:`haarvol.plan` for shapes and subband keys
 Importing haarvol needs only numpy; optional backends are imported when used.
 """
 
-from ._version import __version__
-from .errors import HaarvolError
-from .haar import Decomposition, compiled_kernel_available, forward, inverse
-from .plan import Plan, max_levels, plan
-from .verify import verify  # eager: the function must shadow its module haarvol.verify (numpy only)
+from haarvol._version import __version__
+from haarvol.errors import HaarvolError
+from haarvol.store.meta.verify import verify  # eager: the function must shadow its module haarvol.verify (numpy only)
+from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
+from haarvol.transform.plan import Plan, max_levels, plan
 
 
 def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0):  # noqa: A001
     """Open a haarvol store (folder, ``file://``, ``http(s)://``, ``s3://``) for progressive reading;
     remote fetches time out after ``timeout`` seconds and are retried ``retries`` times."""
-    from .stream import open_store
+    from haarvol.stream.refine.refine import open_store
 
     return open_store(url, cache_bytes=cache_bytes, retries=retries, timeout=timeout)
 
 
 def encode(source, store, **options):
     """Encode a volume into a store (``max_error=E``: every voxel within E, the lossy
-    mode); see :func:`haarvol.encoder.encode`."""
-    from .encoder import encode as _encode
+    mode); see :func:`haarvol.encoder.runner.encode`."""
+    from haarvol.encoder.runner.runner import encode as _encode
 
     return _encode(source, store, **options)
 

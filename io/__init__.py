@@ -4,6 +4,6 @@ Every reader returns arrays in haarvol's ``(z, y, x[, c])`` order with ``(dz, dy
 spacing, converting the file's own order here and nowhere else.
 """
 
-from .registry import READ_FORMATS, open_source, open_volume
+from haarvol.io.sources.formats import READ_FORMATS, open_source, open_volume
 
 __all__ = ["READ_FORMATS", "open_source", "open_volume"]

@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from haarvol.io import open_volume
-from haarvol.io.vol import create_vol
+from haarvol.io.sources.vol import create_vol
 
 DATA = Path(__file__).resolve().parent / "data"
 

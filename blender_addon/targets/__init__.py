@@ -18,10 +18,10 @@ import os
 
 import bpy
 import numpy as np
+from haarvol.render.transfer import TransferFunction
+from haarvol.render.transfer import preset as tf_preset
+from haarvol.scene.frames.shading import ramp_points
 from mathutils import Matrix, Vector
-
-from haarvol.render.transfer import TransferFunction, preset as tf_preset
-from haarvol.scene import ramp_points
 
 from .. import props
 

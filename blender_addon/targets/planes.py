@@ -1,7 +1,7 @@
 """The plane target: the thesis' 2-D texture stacks, one mesh of quads per axis.
 
 Each plane is a quad through the centres of one slice of the level, textured with that
-slice; a stack's slices share texture atlases (:func:`haarvol.scene.atlas_pages`, one
+slice; a stack's slices share texture atlases (:func:`haarvol.scene.stacks.atlas_pages`, one
 image per page, padded so linear filtering never bleeds), so a level is a few images
 updated in place (``pixels.foreach_set``) rather than hundreds. The images hold the raw
 values (float, Non-Color); the material applies the transfer function: the colour
@@ -26,13 +26,25 @@ from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-
-from haarvol.scene import (MAX_PLANES, atlas_pages, atlas_pixels, facing_axis, plane_opacity_exponent,
-                           region_key, stack_layout, transparent_bounces)
+from haarvol.scene.frames.limits import MAX_PLANES, transparent_bounces
+from haarvol.scene.frames.names import region_key
+from haarvol.scene.frames.shading import plane_opacity_exponent
+from haarvol.scene.frames.stacks import atlas_pages, atlas_pixels, facing_axis, stack_layout
 
 from .. import props
-from . import Unit, attach, children, frame_to_world, level_dir, math_node, new_material, opacity_unit, remove_object, \
-    tf_group, transfer_function
+from . import (
+    Unit,
+    attach,
+    children,
+    frame_to_world,
+    level_dir,
+    math_node,
+    new_material,
+    opacity_unit,
+    remove_object,
+    tf_group,
+    transfer_function,
+)
 
 KIND = "PLANES"
 AXIS_NAMES = {0: "Z", 1: "Y", 2: "X"}

@@ -1,11 +1,11 @@
 """The volume target: each level as OpenVDB files (one per brick) on volume objects.
 
-A level is written with :func:`haarvol.io.openvdb.write_vdb` (raw values, float32, so
+A level is written with :func:`haarvol.io.exports.openvdb.write_vdb` (raw values, float32, so
 the grid holds exactly the store's level; exact zeros are inactive background) under a
-name no other content ever gets (:func:`haarvol.scene.level_file_stem` + the level's
+name no other content ever gets (:func:`haarvol.scene.names.level_file_stem` + the level's
 sequence number), then the volume objects' file paths are switched to the new files:
 Blender never reloads a file rewritten in place. A level longer than the grid limit on
-an axis is split into bricks (:func:`haarvol.scene.split_bricks`), one volume object
+an axis is split into bricks (:func:`haarvol.scene.limits.split_bricks`), one volume object
 each, all with the same transform, so they line up exactly.
 
 The material is a Principled Volume driven by the grid through the transfer function:
@@ -21,13 +21,24 @@ import os
 from dataclasses import dataclass, field
 
 import bpy
-
-from haarvol.io.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
-from haarvol.scene import level_file_stem, region_key, split_bricks
+from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
+from haarvol.scene.frames.limits import split_bricks
+from haarvol.scene.frames.names import level_file_stem, region_key
 
 from .. import props
-from . import Unit, attach, blend_path, children, level_dir, math_node, new_material, opacity_unit, remove_object, \
-    tf_group, transfer_function
+from . import (
+    Unit,
+    attach,
+    blend_path,
+    children,
+    level_dir,
+    math_node,
+    new_material,
+    opacity_unit,
+    remove_object,
+    tf_group,
+    transfer_function,
+)
 
 KIND = "VOLUME"
 

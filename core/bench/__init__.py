@@ -10,6 +10,6 @@ Heavy backends (matplotlib, imagecodecs, PyWavelets, moderngl, bpy, dask) load l
 
 from __future__ import annotations
 
-from .runner import SECTIONS, run
+from haarvol.bench.runner import SECTIONS, run
 
 __all__ = ["SECTIONS", "run"]

@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from .report import NOT_INSTALLED, Context, Section, Table, save_plot
+from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, save_plot
 
 __all__ = ["run"]
 

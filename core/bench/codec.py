@@ -17,13 +17,13 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-
-from ..coefcodec import CoefCodec, encode_chunk
-from ..store import StoreCodec, _check_array_meta, _decode_chunk
-from .rate import STORE_CODECS, coef_label, slices_coded, whole_coded
-from .data import save_source
-from .report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
-from .speed import timed_refinement
+from haarvol.bench.data import save_source
+from haarvol.bench.rate import STORE_CODECS, coef_label, slices_coded, whole_coded
+from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+from haarvol.bench.speed import timed_refinement
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.coef import CoefCodec, encode_chunk
+from haarvol.store.meta.chunks import check_array_meta, decode_stored_chunk
 
 __all__ = ["run", "speed_rows", "DEVELOPMENT"]
 
@@ -71,12 +71,12 @@ REAL_SAMPLES: list[tuple[str, str, Callable[[], Path], str]] = [
 def samples(ctx: Context) -> tuple[list[Volume], list[str]]:
     """The bench volumes, a noisy CT phantom and (full run) the real scans found here;
     and a line for each real scan not found."""
-    from ..io import open_volume
-    from ..phantom import shepp_logan
+    from haarvol.io import open_volume
+    from haarvol.volume.phantom import shepp_logan
 
     edge = 64 if ctx.quick else 256
     noisy = Volume(f"CT phantom {edge}³ + noise", f"noisy{edge}", "", shepp_logan((edge,) * 3, noise_hu=10.0),
-                   f"`haarvol.phantom.shepp_logan` with Gaussian noise sigma 10 HU, {edge}³ int16")
+                   f"`haarvol.volume.phantom.shepp_logan` with Gaussian noise sigma 10 HU, {edge}³ int16")
     found = [*ctx.volumes, save_source(ctx.work, noisy)]
     missing = []
     for name, slug, locate, note in [] if ctx.quick else REAL_SAMPLES:
@@ -152,7 +152,7 @@ def _chunks(store: Path) -> list[tuple[bytes, dict[str, Any], str]]:
         document = json.loads(meta.read_text())
         if document.get("node_type") != "array":
             continue
-        info = _check_array_meta(document, str(meta))
+        info = check_array_meta(document, str(meta))
         out += [(f.read_bytes(), info, str(f)) for f in sorted((meta.parent / "c").rglob("*")) if f.is_file()]
     return out
 
@@ -186,12 +186,12 @@ def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
                    "decoded Mvoxel/s", "network it keeps up with, Mbit/s"])
     for label, codec in STORE_CODECS:
         chunks = _chunks(ctx.store(volume, codec))
-        decoded = [_decode_chunk(raw, info, where) for raw, info, where in chunks]
+        decoded = [decode_stored_chunk(raw, info, where) for raw, info, where in chunks]
         # the arrays' coefficients (edge chunks are decoded whole, padding included, by both codecs)
         coefficient_bytes = sum(int(np.prod(info["shape"])) * info["dtype"].itemsize
                                 for info in {id(info): info for _, info, _ in chunks}.values())
         compressed = sum(len(raw) for raw, _, _ in chunks)
-        dec_cpu, dec_wall = _best(lambda: [_decode_chunk(raw, info, where) for raw, info, where in chunks], repeats)
+        dec_cpu, dec_wall = _best(lambda: [decode_stored_chunk(raw, info, where) for raw, info, where in chunks], repeats)
         encode = _encoder(codec)
         enc_cpu, _ = _best(lambda: [encode(a) for a in decoded], repeats)
         table.add(label, len(chunks), compressed * 8 / volume.data.size, coefficient_bytes / dec_cpu / 1e6,

@@ -8,12 +8,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from ..errors import FormatError
-from ..io.registry import open_volume
-from ..io.vol import create_vol
-from ..phantom import AIR_HU, _ELLIPSOIDS, shepp_logan
-from .report import Volume
+from haarvol.bench.report import Volume
+from haarvol.errors import FormatError
+from haarvol.io.sources.formats import open_volume
+from haarvol.io.sources.vol import create_vol
+from haarvol.volume.phantom import _ELLIPSOIDS, AIR_HU, shepp_logan
 
 __all__ = ["SAMPLE", "SAMPLE_VOLS", "load_volumes", "save_source", "write_ct_vols", "phantom_hu"]
 
@@ -41,7 +40,7 @@ def load_volumes(work: Path, quick: bool) -> list[Volume]:
                f"`{SAMPLE.relative_to(SAMPLES.parents[1])}`" + (f", cropped to {shape}" if quick else "")
                + f": {shape} uint8, 1 mm"),
         Volume(f"CT phantom {edge}³", f"phantom{edge}", "", ct,
-               f"`phantom:{edge}` (`haarvol.phantom.shepp_logan` through `haarvol.io.open_volume`): "
+               f"`phantom:{edge}` (`haarvol.volume.phantom.shepp_logan` through `haarvol.io.open_volume`): "
                f"{edge}³ int16 HU"),
     ]
     return [save_source(work, volume) for volume in volumes]
@@ -84,7 +83,7 @@ def check_painter(n: int = 32) -> None:
     """The slab painter must reproduce the phantom exactly, or the volume is not what the report says."""
     slabs = np.concatenate([phantom_hu(n, x0, min(n, x0 + 8)) for x0 in range(0, n, 8)], axis=2)
     if not np.array_equal(slabs, shepp_logan((n, n, n))):
-        raise AssertionError("the slab painter differs from haarvol.phantom.shepp_logan")
+        raise AssertionError("the slab painter differs from haarvol.volume.phantom.shepp_logan")
 
 
 def write_ct_vols(path: Path, n: int, *, noise_hu: float = 10.0, level: float = 40.0, width: float = 400.0,

@@ -11,9 +11,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-
-from ..errors import MissingDependencyError
-from .report import NOT_INSTALLED, Context, Section, Table, median_of, optional, save_plot
+from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, median_of, optional, save_plot
+from haarvol.errors import MissingDependencyError
 
 __all__ = ["run"]
 
@@ -44,8 +43,8 @@ def equal(back: np.ndarray, data: np.ndarray) -> str:
 
 def writers(store: Any) -> list[Writer | tuple[str, str]]:
     """The outputs, in table order; an output whose module is missing is (label, why)."""
-    from ..io.openvdb import level_box, read_vdb, sequence_number, write_vdb
-    from ..io.registry import open_volume
+    from haarvol.io.exports.openvdb import level_box, read_vdb, sequence_number, write_vdb
+    from haarvol.io.sources.formats import open_volume
 
     spacing, levels, url = store.spacing, store.levels, store.url
 
@@ -78,30 +77,30 @@ def writers(store: Any) -> list[Writer | tuple[str, str]]:
         vdb(None, 0.0)(stage_vdb(folder, r), r)
 
     def usd(path: Path, r: Any) -> Path:
-        from ..io.usd import UsdLevel, write_usd_stage
+        from haarvol.io.exports.usd import UsdLevel, write_usd_stage
 
         low, high = level_box(r.data.shape, spacing, r.level, (0.0, 0.0, 0.0), r.lo)
         level = UsdLevel(r.level, sequence_number(levels, r.level), stage_vdb(path.parent, r), tuple(low), tuple(high))
         return write_usd_stage(path, [level], name="v")
 
     def check_usd(path: Path, r: Any) -> str:
-        from ..io.usd import validate_stage
+        from haarvol.io.exports.usd import validate_stage
 
         errors, _ = validate_stage(path)
         return "valid" if not errors else f"INVALID: {errors[0]}"
 
     def tiff(path: Path, r: Any) -> Path:
-        from ..io.stack import write_tiff_stack
+        from haarvol.io.sources.tiff import write_tiff_stack
 
         return write_tiff_stack(path, r.data, spacing=level_spacing(r))
 
     def slices(path: Path, r: Any) -> Path:
-        from ..io.slices import write_slices
+        from haarvol.io.sources.slices import write_slices
 
         return write_slices(path, r.data, axis=0, format="png", name="v", spacing=level_spacing(r)).folder
 
     def vti(path: Path, r: Any) -> Path:
-        from ..io.pyvista_export import to_pyvista
+        from haarvol.io.exports.pyvista import to_pyvista
 
         to_pyvista(r, spacing).save(str(path))
         return path
@@ -114,7 +113,7 @@ def writers(store: Any) -> list[Writer | tuple[str, str]]:
         return equal(open_volume(path)[...], r.data)
     out: list[Writer | tuple[str, str]] = [Writer(RAW, ".npy", npy, lambda path, r: equal(np.load(path), r.data))]
     try:
-        from ..io.openvdb import load_openvdb
+        from haarvol.io.exports.openvdb import load_openvdb
 
         load_openvdb()
         out += [Writer(VDB, ".vdb", vdb(None, 0.0), check_vdb(False)),
@@ -123,7 +122,7 @@ def writers(store: Any) -> list[Writer | tuple[str, str]]:
     except MissingDependencyError as exc:
         out.append((VDB, f"openvdb {NOT_INSTALLED}: {exc}"))
     try:
-        from ..io.usd import require_usd
+        from haarvol.io.exports.usd import require_usd
 
         require_usd()
         out.append(Writer("USD stage (.usda) over the level's .vdb", ".usda", usd, check_usd, usd_setup))
@@ -161,7 +160,7 @@ def run(ctx: Context) -> Section:
         f"to [0, 1] and tolerance {TOLERANCE:g} leaves every voxel within it of 0 inactive), `write_usd_stage` "
         "over that level's raw-value `.vdb` (the stage alone: its `.vdb` is the VDB row), `write_tiff_stack` "
         "(zip) and `write_slices` (PNG, z slices, and their `slices.json`); by pyvista's `ImageData.save` of "
-        "`haarvol.io.pyvista_export.to_pyvista(level)` (VTK XML, its default compression); and, as the "
+        "`haarvol.io.exports.pyvista.to_pyvista(level)` (VTK XML, its default compression); and, as the "
         "**baseline**, by `numpy.save` of the "
         f"level's voxels (the raw bytes). *ms*: median of {repeat} write(s), after one untimed write per output "
         "(its imports), each to a temporary name renamed into place where the writer does so; *active voxels*: "

@@ -17,11 +17,10 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
-
-from ..errors import MissingDependencyError
-from ..phantom import shepp_logan
-from .rate import STORE_CODECS
-from .report import NOT_INSTALLED, Context, Section, Table, save_plot
+from haarvol.bench.rate import STORE_CODECS
+from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, save_plot
+from haarvol.errors import MissingDependencyError
+from haarvol.volume.phantom import shepp_logan
 
 __all__ = ["Row", "synthetic_field", "cases", "measure", "run"]
 

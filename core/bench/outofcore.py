@@ -13,8 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-from .data import SAMPLE_VOLS, write_ct_vols
-from .report import Context, Section, Table, optional, save_plot
+from haarvol.bench.data import SAMPLE_VOLS, write_ct_vols
+from haarvol.bench.report import Context, Section, Table, optional, save_plot
 
 __all__ = ["run", "peak_kib"]
 
@@ -33,11 +33,10 @@ def peak_kib() -> int:
 
 def _warm_worker() -> int:
     """Run on each Dask worker before the timing: import what a brick task needs."""
+    import haarvol.encoder.runner  # noqa: F401
+    import haarvol.io.sources.formats  # noqa: F401
     import numcodecs  # noqa: F401
     import zarr  # noqa: F401
-
-    import haarvol.encoder  # noqa: F401
-    import haarvol.io.registry  # noqa: F401
 
     return peak_kib()
 
@@ -46,10 +45,9 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
     """One encode, in this (fresh) process: the figures as a dict for JSON."""
     import logging
 
+    import haarvol
     import numcodecs  # noqa: F401 - imported before the baseline, as the encode needs them
     import zarr  # noqa: F401
-
-    import haarvol
 
     out: dict[str, Any] = {}
     cluster = client = None

@@ -17,11 +17,10 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-
-from ..coefcodec import CoefCodec
-from ..metrics import ErrorStats, error_stats, level_error_sums
-from ..store import StoreCodec
-from .report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.coef import CoefCodec
+from haarvol.metrics import ErrorStats, error_stats, level_error_sums
 
 __all__ = ["STORE_CODECS", "coef_label", "run", "whole_coded", "slices_coded"]
 
@@ -181,10 +180,12 @@ def _blosc2(codecs: Any, data: np.ndarray) -> bytes:
 
 def image_errors(ctx: Context, volume: Volume) -> dict[int, tuple[float, float]] | str:
     """Image PSNR and SSIM of each level's slice-renderer image against level 0's."""
-    from ..errors import MissingDependencyError
+    from haarvol.errors import MissingDependencyError
 
     try:
-        from ..render import Camera, Renderer, render_levels
+        from haarvol.render.camera import Camera
+        from haarvol.render.gl import Renderer
+        from haarvol.render.sheet import render_levels
 
         size = 64 if ctx.quick else 256
         with Renderer((size, size)) as renderer:

@@ -15,11 +15,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-
-from ..io.vol import open_vol
-from ..source import RawLayout, VolumeProxy
-from .data import SAMPLE_VOLS, write_ct_vols
-from .report import Context, Section, Table, save_plot
+from haarvol.bench.data import SAMPLE_VOLS, write_ct_vols
+from haarvol.bench.report import Context, Section, Table, save_plot
+from haarvol.io.sources.vol import open_vol
+from haarvol.volume.source import RawLayout, VolumeProxy
 
 __all__ = ["run", "drop_os_cache", "resident_fraction"]
 

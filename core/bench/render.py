@@ -8,8 +8,8 @@ import math
 import time
 from typing import Any
 
-from .report import Context, Section, Table, save_plot
-from .thesis import thesis_tables
+from haarvol.bench.report import Context, Section, Table, save_plot
+from haarvol.bench.thesis import thesis_tables
 
 __all__ = ["run"]
 
@@ -35,11 +35,13 @@ def frame_seconds(renderer: Any, handle: Any, camera: Any, method: str, planes: 
 
 
 def run(ctx: Context) -> Section:
-    from ..errors import MissingDependencyError
+    from haarvol.errors import MissingDependencyError
 
     section = Section("5. Rendering")
     try:
-        from ..render import Camera, Renderer, image_error
+        from haarvol.render.camera import Camera
+        from haarvol.render.gl import Renderer
+        from haarvol.render.sheet import image_error
 
         renderer = Renderer((64, 64))
     except MissingDependencyError as exc:

@@ -18,8 +18,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-
-from ..atomic import atomic_path
+from haarvol.atomic import atomic_path
 
 __all__ = ["RATIO", "NOT_INSTALLED", "Table", "Section", "Context", "Volume", "fmt", "median_of", "save_plot",
            "optional"]
@@ -130,7 +129,7 @@ class Context:
     def store(self, volume: Volume, codec: Any = None) -> Path:
         """The store of ``volume`` with ``codec`` (the default one if None), encoded once."""
         import haarvol
-        from ..store import StoreCodec
+        from haarvol.codecs.blosc import StoreCodec
 
         codec = StoreCodec() if codec is None else codec
         key = (volume.slug, repr(codec))

@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 from typing import Callable, Sequence
 
-from ..atomic import atomic_write_text
-from ..errors import InvalidInputError
-from .data import load_volumes
-from .machine import Load, machine_lines
-from .report import Context, Section
+from haarvol.atomic import atomic_write_text
+from haarvol.bench.data import load_volumes
+from haarvol.bench.machine import Load, machine_lines
+from haarvol.bench.report import Context, Section
+from haarvol.errors import InvalidInputError
 
 __all__ = ["SECTIONS", "DEFAULT_REPORT", "run"]
 

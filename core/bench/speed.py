@@ -19,8 +19,7 @@ from pathlib import Path
 from typing import Any, Iterator
 
 import numpy as np
-
-from .report import Context, Section, Table, Volume, median_of, save_plot
+from haarvol.bench.report import Context, Section, Table, Volume, median_of, save_plot
 
 __all__ = ["run", "timed_refinement", "plain_http_server"]
 
@@ -97,7 +96,7 @@ def plain_http_server(folder: Path) -> Iterator[str]:
 
 @contextlib.contextmanager
 def store_server(store: Path) -> Iterator[str]:
-    from ..serve import serve_in_thread
+    from haarvol.store.meta.serve import serve_in_thread
 
     server, url = serve_in_thread(store)
     try:
@@ -129,7 +128,7 @@ def level_table(volume: Volume, run: Run, raw_label: str, raw_seconds: float, ra
 
 
 def run(ctx: Context) -> Section:
-    from ..store import open_byte_store
+    from haarvol.store.meta.bytes import open_byte_store
 
     section = Section("2. Speed against error")
     repeat = 2 if ctx.quick else 3
@@ -139,7 +138,7 @@ def run(ctx: Context) -> Section:
         "decompress; the first of each array also reads its zarr.json), *reconstruct* the steps that ran an "
         "inverse Haar cycle; *total* is the wall time from before `haarvol.open` to that level in hand. "
         f"One untimed warm-up, then the run with the median total of {repeat}; local runs read the store "
-        "folder with the OS page cache warm. HTTP: `haarvol.serve.serve_in_thread(store)` on 127.0.0.1 "
+        "folder with the OS page cache warm. HTTP: `haarvol.store.serve.serve_in_thread(store)` on 127.0.0.1 "
         "(haarvol's HTTP client, `http.client` with retries and timeouts). The baselines read the raw volume "
         "whole: `numpy.load` of the `.npy` (page cache warm), and its download from a plain `http.server` with "
         "the same client.",

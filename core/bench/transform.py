@@ -10,8 +10,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
-
-from .report import NOT_INSTALLED, Context, Section, Table, optional, save_plot
+from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, optional, save_plot
 
 __all__ = ["run", "methods"]
 

@@ -1,20 +1,14 @@
-"""TODO docstring."""
+"""Argument helpers every command shares: sizes (``--memory-budget``), regions (``--roi``),
+number lists, and argparse types from haarvol's own parsers."""
 
 from __future__ import annotations
 
-from __future__ import annotations
 import argparse
 import math
-import sys
-import time
-from typing import TYPE_CHECKING, Sequence
-import numpy as np
-from . import __version__
-from .errors import HaarvolError
-from .haar import Decomposition, compiled_kernel_available, forward, inverse
-from .metrics import LevelFigures, error_stats, expand
-from .plan import MODES, max_levels
+from typing import Any, Callable
 
+from haarvol.errors import InvalidInputError
+from haarvol.stream.refine.requests import parse_roi
 
 _UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 
@@ -32,17 +26,6 @@ def parse_bytes(text: str) -> int:
     return int(number * _UNITS[unit])
 
 
-def parse_roi(text: str) -> tuple[tuple[int, int], ...]:
-    """``"z0:z1,y0:y1,x0:x1"`` (full-resolution voxels) -> ``((z0, z1), (y0, y1), (x0, x1))``."""
-    try:
-        parts = [tuple(int(v) for v in part.split(":")) for part in text.split(",")]
-    except ValueError:
-        raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 (integers)") from None
-    if len(parts) != 3 or any(len(p) != 2 or p[1] <= p[0] or p[0] < 0 for p in parts):
-        raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 with 0 <= start < stop")
-    return tuple(parts)  # type: ignore[return-value]
-
-
 def argparse_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     """An argparse type from a parser raising InvalidInputError (argparse prints the message)."""
 
@@ -56,7 +39,7 @@ def argparse_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
     return convert
 
 
-def _numbers(count: int, separator: str, what: str) -> Callable[[str], tuple[float, ...]]:
+def number_list(count: int, separator: str, what: str) -> Callable[[str], tuple[float, ...]]:
     def parse(text: str) -> tuple[float, ...]:
         try:
             values = tuple(float(v) for v in text.split(separator))
@@ -68,3 +51,17 @@ def _numbers(count: int, separator: str, what: str) -> Callable[[str], tuple[flo
 
     parse.__name__ = what
     return parse
+
+
+def add_memory_budget(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
+                        help="page-cache budget, e.g. 256M (default: 1/8 of RAM)")
+
+
+def add_roi(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
+                        help="a region in full-resolution voxels")
+
+
+def add_json(parser: argparse.ArgumentParser, what: str = "print JSON for machines") -> None:
+    parser.add_argument("--json", action="store_true", help=what)

@@ -1,20 +1,16 @@
-"""TODO docstring."""
+"""``haarvol export``: levels of a store as OpenVDB, USD, a TIFF stack or slice images."""
 
 from __future__ import annotations
 
-from __future__ import annotations
 import argparse
-import math
 import sys
-import time
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Sequence
-import numpy as np
-from .errors import InvalidInputError
+from typing import Any
+
+from haarvol.cli.args import add_roi, argparse_type, number_list
+from haarvol.io.exports.levels import export
 
 
-def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
+def add_export(subparsers: Any) -> argparse.ArgumentParser:
     """Register ``haarvol export`` on ``subparsers`` (from ``add_subparsers``); the
     parser's ``run`` default is :func:`run_export`."""
     parser = subparsers.add_parser(
@@ -26,8 +22,7 @@ def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--level", type=int, help="the level to export (0 = full resolution)")
     which.add_argument("--all-levels", action="store_true", help="every level, coarsest first")
-    parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
-                        help="a region in full-resolution voxels")
+    add_roi(parser)
     parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR")
     parser.add_argument("--usd", metavar="FILE", help="write a USD stage (.usda/.usd/.usdc) referencing the .vdb "
                                                       "files (written beside it without --vdb)")
@@ -37,12 +32,12 @@ def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
                         help="slice image format (default png)")
     parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
-    parser.add_argument("--window", type=argparse_type(_numbers(2, ":", "window")), default=None, metavar="LOW:HIGH",
+    parser.add_argument("--window", type=argparse_type(number_list(2, ":", "window")), default=None, metavar="LOW:HIGH",
                         help="map VDB values to (v - LOW) / (HIGH - LOW), clipped to 0..1 "
                              "(negative LOW: --window=-1000:3000)")
     parser.add_argument("--tolerance", type=float, default=0.0,
                         help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
-    parser.add_argument("--origin", type=argparse_type(_numbers(3, ",", "origin")), default=(0.0, 0.0, 0.0),
+    parser.add_argument("--origin", type=argparse_type(number_list(3, ",", "origin")), default=(0.0, 0.0, 0.0),
                         metavar="Z,Y,X", help="world position of voxel 0's centre (default 0,0,0)")
     parser.add_argument("--meters-per-unit", type=float, default=0.001,
                         help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
@@ -56,7 +51,7 @@ def add_export_command(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_export(args: argparse.Namespace) -> int:
     """Run a parsed ``haarvol export``; prints one row per level written."""
-    from .volumeops import stderr_progress
+    from haarvol.volume.ops import stderr_progress
 
     show = sys.stderr.isatty() if args.progress is None else args.progress
     report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,

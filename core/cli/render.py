@@ -1,7 +1,7 @@
 """``haarvol render``: one level, or every level as a contact sheet, to a PNG.
 
-The parser is registered in :mod:`haarvol.cli`; this module holds the work, and imports
-moderngl and Pillow only when it runs.
+Importing this module (to build the parser) loads neither moderngl nor Pillow: the
+renderer is imported only when the command runs.
 """
 
 from __future__ import annotations
@@ -9,10 +9,9 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
+from typing import Any
 
-from ..errors import InvalidInputError
-
-__all__ = ["parse_size", "run_render"]
+from haarvol.errors import InvalidInputError
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -30,7 +29,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def _transfer(args: argparse.Namespace):
-    from .transfer import preset
+    from haarvol.render.transfer import preset
 
     if (args.window is None) != (args.center is None):
         raise InvalidInputError("--window and --center go together (window width and centre, in data values)")
@@ -44,9 +43,9 @@ def _transfer(args: argparse.Namespace):
 
 def run_render(args: argparse.Namespace) -> int:
     """Render ``args.source`` (a store, a volume file or ``phantom:N``) to ``args.output``."""
-    from .camera import Camera
-    from .gl import Renderer
-    from .sheet import contact_sheet, render_levels, save_png
+    from haarvol.render.camera import Camera
+    from haarvol.render.gl import Renderer
+    from haarvol.render.sheet import contact_sheet, render_levels, save_png
 
     camera = Camera(azimuth=args.azimuth, elevation=args.elevation,
                     projection="perspective" if args.perspective else "orthographic", zoom=args.zoom)
@@ -81,3 +80,30 @@ def run_render(args: argparse.Namespace) -> int:
     print(f"wrote {output}: level {last.level} {'x'.join(map(str, last.shape[:3]))} ({last.nbytes:,} bytes), "
           f"{args.method} with {planes} planes, {args.size[0]}x{args.size[1]} in {last.seconds:.2f} s on {device}")
     return 0
+
+
+def add_render(commands: Any) -> None:
+    """``haarvol render STORE_OR_FILE -o PNG``."""
+    render = commands.add_parser(
+        "render", help="render a store or volume headless to a PNG (one level, or a contact sheet of all)",
+        description="Render STORE_OR_FILE with the thesis' texture-slicing methods on an offscreen EGL context.")
+    render.add_argument("source", metavar="STORE_OR_FILE", help="a haarvol store, a volume file or phantom:N")
+    which = render.add_mutually_exclusive_group()
+    which.add_argument("--level", type=int, default=None, help="the level to render (default 0, full resolution)")
+    which.add_argument("--all-levels", action="store_true",
+                       help="render every level into a contact sheet annotated with level, bytes and PSNR")
+    render.add_argument("--method", choices=("planes3d", "stacks2d"), default="planes3d",
+                        help="view-aligned planes through a 3-D texture, or the facing stack of 2-D slices")
+    render.add_argument("--preset", choices=("ct", "mri"), default=None,
+                        help="transfer function (default: ct for data with negative values, else mri)")
+    render.add_argument("--window", type=float, default=None, help="window width, in data values (with --center)")
+    render.add_argument("--center", type=float, default=None, help="window centre (level), in data values")
+    render.add_argument("--azimuth", type=float, default=30.0, help="degrees in the x-y plane from +x (default 30)")
+    render.add_argument("--elevation", type=float, default=20.0, help="degrees towards +z, the up axis (default 20)")
+    render.add_argument("--perspective", action="store_true", help="perspective instead of orthographic")
+    render.add_argument("--zoom", type=float, default=1.0, help="magnification (default 1: the volume always fits)")
+    render.add_argument("--planes", type=int, default=None,
+                        help="planes (planes3d; default one per voxel of depth) or slices (stacks2d; default all)")
+    render.add_argument("--size", type=parse_size, default=(256, 256), metavar="WxH", help="image size (256x256)")
+    render.add_argument("-o", "--output", required=True, help="the .png to write")
+    render.set_defaults(run=run_render)

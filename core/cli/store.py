@@ -1,27 +1,16 @@
-"""TODO docstring."""
+"""The store commands: ``encode``, ``stream``, ``decode``, ``serve`` and ``verify``."""
 
 from __future__ import annotations
 
-from __future__ import annotations
 import argparse
 import math
 import sys
 import time
-from typing import TYPE_CHECKING, Sequence
-import numpy as np
-from . import __version__
-from .errors import HaarvolError
-from .haar import Decomposition, compiled_kernel_available, forward, inverse
-from .metrics import LevelFigures, error_stats, expand
-from .plan import MODES, max_levels
+from typing import Any
 
-
-def _is_store(path: str) -> bool:
-    from pathlib import Path
-
-    if "://" in path and not path.startswith("file://"):
-        return True
-    return (Path(path.removeprefix("file://")) / "zarr.json").is_file()
+from haarvol.cli.args import add_json, add_memory_budget, add_roi
+from haarvol.store.meta.meta import StoreMeta
+from haarvol.transform.plan import MODES
 
 
 def _values_line(meta: StoreMeta) -> str:
@@ -36,7 +25,7 @@ def _values_line(meta: StoreMeta) -> str:
 def _store_info(args: argparse.Namespace) -> int:
     import json
 
-    from .stream import open_store
+    from haarvol.stream.refine.refine import open_store
 
     store = open_store(args.path)
     meta = store.meta
@@ -64,9 +53,10 @@ def _store_info(args: argparse.Namespace) -> int:
 
 
 def _encode(args: argparse.Namespace) -> int:
-    from .encoder import encode
-    from .store import CoefCodec, StoreCodec
-    from .volumeops import stderr_progress
+    from haarvol.codecs.blosc import StoreCodec
+    from haarvol.codecs.coef import CoefCodec
+    from haarvol.encoder.runner.runner import encode
+    from haarvol.volume.ops import stderr_progress
 
     start = time.perf_counter()
     meta = encode(args.source, args.store, levels=args.levels, mode=args.mode, chunk=args.chunk,
@@ -85,7 +75,7 @@ def _encode(args: argparse.Namespace) -> int:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from .stream import open_store
+    from haarvol.stream.refine.refine import open_store
 
     start = time.perf_counter()
     store = open_store(args.store)
@@ -105,9 +95,9 @@ def _stream(args: argparse.Namespace) -> int:
 
 
 def _decode(args: argparse.Namespace) -> int:
-    from .source import ArraySource
-    from .stream import open_store
-    from .volumeops import convert
+    from haarvol.stream.refine.refine import open_store
+    from haarvol.volume.ops import convert
+    from haarvol.volume.source import ArraySource
 
     store = open_store(args.store)
     request = store.request(args.level, roi=args.roi)
@@ -124,7 +114,7 @@ def _decode(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from .serve import make_server
+    from haarvol.store.meta.serve import make_server
 
     server = make_server(args.store, args.host, args.port, verbose=True)
     host, port = server.server_address[:2]
@@ -141,7 +131,7 @@ def _serve(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace) -> int:
     import json
 
-    from .verify import verify
+    from haarvol.store.meta.verify import verify
 
     report = verify(args.store)
     if args.json:
@@ -154,3 +144,65 @@ def _verify(args: argparse.Namespace) -> int:
         for problem in report.problems:
             print(f"  {problem.key}: {problem.what}")
     return {"ok": 0, "damaged": 1, "incomplete": 3}[report.status]
+
+
+def add_encode(commands: Any) -> None:
+    """``haarvol encode SOURCE STORE``."""
+    encode = commands.add_parser("encode", help="encode a volume into a progressive Haar store (Zarr v3)",
+                                 description="Encode SOURCE into STORE (a folder or an fsspec URL), brick by brick.")
+    encode.add_argument("source")
+    encode.add_argument("store")
+    encode.add_argument("--levels", type=int, default=None, help="cycles (default: coarsest level <= 32 voxels)")
+    encode.add_argument("--mode", choices=MODES, default="lossless")
+    encode.add_argument("--chunk", type=int, default=None, help="level-1 chunk edge; bricks are twice that")
+    add_memory_budget(encode)
+    encode.add_argument("--workers", type=int, default=None, help="encode on a local Dask cluster of N processes")
+    encode.add_argument("--scheduler", default=None, help="encode on the Dask scheduler at ADDRESS")
+    encode.add_argument("--overwrite", action="store_true", help="replace an existing store")
+    encode.add_argument("--codec", choices=("blosc", "coef"), default="blosc",
+                        help="chunk codec: blosc (Blosc zstd, fast to decode; default) or coef (context-adaptive "
+                             "range coding: 5-30%% smaller, about 10x slower to decode; docs/BENCHMARKS.md section 7)")
+    encode.add_argument("--max-error", type=float, default=None, metavar="E",
+                        help="lossy: every voxel of the reconstruction within E of the source (default: exact)")
+    encode.add_argument("--resume", action="store_true",
+                        help="finish an interrupted encode of STORE (same source and options); byte-identical result")
+    encode.set_defaults(run=_encode)
+
+
+def add_stream(commands: Any) -> None:
+    """``haarvol stream STORE``."""
+    stream = commands.add_parser("stream", help="stream a store level by level, printing bytes, time and error",
+                                 description="Refine STORE coarse to fine and report every level.")
+    stream.add_argument("store")
+    stream.add_argument("--level", type=int, default=None, help="target level (default 0, full resolution)")
+    add_roi(stream)
+    stream.set_defaults(run=_stream)
+
+
+def add_decode(commands: Any) -> None:
+    """``haarvol decode STORE -o FILE``."""
+    decode = commands.add_parser("decode", help="reconstruct a level (or a region of it) into a volume file")
+    decode.add_argument("store")
+    decode.add_argument("--level", type=int, default=0)
+    add_roi(decode)
+    decode.add_argument("-o", "--output", required=True, help="a .vols, .volb, .volc, .hdr, .npy, .nii or .tif path")
+    decode.set_defaults(run=_decode)
+
+
+def add_serve(commands: Any) -> None:
+    """``haarvol serve STORE``."""
+    serve = commands.add_parser("serve", help="serve a store read-only over HTTP (loopback by default)")
+    serve.add_argument("store")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--host", default="127.0.0.1", help="address to bind (default: loopback only)")
+    serve.set_defaults(run=_serve)
+
+
+def add_verify(commands: Any) -> None:
+    """``haarvol verify STORE``."""
+    verify = commands.add_parser("verify", help="check every chunk and the metadata of a store; exit 0 ok, "
+                                 "1 damaged, 3 incomplete", description="Verify STORE (a folder or a URL): "
+                                 "every checksum, chunk and level's metadata; report what is damaged.")
+    verify.add_argument("store")
+    add_json(verify, "print the report as JSON")
+    verify.set_defaults(run=_verify)

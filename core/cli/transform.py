@@ -1,19 +1,17 @@
-"""TODO docstring."""
+"""``haarvol transform``: the in-memory transform of a volume, its figures per level and
+the exact round trip."""
 
 from __future__ import annotations
 
-from __future__ import annotations
 import argparse
 import math
-import sys
 import time
-from typing import TYPE_CHECKING, Sequence
+from typing import Any
+
 import numpy as np
-from . import __version__
-from .errors import HaarvolError
-from .haar import Decomposition, compiled_kernel_available, forward, inverse
-from .metrics import LevelFigures, error_stats, expand
-from .plan import MODES, max_levels
+from haarvol.metrics import LevelFigures, error_stats, expand
+from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
+from haarvol.transform.plan import MODES, max_levels
 
 
 def level_figures(data: np.ndarray, decomposition: Decomposition) -> list[LevelFigures]:
@@ -49,7 +47,7 @@ def _format_table(figures: list[LevelFigures], raw_nbytes: int, voxels: int) -> 
 
 
 def _transform(args: argparse.Namespace) -> int:
-    from .io.registry import open_volume
+    from haarvol.io.sources.formats import open_volume
 
     volume = open_volume(args.source)
     data = volume[...]
@@ -75,3 +73,16 @@ def _transform(args: argparse.Namespace) -> int:
     stats = figures[-1].error
     print(f"round trip (average mode, float64): max abs error {stats.max_abs:.3g}, RMSE {stats.rmse:.3g}")
     return 0
+
+
+def add_transform(commands: Any) -> None:
+    """``haarvol transform SOURCE``."""
+    transform = commands.add_parser(
+        "transform",
+        help="transform a volume, print bytes and error per level, verify the exact round trip",
+        description="Transform SOURCE (.nii, .nii.gz, .npy or phantom:N) and report every level.",
+    )
+    transform.add_argument("source", help="volume file, or phantom:N / phantom:ZxYxX for the synthetic CT phantom")
+    transform.add_argument("--levels", type=int, default=None, help="number of cycles (default: the maximum)")
+    transform.add_argument("--mode", choices=MODES, default="lossless")
+    transform.set_defaults(run=_transform)

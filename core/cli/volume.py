@@ -1,19 +1,14 @@
-"""TODO docstring."""
+"""The volume-file commands: ``haarvol info`` (also of a store) and ``haarvol convert``."""
 
 from __future__ import annotations
 
-from __future__ import annotations
 import argparse
-import math
-import sys
 import time
-from typing import TYPE_CHECKING, Sequence
-import numpy as np
-from . import __version__
-from .errors import HaarvolError
-from .haar import Decomposition, compiled_kernel_available, forward, inverse
-from .metrics import LevelFigures, error_stats, expand
-from .plan import MODES, max_levels
+from typing import Any
+
+from haarvol.cli.args import add_json, add_memory_budget
+from haarvol.cli.store import _store_info
+from haarvol.store.meta.bytes import is_store
 
 
 def _describe(proxy) -> dict:
@@ -34,11 +29,11 @@ def _describe(proxy) -> dict:
 def _info(args: argparse.Namespace) -> int:
     import json
 
-    from .io.registry import open_volume
+    from haarvol.io.sources.formats import open_volume
 
-    if _is_store(args.path):
+    if is_store(args.path):
         return _store_info(args)
-    from .volumeops import stderr_progress, value_range
+    from haarvol.volume.ops import stderr_progress, value_range
 
     proxy = open_volume(args.path, budget=args.memory_budget)
     info = _describe(proxy)
@@ -56,8 +51,8 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from .io.registry import open_volume
-    from .volumeops import convert, stderr_progress
+    from haarvol.io.sources.formats import open_volume
+    from haarvol.volume.ops import convert, stderr_progress
 
     proxy = open_volume(args.source, budget=args.memory_budget)
     progress = stderr_progress("convert", 256 << 20, proxy.nbytes)
@@ -67,3 +62,23 @@ def _convert(args: argparse.Namespace) -> int:
     seconds = time.perf_counter() - start
     print(f"wrote {target} ({proxy.nbytes:,} bytes of voxels in {seconds:.2f} s)")
     return 0
+
+
+def add_info(commands: Any) -> None:
+    """``haarvol info PATH``."""
+    info = commands.add_parser("info", help="describe a volume file: format, shape, dtype, spacing, value range",
+                               description="Describe PATH; the value range is computed out-of-core.")
+    info.add_argument("path", help="volume file or DICOM folder")
+    add_json(info, "print JSON for machines")
+    add_memory_budget(info)
+    info.set_defaults(run=_info)
+
+
+def add_convert(commands: Any) -> None:
+    """``haarvol convert SOURCE DESTINATION``."""
+    convert = commands.add_parser("convert", help="convert a volume between formats, slab by slab",
+                                  description="Convert SOURCE to DESTINATION; formats follow the extensions.")
+    convert.add_argument("source")
+    convert.add_argument("destination", help="a .vols, .volb, .volc, .hdr (+ .raw), .npy or .nii path")
+    add_memory_budget(convert)
+    convert.set_defaults(run=_convert)

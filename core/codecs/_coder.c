@@ -1,8 +1,8 @@
-/* haarvol._coder: the context-adaptive binary range coder of the "haarvol-coef" codec.
+/* haarvol.codecs._coder: the context-adaptive binary range coder of the "haarvol-coef" codec.
  *
  * One call codes one chunk (a C-ordered block of integer coefficients, seen as
  * nz x ny x nx). docs/FORMAT.md ("The haarvol-coef codec") specifies the bit stream;
- * haarvol.coefcodec holds the chunk header, the fallbacks and the error messages.
+ * haarvol.codecs.coef holds the chunk header, the fallbacks and the error messages.
  * The decoder trusts nothing in its input: every byte read is bounds-checked, every
  * loop is bounded by the chunk size and the dtype width, and a stream that runs past
  * its end is reported, never read past. */

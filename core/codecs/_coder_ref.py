@@ -1,6 +1,6 @@
 """A pure-Python decoder of the ``haarvol-coef`` range-coded payload, written from
 ``docs/FORMAT.md`` alone: it checks that the document specifies the bit stream, and it
-reads stores where the compiled :mod:`haarvol._coder` is missing (slowly: about a
+reads stores where the compiled :mod:`haarvol.codecs._coder` is missing (slowly: about a
 microsecond per binary decision). Same interface as ``_coder.decode``."""
 
 from __future__ import annotations

@@ -2,24 +2,13 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import http.client
-import itertools
-import json
-import math
-import random
-import threading
-import time
-import urllib.parse
-from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence, TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any, ClassVar
+
 import numpy as np
-from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
-from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
-from .plan import Plan, plan
-from .quantize import Quantizer
+from haarvol.codecs.base import refuse_unknown_parameters
+from haarvol.codecs.registry import register_codec
+from haarvol.errors import FormatError, InvalidInputError
 
 
 def zigzag(detail: np.ndarray) -> np.ndarray:
@@ -34,6 +23,7 @@ def unzigzag(stored: np.ndarray, detail_dtype: np.dtype) -> np.ndarray:
     return ((stored >> 1).view(detail_dtype)) ^ -(signed & 1)
 
 
+@register_codec
 @dataclass(frozen=True)
 class StoreCodec:
     """How chunks are compressed: Blosc (zstd, byte shuffle) then a crc32c checksum.
@@ -43,6 +33,8 @@ class StoreCodec:
     store 17% smaller than the same codec on the raw volume; plain zstd, bit shuffle
     and lz4 did worse.
     """
+
+    name: ClassVar[str] = "blosc+crc32c"
 
     cname: str = "zstd"
     clevel: int = 5

@@ -5,7 +5,7 @@ a causal predictor chosen per chunk (none, a median edge detector in one axis pl
 the previous voxel along one axis), then every residual's bit length in an adaptive
 unary code whose probabilities depend on the magnitudes of its already-coded 3-D
 neighbours, its mantissa and its sign, through a binary range coder (the compiled
-:mod:`haarvol._coder`). Integers of every width code exactly; float coefficients (the
+:mod:`haarvol.codecs._coder`). Integers of every width code exactly; float coefficients (the
 ``average`` mode) and chunks that would grow are stored by a fallback inside the same
 codec. With ``predict`` the detail arrays hold residuals of a cross-level prediction
 (:func:`prediction`) instead of the details. ``docs/FORMAT.md`` ("The haarvol-coef codec")
@@ -14,22 +14,24 @@ specifies the bytes.
 
 
 from __future__ import annotations
+
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Sequence
-import numpy as np
-from . import _coder_ref
-from .errors import FormatError, InvalidInputError, MissingDependencyError
+from typing import Any, ClassVar
 
+import numpy as np
+from haarvol.codecs import _coder_ref
+from haarvol.codecs.base import refuse_unknown_parameters
+from haarvol.codecs.registry import register_codec
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
 try:  # the compiled coder; without it stores of this codec are read by the slow reference decoder
-    from . import _coder
+    from haarvol.codecs import _coder
 except ImportError:  # pragma: no cover - exercised where no compiler was available
     _coder = None
 
 
-__all__ = ["CODEC_NAME", "CoefCodec", "encode_chunk", "decode_chunk", "prediction", "predicts"]
 
 
 CODEC_NAME = "haarvol-coef"
@@ -45,6 +47,7 @@ METHOD_CODED, METHOD_RAW, METHOD_BLOSC = 0, 1, 2
 _PREDICTORS = 7
 
 
+@register_codec
 @dataclass(frozen=True)
 class CoefCodec:
     """The ``haarvol-coef`` codec's parameters: the two adaptation rates of every
@@ -57,6 +60,8 @@ class CoefCodec:
     Colin27 and ch2better 7% smaller and the noisy CT phantom's 0.3% larger
     (``docs/FORMAT.md``, "Cross-level prediction"). Stores written before the field
     existed read as ``predict=False``."""
+
+    name: ClassVar[str] = CODEC_NAME
 
     rate_fast: int = 5
     rate_slow: int = 8
@@ -82,8 +87,6 @@ class CoefCodec:
     def from_dict(cls, data: dict[str, Any]) -> CoefCodec:
         if not isinstance(data, dict) or data.get("name") != CODEC_NAME:
             raise FormatError(f"codec {data!r}: expected name {CODEC_NAME!r}")
-        from .store import refuse_unknown_parameters  # here: haarvol.store imports this module
-
         refuse_unknown_parameters(data, ("rate_fast", "rate_slow", "predict"))
         try:  # no "predict" key: a store written before prediction existed
             return cls(**{k: data[k] for k in ("rate_fast", "rate_slow") if k in data},
@@ -103,7 +106,7 @@ class CoefCodec:
 
 def _require_coder() -> Any:
     if _coder is None:
-        raise MissingDependencyError(f"writing {CODEC_NAME} chunks needs the compiled extension haarvol._coder; "
+        raise MissingDependencyError(f"writing {CODEC_NAME} chunks needs the compiled extension haarvol.codecs._coder; "
                                      "reinstall haarvol where a C compiler is available")
     return _coder
 

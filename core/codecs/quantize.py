@@ -25,6 +25,7 @@ dtype is the narrowest for the source's value range; a value whose index does no
 it (of a source that changed after its range was read) is an exception as well.
 """
 
+
 from __future__ import annotations
 
 import math
@@ -32,22 +33,38 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
-
-from .errors import FormatError, InvalidInputError
+from haarvol.errors import FormatError, InvalidInputError
 
 __all__ = ["Quantizer", "EXCEPTIONS_PATH", "EXCEPTION_CHUNK", "MAX_EXCEPTION_FRACTION", "apply_exceptions",
-           "read_exceptions", "volume_positions"]
+           "volume_positions"]
+
 
 EXCEPTIONS_PATH = "exceptions"
+
+
 EXCEPTION_CHUNK = 1 << 16  # exceptions per chunk of the exceptions array
+
+
 BLOCK = 1 << 18  # voxels quantised at a time: a few MB of temporaries
+
+
 # A brick with more exceptions than this fraction of its voxels means E is too small for
 # its values (index range, float precision): refused, since exceptions cost 16 bytes each.
 MAX_EXCEPTION_FRACTION = 1 / 64
+
+
 STEP_SHRINK = 1 - 2.0**-10   # float step = 2E * STEP_SHRINK: headroom for the rounding of q * s
+
+
 SPECIAL_CODES = 4            # reserved lowest indices of a float quantiser: +Inf, -Inf, +NaN, -NaN
+
+
 _INDEX_DTYPES = (np.dtype(np.int8), np.dtype(np.int16), np.dtype(np.int32), np.dtype(np.int64))
+
+
 _FLOAT_INDEX = {2: np.dtype(np.int16), 4: np.dtype(np.int32), 8: np.dtype(np.int64)}
+
+
 _INT_E_CAP = 1 << 61  # keeps v % d + E and q * d inside int64 / uint64
 
 
@@ -281,37 +298,6 @@ def apply_exceptions(block: np.ndarray, flat: np.ndarray, bits: np.ndarray, shap
         keep = column >= 0
         target, values = [t[keep] for t in target] + [column[keep]], values[keep]
     block[tuple(target)] = values
-
-
-def read_exceptions(reader: Any, count: int) -> tuple[np.ndarray, np.ndarray]:
-    """``(flat positions, bits)`` of a store's ``count`` exceptions, through a
-    :class:`haarvol.store.ChunkReader`'s byte store (verified, counted in its stats)."""
-    from .store import _decode_chunk, read_array_meta
-
-    if count == 0:
-        return np.empty(0, np.uint64), np.empty(0, np.uint64)
-    store = reader.store
-    where = f"{store.url}/{EXCEPTIONS_PATH}/zarr.json"
-    info = read_array_meta(store, EXCEPTIONS_PATH)
-    if info["shape"] != [2, count] or info["dtype"] != np.dtype("<u8") or info["chunks"][0] != 2:
-        raise FormatError(f"{where}: expected a uint64 array of shape [2, {count}] in chunks of two rows, found "
-                          f"{info['dtype']} {info['shape']} chunks {info['chunks']}")
-    out = np.empty((2, count), np.uint64)
-    width = info["chunks"][1]
-    for i in range(-(-count // width)):
-        key = f"{EXCEPTIONS_PATH}/c/0/{i}"
-        found = store.get_checked(key, lambda body: _decode_chunk(body, info, f"{store.url}/{key}"))
-        if found is None:
-            raise FormatError(f"{store.url}/{key}: chunk missing (the store is damaged or incomplete)")
-        body, decoded = found
-        out[:, i * width : (i + 1) * width] = decoded[:, : min(width, count - i * width)]
-        reader.stats.chunks_read += 1
-        reader.stats.bytes_fetched += len(body)
-    voxels = math.prod(reader.meta.shape)
-    if count and (int(out[0].max()) >= voxels or np.any(np.diff(out[0].astype(np.int64)) <= 0)):
-        raise FormatError(f"{store.url}/{EXCEPTIONS_PATH}: positions must rise strictly within the volume's "
-                          f"{voxels} voxels")
-    return out[0], out[1]
 
 
 def volume_positions(positions: np.ndarray, brick_shape: Sequence[int], lo: Sequence[int],

@@ -1,42 +1,25 @@
-"""TODO docstring."""
+"""The codecs a store may name, by name: built-ins register here when
+:mod:`haarvol.codecs` is imported, and so can a codec from outside haarvol."""
 
 from __future__ import annotations
 
-from __future__ import annotations
-import http.client
-import itertools
-import json
-import math
-import random
-import threading
-import time
-import urllib.parse
-from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence, TypeVar
-import numpy as np
-from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
-from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
-from .plan import Plan, plan
-from .quantize import Quantizer
+from typing import Any
+
+from haarvol.errors import FormatError
+
+_CODECS: dict[str, Any] = {}
 
 
-def refuse_unknown_parameters(data: dict[str, Any], known: Sequence[str]) -> None:
-    """A codec parameter this haarvol does not know may change the bit stream (as
-    ``predict`` did): refuse the store rather than read it wrong."""
-    unknown = sorted(set(data) - {"name", *known})
-    if unknown:
-        raise FormatError(f"codec {data!r}: field(s) {', '.join(unknown)} unknown to this haarvol (it knows "
-                          f"{', '.join(known)}); the store was written by a newer version: upgrade haarvol")
+def register_codec(codec_class: Any) -> Any:
+    """Register ``codec_class`` under its ``name``; usable as a class decorator."""
+    _CODECS[codec_class.name] = codec_class
+    return codec_class
 
 
-def codec_from_dict(data: Any) -> StoreCodec | CoefCodec:
-    """The codec a store's metadata names: ``blosc+crc32c`` (every store before
-    ``haarvol-coef`` existed) or ``haarvol-coef``."""
+def codec_from_dict(data: Any) -> Any:
+    """The codec a store's metadata names, built from its parameters."""
     name = data.get("name") if isinstance(data, dict) else None
-    if name == CODEC_NAME:
-        return CoefCodec.from_dict(data)
-    if name == "blosc+crc32c":
-        return StoreCodec.from_dict(data)
-    raise FormatError(f"codec {data!r}: expected name 'blosc+crc32c' or {CODEC_NAME!r}")
+    codec_class = _CODECS.get(name) if isinstance(name, str) else None
+    if codec_class is None:
+        raise FormatError(f"codec {data!r}: expected name {' or '.join(map(repr, _CODECS))}")
+    return codec_class.from_dict(data)

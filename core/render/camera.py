@@ -18,8 +18,7 @@ from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError
+from haarvol.errors import InvalidInputError
 
 __all__ = ["Camera", "Frame", "look_at", "orthographic", "perspective"]
 

@@ -16,11 +16,10 @@ from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError, UnsupportedDtypeError
-from ..lod import slice_indices
-from .camera import Frame
-from .transfer import auto_window
+from haarvol.errors import InvalidInputError, UnsupportedDtypeError
+from haarvol.render.camera import Frame
+from haarvol.render.transfer import auto_window
+from haarvol.stream.refine.lod import slice_indices
 
 __all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "stack_slices", "Slices", "METHODS"]
 

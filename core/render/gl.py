@@ -30,12 +30,11 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError, MissingDependencyError
-from .camera import Camera, Frame
-from .geometry import METHODS, Prepared, clip_planes, default_planes, prepare, stack_slices, view_planes
-from .reference import resolve_transfer
-from .transfer import TransferFunction
+from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.render.camera import Camera, Frame
+from haarvol.render.geometry import METHODS, Prepared, clip_planes, default_planes, prepare, stack_slices, view_planes
+from haarvol.render.reference import resolve_transfer
+from haarvol.render.transfer import TransferFunction
 
 __all__ = ["Renderer", "GLVolume", "NoGLContextError", "EGL_PACKAGES", "require_moderngl"]
 

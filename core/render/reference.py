@@ -15,11 +15,10 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError
-from .camera import Camera
-from .geometry import METHODS, Prepared, default_planes, prepare, stack_slices, view_planes
-from .transfer import TransferFunction, correct_opacity, preset
+from haarvol.errors import InvalidInputError
+from haarvol.render.camera import Camera
+from haarvol.render.geometry import METHODS, Prepared, default_planes, prepare, stack_slices, view_planes
+from haarvol.render.transfer import TransferFunction, correct_opacity, preset
 
 __all__ = ["render_reference", "composite_along_axis", "resolve_transfer", "classify"]
 

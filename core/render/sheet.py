@@ -19,12 +19,12 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError, MissingDependencyError
-from .camera import Camera
-from .geometry import default_planes, prepare
-from .reference import resolve_transfer
-from .transfer import TransferFunction
+from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.render.camera import Camera
+from haarvol.render.geometry import default_planes, prepare
+from haarvol.render.reference import resolve_transfer
+from haarvol.render.transfer import TransferFunction
+from haarvol.store.meta.bytes import is_store
 
 __all__ = ["ImageError", "image_error", "ssim", "LevelData", "LevelRender", "iter_levels", "render_levels",
            "contact_sheet", "to_rgb8", "save_png", "require_pillow"]
@@ -105,10 +105,6 @@ class LevelData:
     nbytes: int                           # bytes needed to reach this level (cumulative)
 
 
-def _is_store(path: str) -> bool:
-    if "://" in path and not path.startswith("file://"):
-        return True
-    return (Path(path.removeprefix("file://")) / "zarr.json").is_file()
 
 
 def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None = None) -> Iterator[LevelData]:
@@ -118,9 +114,9 @@ def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None 
     volume file or array (decomposed in memory with the encoder's default levels, bytes
     the raw coefficients needed).
     """
-    from ..stream import HaarStore, open_store
+    from haarvol.stream.refine.refine import HaarStore, open_store
 
-    if isinstance(source, (str, Path)) and _is_store(str(source)):
+    if isinstance(source, (str, Path)) and is_store(str(source)):
         source = open_store(str(source))
     if isinstance(source, HaarStore):
         full = tuple(float(s) for s in source.spacing)
@@ -130,11 +126,11 @@ def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None 
             yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent,  # type: ignore[arg-type]
                             result.bytes_fetched)
         return
-    from ..encoder import default_levels
-    from ..haar import forward, inverse
+    from haarvol.encoder.runner.layout import default_levels
+    from haarvol.transform.haar import forward, inverse
 
     if isinstance(source, (str, Path)):
-        from ..io.registry import open_volume
+        from haarvol.io.sources.formats import open_volume
 
         proxy = open_volume(source)
         data = proxy[...]

@@ -19,8 +19,7 @@ from dataclasses import dataclass, replace
 from typing import Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError
+from haarvol.errors import InvalidInputError
 
 __all__ = ["TransferFunction", "preset", "PRESETS", "correct_opacity", "auto_window"]
 

@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import hashlib
 import math
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
+
 import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
 
 
 def orbit_camera(box_min: Sequence[float], box_max: Sequence[float], *, azimuth: float = 60.0,

@@ -2,16 +2,10 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import hashlib
-import math
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
+
 import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from haarvol.errors import InvalidInputError
 
 
 def zyx_to_xyz(values: Sequence[float]) -> tuple:
@@ -34,7 +28,7 @@ def level_box_xyz(shape: Sequence[int], spacing: Sequence[float], level: int = 0
                   lo: Sequence[int] = (0, 0, 0)) -> tuple[np.ndarray, np.ndarray]:
     """Frame ``(min, max)`` corners ``(x, y, z)`` of a level block of ``shape`` ``(z, y, x)``
     whose first voxel has level index ``lo``: the voxel cells, as the grid draws them."""
-    from .io.openvdb import level_box  # numpy only: openvdb itself loads when a file is written
+    from haarvol.io.exports.openvdb import level_box  # numpy only: openvdb itself loads when a file is written
 
     return level_box(shape, spacing, level, (0.0, 0.0, 0.0), lo)
 

@@ -2,17 +2,12 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import hashlib
 import math
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
-import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from typing import Sequence
 
+from haarvol.errors import InvalidInputError
+from haarvol.stream.refine.lod import box_at_level
+from haarvol.volume.paged import default_budget
 
 MAX_GRID_AXIS = 2048            # voxels per axis of one grid: more fails on some GPUs and crashes some builds
 
@@ -26,10 +21,10 @@ MAX_TEXTURE_SIDE = 16384        # pixels per side of one image a GPU viewport st
 MAX_PLANES = 512                # planes per stack by default (the largest level axis, at most this)
 
 
-_PLANE_PIXEL_BYTES = 16         # float RGBA images
+PLANE_PIXEL_BYTES = 16         # float RGBA images
 
 
-_GRID_VOXEL_BYTES = 4           # float32 grids
+GRID_VOXEL_BYTES = 4           # float32 grids
 
 
 def default_memory_budget(total_ram: int | None = None) -> int:
@@ -61,7 +56,7 @@ def split_bricks(lo: Sequence[int], hi: Sequence[int], max_axis: int = MAX_GRID_
 def volume_bytes(lo: Sequence[int], hi: Sequence[int], level: int, level_shape: Sequence[int]) -> int:
     """Bytes of float32 grids for the region ``[lo, hi)`` (full resolution) at ``level``."""
     a, b = box_at_level(lo, hi, level, level_shape[:3])
-    return _GRID_VOXEL_BYTES * math.prod(y - x for x, y in zip(a, b))
+    return GRID_VOXEL_BYTES * math.prod(y - x for x, y in zip(a, b))
 
 
 def planes_bytes(block_shape: Sequence[int], axes: Sequence[int] = (0, 1, 2), max_planes: int = MAX_PLANES) -> int:
@@ -72,7 +67,7 @@ def planes_bytes(block_shape: Sequence[int], axes: Sequence[int] = (0, 1, 2), ma
     for axis in axes:
         others = [shape[i] for i in range(3) if i != axis]
         total += min(shape[axis], max_planes) * (others[0] + 2) * (others[1] + 2)
-    return total * _PLANE_PIXEL_BYTES
+    return total * PLANE_PIXEL_BYTES
 
 
 def transparent_bounces(planes: int, current: int = 0) -> int:

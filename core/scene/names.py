@@ -2,16 +2,8 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
 import hashlib
-import math
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
-import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from typing import Sequence
 
 
 def region_key(source: str, lo: Sequence[int], hi: Sequence[int], *extra: object) -> str:
@@ -22,7 +14,7 @@ def region_key(source: str, lo: Sequence[int], hi: Sequence[int], *extra: object
 
 
 def level_file_stem(name: str, key: str, brick: int = 0, bricks: int = 1) -> str:
-    """The stem :func:`haarvol.io.openvdb.level_file_name` numbers per level:
+    """The stem :func:`haarvol.io.exports.openvdb.level_file_name` numbers per level:
     ``name_key`` (``name_key_b003`` for one of several bricks). With the level's
     sequence number appended, a file name means one content only, so Blender, which
     never reloads a file rewritten in place, always sees the level it is given."""

@@ -2,16 +2,8 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import hashlib
-import math
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
 import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from haarvol.errors import InvalidInputError
 
 
 def ramp_points(table: np.ndarray, max_points: int = 32, tolerance: float = 1e-4) -> list[tuple[float, ...]]:

@@ -2,25 +2,13 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
 import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
-import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from typing import Callable
 
-
-def is_store(source: str) -> bool:
-    """A URL (``http(s)://``, ``s3://``...) or a folder with a ``zarr.json``: a store;
-    anything else is a volume file to encode first."""
-    text = str(source)
-    if "://" in text and not text.startswith("file://"):
-        return True
-    return (Path(text.removeprefix("file://")) / "zarr.json").is_file()
+from haarvol.store.meta.bytes import is_store
 
 
 @dataclass(frozen=True)
@@ -69,19 +57,19 @@ def _human(n: float) -> str:
 
 def inspect_source(source: str) -> SourceInfo:
     """Read a store's metadata or a volume file's header (no voxels)."""
-    from .plan import plan
+    from haarvol.transform.plan import plan
 
     text = str(source)
     if is_store(text):
-        from .stream import open_store
+        from haarvol.stream.refine.refine import open_store
 
         store = open_store(text)
         per_level = tuple(LevelSummary(i.level, tuple(i.shape), i.stored_bytes, i.psnr, i.rmse)
                           for i in store.meta.level_info)
         return SourceInfo(text, "store", tuple(store.shape), tuple(store.spacing), str(store.meta.dtype),
                           store.levels, per_level)
-    from .encoder import default_levels
-    from .io.registry import open_source
+    from haarvol.encoder.runner.layout import default_levels
+    from haarvol.io.sources.formats import open_source
 
     src = open_source(text)
     try:
@@ -117,9 +105,9 @@ def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = Non
     into the cache folder (reused while the file is unchanged)."""
     if is_store(str(source)):
         return str(source)
-    from .encoder import encode
-    from .errors import FormatError, HaarvolError
-    from .stream import open_store
+    from haarvol.encoder.runner.runner import encode
+    from haarvol.errors import FormatError, HaarvolError
+    from haarvol.stream.refine.refine import open_store
 
     target = cached_store_path(source, cache_dir)
     options = {} if levels is None else {"levels": levels}

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import hashlib
 import math
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
+from typing import Sequence
+
 import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from haarvol.errors import InvalidInputError
+from haarvol.scene.frames.limits import MAX_TEXTURE_SIDE
+from haarvol.stream.refine.lod import slice_indices
 
 
 def facing_axis(forward_frame: Sequence[float]) -> int:

@@ -2,17 +2,14 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import hashlib
 import math
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Callable, Sequence
-import numpy as np
-from .errors import InvalidInputError
-from .lod import box_at_level, level_for_budget, level_for_pixel, slice_indices
-from .paged import default_budget
+from typing import Sequence
 
+import numpy as np
+from haarvol.errors import InvalidInputError
+from haarvol.scene.frames.limits import GRID_VOXEL_BYTES
+from haarvol.stream.refine.lod import level_for_budget, level_for_pixel
 
 VIEWPORT_SENSOR_MM = 72.0       # Blender's 3D viewport: a 36 mm sensor at zoom 2 (CAMERA_PARAM_ZOOM_INIT_PERSP)
 
@@ -101,7 +98,7 @@ def level_for_view(view: ViewParams, frame_to_world: Sequence[Sequence[float]], 
 
 
 def level_for_memory(lo: Sequence[int], hi: Sequence[int], levels: int, shapes: Sequence[Sequence[int]],
-                     budget: int, bytes_per_voxel: float = _GRID_VOXEL_BYTES) -> int:
+                     budget: int, bytes_per_voxel: float = GRID_VOXEL_BYTES) -> int:
     """The finest level at which the region ``[lo, hi)`` fits ``budget`` bytes."""
     if budget < 1:
         raise InvalidInputError(f"the memory budget must be positive, got {budget}")

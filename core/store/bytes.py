@@ -2,25 +2,20 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
 import http.client
-import itertools
-import json
 import math
+import os
 import random
+import shutil
 import threading
 import time
 import urllib.parse
-from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence, TypeVar
-import numpy as np
-from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
-from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
-from .plan import Plan, plan
-from .quantize import Quantizer
+from typing import Callable, Sequence, TypeVar
 
+from haarvol.atomic import atomic_path
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
 
 T = TypeVar("T")
 
@@ -175,7 +170,7 @@ def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0)
     return ByteStore(str(url), retries=retries, timeout=timeout)
 
 
-class _Files:
+class StoreFiles:
     """Plain files of a store (a folder or an fsspec URL) beside what zarr writes: the
     journal, the root metadata, clean-up. ``put`` is atomic: a temporary name renamed
     over the key on a filesystem, one whole-object PUT on an object store."""
@@ -265,3 +260,12 @@ def _fsync(path: str) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def is_store(source: str) -> bool:
+    """A URL (``http(s)://``, ``s3://``...) or a folder with a ``zarr.json``: a store;
+    anything else is a volume file to encode first."""
+    text = str(source)
+    if "://" in text and not text.startswith("file://"):
+        return True
+    return (Path(text.removeprefix("file://")) / "zarr.json").is_file()

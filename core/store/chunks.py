@@ -2,30 +2,27 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import http.client
 import itertools
 import json
 import math
-import random
 import threading
-import time
-import urllib.parse
 from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence, TypeVar
-import numpy as np
-from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
-from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
-from .plan import Plan, plan
-from .quantize import Quantizer
+from dataclasses import dataclass, field
+from typing import Any, Iterator, Sequence
 
+import numpy as np
+from haarvol.codecs.blosc import unzigzag
+from haarvol.codecs.coef import CODEC_NAME, CoefCodec, decode_chunk
+from haarvol.codecs.quantize import EXCEPTIONS_PATH
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.store.meta.bytes import ByteStore
+from haarvol.store.meta.checksum import crc32c
+from haarvol.store.meta.meta import StoreMeta, array_path
 
 MAX_METADATA_BYTES = 1 << 20  # a store's zarr.json documents are a few kB
 
 
-def _parse_json(raw: bytes, where: str) -> Any:
+def parse_json(raw: bytes, where: str) -> Any:
     """A metadata document; FormatError for anything that is not modest, valid JSON (a
     FormatError makes a remote fetch retry, in case the body was damaged in transit)."""
     if len(raw) > MAX_METADATA_BYTES:
@@ -43,11 +40,11 @@ def read_array_meta(store: ByteStore, path: str) -> dict[str, Any]:
     """The parts of the array ``path``'s zarr.json the reader relies on, fetched, parsed
     and checked; a FormatError naming the file for anything else."""
     where = f"{store.url}/{path}/zarr.json"
-    found = store.get_checked(f"{path}/zarr.json", lambda raw: _parse_json(raw, where))
+    found = store.get_checked(f"{path}/zarr.json", lambda raw: parse_json(raw, where))
     if found is None:
         raise FormatError(f"{where}: missing (the array {path} is not in the store)")
     try:
-        return _check_array_meta(found[1], where)
+        return check_array_meta(found[1], where)
     except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
         if isinstance(exc, FormatError):
             raise
@@ -58,7 +55,7 @@ def read_array_meta(store: ByteStore, path: str) -> dict[str, Any]:
 def read_group_meta(store: ByteStore) -> StoreMeta:
     """Parse the root ``zarr.json``'s haarvol attributes; clear errors for bad metadata."""
     where = f"{store.url}/zarr.json"
-    found = store.get_checked("zarr.json", lambda raw: _parse_json(raw, where))
+    found = store.get_checked("zarr.json", lambda raw: parse_json(raw, where))
     if found is None:
         raise FormatError(f"{where}: missing; not a zarr v3 store")
     document = found[1]
@@ -118,7 +115,7 @@ class ChunkReader:
         if len(index) != len(shape) or any(not 0 <= i < -(-n // c) for i, n, c in zip(index, shape, chunk_shape)):
             raise InvalidInputError(f"{path}: chunk {index} is outside the chunk grid")
         key_name = f"{path}/c/" + "/".join(str(i) for i in index)
-        found = self.store.get_checked(key_name, lambda raw: _decode_chunk(raw, info, f"{self.store.url}/{key_name}"))
+        found = self.store.get_checked(key_name, lambda raw: decode_stored_chunk(raw, info, f"{self.store.url}/{key_name}"))
         if found is None:
             raise FormatError(f"{self.store.url}/{key_name}: chunk missing (the store is damaged or incomplete)")
         raw, decoded = found
@@ -198,7 +195,7 @@ def _check_array_against_group(meta: StoreMeta, level: int, key: str | None, inf
         raise FormatError(f"{where}: field attributes.zigzag {info['zigzag']} differs from the group's {zigzag}")
 
 
-def _check_array_meta(document: Any, where: str) -> dict[str, Any]:
+def check_array_meta(document: Any, where: str) -> dict[str, Any]:
     """The parts of an array's zarr.json the reader relies on, checked."""
     try:
         if document["zarr_format"] != 3 or document["node_type"] != "array":
@@ -232,13 +229,13 @@ def _check_array_meta(document: Any, where: str) -> dict[str, Any]:
             "codecs": codecs}
 
 
-def _decode_chunk(raw: bytes, info: dict[str, Any], where: str) -> np.ndarray:
+def decode_stored_chunk(raw: bytes, info: dict[str, Any], where: str) -> np.ndarray:
     import numcodecs
 
     if len(raw) < 4:
         raise FormatError(f"{where}: chunk of {len(raw)} bytes is too short to hold its checksum")
     body, stored = raw[:-4], int.from_bytes(raw[-4:], "little")
-    computed = _crc32c(body)
+    computed = crc32c(body)
     if computed != stored:
         raise FormatError(f"{where}: corrupt chunk: stored crc32c {stored:#010x}, computed {computed:#010x}")
     if info["coef"] is not None:
@@ -251,3 +248,32 @@ def _decode_chunk(raw: bytes, info: dict[str, Any], where: str) -> np.ndarray:
     if len(decoded) != expected:
         raise FormatError(f"{where}: decoded chunk is {len(decoded)} bytes, expected {expected}")
     return np.frombuffer(decoded, info["dtype"]).reshape(info["chunks"]).astype(info["dtype"].newbyteorder("="))
+
+
+def read_exceptions(reader: ChunkReader, count: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(flat positions, bits)`` of a store's ``count`` exceptions, through a
+    :class:`ChunkReader`'s byte store (verified, counted in its stats)."""
+    if count == 0:
+        return np.empty(0, np.uint64), np.empty(0, np.uint64)
+    store = reader.store
+    where = f"{store.url}/{EXCEPTIONS_PATH}/zarr.json"
+    info = read_array_meta(store, EXCEPTIONS_PATH)
+    if info["shape"] != [2, count] or info["dtype"] != np.dtype("<u8") or info["chunks"][0] != 2:
+        raise FormatError(f"{where}: expected a uint64 array of shape [2, {count}] in chunks of two rows, found "
+                          f"{info['dtype']} {info['shape']} chunks {info['chunks']}")
+    out = np.empty((2, count), np.uint64)
+    width = info["chunks"][1]
+    for i in range(-(-count // width)):
+        key = f"{EXCEPTIONS_PATH}/c/0/{i}"
+        found = store.get_checked(key, lambda body: decode_stored_chunk(body, info, f"{store.url}/{key}"))
+        if found is None:
+            raise FormatError(f"{store.url}/{key}: chunk missing (the store is damaged or incomplete)")
+        body, decoded = found
+        out[:, i * width : (i + 1) * width] = decoded[:, : min(width, count - i * width)]
+        reader.stats.chunks_read += 1
+        reader.stats.bytes_fetched += len(body)
+    voxels = math.prod(reader.meta.shape)
+    if count and (int(out[0].max()) >= voxels or np.any(np.diff(out[0].astype(np.int64)) <= 0)):
+        raise FormatError(f"{store.url}/{EXCEPTIONS_PATH}: positions must rise strictly within the volume's "
+                          f"{voxels} voxels")
+    return out[0], out[1]

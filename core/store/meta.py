@@ -8,28 +8,18 @@ the chunk, never a chunk of fill values, and every chunk fetched is counted.
 
 
 from __future__ import annotations
-import http.client
-import itertools
-import json
+
 import math
-import random
-import threading
-import time
-import urllib.parse
-from collections import OrderedDict
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence, TypeVar
+from dataclasses import asdict, dataclass
+from typing import Any
+
 import numpy as np
-from .coefcodec import CODEC_NAME, CoefCodec, decode_chunk
-from .errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
-from .plan import Plan, plan
-from .quantize import Quantizer
-
-
-__all__ = ["FORMAT_VERSION", "StoreCodec", "CoefCodec", "codec_from_dict", "LevelInfo", "StoreMeta", "ChunkReader",
-           "array_path", "zigzag", "unzigzag", "ByteStore", "open_byte_store"]
-
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.coef import CoefCodec
+from haarvol.codecs.quantize import Quantizer
+from haarvol.codecs.registry import codec_from_dict
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.transform.plan import Plan, plan
 
 FORMAT_VERSION = 1
 

@@ -8,7 +8,7 @@ import os
 import threading
 from pathlib import Path
 
-from .errors import InvalidInputError
+from haarvol.errors import InvalidInputError
 
 __all__ = ["StoreRequestHandler", "make_server", "serve_in_thread"]
 

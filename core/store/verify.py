@@ -12,10 +12,12 @@ import itertools
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from .errors import FormatError, HaarvolError
-from .plan import subband_keys
-from .quantize import EXCEPTIONS_PATH, read_exceptions
-from .store import ChunkReader, StoreMeta, _decode_chunk, array_path, open_byte_store, read_group_meta
+from haarvol.codecs.quantize import EXCEPTIONS_PATH
+from haarvol.errors import FormatError, HaarvolError
+from haarvol.store.meta.bytes import open_byte_store
+from haarvol.store.meta.chunks import ChunkReader, decode_stored_chunk, read_exceptions, read_group_meta
+from haarvol.store.meta.meta import StoreMeta, array_path
+from haarvol.transform.plan import subband_keys
 
 __all__ = ["Problem", "VerifyReport", "verify"]
 
@@ -103,7 +105,7 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
         where = f"{reader.store.url}/{chunk_key}"
         counts["chunks_expected"] += 1
         try:
-            found = reader.store.get_checked(chunk_key, lambda raw, where=where: _decode_chunk(raw, info, where))
+            found = reader.store.get_checked(chunk_key, lambda raw, where=where: decode_stored_chunk(raw, info, where))
         except HaarvolError as exc:
             problems.append(Problem(chunk_key, str(exc)))
             stored = None
@@ -137,7 +139,7 @@ def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: s
 
 def _check_exceptions(reader: ChunkReader, meta: StoreMeta, problems: list[Problem], counts: dict[str, int]) -> None:
     """A lossy store's exactly stored voxels: present, checksummed, decodable, in order
-    (the reader's own checks, :func:`haarvol.quantize.read_exceptions`)."""
+    (the reader's own checks, :func:`haarvol.codecs.quantize.read_exceptions`)."""
     count = 0 if meta.quantizer is None else meta.quantizer.exceptions
     if not count:
         return

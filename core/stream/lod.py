@@ -7,8 +7,7 @@ import math
 from typing import Sequence
 
 import numpy as np
-
-from .errors import InvalidInputError
+from haarvol.errors import InvalidInputError
 
 __all__ = ["pixel_footprint", "level_for_pixel", "level_for_camera", "level_for_budget", "box_at_level",
            "slice_indices"]

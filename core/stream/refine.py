@@ -8,58 +8,26 @@ or one slab of one inverse cycle) so that a UI timer can drive it; iterating yie
 :class:`LevelResult` per level. Stopping at any point leaves the reader consistent.
 """
 
+
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
 from typing import Iterator, Sequence
 
 import numpy as np
-
-from .coefcodec import prediction, predicts
-from .errors import FormatError, InvalidInputError, LevelError
-from .haar import from_work_domain, inverse_cycle_block
-from .lod import box_at_level, level_for_budget, level_for_camera
-from .plan import subband_keys
-from .quantize import apply_exceptions, read_exceptions
-from .store import ChunkReader, LevelInfo, StoreMeta, open_byte_store, read_group_meta
-
-__all__ = ["HaarStore", "open_store", "Request", "LevelResult", "Refinement", "StepReport"]
+from haarvol.codecs.quantize import apply_exceptions
+from haarvol.errors import FormatError, InvalidInputError, LevelError
+from haarvol.store.meta.bytes import open_byte_store
+from haarvol.store.meta.chunks import ChunkReader, read_exceptions, read_group_meta
+from haarvol.store.meta.meta import LevelInfo, StoreMeta
+from haarvol.stream.refine.lod import box_at_level, level_for_budget, level_for_camera
+from haarvol.stream.refine.requests import LevelResult, Request, StepReport
+from haarvol.transform.haar import from_work_domain, inverse_cycle_block
+from haarvol.transform.plan import subband_keys
+from haarvol.transform.prediction import prediction, predicts
 
 _SLAB_VOXELS = 1 << 21  # voxels of output per inverse step: a few MB, tens of milliseconds
-
-
-@dataclass(frozen=True)
-class Request:
-    """What a scene needs: a full-resolution box ``[lo, hi)``, channels, a target level."""
-
-    level: int
-    lo: tuple[int, int, int]
-    hi: tuple[int, int, int]
-    channels: tuple[int, ...] | None = None
-
-
-@dataclass(frozen=True)
-class LevelResult:
-    """One refinement: the region at ``level`` and the figures of getting there."""
-
-    level: int
-    data: np.ndarray            # (z, y, x[, c]) in the source dtype (float64 in average mode)
-    lo: tuple[int, int, int]    # the block's position at this level
-    bytes_fetched: int          # cumulative, since the refinement started
-    chunks_read: int
-    seconds: float
-    stored: LevelInfo           # the store's bytes and error figures for this level (whole volume)
-
-
-@dataclass(frozen=True)
-class StepReport:
-    done: bool
-    level: int | None            # the level last completed
-    units_done: int
-    units_total: int
-    bytes_fetched: int
 
 
 class HaarStore:

@@ -1,5 +1,5 @@
-/* haarvol._kernel: the fused lossless Haar cycle (see _kernel_body.h).
- * Python side: haarvol.haar, which checks shapes and dtypes and keeps the numpy
+/* haarvol.transform._kernel: the fused lossless Haar cycle (see _kernel_body.h).
+ * Python side: haarvol.transform.haar, which checks shapes and dtypes and keeps the numpy
  * reference implementation that this kernel is tested against. */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>

@@ -8,7 +8,7 @@
 Floats are first mapped bit for bit to same-width signed integers by an
 order-preserving map (sign-magnitude to two's complement), so NaN payloads, +-Inf,
 -0.0 and subnormals survive exactly. 64-bit inputs lift modulo 2**64 (see
-:func:`haarvol.plan.coefficient_dtypes`). ``mode="average"`` is the seed thesis'
+:func:`haarvol.transform.plan.coefficient_dtypes`). ``mode="average"`` is the seed thesis'
 transform in float64: ``low = (a + b) / 2``, ``high = (a - b) / 2``.
 
 Shapes, odd lengths and axis order are described in :mod:`haarvol.plan`.
@@ -21,12 +21,11 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
-
-from .errors import InvalidInputError, UnsupportedDtypeError
-from .plan import Mode, Plan, plan, subband_keys
+from haarvol.errors import InvalidInputError, UnsupportedDtypeError
+from haarvol.transform.plan import Mode, Plan, plan, subband_keys
 
 try:  # the fused C kernel; the numpy path below is the reference and the fallback
-    from . import _kernel
+    from haarvol.transform import _kernel
 except ImportError:  # pragma: no cover - exercised where no compiler was available
     _kernel = None
 

@@ -21,8 +21,7 @@ from dataclasses import dataclass
 from typing import Literal, Sequence
 
 import numpy as np
-
-from .errors import InvalidInputError, LevelError, UnsupportedDtypeError
+from haarvol.errors import InvalidInputError, LevelError, UnsupportedDtypeError
 
 Mode = Literal["lossless", "average"]
 MODES: tuple[str, ...] = ("lossless", "average")

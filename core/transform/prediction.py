@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import functools
-import math
-from dataclasses import dataclass
 from typing import Any, Sequence
+
 import numpy as np
-from . import _coder_ref
-from .errors import FormatError, InvalidInputError, MissingDependencyError
 
 
 def predicts(codec: Any, mode: str) -> bool:
     """Whether a store of ``codec`` in ``mode`` holds prediction residuals: only integer
     details are predicted (the ``average`` mode's float64 details never are, whatever
     ``predict`` says: a float sum would not undo exactly)."""
-    return isinstance(codec, CoefCodec) and codec.predict and mode == "lossless"
+    return bool(getattr(codec, "predict", False)) and mode == "lossless"
 
 
 def prediction(approx: np.ndarray, approx_lo: Sequence[int], key: str, lo: Sequence[int], shape: Sequence[int],

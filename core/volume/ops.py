@@ -11,10 +11,9 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
-
-from .errors import InvalidInputError
-from .paged import default_budget
-from .source import VolumeSource, iter_slabs
+from haarvol.errors import InvalidInputError
+from haarvol.volume.paged import default_budget
+from haarvol.volume.source import VolumeSource, iter_slabs
 
 __all__ = ["ValueRange", "value_range", "convert", "Progress"]
 
@@ -68,13 +67,13 @@ def convert(source: VolumeSource, destination: str | Path, *, budget: int | None
             progress: Progress | None = None, source_paths: Sequence[str | Path] = ()) -> Path:
     """Copy ``source`` to ``destination`` (format by extension), slab by slab; refuses a
     destination that is one of the source's files (``source.name`` and ``source_paths``)."""
-    from .io.writers import create_writer
+    from haarvol.io.sources.writers import create_writer
 
     _refuse_writing_over_source([source.name, *source_paths], destination)
 
     if str(destination).lower().endswith((".tif", ".tiff")):  # written page by page
-        from .io.stack import write_tiff_stack
-        from .source import VolumeProxy
+        from haarvol.io.sources.tiff import write_tiff_stack
+        from haarvol.volume.source import VolumeProxy
 
         return write_tiff_stack(destination, VolumeProxy(source), spacing=tuple(source.spacing))
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
-from .errors import FormatError, InvalidInputError
+from haarvol.errors import FormatError, InvalidInputError
 
 __all__ = ["PositionalFile", "LocalFile", "MemoryFile", "PagedFile", "PageStats", "default_budget"]
 

@@ -10,8 +10,7 @@ from __future__ import annotations
 from typing import Sequence
 
 import numpy as np
-
-from .errors import InvalidInputError
+from haarvol.errors import InvalidInputError
 
 __all__ = ["shepp_logan"]
 

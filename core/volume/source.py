@@ -15,9 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, Sequence, runtime_checkable
 
 import numpy as np
-
-from .errors import FormatError, InvalidInputError
-from .paged import PagedFile
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.volume.paged import PagedFile
 
 __all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource", "iter_slabs"]
 

@@ -3,13 +3,13 @@
 :func:`export` streams a store coarse to fine (``haarvol.open`` + ``refine``) and writes
 each wanted level as it arrives, so a level is in memory only while it is written:
 
-* ``vdb=DIR``: ``DIR/name_NNNN.vdb`` per level (:mod:`haarvol.io.openvdb`), numbered
+* ``vdb=DIR``: ``DIR/name_NNNN.vdb`` per level (:mod:`haarvol.io.exports.openvdb`), numbered
   from 1 at the store's coarsest level to ``levels + 1`` at full resolution: the same
   level always gets the same file name, and the numbers are a sequence Blender plays;
-* ``usd=FILE``: a stage referencing those files (:mod:`haarvol.io.usd`); without
+* ``usd=FILE``: a stage referencing those files (:mod:`haarvol.io.exports.usd`); without
   ``vdb`` they are written beside it;
-* ``tiff=FILE``: a multi-page TIFF of z pages (:func:`haarvol.io.stack.write_tiff_stack`);
-* ``slices=DIR``: one image per slice along ``slice_axis`` (:mod:`haarvol.io.slices`).
+* ``tiff=FILE``: a multi-page TIFF of z pages (:func:`haarvol.io.sources.tiff.write_tiff_stack`);
+* ``slices=DIR``: one image per slice along ``slice_axis`` (:mod:`haarvol.io.sources.slices`).
 
 With ``all_levels`` a TIFF and a slice folder are written per level:
 ``FILE`` becomes ``stem_level<k>.tif`` and ``DIR`` gets a ``level<k>`` folder each.
@@ -19,19 +19,16 @@ With ``all_levels`` a TIFF and a slice folder are written per level:
 
 
 from __future__ import annotations
-import argparse
+
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Sequence
+
 import numpy as np
-from .errors import InvalidInputError
-
-
-__all__ = ["LevelExport", "ExportReport", "export", "parse_roi", "add_export_command", "run_export", "argparse_type"]
-
+from haarvol.errors import InvalidInputError
+from haarvol.stream.refine.requests import parse_roi
 
 Progress = Callable[[int, int], None]
 
@@ -47,10 +44,10 @@ class LevelExport:
     shape: tuple[int, ...]
     lo: tuple[int, int, int]
     seconds: float = 0.0
-    vdb: Any = None                  # haarvol.io.openvdb.VdbReport
+    vdb: Any = None                  # haarvol.io.exports.openvdb.VdbReport
     tiff: Path | None = None
     tiff_bytes: int = 0
-    slices: Any = None               # haarvol.io.slices.SliceReport
+    slices: Any = None               # haarvol.io.sources.slices.SliceReport
 
     @property
     def file_bytes(self) -> int:
@@ -102,15 +99,15 @@ def export(
     progress: Progress | None = None,
 ) -> ExportReport:
     """Export ``level`` (or every level with ``all_levels``) of ``store`` (a path, URL or
-    an opened :class:`haarvol.stream.HaarStore`), optionally a ``roi`` of
+    an opened :class:`haarvol.stream.refine.HaarStore`), optionally a ``roi`` of
     full-resolution voxels, to any combination of outputs (see the module docstring).
 
-    ``window``/``tolerance`` shape the VDB values (:func:`haarvol.io.openvdb.write_vdb`);
+    ``window``/``tolerance`` shape the VDB values (:func:`haarvol.io.exports.openvdb.write_vdb`);
     ``origin`` ``(z, y, x)`` is the world centre of voxel 0. Arguments are all checked
     before anything is read or written. ``progress(done, total)`` is called after each
     refinement step and each file written.
     """
-    from .stream import HaarStore, open_store
+    from haarvol.stream.refine.refine import HaarStore, open_store
 
     started = time.perf_counter()
     if (level is None) == (not all_levels):
@@ -140,23 +137,23 @@ def export(
     wanted = set(range(request.level, opened.levels + 1)) if all_levels else {request.level}
     dtype = opened.meta.dtype if opened.meta.mode == "lossless" else np.dtype("f8")  # average mode: float64
     if slices is not None:
-        from .io.slices import check_slice_dtype
+        from haarvol.io.sources.slices import check_slice_dtype
 
         check_slice_dtype(slice_format, dtype, f"--slices {slices} (levels of {opened.url})")
     if tiff_path is not None:
-        from .io.stack import WRITE_DTYPES
+        from haarvol.io.sources.tiff import WRITE_DTYPES
 
         if dtype not in WRITE_DTYPES:
             raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels")
     vdb_dir = Path(vdb) if vdb is not None else (usd_path.parent if usd_path is not None else None)
     stem = name or (usd_path.stem if usd_path is not None else _store_stem(url))
     if vdb_dir is not None:
-        from .io.openvdb import level_file_name, load_openvdb
+        from haarvol.io.exports.openvdb import level_file_name, load_openvdb
 
         level_file_name(stem, 1)  # refuses a bad name now
         load_openvdb()            # a missing module is an error before any work
     if usd_path is not None:
-        from .io.usd import require_usd
+        from haarvol.io.exports.usd import require_usd
 
         require_usd()
     for folder in [p for p in (vdb_dir, usd_path.parent if usd_path else None,
@@ -191,27 +188,27 @@ def export(
         scale = 1 << result.level
         level_spacing = tuple(s * scale for s in opened.spacing)
         if vdb_dir is not None:
-            from .io.openvdb import level_box, level_file_name, sequence_number, write_vdb
+            from haarvol.io.exports.openvdb import level_box, level_file_name, sequence_number, write_vdb
 
             number = sequence_number(opened.levels, result.level)
             item.vdb = write_vdb(vdb_dir / level_file_name(stem, number), result.data, spacing=opened.spacing,
                                  level=result.level, lo=result.lo, origin=origin, window=window,
                                  tolerance=tolerance, source=url, levels=opened.levels)
             if usd_path is not None:
-                from .io.usd import UsdLevel
+                from haarvol.io.exports.usd import UsdLevel
 
                 low, high = level_box(result.data.shape, opened.spacing, result.level, origin, result.lo)
                 usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))  # type: ignore[arg-type]
             done_writes += 1
         if tiff_path is not None:
-            from .io.stack import write_tiff_stack
+            from haarvol.io.sources.tiff import write_tiff_stack
 
             item.tiff = write_tiff_stack(_per_level(tiff_path, result.level, many, folder=False), result.data,
                                          spacing=level_spacing)
             item.tiff_bytes = item.tiff.stat().st_size
             done_writes += 1
         if slices is not None:
-            from .io.slices import write_slices
+            from haarvol.io.sources.slices import write_slices
 
             item.slices = write_slices(_per_level(Path(slices), result.level, many, folder=True), result.data,
                                        axis=axis, format=slice_format, name=stem, spacing=level_spacing,
@@ -222,8 +219,8 @@ def export(
         if progress is not None:
             progress(step.units_done + done_writes, step.units_total + extra)
     if usd_path is not None:
-        from .io.openvdb import grid_names
-        from .io.usd import write_usd_stage
+        from haarvol.io.exports.openvdb import grid_names
+        from haarvol.io.exports.usd import write_usd_stage
 
         report.usd = write_usd_stage(usd_path, usd_levels, name=stem, grids=grid_names(opened.channels),
                                      meters_per_unit=meters_per_unit)

@@ -11,7 +11,7 @@ to voxel ``(i, j, k)`` and Blender/USD put x right and z up, so each channel is 
 transposed to ``(x, y, z)``: voxel ``(x, y, z)`` of the grid holds ``data[z, y, x]``.
 
 World position (the convention of NIfTI and DICOM, and of
-:meth:`haarvol.stream.HaarStore.request`): the centre of full-resolution voxel
+:meth:`haarvol.stream.refine.HaarStore.request`): the centre of full-resolution voxel
 ``(z, y, x)`` is at ``origin + (x dx, y dy, z dz)``. A level-``k`` voxel is the average
 of a ``2**k`` block, so its size is ``spacing * 2**k`` and its centre the block's
 centre; the grid index of level-``k`` voxel ``j`` is ``j`` itself (a region keeps its
@@ -40,10 +40,9 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-
-from .._version import __version__
-from ..atomic import atomic_path
-from ..errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol._version import __version__
+from haarvol.atomic import atomic_path
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 
 __all__ = ["load_openvdb", "openvdb_origin", "grid_names", "level_transform", "level_box", "level_file_name",
            "sequence_number", "write_vdb", "read_vdb", "VdbReport", "VdbGrid"]

@@ -3,7 +3,7 @@
 :func:`to_pyvista` puts a ``(z, y, x[, c])`` level block on an ``ImageData`` whose
 points are the voxel centres: point ``(x, y, z)`` holds ``data[z, y, x]`` (VTK's point
 order has x fastest, which is the C order of a ``(z, y, x)`` array, so no copy is made
-for a C-contiguous block). Spacing and origin follow :mod:`haarvol.io.openvdb`: a level
+for a C-contiguous block). Spacing and origin follow :mod:`haarvol.io.exports.openvdb`: a level
 ``k`` voxel is ``spacing * 2**k`` and sits at the centre of the ``2**k`` block it averages,
 so every level of a store lands in the same world place.
 
@@ -23,8 +23,7 @@ import os
 from typing import Any, Sequence
 
 import numpy as np
-
-from ..errors import InvalidInputError, MissingDependencyError
+from haarvol.errors import InvalidInputError, MissingDependencyError
 
 __all__ = ["level_geometry", "to_pyvista", "render_volume", "coverage", "silhouette", "iou"]
 
@@ -61,7 +60,7 @@ def to_pyvista(data: Any, spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Se
                *, level: int | None = None, lo: Sequence[int] | None = None, name: str = "density") -> Any:
     """A ``pyvista.ImageData`` of a level block.
 
-    ``data``: a ``(z, y, x[, c])`` array, or a :class:`haarvol.stream.LevelResult` (its
+    ``data``: a ``(z, y, x[, c])`` array, or a :class:`haarvol.stream.refine.LevelResult` (its
     level and position are taken from it). ``spacing`` ``(dz, dy, dx)`` and ``origin``
     (the world centre of full-resolution voxel 0, ``(z, y, x)``) are full resolution;
     ``level`` and ``lo`` default to 0, i.e. ``spacing`` and ``origin`` are the block's own.

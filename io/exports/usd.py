@@ -16,7 +16,7 @@ samples cannot live outside the variant set: a stronger local opinion would hide
 variants' values.
 
 Transform: the voxel size and placement of every level are in its ``.vdb`` grid
-transform (see :mod:`haarvol.io.openvdb`), which every USD renderer and Blender apply
+transform (see :mod:`haarvol.io.exports.openvdb`), which every USD renderer and Blender apply
 inside the prim's space, so the prim itself carries no xformOp (one would apply the
 spacing twice). The stage is Z-up and ``metersPerUnit`` says what the spacing's unit
 is (0.001: millimetres, as in DICOM and NIfTI). Asset paths are relative to the stage.
@@ -33,9 +33,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-
-from ..atomic import atomic_path
-from ..errors import FormatError, InvalidInputError, MissingDependencyError
+from haarvol.atomic import atomic_path
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
 __all__ = ["UsdLevel", "write_usd_stage", "validate_stage", "variant_name", "require_usd", "DEFAULT_VARIANT"]
 

@@ -45,8 +45,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
-
-from ..errors import FormatError, InvalidInputError, MissingDependencyError
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
 __all__ = ["DicomSeries", "open_dicom_series", "SPACING_TOLERANCE", "SPACING_TOLERANCE_MM"]
 
@@ -86,7 +85,7 @@ class _Slice:
 
 
 class DicomSeries:
-    """One DICOM series as a :class:`~haarvol.source.VolumeSource` (see the module docs).
+    """One DICOM series as a :class:`~haarvol.volume.source.VolumeSource` (see the module docs).
 
     ``slices`` are in z order; ``positions`` are their offsets along the slice normal in
     mm (``None`` where the files give none); ``decoded`` counts decoded slices.

@@ -6,10 +6,9 @@ import re
 from pathlib import Path
 
 import numpy as np
-
-from ..errors import FormatError
-from ..phantom import shepp_logan
-from ..source import ArraySource, VolumeProxy, VolumeSource
+from haarvol.errors import FormatError
+from haarvol.volume.phantom import shepp_logan
+from haarvol.volume.source import ArraySource, VolumeProxy, VolumeSource
 
 __all__ = ["open_volume", "open_source", "READ_FORMATS"]
 
@@ -40,23 +39,23 @@ def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSourc
         raise FormatError(f"{path}: no such file or folder")
     name = path.name.lower()
     if path.is_dir() and (path / "slices.json").is_file():
-        from .slices import open_slices
+        from haarvol.io.sources.slices import open_slices
 
         return open_slices(path)
     if path.is_dir() or name.endswith(".dcm"):
-        from .dicom import open_dicom_series
+        from haarvol.io.sources.dicom import open_dicom_series
 
         return open_dicom_series(path)
     if name.endswith((".vols", ".volb", ".volc")):
-        from .vol import open_vol
+        from haarvol.io.sources.vol import open_vol
 
         return open_vol(path, budget=budget)
     if name.endswith(".hdr"):
-        from .hdr import open_hdr
+        from haarvol.io.sources.hdr import open_hdr
 
         return open_hdr(path, budget=budget)
     if name.endswith((".nii", ".nii.gz")):
-        from .nifti import open_nifti
+        from haarvol.io.sources.nifti import open_nifti
 
         return open_nifti(path, budget=budget)
     if name.endswith(".npy"):
@@ -66,7 +65,7 @@ def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSourc
             raise FormatError(f"{path}: not a readable .npy file: {exc}") from exc
         return ArraySource(data, format="npy", name=str(path))
     if name.endswith((".tif", ".tiff")):
-        from .stack import open_tiff_stack
+        from haarvol.io.sources.tiff import open_tiff_stack
 
         return open_tiff_stack(path)
     raise FormatError(f"{path}: unknown volume format; haarvol reads: " + "; ".join(READ_FORMATS))

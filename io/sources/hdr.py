@@ -19,11 +19,10 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-
-from ..atomic import atomic_write_text
-from ..errors import FormatError
-from ..paged import LocalFile, PagedFile
-from ..source import RawLayout, RawVolume
+from haarvol.atomic import atomic_write_text
+from haarvol.errors import FormatError
+from haarvol.volume.paged import LocalFile, PagedFile
+from haarvol.volume.source import RawLayout, RawVolume
 
 __all__ = ["MeshHeader", "read_hdr", "write_hdr", "open_hdr", "VOL_AXES"]
 

@@ -19,10 +19,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from ..errors import FormatError
-from ..paged import LocalFile, MemoryFile, PagedFile
-from ..source import RawLayout, RawVolume
+from haarvol.errors import FormatError
+from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile
+from haarvol.volume.source import RawLayout, RawVolume
 
 __all__ = ["NiftiHeader", "open_nifti", "HEADER_BYTES"]
 

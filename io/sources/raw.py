@@ -12,11 +12,10 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
-
-from ..atomic import atomic_path
-from ..errors import InvalidInputError
-from ..paged import LocalFile, PagedFile
-from ..source import RawLayout, RawVolume
+from haarvol.atomic import atomic_path
+from haarvol.errors import InvalidInputError
+from haarvol.volume.paged import LocalFile, PagedFile
+from haarvol.volume.source import RawLayout, RawVolume
 
 __all__ = ["RawVolumeWriter", "slab_ranges"]
 

@@ -5,14 +5,14 @@ Writing: :func:`write_slices` cuts a ``(z, y, x[, c])`` volume along ``axis`` (0
 the axis, shape, dtype and spacing (so a half-written folder has no manifest). Slice
 ``i`` along ``axis`` is an image whose rows are the slower of the two other axes and
 whose columns the faster, row 0 first and nothing flipped: a z slice has rows ``y`` and
-columns ``x``, exactly like a page of :mod:`haarvol.io.stack`'s multi-page TIFF (use
-:func:`haarvol.io.stack.write_tiff_stack` for one file of z pages). Samples are stored
+columns ``x``, exactly like a page of :mod:`haarvol.io.sources.tiff`'s multi-page TIFF (use
+:func:`haarvol.io.sources.tiff.write_tiff_stack` for one file of z pages). Samples are stored
 as they are, losslessly (PNG's deflate, EXR and TIFF zip) in the volume's dtype: PNG
 takes uint8/uint16, EXR float16/float32/uint32, TIFF the dtypes of
-:data:`haarvol.io.stack.WRITE_DTYPES`.
+:data:`haarvol.io.sources.tiff.WRITE_DTYPES`.
 
 Reading: :func:`open_slices` opens such a folder (or any folder of numbered slice
-images, given the axis) as a :class:`~haarvol.source.VolumeSource` that decodes only
+images, given the axis) as a :class:`~haarvol.volume.source.VolumeSource` that decodes only
 the slices a box needs, one at a time.
 """
 
@@ -27,10 +27,9 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import numpy as np
-
-from ..atomic import atomic_path, atomic_write_text
-from ..errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
-from .stack import _OIIO_NAMES, _TYPES, WRITE_DTYPES, _oiio
+from haarvol.atomic import atomic_path, atomic_write_text
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.io.sources.tiff import _OIIO_NAMES, _TYPES, WRITE_DTYPES, _oiio
 
 __all__ = ["SLICE_FORMATS", "MANIFEST", "SliceStack", "SliceReport", "write_slices", "open_slices",
            "check_slice_dtype"]
@@ -95,7 +94,7 @@ def write_slices(
     """Write ``array`` as one image per slice along ``axis`` (see the module docstring).
 
     ``array`` is a numpy array or anything with ``shape``, ``dtype`` and basic slicing
-    (a :class:`haarvol.source.VolumeProxy` streams one slice at a time). Each file and
+    (a :class:`haarvol.volume.source.VolumeProxy` streams one slice at a time). Each file and
     then the manifest go to a temporary name first and are renamed when complete.
     """
     oiio = _oiio()
@@ -174,7 +173,7 @@ def _write_image(oiio: Any, key: str, target: Path, spec: Any, pixels: np.ndarra
 
 
 class SliceStack:
-    """A folder of slice images as a :class:`~haarvol.source.VolumeSource`.
+    """A folder of slice images as a :class:`~haarvol.volume.source.VolumeSource`.
 
     Only the slices a box needs are decoded, one at a time; ``slices_read`` counts them.
     """

@@ -25,9 +25,8 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-
-from ..atomic import atomic_path
-from ..errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.atomic import atomic_path
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 
 __all__ = ["TiffStack", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS"]
 
@@ -56,7 +55,7 @@ def _oiio() -> Any:
 
 
 class TiffStack:
-    """A multi-page TIFF as a :class:`~haarvol.source.VolumeSource`; see the module docs.
+    """A multi-page TIFF as a :class:`~haarvol.volume.source.VolumeSource`; see the module docs.
 
     The file stays open until :meth:`close`; ``pages_read`` counts decoded pages.
     """
@@ -191,7 +190,7 @@ def write_tiff_stack(
     """Write a ``(z, y, x)`` or ``(z, y, x, c)`` array as a lossless multi-page TIFF.
 
     ``array`` is a numpy array or anything with ``shape``, ``dtype`` and basic slicing
-    (a :class:`haarvol.source.VolumeProxy` streams: one slice is read per page).
+    (a :class:`haarvol.volume.source.VolumeProxy` streams: one slice is read per page).
     One page per z slice, in the array's dtype (see :data:`WRITE_DTYPES`); written to a
     temporary file beside ``path`` and renamed over it only when complete. ``spacing``
     ``(dz, dy, dx)`` in mm is stored ImageJ-style so that :func:`open_tiff_stack` (and

@@ -16,12 +16,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-
-from ..errors import FormatError, InvalidInputError
-from ..paged import LocalFile, PagedFile
-from ..source import RawLayout, RawVolume
-from .hdr import VOL_AXES, header_for, read_hdr, write_hdr
-from .rawwriter import RawVolumeWriter
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.io.sources.hdr import VOL_AXES, header_for, read_hdr, write_hdr
+from haarvol.io.sources.raw import RawVolumeWriter
+from haarvol.volume.paged import LocalFile, PagedFile
+from haarvol.volume.source import RawLayout, RawVolume
 
 __all__ = ["VolFlavour", "FLAVOURS", "VOLC_BITS", "open_vol", "create_vol", "decode_volc", "encode_volc",
            "volc_to_rgb8", "flavour_for_path"]

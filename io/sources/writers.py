@@ -14,13 +14,12 @@ import struct
 from pathlib import Path
 
 import numpy as np
-
-from ..errors import InvalidInputError
-from ..source import RawLayout
-from .hdr import VOL_AXES, header_for, write_hdr
-from .nifti import HEADER_BYTES
-from .rawwriter import RawVolumeWriter
-from .vol import create_vol, flavour_for_path
+from haarvol.errors import InvalidInputError
+from haarvol.io.sources.hdr import VOL_AXES, header_for, write_hdr
+from haarvol.io.sources.nifti import HEADER_BYTES
+from haarvol.io.sources.raw import RawVolumeWriter
+from haarvol.io.sources.vol import create_vol, flavour_for_path
+from haarvol.volume.source import RawLayout
 
 __all__ = ["create_writer", "WRITE_FORMATS"]
 

@@ -18,11 +18,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import pytest
-
 import haarvol
-from haarvol.io.writers import create_writer
-from haarvol.phantom import shepp_logan
+import pytest
+from haarvol.io.sources.writers import create_writer
+from haarvol.volume.phantom import shepp_logan
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]

@@ -48,7 +48,7 @@ def test_strict_mode_fails_a_non_gpu_skip_only(tmp_path: Path) -> None:
 
 def test_importing_haarvol_loads_neither_bpy_nor_heavy_backends() -> None:
     code = (
-        "import sys, haarvol, haarvol.io, haarvol.io.registry, haarvol.cli\n"
+        "import sys, haarvol, haarvol.io, haarvol.io.sources.formats, haarvol.cli\n"
         "bad = [m for m in ('bpy', 'openvdb', 'pxr', 'OpenImageIO', 'zarr', 'moderngl', 'pyvista', 'dask')"
         " if m in sys.modules]\n"
         "print(bad)\n"

@@ -9,15 +9,14 @@ import subprocess
 import sys
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.coefcodec import CODEC_NAME, CoefCodec
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.coef import CODEC_NAME, CoefCodec
 from haarvol.errors import FormatError
-from haarvol.io.vol import create_vol
-from haarvol.phantom import shepp_logan
-from haarvol.store import StoreCodec
+from haarvol.io.sources.vol import create_vol
+from haarvol.volume.phantom import shepp_logan
 
 zarr = pytest.importorskip("zarr")
 
@@ -92,7 +91,7 @@ def test_a_fresh_interpreter_finds_the_codec_through_its_entry_point(ct) -> None
     _, coef, _ = ct
     # the script never imports haarvol: zarr loads the codec through the entry point
     script = ("import sys, zarr; a = zarr.open_array(sys.argv[1], path='levels/2/ada', mode='r'); "
-              "total = int(abs(a[...]).sum()); assert 'haarvol.coefcodec' in sys.modules; print(total)")
+              "total = int(abs(a[...]).sum()); assert 'haarvol.codecs.coef' in sys.modules; print(total)")
     done = subprocess.run([sys.executable, "-c", script, str(coef)], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     expected = int(np.abs(zarr.open_array(str(coef), path="levels/2/ada", mode="r")[...]).sum())

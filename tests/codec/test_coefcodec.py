@@ -5,15 +5,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from haarvol.codecs import _coder, _coder_ref
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.coef import CODEC_NAME, METHOD_CODED, METHOD_RAW, CoefCodec, decode_chunk, encode_chunk
+from haarvol.codecs.registry import codec_from_dict
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.transform.plan import coefficient_dtypes
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-
-from haarvol import _coder, _coder_ref
-from haarvol.coefcodec import CODEC_NAME, METHOD_CODED, METHOD_RAW, CoefCodec, decode_chunk, encode_chunk
-from haarvol.errors import FormatError, InvalidInputError
-from haarvol.plan import coefficient_dtypes
-from haarvol.store import StoreCodec, codec_from_dict
 
 INTEGERS = ("i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8")
 
@@ -181,7 +181,7 @@ def test_codec_parameters_are_validated_and_round_trip_through_the_metadata() ->
 
 @pytest.mark.parametrize("dtype", INTEGERS)
 def test_the_reference_decoder_written_from_the_format_note_agrees_with_the_compiled_coder(dtype: str) -> None:
-    """haarvol._coder_ref follows docs/FORMAT.md line by line; it must decode what the C
+    """haarvol.codecs._coder_ref follows docs/FORMAT.md line by line; it must decode what the C
     encoder writes, with every predictor, zero rows and wrap-around included."""
     rng = np.random.default_rng(6)
     info = np.iinfo(dtype)
@@ -210,7 +210,7 @@ def test_the_encoder_picks_the_predictor_that_fits_the_data() -> None:
 
 
 def test_without_the_compiled_coder_chunks_still_decode_and_encoding_says_why(monkeypatch) -> None:
-    from haarvol import coefcodec
+    from haarvol.codecs import coef as coefcodec
     from haarvol.errors import MissingDependencyError
 
     chunk, body = coded_chunk()
@@ -218,7 +218,7 @@ def test_without_the_compiled_coder_chunks_still_decode_and_encoding_says_why(mo
     np.testing.assert_array_equal(decode_chunk(body, chunk.shape, chunk.dtype, "c/0/0/0"), chunk)
     with pytest.raises(FormatError, match="c/0/0/0: corrupt haarvol-coef chunk: the coded stream"):
         decode_chunk(body[:-2], chunk.shape, chunk.dtype, "c/0/0/0")
-    with pytest.raises(MissingDependencyError, match="haarvol._coder"):
+    with pytest.raises(MissingDependencyError, match="haarvol.codecs._coder"):
         encode_chunk(chunk)
 
 

@@ -9,19 +9,20 @@ import itertools
 import json
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol import stream
-from haarvol.coefcodec import CODEC_NAME, CoefCodec, predicts
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.coef import CODEC_NAME, CoefCodec
+from haarvol.codecs.registry import codec_from_dict
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.haar import to_work_domain
-from haarvol.io.vol import create_vol
-from haarvol.phantom import shepp_logan
-from haarvol.plan import subband_keys
-from haarvol.serve import serve_in_thread
-from haarvol.store import StoreCodec, codec_from_dict
+from haarvol.io.sources.vol import create_vol
+from haarvol.store.meta.serve import serve_in_thread
+from haarvol.stream import refine as stream
+from haarvol.transform.haar import to_work_domain
+from haarvol.transform.plan import subband_keys
+from haarvol.transform.prediction import predicts
+from haarvol.volume.phantom import shepp_logan
 
 pytest.importorskip("zarr")
 

@@ -10,14 +10,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import numpy as np
-import pytest
-from hypothesis import HealthCheck, example, given, settings
-from hypothesis import strategies as st
-
 import haarvol
 import haarvol.io
+import numpy as np
+import pytest
 from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 INT_DTYPES = [np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64]
 FLOAT_DTYPES = [np.float16, np.float32, np.float64]

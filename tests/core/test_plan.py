@@ -10,13 +10,12 @@ from __future__ import annotations
 
 import math
 
+import haarvol
 import numpy as np
 import pytest
+from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
-
-import haarvol
-from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
 
 ALL_DTYPES = [
     np.int8, np.int16, np.int32, np.int64,

@@ -9,12 +9,11 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.io import open_volume
-from haarvol.phantom import shepp_logan
+from haarvol.volume.phantom import shepp_logan
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"
 

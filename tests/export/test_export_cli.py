@@ -1,4 +1,4 @@
-"""``haarvol export``: the command registered by add_export_command, run in-process on a
+"""``haarvol export``: the command registered by add_export, run in-process on a
 fresh parser (as core/cli.py will wire it) and as a subprocess; bad arguments fail
 clearly and before anything is written."""
 
@@ -10,27 +10,28 @@ import subprocess
 import sys
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.errors import FormatError, InvalidInputError, LevelError
 from haarvol.cli import main as haarvol_main
-from haarvol.export import add_export_command, export, parse_roi
+from haarvol.cli.export import add_export
+from haarvol.errors import FormatError, InvalidInputError, LevelError
+from haarvol.io.exports.levels import export
+from haarvol.stream.refine.requests import parse_roi
 
 
 def main(argv: list[str]) -> int:
     """``haarvol export ARGV``, in this process."""
     return haarvol_main(["export", *argv])
-from haarvol.io.openvdb import read_vdb
-from haarvol.io.slices import open_slices
-from haarvol.io.usd import validate_stage
+from haarvol.io.exports.openvdb import read_vdb
+from haarvol.io.exports.usd import validate_stage
+from haarvol.io.sources.slices import open_slices
 
 
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="haarvol")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND")
-    assert add_export_command(commands).prog == "haarvol export"
+    assert add_export(commands).prog == "haarvol export"
     return parser
 
 

@@ -10,14 +10,21 @@ import subprocess
 import textwrap
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
-from haarvol.export import export
-from haarvol.io.openvdb import (grid_names, level_box, level_file_name, level_transform, load_openvdb, read_vdb,
-                                sequence_number, write_vdb)
+from haarvol.io.exports.levels import export
+from haarvol.io.exports.openvdb import (
+    grid_names,
+    level_box,
+    level_file_name,
+    level_transform,
+    load_openvdb,
+    read_vdb,
+    sequence_number,
+    write_vdb,
+)
 
 
 @pytest.fixture(scope="module")

@@ -13,16 +13,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
 import pyvista
-
-import haarvol
 from haarvol.errors import InvalidInputError
-from haarvol.io.openvdb import read_vdb
-from haarvol.io.pyvista_export import coverage, iou, level_geometry, render_volume, silhouette, to_pyvista
-from haarvol.render import Camera, Renderer, TransferFunction
-from haarvol.export import export
+from haarvol.io.exports.levels import export
+from haarvol.io.exports.openvdb import read_vdb
+from haarvol.io.exports.pyvista import coverage, iou, level_geometry, render_volume, silhouette, to_pyvista
+from haarvol.render.camera import Camera
+from haarvol.render.gl import Renderer
+from haarvol.render.transfer import TransferFunction
 
 
 def test_imagedata_places_every_level_like_the_vdb(tmp_path: Path, phantom) -> None:

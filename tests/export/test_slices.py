@@ -1,5 +1,5 @@
 """Image stacks through OpenImageIO: slice folders (EXR/PNG/TIFF along any axis) and the
-multi-page TIFF of haarvol.io.stack, written by the export and read back bit-exactly,
+multi-page TIFF of haarvol.io.sources.tiff, written by the export and read back bit-exactly,
 one slice at a time."""
 
 from __future__ import annotations
@@ -7,17 +7,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-
-import haarvol
 from haarvol.errors import FormatError, InvalidInputError, UnsupportedDtypeError
-from haarvol.export import export
-from haarvol.io.slices import MANIFEST, open_slices, write_slices
-from haarvol.io.stack import open_tiff_stack
-from haarvol.source import VolumeProxy
-from haarvol.volumeops import convert
+from haarvol.io.exports.levels import export
+from haarvol.io.sources.slices import MANIFEST, open_slices, write_slices
+from haarvol.io.sources.tiff import open_tiff_stack
+from haarvol.volume.ops import convert
+from haarvol.volume.source import VolumeProxy
 
 SHAPE = (5, 6, 7)   # three different lengths: a swapped axis changes the shape
 

@@ -10,12 +10,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pxr import Sdf, Usd, UsdGeom, UsdVol
-
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.export import export
-from haarvol.io.openvdb import level_box, level_transform
-from haarvol.io.usd import UsdLevel, validate_stage, write_usd_stage
+from haarvol.io.exports.levels import export
+from haarvol.io.exports.openvdb import level_box, level_transform
+from haarvol.io.exports.usd import UsdLevel, validate_stage, write_usd_stage
+from pxr import Sdf, Usd, UsdGeom, UsdVol
 
 
 def _stage_file(stage_path: Path, attr) -> str:
@@ -63,7 +62,7 @@ def test_stage_has_levels_as_time_samples_and_variants(tmp_path: Path, colin) ->
     assert extent[0] == pytest.approx(np.min([b[0] for b in boxes], axis=0))
     assert extent[1] == pytest.approx(np.max([b[1] for b in boxes], axis=0))
     assert extent[0] == pytest.approx((-0.5, -0.5, -0.5))
-    # no transform of its own: the grids carry spacing and origin (see haarvol.io.usd)
+    # no transform of its own: the grids carry spacing and origin (see haarvol.io.exports.usd)
     assert UsdGeom.Xformable(prim).GetOrderedXformOps() == []
 
 
@@ -178,9 +177,9 @@ def test_blender_imports_the_levels_as_a_volume_sequence(tmp_path: Path, phantom
 INSIDE_BLENDER = """
 import json, sys
 import bpy
-from haarvol.export import export
+from haarvol.io.exports.levels import export
 from haarvol.io import openvdb
-from haarvol.io.usd import validate_stage
+from haarvol.io.exports.usd import validate_stage
 report = export(sys.argv[1], all_levels=True, usd=sys.argv[2])
 import pxr
 print("RESULT " + json.dumps({"pxr": pxr.__file__, "openvdb": openvdb.openvdb_origin(),

@@ -8,13 +8,12 @@ from pathlib import Path
 import nibabel
 import numpy as np
 import pytest
-
 from haarvol.cli import main
 from haarvol.errors import InvalidInputError
 from haarvol.io import open_volume
-from haarvol.io.writers import create_writer
-from haarvol.phantom import shepp_logan
-from haarvol.volumeops import convert, value_range
+from haarvol.io.sources.writers import create_writer
+from haarvol.volume.ops import convert, value_range
+from haarvol.volume.phantom import shepp_logan
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples" / "data"
 

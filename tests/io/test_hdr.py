@@ -6,11 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from haarvol.errors import FormatError
 from haarvol.io import open_volume
-from haarvol.io.hdr import MeshHeader, read_hdr
-from haarvol.io.vol import VOLC_BITS, create_vol
+from haarvol.io.sources.hdr import MeshHeader, read_hdr
+from haarvol.io.sources.vol import VOLC_BITS, create_vol
 
 FULL = """# Comment Line
 Datafile:    ct.raw

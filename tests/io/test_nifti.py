@@ -9,10 +9,9 @@ from pathlib import Path
 import nibabel
 import numpy as np
 import pytest
-
 from haarvol.errors import FormatError
-from haarvol.io.nifti import open_nifti
-from haarvol.source import VolumeProxy
+from haarvol.io.sources.nifti import open_nifti
+from haarvol.volume.source import VolumeProxy
 
 
 def read_nifti(path):

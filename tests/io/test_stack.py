@@ -15,12 +15,11 @@ from typing import Sequence
 import numpy as np
 import OpenImageIO as oiio
 import pytest
-
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io import open_volume
-from haarvol.io.stack import TiffStack, open_tiff_stack, write_tiff_stack
-from haarvol.phantom import shepp_logan
-from haarvol.source import VolumeProxy
+from haarvol.io.sources.tiff import TiffStack, open_tiff_stack, write_tiff_stack
+from haarvol.volume.phantom import shepp_logan
+from haarvol.volume.source import VolumeProxy
 
 _SAMPLE_FORMAT = {"u": 1, "i": 2, "f": 3}
 _FIELD = {1: "B", 2: "s", 3: "H", 4: "I", 5: "II"}

@@ -14,13 +14,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.io.vol import create_vol
-from haarvol.phantom import shepp_logan
+from haarvol.io.sources.vol import create_vol
+from haarvol.volume.phantom import shepp_logan
 
 from .conftest import assert_float_within, max_int_error
 
@@ -46,7 +45,7 @@ def assert_within(source: np.ndarray, restored: np.ndarray, bound: float) -> Non
 
 
 def encode_and_check(tmp_path: Path, source: Path | str, data: np.ndarray, bound: float,
-                     **options) -> haarvol.stream.HaarStore:
+                     **options) -> haarvol.stream.refine.refine.HaarStore:
     """Encode with ``max_error=bound``; check every level of the stream and level 0."""
     store_path = tmp_path / f"lossy-{bound:g}.zarr"
     meta = haarvol.encode(source, store_path, max_error=bound, overwrite=True, **options)
@@ -237,7 +236,7 @@ def test_multichannel_and_channel_subsets(tmp_path: Path) -> None:
 
 
 def test_roi_equals_the_full_read_and_http_equals_local(tmp_path: Path) -> None:
-    from haarvol.serve import serve_in_thread
+    from haarvol.store.meta.serve import serve_in_thread
 
     data = _float_specials()
     source = tmp_path / "f.npy"
@@ -315,7 +314,7 @@ def test_damaged_quantizer_metadata_is_a_format_error(tmp_path: Path) -> None:
 
 
 def test_with_the_coefficient_codec(tmp_path: Path) -> None:
-    from haarvol.store import CoefCodec
+    from haarvol.codecs.coef import CoefCodec
 
     data = _float_specials()
     source = tmp_path / "f.npy"
@@ -353,7 +352,7 @@ def test_an_interrupted_lossy_encode_resumes_to_the_same_store(tmp_path: Path) -
 
 def test_lossy_figures_measure_every_codec(tmp_path: Path) -> None:
     from haarvol.bench.lossy import measure, synthetic_field  # section 8 of `haarvol bench`
-    from haarvol.store import StoreCodec
+    from haarvol.codecs.blosc import StoreCodec
 
     rows = measure([("field", synthetic_field(24), (0.5,))], tmp_path, codecs=[("Blosc", StoreCodec())])
     assert [(r.volume, r.codec) for r in rows] == [("field", "haarvol, Blosc"), ("field", "SZ3 abs"),

@@ -4,14 +4,14 @@
 from __future__ import annotations
 
 import math
+
 import numpy as np
 import pytest
+from haarvol.codecs.quantize import SPECIAL_CODES, Quantizer
+from haarvol.errors import FormatError, InvalidInputError
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-
-from haarvol.errors import FormatError, InvalidInputError
-from haarvol.quantize import SPECIAL_CODES, Quantizer
 
 from .conftest import assert_float_within, max_int_error
 
@@ -169,8 +169,8 @@ def test_property_float_bound(data, dtype: str, max_error: float) -> None:
 
 
 def test_blocks_keep_positions_and_shapes() -> None:
-    """Exceptions in several blocks of :data:`haarvol.quantize.BLOCK` voxels keep their positions."""
-    from haarvol.quantize import BLOCK
+    """Exceptions in several blocks of :data:`haarvol.codecs.quantize.BLOCK` voxels keep their positions."""
+    from haarvol.codecs.quantize import BLOCK
 
     data = np.random.default_rng(2).normal(0, 5, (3, 5, BLOCK // 7 + 11)).astype(np.float32)
     flat = data.reshape(-1)

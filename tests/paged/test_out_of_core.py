@@ -53,8 +53,8 @@ SCRIPT = textwrap.dedent(
     import json, sys, time
     import numpy as np
     import haarvol
-    from haarvol.io.vol import create_vol, open_vol
-    from haarvol.source import VolumeProxy
+    from haarvol.io.sources.vol import create_vol, open_vol
+    from haarvol.volume.source import VolumeProxy
 
     mode, path, budget = sys.argv[1], sys.argv[2], int(sys.argv[3])
     Z, Y, X = (int(n) for n in sys.argv[4].split(","))

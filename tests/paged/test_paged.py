@@ -1,4 +1,4 @@
-"""Unit tests of haarvol.paged.PagedFile and of VolumeProxy slicing over a VOL file.
+"""Unit tests of haarvol.volume.paged.PagedFile and of VolumeProxy slicing over a VOL file.
 
 PagedFile: reads across page boundaries, exactly which pages a read touches (misses,
 bytes_read, the offsets handed to the file), LRU eviction order, the byte budget,
@@ -18,13 +18,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from haarvol.errors import FormatError, HaarvolError, InvalidInputError
+from haarvol.io.sources.vol import create_vol, open_vol
+from haarvol.volume.paged import LocalFile, PagedFile
+from haarvol.volume.source import VolumeProxy
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
-
-from haarvol.errors import FormatError, HaarvolError, InvalidInputError
-from haarvol.io.vol import create_vol, open_vol
-from haarvol.paged import LocalFile, PagedFile
-from haarvol.source import VolumeProxy
 
 PS = 512  # the smallest page size PagedFile accepts: many pages from small files
 

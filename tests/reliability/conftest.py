@@ -5,11 +5,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.phantom import shepp_logan
+from haarvol.volume.phantom import shepp_logan
 
 
 @pytest.fixture(scope="module")

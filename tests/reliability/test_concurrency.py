@@ -13,12 +13,11 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.io.registry import open_volume
-from haarvol.serve import serve_in_thread
+from haarvol.io.sources.formats import open_volume
+from haarvol.store.meta.serve import serve_in_thread
 
 READERS = 8
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"

@@ -24,19 +24,19 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
 
+import haarvol
 import numpy as np
 import pytest
+from haarvol.errors import HaarvolError
+from haarvol.io.sources.formats import open_volume
+from haarvol.io.sources.hdr import open_hdr, read_hdr
+from haarvol.io.sources.vol import create_vol, open_vol
+from haarvol.store.meta.bytes import ByteStore
+from haarvol.store.meta.chunks import ChunkReader, decode_stored_chunk, read_group_meta
+from haarvol.store.meta.serve import serve_in_thread
+from haarvol.volume.source import VolumeProxy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-
-import haarvol
-from haarvol.errors import HaarvolError
-from haarvol.io.hdr import open_hdr, read_hdr
-from haarvol.io.registry import open_volume
-from haarvol.io.vol import create_vol, open_vol
-from haarvol.serve import serve_in_thread
-from haarvol.source import VolumeProxy
-from haarvol.store import ByteStore, ChunkReader, _decode_chunk, read_group_meta
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples" / "data"
 CORPUS = Path(__file__).resolve().parent / "corpus"
@@ -372,9 +372,9 @@ def http_checks(store) -> dict[str, tuple[Callable[[bytes], Any], Any]]:
     path, _ = store
     meta = read_group_meta(ByteStore(str(path)))
     info = ChunkReader(ByteStore(str(path)), meta).array_meta("approx")
-    chunk = _decode_chunk((path / "approx/c/0/0/0").read_bytes(), info, "seed")
+    chunk = decode_stored_chunk((path / "approx/c/0/0/0").read_bytes(), info, "seed")
     return {"zarr.json": (_json_document, None),
-            "approx/c/0/0/0": (lambda raw: _decode_chunk(raw, info, "fuzz"), chunk)}
+            "approx/c/0/0/0": (lambda raw: decode_stored_chunk(raw, info, "fuzz"), chunk)}
 
 
 @pytest.fixture(scope="module")
@@ -398,9 +398,9 @@ def test_fuzz_http_responses(http_seeds, http_checks, replay_server) -> None:
 
 def _json_document(body: bytes) -> Any:
     """The body parsed as the reader parses metadata documents."""
-    from haarvol.store import _parse_json
+    from haarvol.store.meta.chunks import parse_json
 
-    return _parse_json(body, "fuzz")
+    return parse_json(body, "fuzz")
 
 
 # --- the corpus of crashers ---------------------------------------------------------------------

@@ -17,12 +17,11 @@ from collections import Counter
 from pathlib import Path
 from typing import Any, Callable
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.errors import FormatError, NetworkError
-from haarvol.serve import StoreRequestHandler, serve_in_thread
+from haarvol.store.meta.serve import StoreRequestHandler, serve_in_thread
 
 TIMEOUT = 0.25  # the client's connect/read timeout in these tests (seconds)
 FAULTS = ("drop", "500", "503", "stall", "truncate", "wrong-bytes")

@@ -13,13 +13,12 @@ import sys
 import tracemalloc
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.cli import main
-from haarvol.serve import serve_in_thread
-from haarvol.verify import Problem, VerifyReport
+from haarvol.store.meta.serve import serve_in_thread
+from haarvol.store.meta.verify import Problem, VerifyReport
 
 CHUNK = "levels/1/dad/c/1/0/1"
 

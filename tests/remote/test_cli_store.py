@@ -16,12 +16,11 @@ import urllib.error
 import urllib.request
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.io.registry import open_volume
-from haarvol.store import LevelInfo
+from haarvol.io.sources.formats import open_volume
+from haarvol.store.meta.meta import LevelInfo
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"
 ROI_TEXT = "10:60,20:80,30:90"

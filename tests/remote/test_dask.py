@@ -11,12 +11,11 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.encoder import brick_boxes
-from haarvol.io.registry import open_volume
+from haarvol.encoder.runner.layout import brick_boxes
+from haarvol.io.sources.formats import open_volume
 
 distributed = pytest.importorskip("distributed", reason="distributed encoding needs haarvol[dask]")
 
@@ -61,8 +60,8 @@ def cluster():
 
 @pytest.fixture(scope="module")
 def rgba_volb(tmp_path_factory) -> Path:
-    from haarvol.source import ArraySource
-    from haarvol.volumeops import convert
+    from haarvol.volume.ops import convert
+    from haarvol.volume.source import ArraySource
 
     rng = np.random.default_rng(7)
     z, y, x = np.meshgrid(np.arange(40), np.arange(50), np.arange(60), indexing="ij")

@@ -1,6 +1,6 @@
 """Streaming a store over HTTP (127.0.0.1 only) and the read-only server's boundaries.
 
-The store is served by :func:`haarvol.serve.serve_in_thread`; a handler that records every
+The store is served by :func:`haarvol.store.serve.serve_in_thread`; a handler that records every
 request (path, status, bytes of body sent) is swapped in so that the tests see what
 went over the wire, not only what the reader says it fetched.
 """
@@ -17,13 +17,12 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.bench.speed import plain_http_server
-from haarvol.io.registry import open_volume
-from haarvol.serve import StoreRequestHandler, serve_in_thread
+from haarvol.io.sources.formats import open_volume
+from haarvol.store.meta.serve import StoreRequestHandler, serve_in_thread
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"
 ROI = ((10, 60), (20, 80), (30, 90))
@@ -286,7 +285,7 @@ def test_serve_binds_loopback_by_default(store) -> None:
     import subprocess
     import sys
 
-    from haarvol.serve import make_server
+    from haarvol.store.meta.serve import make_server
 
     assert inspect.signature(make_server).parameters["host"].default == "127.0.0.1"
     server = make_server(store, port=0)
@@ -329,8 +328,8 @@ def test_a_missing_or_corrupt_chunk_over_http_is_an_error_naming_it(tmp_path) ->
 
 
 def test_channels_of_an_rgba_volume_over_http(tmp_path) -> None:
-    from haarvol.source import ArraySource
-    from haarvol.volumeops import convert
+    from haarvol.volume.ops import convert
+    from haarvol.volume.source import ArraySource
 
     data = np.random.default_rng(3).integers(0, 256, (40, 50, 60, 4), dtype=np.uint8)
     convert(ArraySource(data), tmp_path / "rgba.volb")

@@ -31,7 +31,7 @@ def gl():
 @pytest.fixture(scope="session")
 def colin27():
     """The real sample, ``(181, 217, 181)`` uint8, 1 mm."""
-    from haarvol.io.registry import open_volume
+    from haarvol.io.sources.formats import open_volume
 
     return open_volume(SAMPLE_VOLS)[...]
 

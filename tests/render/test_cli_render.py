@@ -6,7 +6,6 @@ import re
 
 import numpy as np
 import pytest
-
 from haarvol.cli import main
 
 from .conftest import SAMPLE_VOLS

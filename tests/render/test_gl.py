@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from haarvol.errors import InvalidInputError, UnsupportedDtypeError
-from haarvol.phantom import shepp_logan
 from haarvol.render.camera import Camera
 from haarvol.render.reference import composite_along_axis, render_reference
 from haarvol.render.transfer import TransferFunction, correct_opacity, preset
+from haarvol.volume.phantom import shepp_logan
 
 pytestmark = pytest.mark.gpu  # the gl fixture skips only when no GL context can be made
 

@@ -17,7 +17,7 @@ def _python(code: str, **env: str) -> subprocess.CompletedProcess[str]:
 def test_importing_haarvol_and_its_render_package_loads_no_gl() -> None:
     result = _python(
         "import sys, haarvol, haarvol.cli\n"
-        "haarvol.cli._parser()\n"
+        "haarvol.cli.parser()\n"
         "assert 'haarvol.render' not in sys.modules  # the other commands work without it\n"
         "from haarvol.render import Camera, TransferFunction, render_reference\n"
         "bad = [m for m in ('moderngl', 'glcontext', 'PIL') if m in sys.modules]\n"

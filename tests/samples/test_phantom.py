@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
 from haarvol.errors import InvalidInputError
-from haarvol.phantom import AIR_HU, shepp_logan
+from haarvol.volume.phantom import AIR_HU, shepp_logan
 
 
 def test_tissue_values_and_geometry() -> None:

@@ -24,15 +24,14 @@ import math
 import zlib
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
+from haarvol.codecs.blosc import unzigzag
 from haarvol.errors import HaarvolError, InvalidInputError, LevelError
-from haarvol.io.vol import create_vol
+from haarvol.io.sources.vol import create_vol
 from haarvol.metrics import error_stats, expand
-from haarvol.phantom import shepp_logan
-from haarvol.store import unzigzag
+from haarvol.volume.phantom import shepp_logan
 
 zarr = pytest.importorskip("zarr")
 

@@ -36,12 +36,11 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import haarvol
 import numpy as np
 import pytest
-
-import haarvol
-from haarvol.io.vol import create_vol
-from haarvol.store import unzigzag
+from haarvol.codecs.blosc import unzigzag
+from haarvol.io.sources.vol import create_vol
 
 zarr = pytest.importorskip("zarr")
 
@@ -68,7 +67,7 @@ SCRIPT = textwrap.dedent(
     r'''
     import json, sys, time, tracemalloc
     import numpy as np, numcodecs, zarr
-    import haarvol, haarvol.encoder
+    import haarvol, haarvol.encoder.runner
 
     source, store, budget, levels = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
     baseline = rss_kib()

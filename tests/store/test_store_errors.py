@@ -8,15 +8,15 @@ import json
 import shutil
 from pathlib import Path
 
+import haarvol
 import numpy as np
 import pytest
+from haarvol.codecs.blosc import StoreCodec, unzigzag, zigzag
+from haarvol.errors import FormatError, HaarvolError, InvalidInputError
+from haarvol.store.meta.meta import LevelInfo, StoreMeta
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-
-import haarvol
-from haarvol.errors import FormatError, HaarvolError, InvalidInputError
-from haarvol.store import LevelInfo, StoreCodec, StoreMeta, unzigzag, zigzag
 
 pytest.importorskip("zarr")
 
@@ -303,7 +303,7 @@ def test_a_chunk_with_a_valid_checksum_but_wrong_contents(store) -> None:
 def test_chunks_of_a_multi_chunk_store_fail_one_by_one(tmp_path: Path) -> None:
     """In a store of many chunks, damage to any one is caught when (and only when) a
     request needs that chunk: a ROI that avoids it still reads correctly."""
-    data = haarvol.phantom.shepp_logan((40, 36, 34), noise_hu=10.0)
+    data = haarvol.volume.phantom.shepp_logan((40, 36, 34), noise_hu=10.0)
     np.save(tmp_path / "ct.npy", data)
     path = tmp_path / "ct.zarr"
     haarvol.encode(tmp_path / "ct.npy", path, levels=1, chunk=16)  # level 1: 2x2x2 chunks of 16

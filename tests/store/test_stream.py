@@ -18,14 +18,13 @@ import itertools
 import math
 from pathlib import Path
 
+import haarvol
+import haarvol.stream.refine.refine
 import numpy as np
 import pytest
-
-import haarvol
-import haarvol.stream
 from haarvol.errors import HaarvolError
-from haarvol.io.vol import create_vol
-from haarvol.phantom import shepp_logan
+from haarvol.io.sources.vol import create_vol
+from haarvol.volume.phantom import shepp_logan
 
 pytest.importorskip("zarr")
 
@@ -56,7 +55,7 @@ class Fixture:
         self.inverse = {k: haarvol.inverse(self.dec, k) for k in range(levels + 1)}
         self.root = Path(self.url)
 
-    def open(self, **kwargs) -> haarvol.stream.HaarStore:
+    def open(self, **kwargs) -> haarvol.stream.refine.refine.HaarStore:
         return haarvol.open(self.url, **kwargs)
 
 
@@ -329,7 +328,7 @@ def _step_all(refinement, reader, *, limit: int = 100000):
     ("rgba", ((0, 40), (13, 52), (0, 37)), 0), ("ct3", None, 3)])
 def test_step_does_one_bounded_unit_at_a_time(stores, monkeypatch, name, roi, target, slab_voxels) -> None:
     if slab_voxels is not None:  # many slabs per inverse cycle: each slab is one unit
-        monkeypatch.setattr(haarvol.stream, "_SLAB_VOXELS", slab_voxels)
+        monkeypatch.setattr(haarvol.stream.refine.refine, "_SLAB_VOXELS", slab_voxels)
     fx = stores[name]
     store = fx.open()
     request = store.request(target, roi=roi)

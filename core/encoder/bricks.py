@@ -1,58 +1,31 @@
 """TODO docstring."""
 
-from __future__ import annotations
 
 from __future__ import annotations
-import io
-import math
-import os
-import shutil
-import tempfile
-import uuid
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any, Callable, Sequence
+
+from typing import Any, Sequence
+
 import numpy as np
-from .atomic import atomic_path, directory_mode
-from .coefcodec import prediction, predicts
-from .errors import FormatError, InvalidInputError, MissingDependencyError
-from .haar import decompose, inverse, to_work_domain
-from .metrics import ErrorSums, level_error_sums
-from .paged import default_budget
-from .plan import MODES, max_levels, plan, subband_keys
-from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
-from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
-
-
-@dataclass(frozen=True)
-class EncodeJob:
-    """What every brick task needs: picklable, so it travels to Dask workers."""
-
-    source: str
-    store: str
-    meta: StoreMeta
-    fine: tuple[bool, ...]  # per level 1..L, then the approximation: written by bricks?
-    budget: int
-
-
-@dataclass
-class BrickResult:
-    lo: tuple[int, ...]
-    coarse: dict[tuple[int, str | None], np.ndarray] = field(default_factory=dict)
-    partials: list[ErrorSums] = field(default_factory=list)  # per level 0..L
-    # lossy stores: the brick's exceptions, (flat position in the volume, value bits) per column
-    exceptions: np.ndarray = field(default_factory=lambda: np.empty((2, 0), np.uint64))
+from haarvol.codecs.blosc import zigzag
+from haarvol.codecs.quantize import Quantizer, volume_positions
+from haarvol.encoder.runner.job import BrickResult, EncodeJob
+from haarvol.encoder.runner.journal import journal_key, pack_brick
+from haarvol.encoder.runner.layout import brick_chunk_keys
+from haarvol.metrics import level_error_sums
+from haarvol.store.meta.bytes import StoreFiles
+from haarvol.store.meta.meta import array_path
+from haarvol.transform.haar import decompose, inverse, to_work_domain
+from haarvol.transform.plan import plan
+from haarvol.transform.prediction import prediction, predicts
 
 
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
     """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest."""
     import zarr
-
-    from .io.registry import open_source
+    from haarvol.io.sources.formats import open_source
 
     meta = job.meta
-    files = _Files(job.store)
+    files = StoreFiles(job.store)
     source = open_source(job.source, budget=job.budget // 4)
     arrays: dict[str, Any] = {}
 
@@ -105,7 +78,7 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                 # the journal entry only once the brick's chunks are on disk: a brick
                 # missing from the journal is encoded again by a resume, its chunks rewritten
                 files.sync(brick_chunk_keys(meta, job.fine, lo, hi))
-                files.put(_journal_key(lo), _pack(result))
+                files.put(journal_key(lo), pack_brick(result))
                 results.append(result)
     finally:
         source.close()

@@ -1,38 +1,27 @@
 """TODO docstring."""
 
-from __future__ import annotations
 
 from __future__ import annotations
+
 import io
-import math
 import os
-import shutil
-import tempfile
-import uuid
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Sequence
+
 import numpy as np
-from .atomic import atomic_path, directory_mode
-from .coefcodec import prediction, predicts
-from .errors import FormatError, InvalidInputError, MissingDependencyError
-from .haar import decompose, inverse, to_work_domain
-from .metrics import ErrorSums, level_error_sums
-from .paged import default_budget
-from .plan import MODES, max_levels, plan, subband_keys
-from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
-from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+from haarvol.encoder.runner.job import BrickResult, EncodeJob
+from haarvol.encoder.runner.layout import JOURNAL, brick_chunk_keys, coarse_arrays
+from haarvol.errors import InvalidInputError
+from haarvol.metrics import ErrorSums
+from haarvol.store.meta.bytes import StoreFiles, open_byte_store
+from haarvol.store.meta.chunks import read_group_meta
+from haarvol.store.meta.meta import StoreMeta, array_path
 
 
-JOURNAL = ".haarvol-encode"  # inside the store while it is incomplete; not a zarr node
-
-
-def _journal_key(lo: Sequence[int]) -> str:
+def journal_key(lo: Sequence[int]) -> str:
     return f"{JOURNAL}/bricks/" + "-".join(map(str, lo)) + ".npz"
 
 
-def _pack(result: "BrickResult") -> bytes:
+def pack_brick(result: "BrickResult") -> bytes:
     """A brick's journal entry: its coarse coefficients and its error sums, exactly
     (float64 holds every field bit for bit, the integer sums of 8/16-bit data included)."""
     sums = np.array([[s.max_abs, s.squares, s.count, s.low, s.high, s.scale_exp] for s in result.partials],
@@ -43,7 +32,7 @@ def _pack(result: "BrickResult") -> bytes:
     return buffer.getvalue()
 
 
-def _unpack(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys: set) -> "BrickResult | None":
+def unpack_brick(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys: set) -> "BrickResult | None":
     """The entry back; None for one that is not readable or not of this store (encode it again)."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as entry:
@@ -68,7 +57,7 @@ _RESUMED_FIELDS = ("format_version", "source", "shape", "dtype", "channels", "sp
                    "approx_dtype", "detail_dtype", "codec", "brick", "chunks", "quantizer")
 
 
-def _prepare_resume(files: _Files, job: EncodeJob, boxes: list) -> dict[tuple[int, ...], BrickResult]:
+def prepare_resume(files: StoreFiles, job: EncodeJob, boxes: list) -> dict[tuple[int, ...], BrickResult]:
     """Check that the store is this encode's, interrupted; clean what a kill left; the
     bricks its journal records."""
     meta, store = job.meta, job.store
@@ -83,11 +72,11 @@ def _prepare_resume(files: _Files, job: EncodeJob, boxes: list) -> dict[tuple[in
         raise InvalidInputError(f"{store}/zarr.json: cannot resume: {'; '.join(differ)}; pass the source and "
                                 "options of the interrupted encode, or overwrite=True (--overwrite) to start again")
     files.remove_partials()
-    coarse = set(_coarse_arrays(meta, job.fine))
+    coarse = set(coarse_arrays(meta, job.fine))
     done = {}
     for lo, hi in boxes:
-        data = files.get(_journal_key(lo))
-        result = None if data is None else _unpack(data, lo, meta, coarse)
+        data = files.get(journal_key(lo))
+        result = None if data is None else unpack_brick(data, lo, meta, coarse)
         if result is None:  # its chunks may be half-written (zarr versions that write in place)
             files.remove(brick_chunk_keys(meta, job.fine, lo, hi))
         else:

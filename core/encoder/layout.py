@@ -2,28 +2,12 @@
 
 from __future__ import annotations
 
-from __future__ import annotations
-import io
 import math
-import os
-import shutil
-import tempfile
-import uuid
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any, Callable, Sequence
-import numpy as np
-from .atomic import atomic_path, directory_mode
-from .coefcodec import prediction, predicts
-from .errors import FormatError, InvalidInputError, MissingDependencyError
-from .haar import decompose, inverse, to_work_domain
-from .metrics import ErrorSums, level_error_sums
-from .paged import default_budget
-from .plan import MODES, max_levels, plan, subband_keys
-from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
-from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+from typing import Sequence
 
+from haarvol.errors import InvalidInputError
+from haarvol.store.meta.meta import StoreMeta, array_path
+from haarvol.transform.plan import max_levels, plan, subband_keys
 
 MIN_FINE_CHUNK = 16
 
@@ -96,3 +80,11 @@ def brick_chunk_keys(meta: StoreMeta, fine: Sequence[bool], lo: Sequence[int], h
         index = tuple((a >> level) // c for a, c in zip(lo, edge[:3]))
         keys += [f"{array_path(level, key)}/c/" + "/".join(map(str, index + c)) for c in channels]
     return keys
+
+
+JOURNAL = ".haarvol-encode"  # inside the store while it is incomplete; not a zarr node
+
+
+def coarse_arrays(meta: StoreMeta, fine: tuple[bool, ...]) -> list[tuple[int, str | None]]:
+    keys = [(meta.levels, None)] + [(k, key) for k in range(1, meta.levels + 1) for key in subband_keys(3)]
+    return [(level, key) for level, key in keys if not (fine[-1] if key is None else fine[level - 1])]

@@ -1,31 +1,25 @@
 """TODO docstring."""
 
-from __future__ import annotations
 
 from __future__ import annotations
-import io
-import math
+
 import os
 import shutil
 import tempfile
 import uuid
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
-import numpy as np
-from .atomic import atomic_path, directory_mode
-from .coefcodec import prediction, predicts
-from .errors import FormatError, InvalidInputError, MissingDependencyError
-from .haar import decompose, inverse, to_work_domain
-from .metrics import ErrorSums, level_error_sums
-from .paged import default_budget
-from .plan import MODES, max_levels, plan, subband_keys
-from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
-from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
+from typing import Any
+
+from haarvol.atomic import directory_mode
+from haarvol.encoder.runner.layout import JOURNAL
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.store.meta.bytes import StoreFiles, open_byte_store
+from haarvol.store.meta.chunks import read_group_meta
+from haarvol.store.meta.meta import ATTRIBUTE, StoreMeta, array_path
+from haarvol.transform.plan import subband_keys
 
 
-def _group_document(meta: StoreMeta) -> bytes:
+def group_document(meta: StoreMeta) -> bytes:
     """The root ``zarr.json`` of a store with ``meta``, as zarr-python writes it."""
     import zarr
     from zarr.storage import MemoryStore
@@ -35,7 +29,7 @@ def _group_document(meta: StoreMeta) -> bytes:
     return written["zarr.json"].to_bytes()
 
 
-def _refuse_replacing(files: _Files, overwrite: bool) -> None:
+def refuse_replacing(files: StoreFiles, overwrite: bool) -> None:
     """Refuse an existing target unless the user asked to replace it and it is a haarvol
     store (or an empty folder): nothing else a user owns is ever deleted."""
     if _is_empty_folder(files):
@@ -53,14 +47,14 @@ def _refuse_replacing(files: _Files, overwrite: bool) -> None:
         raise InvalidInputError(f"{files.url}: already exists; pass overwrite=True (--overwrite) to replace it{hint}")
 
 
-def _is_empty_folder(files: _Files) -> bool:
+def _is_empty_folder(files: StoreFiles) -> bool:
     if files.fs is not None:
         return files.fs.isdir(files.path()) and not files.fs.ls(files.path())
     path = Path(files.root)
     return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
 
 
-def _create(files: _Files, meta: StoreMeta, full: Any) -> None:
+def create_skeleton(files: StoreFiles, meta: StoreMeta, full: Any) -> None:
     """Create the store's skeleton (root and array ``zarr.json``, an empty journal) so
     that it appears at once: built in a temporary folder beside the store and renamed
     into place (replacing an old store, which is moved aside first, then deleted). An
@@ -110,12 +104,7 @@ def _skeleton(zarr: Any, url: str, meta: StoreMeta, full: Any) -> None:
     os.makedirs(os.path.join(url, JOURNAL, "bricks"))
 
 
-def _coarse_arrays(meta: StoreMeta, fine: tuple[bool, ...]) -> list[tuple[int, str | None]]:
-    keys = [(meta.levels, None)] + [(k, key) for k in range(1, meta.levels + 1) for key in subband_keys(3)]
-    return [(level, key) for level, key in keys if not (fine[-1] if key is None else fine[level - 1])]
-
-
-def _chunk_files(files: _Files, level: int, key: str | None) -> list[str]:
+def chunk_files(files: StoreFiles, level: int, key: str | None) -> list[str]:
     if files.fs is not None:
         return []
     root = Path(files.path(f"{array_path(level, key)}/c"))

@@ -18,30 +18,33 @@ temporary name, is the commit point: no reader sees a level before all chunks ar
 
 
 from __future__ import annotations
-import io
-import math
-import os
-import shutil
-import tempfile
-import uuid
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, replace
+
+from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable
+
 import numpy as np
-from .atomic import atomic_path, directory_mode
-from .coefcodec import prediction, predicts
-from .errors import FormatError, InvalidInputError, MissingDependencyError
-from .haar import decompose, inverse, to_work_domain
-from .metrics import ErrorSums, level_error_sums
-from .paged import default_budget
-from .plan import MODES, max_levels, plan, subband_keys
-from .quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer, volume_positions
-from .store import ATTRIBUTE, LevelInfo, StoreCodec, StoreMeta, array_path, open_byte_store, read_group_meta, zigzag
-
-
-__all__ = ["encode", "default_levels", "choose_brick", "EncodeJob", "brick_boxes", "brick_chunk_keys",
-           "MIN_FINE_CHUNK", "JOURNAL"]
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer
+from haarvol.encoder.runner.bricks import encode_bricks
+from haarvol.encoder.runner.job import BrickResult, EncodeJob
+from haarvol.encoder.runner.journal import prepare_resume
+from haarvol.encoder.runner.layout import (
+    COARSE_CHUNK,
+    JOURNAL,
+    MIN_FINE_CHUNK,
+    brick_boxes,
+    choose_brick,
+    coarse_arrays,
+    default_levels,
+)
+from haarvol.encoder.runner.skeleton import chunk_files, create_skeleton, group_document, refuse_replacing
+from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.metrics import ErrorSums
+from haarvol.store.meta.bytes import StoreFiles
+from haarvol.store.meta.meta import LevelInfo, StoreMeta, array_path
+from haarvol.transform.plan import MODES, plan
+from haarvol.volume.paged import default_budget
 
 
 def encode(
@@ -69,12 +72,11 @@ def encode(
     (a fresh encode where there is no store): the bricks its journal records are kept,
     the rest are encoded, and the store is byte-identical to an uninterrupted run.
     ``max_error=E`` (> 0) stores values quantised so that every voxel of the
-    reconstruction is within ``E`` of the source (:mod:`haarvol.quantize`); levels still
+    reconstruction is within ``E`` of the source (:mod:`haarvol.codecs.quantize`); levels still
     stream coarse to fine. ``E`` below the source's resolution (< 1 for integers) is lossless.
     """
     import zarr
-
-    from .io.registry import open_source
+    from haarvol.io.sources.formats import open_source
 
     if mode not in MODES:
         raise InvalidInputError(f"mode must be one of {MODES}, got {mode!r}")
@@ -105,15 +107,15 @@ def encode(
     meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
                      brick, tuple(chunks), source=str(source), quantizer=quantizer)
 
-    files = _Files(store)
+    files = StoreFiles(store)
     boxes = brick_boxes(spatial, brick)
     job = EncodeJob(str(source), store, meta, fine, budget)
     if resume and files.exists():
-        done = _prepare_resume(files, job, boxes)
+        done = prepare_resume(files, job, boxes)
     else:
         if files.exists():
-            _refuse_replacing(files, overwrite)
-        _create(files, meta, full)
+            refuse_replacing(files, overwrite)
+        create_skeleton(files, meta, full)
         done = {}
     fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, progress)
     done.update((result.lo, result) for result in fresh)
@@ -124,20 +126,20 @@ def encode(
         if quantizer is not None:
             quantizer = _write_exceptions(group, files, meta, results)
     final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True)
-    files.sync([name for level, key in _coarse_arrays(meta, fine) for name in _chunk_files(files, level, key)])
+    files.sync([name for level, key in coarse_arrays(meta, fine) for name in chunk_files(files, level, key)])
     # the journal goes first: a kill from here to the commit leaves an incomplete store
     # whose resume encodes every brick again (still right, only slower), never a
     # complete store with a journal in it
     files.remove_tree(JOURNAL)
-    files.put("zarr.json", _group_document(final))  # the commit point
+    files.put("zarr.json", group_document(final))  # the commit point
     return final
 
 
 def _quantizer(source: str, dtype: np.dtype, max_error: float, budget: int) -> Quantizer | None:
     """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
     the source's value range, which costs one extra read of the source."""
-    from .io.registry import open_source
-    from .volumeops import value_range
+    from haarvol.io.sources.formats import open_source
+    from haarvol.volume.ops import value_range
 
     if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
         return None
@@ -186,7 +188,7 @@ def _run(job: EncodeJob, boxes: list, workers: int | None, scheduler: str | None
 
 
 def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: list[BrickResult]) -> None:
-    for level, key in _coarse_arrays(meta, fine):
+    for level, key in coarse_arrays(meta, fine):
         target = group[array_path(level, key)]
         whole = np.zeros(target.shape, target.dtype)
         for result in results:
@@ -196,7 +198,7 @@ def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: 
         target[...] = whole
 
 
-def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: _Files) -> tuple[LevelInfo, ...]:
+def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: StoreFiles) -> tuple[LevelInfo, ...]:
     info = []
     for level in range(meta.levels, -1, -1):
         sums = ErrorSums()
@@ -209,7 +211,7 @@ def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: _
     return tuple(info)
 
 
-def _write_exceptions(group: Any, files: _Files, meta: StoreMeta, results: list[BrickResult]) -> Quantizer:
+def _write_exceptions(group: Any, files: StoreFiles, meta: StoreMeta, results: list[BrickResult]) -> Quantizer:
     """Write a lossy store's exceptions, sorted by position, as the array ``exceptions``;
     return the quantiser recording their count."""
     table = np.concatenate([result.exceptions for result in results], axis=1)

@@ -1,0 +1,29 @@
+"""TODO docstring."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from haarvol.metrics import ErrorSums
+from haarvol.store.meta.meta import StoreMeta
+
+
+@dataclass(frozen=True)
+class EncodeJob:
+    """What every brick task needs: picklable, so it travels to Dask workers."""
+
+    source: str
+    store: str
+    meta: StoreMeta
+    fine: tuple[bool, ...]  # per level 1..L, then the approximation: written by bricks?
+    budget: int
+
+
+@dataclass
+class BrickResult:
+    lo: tuple[int, ...]
+    coarse: dict[tuple[int, str | None], np.ndarray] = field(default_factory=dict)
+    partials: list[ErrorSums] = field(default_factory=list)  # per level 0..L
+    # lossy stores: the brick's exceptions, (flat position in the volume, value bits) per column
+    exceptions: np.ndarray = field(default_factory=lambda: np.empty((2, 0), np.uint64))

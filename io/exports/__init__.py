@@ -1,0 +1,2 @@
+"""Scene exports: takes levels of a store, gives OpenVDB grids, USD stages, image stacks
+and slices, pyvista meshes."""
