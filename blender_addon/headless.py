@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import bpy
 import numpy as np
-from haarvol.scene.frames.cameras import orbit_camera
-from haarvol.scene.frames.frames import volume_box_xyz
+from haarvol.scene.cameras import orbit_camera
+from haarvol.scene.frames import volume_box_xyz
 from mathutils import Matrix
 
 from . import props, session

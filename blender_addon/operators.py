@@ -14,9 +14,9 @@ import bpy
 import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 from haarvol.errors import HaarvolError
-from haarvol.scene.frames.frames import level_box_xyz
-from haarvol.scene.frames.sources import inspect_source
-from haarvol.scene.frames.views import level_for_view, view_from_camera, view_from_viewport
+from haarvol.scene.frames import level_box_xyz
+from haarvol.scene.sources import inspect_source
+from haarvol.scene.views import level_for_view, view_from_camera, view_from_viewport
 
 from . import props, session
 from .targets import children, frame_to_world, planes, remove_object, volume

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import bpy
-from haarvol.scene.frames.limits import BLENDER_MEMORY_LIMIT
-from haarvol.scene.frames.sources import SourceInfo
+from haarvol.scene.limits import BLENDER_MEMORY_LIMIT
+from haarvol.scene.sources import SourceInfo
 
 from . import operators, props, session
 from .targets import ramp_node

@@ -6,7 +6,7 @@ import tempfile
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
-from haarvol.scene.frames.limits import MAX_GRID_AXIS, default_memory_budget
+from haarvol.scene.limits import MAX_GRID_AXIS, default_memory_budget
 
 MIB = 1 << 20
 ADDON_ID = __package__  # "blender_addon" from a checkout, "bl_ext.<repo>.haarvol" installed

@@ -33,10 +33,10 @@ import bpy
 import haarvol
 import numpy as np
 from haarvol.errors import HaarvolError
-from haarvol.scene.frames.frames import fit_scale, level_box_xyz, volume_box_xyz
-from haarvol.scene.frames.limits import planes_bytes
-from haarvol.scene.frames.sources import ensure_store, is_store
-from haarvol.scene.frames.views import automatic_level, level_for_memory, level_for_view, roi_from_points_xyz
+from haarvol.scene.frames import fit_scale, level_box_xyz, volume_box_xyz
+from haarvol.scene.limits import planes_bytes
+from haarvol.scene.sources import ensure_store, is_store
+from haarvol.scene.views import automatic_level, level_for_memory, level_for_view, roi_from_points_xyz
 
 from . import props
 from .targets import frame_to_world, planes, volume
@@ -362,7 +362,7 @@ def _sub(hi, lo):
 
 
 def _level_box(lo, hi, level, shape):
-    from haarvol.stream.refine.lod import box_at_level
+    from haarvol.stream.lod import box_at_level
 
     return box_at_level(lo, hi, level, shape)
 

@@ -7,7 +7,7 @@ Importing haarvol needs only numpy; optional backends are imported when used.
 
 from haarvol._version import __version__
 from haarvol.errors import HaarvolError
-from haarvol.store.meta.verify import verify  # eager: the function must shadow its module haarvol.verify (numpy only)
+from haarvol.store.verify import verify  # eager: the function must shadow its module haarvol.verify (numpy only)
 from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
 from haarvol.transform.plan import Plan, max_levels, plan
 
@@ -15,7 +15,7 @@ from haarvol.transform.plan import Plan, max_levels, plan
 def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0):  # noqa: A001
     """Open a haarvol store (folder, ``file://``, ``http(s)://``, ``s3://``) for progressive reading;
     remote fetches time out after ``timeout`` seconds and are retried ``retries`` times."""
-    from haarvol.stream.refine.refine import open_store
+    from haarvol.stream.refine import open_store
 
     return open_store(url, cache_bytes=cache_bytes, retries=retries, timeout=timeout)
 
@@ -23,7 +23,7 @@ def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: f
 def encode(source, store, **options):
     """Encode a volume into a store (``max_error=E``: every voxel within E, the lossy
     mode); see :func:`haarvol.encoder.runner.encode`."""
-    from haarvol.encoder.runner.runner import encode as _encode
+    from haarvol.encoder.runner import encode as _encode
 
     return _encode(source, store, **options)
 

@@ -20,7 +20,7 @@ import bpy
 import numpy as np
 from haarvol.render.transfer import TransferFunction
 from haarvol.render.transfer import preset as tf_preset
-from haarvol.scene.frames.shading import ramp_points
+from haarvol.scene.shading import ramp_points
 from mathutils import Matrix, Vector
 
 from .. import props

@@ -26,10 +26,10 @@ from dataclasses import dataclass, field
 
 import bpy
 import numpy as np
-from haarvol.scene.frames.limits import MAX_PLANES, transparent_bounces
-from haarvol.scene.frames.names import region_key
-from haarvol.scene.frames.shading import plane_opacity_exponent
-from haarvol.scene.frames.stacks import atlas_pages, atlas_pixels, facing_axis, stack_layout
+from haarvol.scene.limits import MAX_PLANES, transparent_bounces
+from haarvol.scene.names import region_key
+from haarvol.scene.shading import plane_opacity_exponent
+from haarvol.scene.stacks import atlas_pages, atlas_pixels, facing_axis, stack_layout
 
 from .. import props
 from . import (

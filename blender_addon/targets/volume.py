@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import bpy
 from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
-from haarvol.scene.frames.limits import split_bricks
-from haarvol.scene.frames.names import level_file_stem, region_key
+from haarvol.scene.limits import split_bricks
+from haarvol.scene.names import level_file_stem, region_key
 
 from .. import props
 from . import (

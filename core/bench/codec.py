@@ -23,7 +23,7 @@ from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume,
 from haarvol.bench.speed import timed_refinement
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CoefCodec, encode_chunk
-from haarvol.store.meta.chunks import check_array_meta, decode_stored_chunk
+from haarvol.store.chunks import check_array_meta, decode_stored_chunk
 
 __all__ = ["run", "speed_rows", "DEVELOPMENT"]
 

@@ -96,7 +96,7 @@ def plain_http_server(folder: Path) -> Iterator[str]:
 
 @contextlib.contextmanager
 def store_server(store: Path) -> Iterator[str]:
-    from haarvol.store.meta.serve import serve_in_thread
+    from haarvol.store.serve import serve_in_thread
 
     server, url = serve_in_thread(store)
     try:
@@ -128,7 +128,7 @@ def level_table(volume: Volume, run: Run, raw_label: str, raw_seconds: float, ra
 
 
 def run(ctx: Context) -> Section:
-    from haarvol.store.meta.bytes import open_byte_store
+    from haarvol.store.bytes import open_byte_store
 
     section = Section("2. Speed against error")
     repeat = 2 if ctx.quick else 3

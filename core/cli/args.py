@@ -8,7 +8,7 @@ import math
 from typing import Any, Callable
 
 from haarvol.errors import InvalidInputError
-from haarvol.stream.refine.requests import parse_roi
+from haarvol.stream.requests import parse_roi
 
 _UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 

@@ -9,7 +9,7 @@ import time
 from typing import Any
 
 from haarvol.cli.args import add_json, add_memory_budget, add_roi
-from haarvol.store.meta.meta import StoreMeta
+from haarvol.store.meta import StoreMeta
 from haarvol.transform.plan import MODES
 
 
@@ -25,7 +25,7 @@ def _values_line(meta: StoreMeta) -> str:
 def _store_info(args: argparse.Namespace) -> int:
     import json
 
-    from haarvol.stream.refine.refine import open_store
+    from haarvol.stream.refine import open_store
 
     store = open_store(args.path)
     meta = store.meta
@@ -55,7 +55,7 @@ def _store_info(args: argparse.Namespace) -> int:
 def _encode(args: argparse.Namespace) -> int:
     from haarvol.codecs.blosc import StoreCodec
     from haarvol.codecs.coef import CoefCodec
-    from haarvol.encoder.runner.runner import encode
+    from haarvol.encoder.runner import encode
     from haarvol.volume.ops import stderr_progress
 
     start = time.perf_counter()
@@ -75,7 +75,7 @@ def _encode(args: argparse.Namespace) -> int:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from haarvol.stream.refine.refine import open_store
+    from haarvol.stream.refine import open_store
 
     start = time.perf_counter()
     store = open_store(args.store)
@@ -95,7 +95,7 @@ def _stream(args: argparse.Namespace) -> int:
 
 
 def _decode(args: argparse.Namespace) -> int:
-    from haarvol.stream.refine.refine import open_store
+    from haarvol.stream.refine import open_store
     from haarvol.volume.ops import convert
     from haarvol.volume.source import ArraySource
 
@@ -114,7 +114,7 @@ def _decode(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from haarvol.store.meta.serve import make_server
+    from haarvol.store.serve import make_server
 
     server = make_server(args.store, args.host, args.port, verbose=True)
     host, port = server.server_address[:2]
@@ -131,7 +131,7 @@ def _serve(args: argparse.Namespace) -> int:
 def _verify(args: argparse.Namespace) -> int:
     import json
 
-    from haarvol.store.meta.verify import verify
+    from haarvol.store.verify import verify
 
     report = verify(args.store)
     if args.json:

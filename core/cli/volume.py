@@ -8,7 +8,7 @@ from typing import Any
 
 from haarvol.cli.args import add_json, add_memory_budget
 from haarvol.cli.store import _store_info
-from haarvol.store.meta.bytes import is_store
+from haarvol.store.bytes import is_store
 
 
 def _describe(proxy) -> dict:

@@ -8,12 +8,12 @@ from typing import Any, Sequence
 import numpy as np
 from haarvol.codecs.blosc import zigzag
 from haarvol.codecs.quantize import Quantizer, volume_positions
-from haarvol.encoder.runner.job import BrickResult, EncodeJob
-from haarvol.encoder.runner.journal import journal_key, pack_brick
-from haarvol.encoder.runner.layout import brick_chunk_keys
+from haarvol.encoder.job import BrickResult, EncodeJob
+from haarvol.encoder.journal import journal_key, pack_brick
+from haarvol.encoder.layout import brick_chunk_keys
 from haarvol.metrics import level_error_sums
-from haarvol.store.meta.bytes import StoreFiles
-from haarvol.store.meta.meta import array_path
+from haarvol.store.bytes import StoreFiles
+from haarvol.store.meta import array_path
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
 from haarvol.transform.prediction import prediction, predicts

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from haarvol.metrics import ErrorSums
-from haarvol.store.meta.meta import StoreMeta
+from haarvol.store.meta import StoreMeta
 
 
 @dataclass(frozen=True)

@@ -8,13 +8,13 @@ import os
 from typing import Sequence
 
 import numpy as np
-from haarvol.encoder.runner.job import BrickResult, EncodeJob
-from haarvol.encoder.runner.layout import JOURNAL, brick_chunk_keys, coarse_arrays
+from haarvol.encoder.job import BrickResult, EncodeJob
+from haarvol.encoder.layout import JOURNAL, brick_chunk_keys, coarse_arrays
 from haarvol.errors import InvalidInputError
 from haarvol.metrics import ErrorSums
-from haarvol.store.meta.bytes import StoreFiles, open_byte_store
-from haarvol.store.meta.chunks import read_group_meta
-from haarvol.store.meta.meta import StoreMeta, array_path
+from haarvol.store.bytes import StoreFiles, open_byte_store
+from haarvol.store.chunks import read_group_meta
+from haarvol.store.meta import StoreMeta, array_path
 
 
 def journal_key(lo: Sequence[int]) -> str:

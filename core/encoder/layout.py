@@ -6,7 +6,7 @@ import math
 from typing import Sequence
 
 from haarvol.errors import InvalidInputError
-from haarvol.store.meta.meta import StoreMeta, array_path
+from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import max_levels, plan, subband_keys
 
 MIN_FINE_CHUNK = 16

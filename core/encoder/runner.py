@@ -26,10 +26,10 @@ from typing import Any, Callable
 import numpy as np
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer
-from haarvol.encoder.runner.bricks import encode_bricks
-from haarvol.encoder.runner.job import BrickResult, EncodeJob
-from haarvol.encoder.runner.journal import prepare_resume
-from haarvol.encoder.runner.layout import (
+from haarvol.encoder.bricks import encode_bricks
+from haarvol.encoder.job import BrickResult, EncodeJob
+from haarvol.encoder.journal import prepare_resume
+from haarvol.encoder.layout import (
     COARSE_CHUNK,
     JOURNAL,
     MIN_FINE_CHUNK,
@@ -38,11 +38,11 @@ from haarvol.encoder.runner.layout import (
     coarse_arrays,
     default_levels,
 )
-from haarvol.encoder.runner.skeleton import chunk_files, create_skeleton, group_document, refuse_replacing
+from haarvol.encoder.skeleton import chunk_files, create_skeleton, group_document, refuse_replacing
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
-from haarvol.store.meta.bytes import StoreFiles
-from haarvol.store.meta.meta import LevelInfo, StoreMeta, array_path
+from haarvol.store.bytes import StoreFiles
+from haarvol.store.meta import LevelInfo, StoreMeta, array_path
 from haarvol.transform.plan import MODES, plan
 from haarvol.volume.paged import default_budget
 

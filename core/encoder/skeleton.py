@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Any
 
 from haarvol.atomic import directory_mode
-from haarvol.encoder.runner.layout import JOURNAL
+from haarvol.encoder.layout import JOURNAL
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.store.meta.bytes import StoreFiles, open_byte_store
-from haarvol.store.meta.chunks import read_group_meta
-from haarvol.store.meta.meta import ATTRIBUTE, StoreMeta, array_path
+from haarvol.store.bytes import StoreFiles, open_byte_store
+from haarvol.store.chunks import read_group_meta
+from haarvol.store.meta import ATTRIBUTE, StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
 
 

@@ -19,7 +19,7 @@ import numpy as np
 from haarvol.errors import InvalidInputError, UnsupportedDtypeError
 from haarvol.render.camera import Frame
 from haarvol.render.transfer import auto_window
-from haarvol.stream.refine.lod import slice_indices
+from haarvol.stream.lod import slice_indices
 
 __all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "stack_slices", "Slices", "METHODS"]
 

@@ -24,7 +24,7 @@ from haarvol.render.camera import Camera
 from haarvol.render.geometry import default_planes, prepare
 from haarvol.render.reference import resolve_transfer
 from haarvol.render.transfer import TransferFunction
-from haarvol.store.meta.bytes import is_store
+from haarvol.store.bytes import is_store
 
 __all__ = ["ImageError", "image_error", "ssim", "LevelData", "LevelRender", "iter_levels", "render_levels",
            "contact_sheet", "to_rgb8", "save_png", "require_pillow"]
@@ -114,7 +114,7 @@ def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None 
     volume file or array (decomposed in memory with the encoder's default levels, bytes
     the raw coefficients needed).
     """
-    from haarvol.stream.refine.refine import HaarStore, open_store
+    from haarvol.stream.refine import HaarStore, open_store
 
     if isinstance(source, (str, Path)) and is_store(str(source)):
         source = open_store(str(source))
@@ -126,7 +126,7 @@ def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None 
             yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent,  # type: ignore[arg-type]
                             result.bytes_fetched)
         return
-    from haarvol.encoder.runner.layout import default_levels
+    from haarvol.encoder.layout import default_levels
     from haarvol.transform.haar import forward, inverse
 
     if isinstance(source, (str, Path)):

@@ -6,7 +6,7 @@ import math
 from typing import Sequence
 
 from haarvol.errors import InvalidInputError
-from haarvol.stream.refine.lod import box_at_level
+from haarvol.stream.lod import box_at_level
 from haarvol.volume.paged import default_budget
 
 MAX_GRID_AXIS = 2048            # voxels per axis of one grid: more fails on some GPUs and crashes some builds

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from haarvol.store.meta.bytes import is_store
+from haarvol.store.bytes import is_store
 
 
 @dataclass(frozen=True)
@@ -61,14 +61,14 @@ def inspect_source(source: str) -> SourceInfo:
 
     text = str(source)
     if is_store(text):
-        from haarvol.stream.refine.refine import open_store
+        from haarvol.stream.refine import open_store
 
         store = open_store(text)
         per_level = tuple(LevelSummary(i.level, tuple(i.shape), i.stored_bytes, i.psnr, i.rmse)
                           for i in store.meta.level_info)
         return SourceInfo(text, "store", tuple(store.shape), tuple(store.spacing), str(store.meta.dtype),
                           store.levels, per_level)
-    from haarvol.encoder.runner.layout import default_levels
+    from haarvol.encoder.layout import default_levels
     from haarvol.io.sources.formats import open_source
 
     src = open_source(text)
@@ -105,9 +105,9 @@ def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = Non
     into the cache folder (reused while the file is unchanged)."""
     if is_store(str(source)):
         return str(source)
-    from haarvol.encoder.runner.runner import encode
+    from haarvol.encoder.runner import encode
     from haarvol.errors import FormatError, HaarvolError
-    from haarvol.stream.refine.refine import open_store
+    from haarvol.stream.refine import open_store
 
     target = cached_store_path(source, cache_dir)
     options = {} if levels is None else {"levels": levels}

@@ -8,8 +8,8 @@ from typing import Sequence
 
 import numpy as np
 from haarvol.errors import InvalidInputError
-from haarvol.scene.frames.limits import MAX_TEXTURE_SIDE
-from haarvol.stream.refine.lod import slice_indices
+from haarvol.scene.limits import MAX_TEXTURE_SIDE
+from haarvol.stream.lod import slice_indices
 
 
 def facing_axis(forward_frame: Sequence[float]) -> int:

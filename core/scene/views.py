@@ -8,8 +8,8 @@ from typing import Sequence
 
 import numpy as np
 from haarvol.errors import InvalidInputError
-from haarvol.scene.frames.limits import GRID_VOXEL_BYTES
-from haarvol.stream.refine.lod import level_for_budget, level_for_pixel
+from haarvol.scene.limits import GRID_VOXEL_BYTES
+from haarvol.stream.lod import level_for_budget, level_for_pixel
 
 VIEWPORT_SENSOR_MM = 72.0       # Blender's 3D viewport: a 36 mm sensor at zoom 2 (CAMERA_PARAM_ZOOM_INIT_PERSP)
 

@@ -15,9 +15,9 @@ from haarvol.codecs.blosc import unzigzag
 from haarvol.codecs.coef import CODEC_NAME, CoefCodec, decode_chunk
 from haarvol.codecs.quantize import EXCEPTIONS_PATH
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.store.meta.bytes import ByteStore
-from haarvol.store.meta.checksum import crc32c
-from haarvol.store.meta.meta import StoreMeta, array_path
+from haarvol.store.bytes import ByteStore
+from haarvol.store.checksum import crc32c
+from haarvol.store.meta import StoreMeta, array_path
 
 MAX_METADATA_BYTES = 1 << 20  # a store's zarr.json documents are a few kB
 

@@ -14,9 +14,9 @@ from typing import Any
 
 from haarvol.codecs.quantize import EXCEPTIONS_PATH
 from haarvol.errors import FormatError, HaarvolError
-from haarvol.store.meta.bytes import open_byte_store
-from haarvol.store.meta.chunks import ChunkReader, decode_stored_chunk, read_exceptions, read_group_meta
-from haarvol.store.meta.meta import StoreMeta, array_path
+from haarvol.store.bytes import open_byte_store
+from haarvol.store.chunks import ChunkReader, decode_stored_chunk, read_exceptions, read_group_meta
+from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
 
 __all__ = ["Problem", "VerifyReport", "verify"]

@@ -18,11 +18,11 @@ from typing import Iterator, Sequence
 import numpy as np
 from haarvol.codecs.quantize import apply_exceptions
 from haarvol.errors import FormatError, InvalidInputError, LevelError
-from haarvol.store.meta.bytes import open_byte_store
-from haarvol.store.meta.chunks import ChunkReader, read_exceptions, read_group_meta
-from haarvol.store.meta.meta import LevelInfo, StoreMeta
-from haarvol.stream.refine.lod import box_at_level, level_for_budget, level_for_camera
-from haarvol.stream.refine.requests import LevelResult, Request, StepReport
+from haarvol.store.bytes import open_byte_store
+from haarvol.store.chunks import ChunkReader, read_exceptions, read_group_meta
+from haarvol.store.meta import LevelInfo, StoreMeta
+from haarvol.stream.lod import box_at_level, level_for_budget, level_for_camera
+from haarvol.stream.requests import LevelResult, Request, StepReport
 from haarvol.transform.haar import from_work_domain, inverse_cycle_block
 from haarvol.transform.plan import subband_keys
 from haarvol.transform.prediction import prediction, predicts

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from haarvol.errors import InvalidInputError
-from haarvol.store.meta.meta import LevelInfo
+from haarvol.store.meta import LevelInfo
 
 
 @dataclass(frozen=True)

@@ -28,7 +28,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 from haarvol.errors import InvalidInputError
-from haarvol.stream.refine.requests import parse_roi
+from haarvol.stream.requests import parse_roi
 
 Progress = Callable[[int, int], None]
 
@@ -107,7 +107,7 @@ def export(
     before anything is read or written. ``progress(done, total)`` is called after each
     refinement step and each file written.
     """
-    from haarvol.stream.refine.refine import HaarStore, open_store
+    from haarvol.stream.refine import HaarStore, open_store
 
     started = time.perf_counter()
     if (level is None) == (not all_levels):

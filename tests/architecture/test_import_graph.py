@@ -85,7 +85,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_the_import_graph_has_no_cycle() -> None:
     graph = import_graph()
-    assert len(graph) > 50 and graph["haarvol.encoder.runner.runner"], "the graph builder found no imports"
+    assert len(graph) > 50 and graph["haarvol.encoder.runner"], "the graph builder found no imports"
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
@@ -102,5 +102,5 @@ def test_the_cycle_finder_finds_cycles(graph: dict[str, set[str]], expected: lis
 def test_a_deferred_import_inside_a_function_counts(tmp_path: Path) -> None:
     source = tmp_path / "m.py"
     source.write_text("def f():\n    from haarvol.store import meta\n")
-    assert imported_modules("haarvol.x", source, {"haarvol.x", "haarvol.store", "haarvol.store.meta.meta"}) == {
-        "haarvol.store.meta.meta"}
+    assert imported_modules("haarvol.x", source, {"haarvol.x", "haarvol.store", "haarvol.store.meta"}) == {
+        "haarvol.store.meta"}

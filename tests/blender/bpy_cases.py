@@ -160,7 +160,7 @@ def case_volume_levels(work: Path, store: str, max_axis: int = 2048) -> dict:
 
 def case_planes_levels(work: Path, store: str) -> dict:
     import haarvol
-    from haarvol.scene.frames.stacks import atlas_pages, atlas_pixels, stack_layout
+    from haarvol.scene.stacks import atlas_pages, atlas_pixels, stack_layout
 
     m = fresh()
     root = load(m, store, "PLANES")
@@ -355,7 +355,7 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
         out["reopened_max_abs"] = float(np.abs(data - opened.read(level)).max())
         out["file_beside_blend"] = os.path.commonpath([g["file"], str(work)]) == str(work)
     else:
-        from haarvol.scene.frames.stacks import atlas_pages, atlas_pixels, stack_layout
+        from haarvol.scene.stacks import atlas_pages, atlas_pixels, stack_layout
 
         data = opened.read(level)
         worst = 0.0

@@ -7,7 +7,7 @@ import math
 import haarvol
 import numpy as np
 import pytest
-from haarvol.scene.frames.frames import level_box_xyz, volume_box_xyz
+from haarvol.scene.frames import level_box_xyz, volume_box_xyz
 
 
 def test_register_and_unregister_twice(bpy_case) -> None:
@@ -70,7 +70,7 @@ def test_each_refinement_halves_the_voxels_and_loads_the_store_level(bpy_case, a
 
 
 def test_a_store_over_http_streams_the_same_levels(bpy_case, aniso) -> None:
-    from haarvol.store.meta.serve import serve_in_thread
+    from haarvol.store.serve import serve_in_thread
 
     server, url = serve_in_thread(aniso.url)
     try:

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from haarvol.scene.frames.sources import inspect_source
+from haarvol.scene.sources import inspect_source
 from PIL import Image
 
 REPO = Path(__file__).resolve().parents[2]

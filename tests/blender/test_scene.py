@@ -15,9 +15,9 @@ import pytest
 from haarvol.errors import InvalidInputError
 from haarvol.io.exports.openvdb import level_file_name, sequence_number
 from haarvol.render.transfer import correct_opacity, preset
-from haarvol.scene.frames.cameras import orbit_camera
-from haarvol.scene.frames.frames import fit_scale, level_box_xyz, volume_box_xyz, xyz_to_zyx, zyx_to_xyz
-from haarvol.scene.frames.limits import (
+from haarvol.scene.cameras import orbit_camera
+from haarvol.scene.frames import fit_scale, level_box_xyz, volume_box_xyz, xyz_to_zyx, zyx_to_xyz
+from haarvol.scene.limits import (
     BLENDER_MEMORY_LIMIT,
     MAX_TEXTURE_SIDE,
     default_memory_budget,
@@ -26,11 +26,11 @@ from haarvol.scene.frames.limits import (
     transparent_bounces,
     volume_bytes,
 )
-from haarvol.scene.frames.names import level_file_stem, region_key
-from haarvol.scene.frames.shading import extinction_scale, plane_opacity_exponent, ramp_points
-from haarvol.scene.frames.sources import cached_store_path, ensure_store, inspect_source, is_store
-from haarvol.scene.frames.stacks import atlas_pages, atlas_pixels, facing_axis, slice_image, stack_layout
-from haarvol.scene.frames.views import (
+from haarvol.scene.names import level_file_stem, region_key
+from haarvol.scene.shading import extinction_scale, plane_opacity_exponent, ramp_points
+from haarvol.scene.sources import cached_store_path, ensure_store, inspect_source, is_store
+from haarvol.scene.stacks import atlas_pages, atlas_pixels, facing_axis, slice_image, stack_layout
+from haarvol.scene.views import (
     ViewParams,
     automatic_level,
     level_for_memory,
@@ -46,8 +46,8 @@ SPACING = (2.0, 1.5, 1.0)
 
 
 def test_importing_haarvol_and_its_scene_logic_does_not_load_bpy() -> None:
-    code = ("import sys, haarvol, haarvol.io, haarvol.scene.frames.limits, haarvol.render.transfer, haarvol.io.exports.openvdb\n"
-            "haarvol.scene.frames.limits.split_bricks((0, 0, 0), (4, 4, 4))\n"
+    code = ("import sys, haarvol, haarvol.io, haarvol.scene.limits, haarvol.render.transfer, haarvol.io.exports.openvdb\n"
+            "haarvol.scene.limits.split_bricks((0, 0, 0), (4, 4, 4))\n"
             "bad = [m for m in ('bpy', 'mathutils', 'openvdb', 'zarr') if m in sys.modules]\n"
             "assert not bad, bad\n")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
@@ -295,7 +295,7 @@ def test_an_interrupted_cache_encode_is_resumed_not_redone(tmp_path: Path) -> No
     ensure_store finishes that store in place (the same folder) instead of starting over."""
     import signal
 
-    from haarvol.encoder.runner.journal import JOURNAL
+    from haarvol.encoder.journal import JOURNAL
 
     rng = np.random.default_rng(4)
     shape = (48, 48, 2560)  # ten bricks of 256 along x, whatever the machine's memory budget
@@ -306,7 +306,7 @@ def test_an_interrupted_cache_encode_is_resumed_not_redone(tmp_path: Path) -> No
     cache = tmp_path / "cache"
     target = cached_store_path(str(path), cache)
     journal = target / JOURNAL / "bricks"
-    child = subprocess.Popen([sys.executable, "-c", "import sys, haarvol.scene.frames.sources as s; "
+    child = subprocess.Popen([sys.executable, "-c", "import sys, haarvol.scene.sources as s; "
                               "s.ensure_store(sys.argv[1], sys.argv[2], levels=2)", str(path), str(cache)],
                              stderr=subprocess.PIPE)
     deadline = time.monotonic() + 120

@@ -17,7 +17,7 @@ from haarvol.codecs.coef import CODEC_NAME, CoefCodec
 from haarvol.codecs.registry import codec_from_dict
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.vol import create_vol
-from haarvol.store.meta.serve import serve_in_thread
+from haarvol.store.serve import serve_in_thread
 from haarvol.stream import refine as stream
 from haarvol.transform.haar import to_work_domain
 from haarvol.transform.plan import subband_keys

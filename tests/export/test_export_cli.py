@@ -17,7 +17,7 @@ from haarvol.cli import main as haarvol_main
 from haarvol.cli.export import add_export
 from haarvol.errors import FormatError, InvalidInputError, LevelError
 from haarvol.io.exports.levels import export
-from haarvol.stream.refine.requests import parse_roi
+from haarvol.stream.requests import parse_roi
 
 
 def main(argv: list[str]) -> int:

@@ -237,7 +237,7 @@ def test_bad_input_is_refused_naming_the_file(tmp_path: Path) -> None:
 FIND = """
 import json, sys
 {before}
-from haarvol.io import openvdb as finder
+from haarvol.io.exports import openvdb as finder
 from haarvol.errors import MissingDependencyError
 try:
     module = finder.load_openvdb({args})

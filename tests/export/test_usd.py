@@ -178,7 +178,7 @@ INSIDE_BLENDER = """
 import json, sys
 import bpy
 from haarvol.io.exports.levels import export
-from haarvol.io import openvdb
+from haarvol.io.exports import openvdb
 from haarvol.io.exports.usd import validate_stage
 report = export(sys.argv[1], all_levels=True, usd=sys.argv[2])
 import pxr

@@ -45,7 +45,7 @@ def assert_within(source: np.ndarray, restored: np.ndarray, bound: float) -> Non
 
 
 def encode_and_check(tmp_path: Path, source: Path | str, data: np.ndarray, bound: float,
-                     **options) -> haarvol.stream.refine.refine.HaarStore:
+                     **options) -> haarvol.stream.refine.HaarStore:
     """Encode with ``max_error=bound``; check every level of the stream and level 0."""
     store_path = tmp_path / f"lossy-{bound:g}.zarr"
     meta = haarvol.encode(source, store_path, max_error=bound, overwrite=True, **options)
@@ -236,7 +236,7 @@ def test_multichannel_and_channel_subsets(tmp_path: Path) -> None:
 
 
 def test_roi_equals_the_full_read_and_http_equals_local(tmp_path: Path) -> None:
-    from haarvol.store.meta.serve import serve_in_thread
+    from haarvol.store.serve import serve_in_thread
 
     data = _float_specials()
     source = tmp_path / "f.npy"

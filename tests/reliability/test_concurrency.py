@@ -17,7 +17,7 @@ import haarvol
 import numpy as np
 import pytest
 from haarvol.io.sources.formats import open_volume
-from haarvol.store.meta.serve import serve_in_thread
+from haarvol.store.serve import serve_in_thread
 
 READERS = 8
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"

@@ -27,11 +27,11 @@ from pathlib import Path
 import haarvol
 import numpy as np
 import pytest
-from haarvol.encoder.runner.journal import JOURNAL
-from haarvol.encoder.runner.layout import brick_boxes, brick_chunk_keys
+from haarvol.encoder.journal import JOURNAL
+from haarvol.encoder.layout import brick_boxes, brick_chunk_keys
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.store.meta.bytes import open_byte_store
-from haarvol.store.meta.chunks import read_group_meta
+from haarvol.store.bytes import open_byte_store
+from haarvol.store.chunks import read_group_meta
 
 # 80x96x112 int16 in bricks of 32: 3x3x4 = 36 bricks, the last x column 16 wide (edge
 # chunks, which zarr merges with what is on disk); levels 1 fine, level 2 and approx coarse

@@ -31,9 +31,9 @@ from haarvol.errors import HaarvolError
 from haarvol.io.sources.formats import open_volume
 from haarvol.io.sources.hdr import open_hdr, read_hdr
 from haarvol.io.sources.vol import create_vol, open_vol
-from haarvol.store.meta.bytes import ByteStore
-from haarvol.store.meta.chunks import ChunkReader, decode_stored_chunk, read_group_meta
-from haarvol.store.meta.serve import serve_in_thread
+from haarvol.store.bytes import ByteStore
+from haarvol.store.chunks import ChunkReader, decode_stored_chunk, read_group_meta
+from haarvol.store.serve import serve_in_thread
 from haarvol.volume.source import VolumeProxy
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -398,7 +398,7 @@ def test_fuzz_http_responses(http_seeds, http_checks, replay_server) -> None:
 
 def _json_document(body: bytes) -> Any:
     """The body parsed as the reader parses metadata documents."""
-    from haarvol.store.meta.chunks import parse_json
+    from haarvol.store.chunks import parse_json
 
     return parse_json(body, "fuzz")
 

@@ -21,7 +21,7 @@ import haarvol
 import numpy as np
 import pytest
 from haarvol.errors import FormatError, NetworkError
-from haarvol.store.meta.serve import StoreRequestHandler, serve_in_thread
+from haarvol.store.serve import StoreRequestHandler, serve_in_thread
 
 TIMEOUT = 0.25  # the client's connect/read timeout in these tests (seconds)
 FAULTS = ("drop", "500", "503", "stall", "truncate", "wrong-bytes")

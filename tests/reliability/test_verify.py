@@ -17,8 +17,8 @@ import haarvol
 import numpy as np
 import pytest
 from haarvol.cli import main
-from haarvol.store.meta.serve import serve_in_thread
-from haarvol.store.meta.verify import Problem, VerifyReport
+from haarvol.store.serve import serve_in_thread
+from haarvol.store.verify import Problem, VerifyReport
 
 CHUNK = "levels/1/dad/c/1/0/1"
 

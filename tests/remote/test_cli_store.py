@@ -20,7 +20,7 @@ import haarvol
 import numpy as np
 import pytest
 from haarvol.io.sources.formats import open_volume
-from haarvol.store.meta.meta import LevelInfo
+from haarvol.store.meta import LevelInfo
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"
 ROI_TEXT = "10:60,20:80,30:90"

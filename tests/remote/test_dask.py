@@ -14,7 +14,7 @@ from pathlib import Path
 import haarvol
 import numpy as np
 import pytest
-from haarvol.encoder.runner.layout import brick_boxes
+from haarvol.encoder.layout import brick_boxes
 from haarvol.io.sources.formats import open_volume
 
 distributed = pytest.importorskip("distributed", reason="distributed encoding needs haarvol[dask]")

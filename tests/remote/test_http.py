@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 from haarvol.bench.speed import plain_http_server
 from haarvol.io.sources.formats import open_volume
-from haarvol.store.meta.serve import StoreRequestHandler, serve_in_thread
+from haarvol.store.serve import StoreRequestHandler, serve_in_thread
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols"
 ROI = ((10, 60), (20, 80), (30, 90))
@@ -285,7 +285,7 @@ def test_serve_binds_loopback_by_default(store) -> None:
     import subprocess
     import sys
 
-    from haarvol.store.meta.serve import make_server
+    from haarvol.store.serve import make_server
 
     assert inspect.signature(make_server).parameters["host"].default == "127.0.0.1"
     server = make_server(store, port=0)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from haarvol.codecs.blosc import StoreCodec, unzigzag, zigzag
 from haarvol.errors import FormatError, HaarvolError, InvalidInputError
-from haarvol.store.meta.meta import LevelInfo, StoreMeta
+from haarvol.store.meta import LevelInfo, StoreMeta
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp

@@ -19,7 +19,7 @@ import math
 from pathlib import Path
 
 import haarvol
-import haarvol.stream.refine.refine
+import haarvol.stream.refine
 import numpy as np
 import pytest
 from haarvol.errors import HaarvolError
@@ -55,7 +55,7 @@ class Fixture:
         self.inverse = {k: haarvol.inverse(self.dec, k) for k in range(levels + 1)}
         self.root = Path(self.url)
 
-    def open(self, **kwargs) -> haarvol.stream.refine.refine.HaarStore:
+    def open(self, **kwargs) -> haarvol.stream.refine.HaarStore:
         return haarvol.open(self.url, **kwargs)
 
 
@@ -328,7 +328,7 @@ def _step_all(refinement, reader, *, limit: int = 100000):
     ("rgba", ((0, 40), (13, 52), (0, 37)), 0), ("ct3", None, 3)])
 def test_step_does_one_bounded_unit_at_a_time(stores, monkeypatch, name, roi, target, slab_voxels) -> None:
     if slab_voxels is not None:  # many slabs per inverse cycle: each slab is one unit
-        monkeypatch.setattr(haarvol.stream.refine.refine, "_SLAB_VOXELS", slab_voxels)
+        monkeypatch.setattr(haarvol.stream.refine, "_SLAB_VOXELS", slab_voxels)
     fx = stores[name]
     store = fx.open()
     request = store.request(target, roi=roi)
