@@ -6,13 +6,14 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
+
 from haarvol.codecs.blosc import zigzag
 from haarvol.codecs.quantize import Quantizer, volume_positions
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import journal_key, pack_brick
 from haarvol.encoder.layout import brick_chunk_keys
 from haarvol.metrics import level_error_sums
-from haarvol.store.bytes import StoreFiles
+from haarvol.store.bytes import open_byte_store
 from haarvol.store.meta import array_path
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
@@ -22,10 +23,11 @@ from haarvol.transform.prediction import prediction, predicts
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
     """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest."""
     import zarr
+
     from haarvol.io.sources.formats import open_source
 
     meta = job.meta
-    files = StoreFiles(job.store)
+    files = open_byte_store(job.store)
     source = open_source(job.source, budget=job.budget // 4)
     arrays: dict[str, Any] = {}
 

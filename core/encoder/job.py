@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from haarvol.metrics import ErrorSums
 from haarvol.store.meta import StoreMeta
 

@@ -8,11 +8,12 @@ import os
 from typing import Sequence
 
 import numpy as np
+
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.layout import JOURNAL, brick_chunk_keys, coarse_arrays
 from haarvol.errors import InvalidInputError
 from haarvol.metrics import ErrorSums
-from haarvol.store.bytes import StoreFiles, open_byte_store
+from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.chunks import read_group_meta
 from haarvol.store.meta import StoreMeta, array_path
 
@@ -57,7 +58,7 @@ _RESUMED_FIELDS = ("format_version", "source", "shape", "dtype", "channels", "sp
                    "approx_dtype", "detail_dtype", "codec", "brick", "chunks", "quantizer")
 
 
-def prepare_resume(files: StoreFiles, job: EncodeJob, boxes: list) -> dict[tuple[int, ...], BrickResult]:
+def prepare_resume(files: ByteStore, job: EncodeJob, boxes: list) -> dict[tuple[int, ...], BrickResult]:
     """Check that the store is this encode's, interrupted; clean what a kill left; the
     bricks its journal records."""
     meta, store = job.meta, job.store

@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer
 from haarvol.encoder.bricks import encode_bricks
@@ -41,7 +42,7 @@ from haarvol.encoder.layout import (
 from haarvol.encoder.skeleton import chunk_files, create_skeleton, group_document, refuse_replacing
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
-from haarvol.store.bytes import StoreFiles
+from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.meta import LevelInfo, StoreMeta, array_path
 from haarvol.transform.plan import MODES, plan
 from haarvol.volume.paged import default_budget
@@ -76,6 +77,7 @@ def encode(
     stream coarse to fine. ``E`` below the source's resolution (< 1 for integers) is lossless.
     """
     import zarr
+
     from haarvol.io.sources.formats import open_source
 
     if mode not in MODES:
@@ -107,7 +109,7 @@ def encode(
     meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
                      brick, tuple(chunks), source=str(source), quantizer=quantizer)
 
-    files = StoreFiles(store)
+    files = open_byte_store(store)
     boxes = brick_boxes(spatial, brick)
     job = EncodeJob(str(source), store, meta, fine, budget)
     if resume and files.exists():
@@ -198,7 +200,7 @@ def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: 
         target[...] = whole
 
 
-def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: StoreFiles) -> tuple[LevelInfo, ...]:
+def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: ByteStore) -> tuple[LevelInfo, ...]:
     info = []
     for level in range(meta.levels, -1, -1):
         sums = ErrorSums()
@@ -211,7 +213,7 @@ def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: S
     return tuple(info)
 
 
-def _write_exceptions(group: Any, files: StoreFiles, meta: StoreMeta, results: list[BrickResult]) -> Quantizer:
+def _write_exceptions(group: Any, files: ByteStore, meta: StoreMeta, results: list[BrickResult]) -> Quantizer:
     """Write a lossy store's exceptions, sorted by position, as the array ``exceptions``;
     return the quantiser recording their count."""
     table = np.concatenate([result.exceptions for result in results], axis=1)

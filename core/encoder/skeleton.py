@@ -13,7 +13,7 @@ from typing import Any
 from haarvol.atomic import directory_mode
 from haarvol.encoder.layout import JOURNAL
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.store.bytes import StoreFiles, open_byte_store
+from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.chunks import read_group_meta
 from haarvol.store.meta import ATTRIBUTE, StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
@@ -29,7 +29,7 @@ def group_document(meta: StoreMeta) -> bytes:
     return written["zarr.json"].to_bytes()
 
 
-def refuse_replacing(files: StoreFiles, overwrite: bool) -> None:
+def refuse_replacing(files: ByteStore, overwrite: bool) -> None:
     """Refuse an existing target unless the user asked to replace it and it is a haarvol
     store (or an empty folder): nothing else a user owns is ever deleted."""
     if _is_empty_folder(files):
@@ -47,14 +47,14 @@ def refuse_replacing(files: StoreFiles, overwrite: bool) -> None:
         raise InvalidInputError(f"{files.url}: already exists; pass overwrite=True (--overwrite) to replace it{hint}")
 
 
-def _is_empty_folder(files: StoreFiles) -> bool:
+def _is_empty_folder(files: ByteStore) -> bool:
     if files.fs is not None:
         return files.fs.isdir(files.path()) and not files.fs.ls(files.path())
     path = Path(files.root)
     return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
 
 
-def create_skeleton(files: StoreFiles, meta: StoreMeta, full: Any) -> None:
+def create_skeleton(files: ByteStore, meta: StoreMeta, full: Any) -> None:
     """Create the store's skeleton (root and array ``zarr.json``, an empty journal) so
     that it appears at once: built in a temporary folder beside the store and renamed
     into place (replacing an old store, which is moved aside first, then deleted). An
@@ -104,7 +104,7 @@ def _skeleton(zarr: Any, url: str, meta: StoreMeta, full: Any) -> None:
     os.makedirs(os.path.join(url, JOURNAL, "bricks"))
 
 
-def chunk_files(files: StoreFiles, level: int, key: str | None) -> list[str]:
+def chunk_files(files: ByteStore, level: int, key: str | None) -> list[str]:
     if files.fs is not None:
         return []
     root = Path(files.path(f"{array_path(level, key)}/c"))

@@ -12,7 +12,7 @@ import time
 import urllib.parse
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Sequence, TypeVar
+from typing import Any, Callable, Sequence, TypeVar
 
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
@@ -21,7 +21,9 @@ T = TypeVar("T")
 
 
 class ByteStore:
-    """Read-only key -> bytes over a folder or a URL; ``None`` for a missing key.
+    """Key -> bytes over a folder or a URL (``None`` for a missing key); the one byte layer
+    of readers and the encoder. Writes (atomic ``put``, ``sync``, removals) work on folders
+    and fsspec URLs; an ``http(s)://`` store is read-only.
 
     ``http(s)://`` is fetched with :mod:`http.client` (a connect and read ``timeout`` in
     seconds, a whole-body deadline of ``4 * timeout``, the body checked against its
@@ -45,8 +47,9 @@ class ByteStore:
         self.retried = 0  # fetches repeated after a transient failure (figures for the tests and docs)
         self._count_lock = threading.Lock()
         self._rng = random.Random()
-        self._fs = None
-        self._root: Path | None = None
+        self.fs: Any = None  # an fsspec filesystem for other URLs
+        self.root = self.url  # the store's path on that filesystem, or its local folder
+        self._local: Path | None = None
         self._http: urllib.parse.SplitResult | None = None
         if url.startswith(("http://", "https://")):
             self._http = urllib.parse.urlsplit(self.url)
@@ -57,9 +60,10 @@ class ByteStore:
                 import fsspec
             except ImportError:
                 raise MissingDependencyError(f"{url}: remote stores need fsspec; pip install haarvol[io]") from None
-            self._fs, self._fs_root = fsspec.core.url_to_fs(self.url)
+            self.fs, self.root = fsspec.core.url_to_fs(self.url)
         else:
-            self._root = Path(url.removeprefix("file://"))
+            self.root = self.url.removeprefix("file://")
+            self._local = Path(self.root)
 
     def get(self, key: str) -> bytes | None:
         """The bytes of ``key``, or ``None`` if the store has no such key."""
@@ -70,9 +74,9 @@ class ByteStore:
         """``(raw, check(raw))`` for ``key``, or ``None`` if missing. A remote body that
         ``check`` rejects with a :class:`FormatError` (a chunk damaged in transit) is
         fetched again within the retry budget before the error is raised."""
-        if self._root is not None:
+        if self._local is not None:
             try:
-                raw = (self._root / key).read_bytes()
+                raw = (self._local / key).read_bytes()
             except FileNotFoundError:
                 return None
             except OSError as exc:
@@ -110,7 +114,7 @@ class ByteStore:
         if self._http is not None:
             return self._fetch_http(key)
         try:
-            return self._fs.cat_file(f"{self._fs_root}/{key}")
+            return self.fs.cat_file(f"{self.root}/{key}")
         except FileNotFoundError:
             return None
         except Exception as exc:  # aiohttp, botocore, socket errors: retried, then one clear error
@@ -154,52 +158,17 @@ class ByteStore:
         finally:
             connection.close()
 
-    def __repr__(self) -> str:
-        return f"ByteStore({self.url!r})"
-
-
-class _Transient(Exception):
-    """One fetch failed in a way worth retrying; the cause is in ``__cause__``."""
-
-
-class _Refused(Exception):
-    """The server answered with an error that retrying will not change (403, 416, ...)."""
-
-
-def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0) -> ByteStore:
-    return ByteStore(str(url), retries=retries, timeout=timeout)
-
-
-class StoreFiles:
-    """Plain files of a store (a folder or an fsspec URL) beside what zarr writes: the
-    journal, the root metadata, clean-up. ``put`` is atomic: a temporary name renamed
-    over the key on a filesystem, one whole-object PUT on an object store."""
-
-    def __init__(self, url: str) -> None:
-        self.url = url
-        self.fs = None
-        if "://" in url and not url.startswith("file://"):
-            import fsspec
-
-            self.fs, self.root = fsspec.core.url_to_fs(url)
-        else:
-            self.root = url.removeprefix("file://")
-
     def path(self, key: str = "") -> str:
         return f"{self.root.rstrip('/')}/{key}" if key else self.root
 
     def exists(self, key: str = "") -> bool:
+        self._refuse_http("list")
         return self.fs.exists(self.path(key)) if self.fs is not None else os.path.exists(self.path(key))
 
-    def get(self, key: str) -> bytes | None:
-        try:
-            if self.fs is not None:
-                return self.fs.cat_file(self.path(key))
-            return Path(self.path(key)).read_bytes()
-        except FileNotFoundError:
-            return None
-
     def put(self, key: str, data: bytes) -> None:
+        """Write ``key`` atomically: a temporary name renamed over it on a filesystem, one
+        whole-object PUT on an object store."""
+        self._refuse_http("write")
         if self.fs is not None:
             self.fs.pipe_file(self.path(key), data)
             return
@@ -218,6 +187,7 @@ class StoreFiles:
                 list(pool.map(_fsync, [self.path(key) for key in keys]))
 
     def remove(self, keys: Sequence[str]) -> None:
+        self._refuse_http("delete from")
         for key in keys:
             try:
                 if self.fs is not None:
@@ -228,6 +198,7 @@ class StoreFiles:
                 pass
 
     def remove_tree(self, key: str) -> None:
+        self._refuse_http("delete from")
         if self.fs is not None:
             if self.fs.exists(self.path(key)):
                 self.fs.rm(self.path(key), recursive=True)
@@ -252,6 +223,27 @@ class StoreFiles:
             return sum(int(n) for name, n in sizes.items() if not name.endswith("/zarr.json"))
         root = Path(self.path(prefix))
         return sum(f.stat().st_size for f in root.rglob("*") if f.is_file() and f.name != "zarr.json")
+
+
+    def _refuse_http(self, action: str) -> None:
+        if self._http is not None:
+            raise InvalidInputError(f"{self.url}: cannot {action} a store over HTTP (read-only); use a folder or "
+                                    "an fsspec URL such as s3://")
+
+    def __repr__(self) -> str:
+        return f"ByteStore({self.url!r})"
+
+
+class _Transient(Exception):
+    """One fetch failed in a way worth retrying; the cause is in ``__cause__``."""
+
+
+class _Refused(Exception):
+    """The server answered with an error that retrying will not change (403, 416, ...)."""
+
+
+def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0) -> ByteStore:
+    return ByteStore(str(url), retries=retries, timeout=timeout)
 
 
 def _fsync(path: str) -> None:
