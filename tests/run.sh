@@ -2,7 +2,8 @@
 # The whole test suite on a fresh Debian machine (root): installs what it needs, then
 # runs pytest on Python 3.11 with numpy 1.26 (as inside Blender 5.0 and the LTS
 # releases) and, where a Python 3.13 exists, again on 3.13 with numpy 2 (Blender 5.1+).
-# Extra arguments go to pytest.
+# Before the first interpreter's tests: ruff and mypy (tests/typecheck.sh, against numpy
+# 1.26's stubs); either failing fails the run. Extra arguments go to pytest.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -31,18 +32,23 @@ find_python313() {
 }
 
 run_suite() {
-    local python=$1 numpy_spec=$2 venv=$3
-    shift 3
+    local python=$1 numpy_spec=$2 venv=$3 lint=$4
+    shift 4
     echo "== $("$python" --version) with $numpy_spec in $venv"
     "$python" -m venv "$venv"
     "$venv/bin/python" -m pip install -q --upgrade pip
     "$venv/bin/python" -m pip install -q -e ".[all]" "$numpy_spec"
+    if [ "$lint" = lint ]; then
+        echo "== lint (ruff) and types (mypy: strict on haarvol and haarvol.io)"
+        "$venv/bin/python" -m ruff check core io blender_addon tests samples
+        PYTHON="$venv/bin/python" ./tests/typecheck.sh
+    fi
     HAARVOL_STRICT_SKIPS=1 "$venv/bin/python" -m pytest "$@"
 }
 
-run_suite python3 "numpy>=1.26,<2" .venv-test-py311 "$@"
+run_suite python3 "numpy>=1.26,<2" .venv-test-py311 lint "$@"
 if python313=$(find_python313); then
-    run_suite "$python313" "numpy>=2.2" .venv-test-py313 "$@"
+    run_suite "$python313" "numpy>=2.2" .venv-test-py313 no-lint "$@"
 else
     echo "== no Python 3.13 on this machine: the numpy 2 run is left out"
 fi
