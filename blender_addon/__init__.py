@@ -5,74 +5,42 @@ stacks of textured planes. See docs/BLENDER.md in the haarvol repository.
 Everything that is not a call into Blender lives in :mod:`haarvol.scene` (tested
 without Blender); this package is the Blender side: settings (:mod:`.props`), the
 panel (:mod:`.panel`), operators (:mod:`.operators`), the timer-driven streaming
-(:mod:`.session`) and the two targets (:mod:`.targets`).
+(:mod:`.session`, its units in :mod:`.units`), the add-on's state (:mod:`.state`), the
+view (:mod:`.views`, followed by :mod:`.follow`), the cache folder (:mod:`.cache`) and
+the targets (:mod:`.targets`: an interface, a registry, and the two the add-on ships).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
+from typing import Any
 
 import bpy
 from bpy.app.handlers import persistent
 
-from . import operators, panel, props, session
-from .targets import children, planes
+from . import cache, follow, operators, panel, props, session, views
+from .targets.planes import PlanesTarget
+from .targets.registry import REGISTRY
+from .targets.volume import VolumeTarget
 
-_MODULES = (props, operators, panel)
-
-
-def _relocate(root, folder: str) -> None:
-    """Copy the level files a root shows into ``folder`` and point the scene at them
-    (a scene saved for the first time takes its cache beside the .blend)."""
-    import shutil
-
-    levels = os.path.join(folder, "levels")
-    os.makedirs(levels, exist_ok=True)
-    for obj in children(root, "volume"):
-        old = bpy.path.abspath(obj.data.filepath)
-        new = os.path.join(levels, os.path.basename(old))
-        if os.path.isfile(old) and not os.path.exists(new):
-            shutil.copy2(old, new)
-        if os.path.exists(new):
-            obj.data.filepath = new
-    props.put(root, "cache", folder)
+TARGETS = (VolumeTarget, PlanesTarget)
+_MODULES = (props, operators, panel, follow)
 
 
 @persistent
-def _save_pre(filepath="", *_args) -> None:
-    target = filepath or bpy.data.filepath
-    for root in [o for o in bpy.data.objects if props.is_root(o)]:
-        try:
-            cache = props.get(root, "cache")
-            temporary = os.path.join(tempfile.gettempdir(), "haarvol_cache")
-            if target and cache and os.path.abspath(cache) == os.path.abspath(temporary):
-                prefs = props.addon_prefs()
-                chosen = getattr(prefs, "cache_dir", "") if prefs is not None else ""
-                stem = os.path.splitext(os.path.basename(target))[0]
-                _relocate(root, bpy.path.abspath(chosen) if chosen else
-                          os.path.join(os.path.dirname(os.path.abspath(target)), f"{stem}_haarvol_cache"))
-            if props.get(root, "target") == planes.KIND:
-                planes.save_images(root)
-        except (OSError, RuntimeError) as exc:
-            print(f"HaarVol: could not save the level files of {root.name}: {exc}")
+def _save_pre(filepath: str = "", *_args: Any) -> None:
+    cache.before_save(filepath or bpy.data.filepath)
 
 
 @persistent
-def _load_pre(*_args) -> None:
+def _load_pre(*_args: Any) -> None:
     # before the open file's objects are freed: no session may touch them, or an object
     # of the same name in the file being opened, again
     session.clear()
 
 
 @persistent
-def _render_pre(scene, *_args) -> None:
-    forward = planes.camera_forward(scene)
-    if forward is None:
-        return
-    for root in [o for o in scene.objects if props.is_root(o)]:
-        if props.get(root, "target") == planes.KIND:
-            planes.set_facing(root, forward)
+def _render_pre(scene: Any, *_args: Any) -> None:
+    views.face_camera(scene)
 
 
 _HANDLERS = ((bpy.app.handlers.save_pre, _save_pre), (bpy.app.handlers.load_pre, _load_pre),
@@ -80,6 +48,9 @@ _HANDLERS = ((bpy.app.handlers.save_pre, _save_pre), (bpy.app.handlers.load_pre,
 
 
 def register() -> None:
+    for target in TARGETS:
+        if REGISTRY.find(target.kind) is None:
+            REGISTRY.register(target)
     for module in _MODULES:
         module.register()
     for handlers, function in _HANDLERS:
@@ -94,3 +65,5 @@ def unregister() -> None:
             handlers.remove(function)
     for module in reversed(_MODULES):
         module.unregister()
+    for target in reversed(TARGETS):
+        REGISTRY.unregister(target)

@@ -37,9 +37,10 @@ def measure(store: str, target: str, cache: str) -> dict[str, Any]:
     assert bpy.ops.haarvol.load_preview(source=store, mode="TIMER", cache_dir=cache) == {"FINISHED"}
     root = bpy.context.view_layer.objects.active
     run = session.get(root.name)
+    assert run is not None, f"no session for {root.name}"
     drive()
     preview = time.perf_counter() - began
-    assert run.state == "done", (run.state, run.error)
+    assert run.state is session.SessionState.DONE, (run.state, run.error)
     preview_level = int(root["haarvol_level"])
     levels = {}
 
@@ -50,9 +51,10 @@ def measure(store: str, target: str, cache: str) -> dict[str, Any]:
     record(preview_level, run.timings[preview_level], 0.0)
     assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
     run = session.get(root.name)
+    assert run is not None, f"no session for {root.name}"
     refine_began = time.perf_counter()
     drive()
-    assert run.state == "done", (run.state, run.error)
+    assert run.state is session.SessionState.DONE, (run.state, run.error)
     for level, t in run.timings.items():
         if t.committed_at and level != preview_level:
             record(level, t, refine_began - began)   # in the scene at: since Load Preview was called

@@ -41,11 +41,17 @@ WHEELS = HERE / "wheels"
 # what the extension bundles besides haarvol (numpy comes with Blender)
 REQUIREMENTS = ("zarr", "numcodecs", "google-crc32c", "fsspec", "aiohttp")
 NOT_BUNDLED = {"numpy", "haarvol"}
-# files of the extension itself (everything else in this folder is build tooling)
-EXTENSION_FILES = ("__init__.py", "props.py", "panel.py", "operators.py", "session.py", "headless.py",
-                   "targets/__init__.py", "targets/volume.py", "targets/planes.py", "blender_manifest.toml")
+# this folder's build and benchmark tooling; every other .py file (and the manifest) is the extension
+TOOLING = ("build.py", "bench.py")
 # Blender versions per bundled Python (the wheels are built for one CPython)
 BLENDER_RANGE = {(3, 11): ("4.2.0", "5.1.0"), (3, 13): ("5.1.0", None)}
+
+
+def extension_files() -> list[str]:
+    """The extension's own files, relative to this folder: its modules (a new target
+    module is bundled as it is added) and the manifest."""
+    modules = [p.relative_to(HERE).as_posix() for p in sorted(HERE.rglob("*.py"))]
+    return [m for m in modules if m not in TOOLING and not m.startswith("wheels/")] + ["blender_manifest.toml"]
 
 
 def blender_ext() -> Path:
@@ -132,10 +138,13 @@ def manifest_for(text: str, wheels: list[Path]) -> str:
 def build(output_dir: Path, no_network: bool = False, wheel_dir: Path = WHEELS) -> Path:
     wheels = build_wheels(no_network, wheel_dir)
     manifest = (HERE / "blender_manifest.toml").read_text()
-    version = re.search(r'(?m)^version\s*=\s*"([^"]+)"', manifest).group(1)
+    found = re.search(r'(?m)^version\s*=\s*"([^"]+)"', manifest)
+    if found is None:
+        raise SystemExit("build.py: blender_manifest.toml has no version = \"...\" line")
+    version = found.group(1)
     staging = Path(tempfile.mkdtemp(prefix="haarvol-extension-"))
     try:
-        for name in EXTENSION_FILES:
+        for name in extension_files():
             (staging / name).parent.mkdir(parents=True, exist_ok=True)
             shutil.copy2(HERE / name, staging / name)
         (staging / "wheels").mkdir()

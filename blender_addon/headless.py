@@ -8,17 +8,23 @@ needed inside the UI.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import Any
+
 import bpy
 import numpy as np
-from haarvol.scene.cameras import orbit_camera
-from haarvol.scene.frames import volume_box_xyz
 from mathutils import Matrix
 
+from haarvol.scene.cameras import orbit_camera
+from haarvol.scene.frames import volume_box_xyz
+
 from . import props, session
-from .targets import frame_to_world, planes
+from .follow import budget as panel_budget
+from .targets.objects import frame_to_world
+from .views import camera_forward, face
 
 
-def world_box(root) -> tuple[np.ndarray, np.ndarray]:
+def world_box(root: Any) -> tuple[np.ndarray, np.ndarray]:
     """The world bounding box of the root's whole volume."""
     low, high = volume_box_xyz(props.get(root, "shape"), props.get(root, "spacing"))
     m = np.array(frame_to_world(root))
@@ -27,7 +33,8 @@ def world_box(root) -> tuple[np.ndarray, np.ndarray]:
     return corners[:, :3].min(axis=0), corners[:, :3].max(axis=0)
 
 
-def frame_camera(scene, roots, *, azimuth: float = 60.0, elevation: float = 15.0, lens: float = 50.0):
+def frame_camera(scene: Any, roots: Any, *, azimuth: float = 60.0, elevation: float = 15.0,
+                 lens: float = 50.0) -> Any:
     """The scene camera (made if missing) orbiting the volume of a root (or of several);
     returns it."""
     roots = roots if isinstance(roots, (list, tuple)) else [roots]
@@ -50,7 +57,8 @@ def frame_camera(scene, roots, *, azimuth: float = 60.0, elevation: float = 15.0
     return camera
 
 
-def setup_render(scene, *, size: int = 64, samples: int = 16, background=(0.0, 0.0, 0.0)) -> None:
+def setup_render(scene: Any, *, size: int = 64, samples: int = 16,
+                 background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
     """Cycles on the CPU, no denoising, a plain background, the Standard view (values
     shown as they are, so the transfer function's colours are what one sees), the
     classic ray-marched volumes (the unbiased default is far slower for the same picture)."""
@@ -81,21 +89,21 @@ def setup_render(scene, *, size: int = 64, samples: int = 16, background=(0.0, 0
         background_node.inputs["Strength"].default_value = 1.0
 
 
-def render(scene, path: str, only=None) -> np.ndarray:
+def render(scene: Any, path: str, only: Any = None) -> np.ndarray:
     """Render the scene camera's view into ``path`` (PNG); returns the image as
-    float RGB ``(height, width, 3)`` in [0, 1], row 0 at the top. Plane stacks show
-    the stack facing the camera; ``only``: a root to render alone (the others' objects
-    are hidden from the render meanwhile)."""
-    roots = [o for o in scene.objects if props.is_root(o)]
+    float RGB ``(height, width, 3)`` in [0, 1], row 0 at the top. Each root's target
+    faces the camera first (plane stacks show the stack facing it); ``only``: a root to
+    render alone (the others' objects are hidden from the render meanwhile)."""
+    forward = camera_forward(scene)
     hidden = []
-    for root in roots:
+    for root in props.roots(scene):
         if only is not None and root != only:
             for obj in [root, *root.children]:   # a hidden root keeps its plane stacks hidden too
                 if not obj.hide_render:
                     obj.hide_render = True
                     hidden.append(obj)
-        elif props.get(root, "target") == planes.KIND:
-            planes.set_facing(root, planes.camera_forward(scene))
+        elif forward is not None:
+            face(root, forward)
     scene.render.filepath = path
     try:
         bpy.ops.render.render(write_still=True, scene=scene.name)
@@ -112,12 +120,12 @@ def render(scene, path: str, only=None) -> np.ndarray:
         bpy.data.images.remove(image)
 
 
-def stream(root, goal: session.Goal, *, budget: int | None = None, roi_object: str | None = None,
-           on_level=None) -> session.Session:
+def stream(root: Any, goal: session.Goal, *, budget: int | None = None, roi_object: str | None = None,
+           on_level: Callable[[int], None] | None = None) -> session.Session:
     """Stream ``root`` to ``goal`` here and now; ``on_level(level)`` after each level
     reaches the scene (e.g. to render it)."""
     if budget is None:
-        budget = int(bpy.context.scene.haarvol.memory_budget_mib) * props.MIB
+        budget = panel_budget(bpy.context)
     run = session.start(root, goal, budget=budget, roi_object=roi_object, use_timer=False)
     shown = int(props.get(root, "level", -1))
     while True:

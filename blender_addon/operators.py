@@ -1,5 +1,6 @@
 """Operators: thin. Each checks its input, starts a session (or acts at once) and
-reports errors with ``self.report``; the work is in :mod:`.session` and the targets.
+reports errors with ``self.report``; the work is in :mod:`.session`, the targets,
+:mod:`.cache` and :mod:`.views`.
 
 ``mode``: ``AUTO`` runs through the timer in the UI and waits (runs to the end at once)
 in background mode (``blender -b``, the ``bpy`` module); ``WAIT`` and ``TIMER`` force
@@ -7,42 +8,34 @@ one or the other. Started from the UI, a small modal operator watches the sessio
 Esc cancels them, and their errors are reported through it.
 """
 
+import enum
 import os
-import shutil
+from typing import TYPE_CHECKING, Any
 
 import bpy
-import numpy as np
 from bpy.props import BoolProperty, EnumProperty, StringProperty
+
 from haarvol.errors import HaarvolError
-from haarvol.scene.frames import level_box_xyz
-from haarvol.scene.sources import inspect_source
-from haarvol.scene.views import level_for_view, view_from_camera, view_from_viewport
+from haarvol.scene.levels import GoalKind
 
-from . import props, session
-from .targets import children, frame_to_world, planes, remove_object, volume
-
-MODES = [("AUTO", "Auto", "The timer in the UI; at once in background mode"),
-         ("WAIT", "Wait", "Run to the end before returning"),
-         ("TIMER", "Timer", "Return at once; a timer (or the caller, with session.timer_tick) drives the work")]
-
-_info: dict[str, object] = {}
+from . import cache, props, session
+from .follow import budget
+from .state import STATE
+from .targets.objects import children, remove_object
+from .targets.registry import target_for
+from .views import face, view_params
 
 
-def inspect_cached(source: str, refresh: bool = False, compute: bool = True):
-    """The :class:`haarvol.scene.sources.SourceInfo` of a source (or the error text), cached;
-    ``compute=False`` (the panel's draw) only looks in the cache: no file or network
-    access while Blender draws."""
-    source = bpy.path.abspath(source) if source and "://" not in source else source
-    if not source:
-        return None
-    if not compute and source not in _info:
-        return "not inspected yet: press Inspect Source"
-    if refresh or source not in _info:
-        try:
-            _info[source] = inspect_source(source)
-        except (HaarvolError, OSError, ValueError) as exc:
-            _info[source] = str(exc)
-    return _info[source]
+class RunMode(enum.StrEnum):
+    AUTO = "AUTO"
+    WAIT = "WAIT"
+    TIMER = "TIMER"
+
+
+MODES = [(RunMode.AUTO.value, "Auto", "The timer in the UI; at once in background mode"),
+         (RunMode.WAIT.value, "Wait", "Run to the end before returning"),
+         (RunMode.TIMER.value, "Timer", "Return at once; a timer (or the caller, with session.timer_tick) drives "
+                                        "the work")]
 
 
 def _source_path(text: str) -> str:
@@ -57,79 +50,37 @@ def _source_path(text: str) -> str:
     return os.path.normpath(path)
 
 
-def view_params(context, use_camera: bool):
-    """The view that decides the automatic level: the active (or first) 3D view, unless
-    ``use_camera`` or none is open; then the scene camera and render resolution."""
-    if not use_camera:
-        area = context.area if getattr(context, "area", None) and context.area.type == "VIEW_3D" else None
-        screens = [context.screen] if getattr(context, "screen", None) is not None else []
-        wm = getattr(context, "window_manager", None)
-        if not screens and wm is not None:      # a timer runs without a window: look through them all
-            screens = [w.screen for w in wm.windows if w.screen is not None]
-        for screen in screens:
-            if area is None:
-                area = next((a for a in screen.areas if a.type == "VIEW_3D"), None)
-        if area is not None:
-            space = area.spaces.active
-            region = next((r for r in area.regions if r.type == "WINDOW"), None)
-            r3d = space.region_3d
-            if region is not None and r3d is not None and r3d.view_perspective != "CAMERA":
-                return view_from_viewport(np.array(r3d.view_matrix), perspective=r3d.is_perspective,
-                                          lens_mm=space.lens, view_distance=r3d.view_distance,
-                                          width=region.width, height=region.height)
-    scene = context.scene
-    camera = scene.camera
-    if camera is None or camera.type != "CAMERA":
-        raise HaarvolError("automatic level: no 3D view is open and the scene has no camera")
-    render = scene.render
-    return view_from_camera(np.array(camera.matrix_world), orthographic=camera.data.type == "ORTHO",
-                            angle=camera.data.angle, ortho_scale=camera.data.ortho_scale,
-                            resolution_x=render.resolution_x, resolution_y=render.resolution_y,
-                            percentage=render.resolution_percentage)
-
-
-def view_level(root, view) -> int:
-    """The level ``view`` resolves for the root's region (no budget)."""
-    roi = props.get(root, "roi")
-    lo, hi = roi[0::2], roi[1::2]
-    low, high = level_box_xyz([b - a for a, b in zip(lo, hi)], props.get(root, "spacing"), 0, lo)
-    return level_for_view(view, np.array(frame_to_world(root)), props.get(root, "spacing"),
-                          int(props.get(root, "levels")), low, high)
-
-
-def _budget(context) -> int:
-    return int(context.scene.haarvol.memory_budget_mib) * props.MIB
-
-
 class _Streaming:
-    mode: EnumProperty(name="Mode", items=MODES, default="AUTO", options={"SKIP_SAVE"})
+    mode: EnumProperty(name="Mode", items=MODES, default=RunMode.AUTO.value,  # type: ignore[valid-type]
+                       options={"SKIP_SAVE"})
 
     def _wait(self) -> bool:
-        return self.mode == "WAIT" or (self.mode == "AUTO" and bpy.app.background)
+        return self.mode == RunMode.WAIT or (self.mode == RunMode.AUTO and bpy.app.background)
 
-    def _go(self, context, root, goal: session.Goal, roi_object: str | None = None):
-        run = session.start(root, goal, budget=_budget(context), roi_object=roi_object,
-                            use_timer=not self._wait())
+    def _go(self, context: Any, root: Any, goal: session.Goal, roi_object: str | None = None) -> set[str]:
+        run = session.start(root, goal, budget=budget(context), roi_object=roi_object, use_timer=not self._wait())
         if self._wait():
             session.run(run)
-            if run.state == "failed":
+            if run.state is session.SessionState.FAILED:
                 self.report({"ERROR"}, run.error)
                 return {"CANCELLED"}
-            if run.warning:
-                self.report({"WARNING"}, run.warning)
-            return {"FINISHED"}
         if run.warning:
             self.report({"WARNING"}, run.warning)
         return {"FINISHED"}
 
-    def invoke(self, context, event):
-        result = self.execute(context)
+    def invoke(self, context: Any, event: Any) -> set[str]:
+        result: set[str] = self.execute(context)
         if "FINISHED" in result and not self._wait() and context.window is not None:
             bpy.ops.haarvol.watch("INVOKE_DEFAULT")
         return result
 
+    if TYPE_CHECKING:   # from bpy.types.Operator, which the streaming operators derive from too
+        def execute(self, context: Any) -> set[str]: ...
 
-def _root_or_report(op, context):
+        def report(self, kind: set[str], message: str) -> None: ...
+
+
+def _root_or_report(op: Any, context: Any) -> Any:
     root = props.active_root(context)
     if root is None:
         op.report({"ERROR"}, "no HaarVol volume in the scene: Load Preview first")
@@ -144,17 +95,20 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
     # no UNDO: the streaming goes on changing the scene after the operator returns
     bl_options = {"REGISTER"}
 
-    source: StringProperty(name="Source", default="", options={"SKIP_SAVE"},
+    source: StringProperty(name="Source", default="", options={"SKIP_SAVE"},  # type: ignore[valid-type]
                            description="Overrides the panel's source")
-    cache_dir: StringProperty(name="Cache folder", default="", subtype="DIR_PATH", options={"SKIP_SAVE"},
-                              description="Overrides the cache folder (preferences, beside the .blend, temporary)")
-    new_object: BoolProperty(name="New object", default=False, options={"SKIP_SAVE"},
-                             description="Load into a new object even if the active one shows this source")
+    cache_dir: StringProperty(  # type: ignore[valid-type]
+        name="Cache folder", default="", subtype="DIR_PATH", options={"SKIP_SAVE"},
+        description="Overrides the cache folder (preferences, beside the .blend, temporary)")
+    new_object: BoolProperty(  # type: ignore[valid-type]
+        name="New object", default=False, options={"SKIP_SAVE"},
+        description="Load into a new object even if the active one shows this source")
 
-    def execute(self, context):
+    def execute(self, context: Any) -> set[str]:
         settings = context.scene.haarvol
         try:
             source = _source_path(self.source or settings.source)
+            target = target_for(settings.target)
             root = props.active_root(context)
             if root is None or root[props.ROOT] != source or self.new_object:
                 root = bpy.data.objects.new(os.path.basename(source.rstrip("/\\")).split(".")[0] or "HaarVol", None)
@@ -162,31 +116,27 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
                 context.scene.collection.objects.link(root)
                 root[props.ROOT] = source
                 props.put(root, "level", -1)
-                root["haarvol_size"] = float(settings.size)
-            if props.get(root, "target") not in (None, settings.target):
+                props.put(root, "size", float(settings.size))
+            if props.get(root, "target") not in (None, target.kind):
                 for child in children(root):
                     remove_object(child)
                 props.put(root, "level", -1)
-            props.put(root, "target", settings.target)
-            props.put(root, "stacks", settings.stacks)
-            props.put(root, "axis", settings.axis)
-            props.put(root, "planes", int(settings.planes))
+            props.put_settings(root, target, settings)
             props.put(root, "max_axis", int(settings.max_grid_axis))
             if props.get(root, "preset") != settings.preset:
                 props.put(root, "preset", settings.preset)
-                if "haarvol_window" in root.keys():
-                    del root["haarvol_window"]
-            props.put(root, "auto", settings.level_mode == "AUTO")
+                props.drop(root, "window")
+            props.put(root, "auto", settings.level_mode == props.LevelMode.AUTO)
             if self.cache_dir:
                 props.put(root, "cache", bpy.path.abspath(self.cache_dir))
             elif not props.get(root, "cache"):
-                props.put(root, "cache", props.cache_root(context))
+                props.put(root, "cache", cache.cache_root(context))
             for obj in context.scene.objects:
                 obj.select_set(False)
             root.select_set(True)
             context.view_layer.objects.active = root
             roi_object = settings.roi_object.name if settings.roi_object is not None else None
-            return self._go(context, root, session.Goal("preview"), roi_object)
+            return self._go(context, root, session.Goal(GoalKind.PREVIEW), roi_object)
         except (HaarvolError, OSError, ValueError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -198,14 +148,14 @@ class HAARVOL_OT_refine_one(_Streaming, bpy.types.Operator):
     bl_idname = "haarvol.refine_one"
     bl_label = "Refine One Level"
 
-    def execute(self, context):
+    def execute(self, context: Any) -> set[str]:
         root = _root_or_report(self, context)
         if root is None:
             return {"CANCELLED"}
         if int(props.get(root, "level", -1)) == 0:
             self.report({"INFO"}, "already at full resolution")
             return {"FINISHED"}
-        return self._go(context, root, session.Goal("one"))
+        return self._go(context, root, session.Goal(GoalKind.ONE))
 
 
 class HAARVOL_OT_refine_to_target(_Streaming, bpy.types.Operator):
@@ -214,18 +164,18 @@ class HAARVOL_OT_refine_to_target(_Streaming, bpy.types.Operator):
     bl_idname = "haarvol.refine_to_target"
     bl_label = "Refine to Target"
 
-    def execute(self, context):
+    def execute(self, context: Any) -> set[str]:
         root = _root_or_report(self, context)
         if root is None:
             return {"CANCELLED"}
         settings = context.scene.haarvol
+        automatic = settings.level_mode == props.LevelMode.AUTO
+        props.put(root, "auto", automatic)
         try:
-            if settings.level_mode == "AUTO":
-                props.put(root, "auto", True)
-                goal = session.Goal("auto", view=view_params(context, settings.use_camera))
+            if automatic:
+                goal = session.Goal(GoalKind.AUTO, view=view_params(context, settings.use_camera))
             else:
-                props.put(root, "auto", False)
-                goal = session.Goal("level", int(settings.target_level))
+                goal = session.Goal(GoalKind.LEVEL, int(settings.target_level))
         except (HaarvolError, ValueError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -238,7 +188,7 @@ class HAARVOL_OT_cancel(bpy.types.Operator):
     bl_idname = "haarvol.cancel"
     bl_label = "Cancel"
 
-    def execute(self, context):
+    def execute(self, context: Any) -> set[str]:
         count = session.cancel_all()
         self.report({"INFO"}, f"cancelled {count} stream(s)" if count else "nothing was streaming")
         return {"FINISHED"}
@@ -250,8 +200,8 @@ class HAARVOL_OT_inspect(bpy.types.Operator):
     bl_idname = "haarvol.inspect"
     bl_label = "Inspect Source"
 
-    def execute(self, context):
-        info = inspect_cached(context.scene.haarvol.source, refresh=True)
+    def execute(self, context: Any) -> set[str]:
+        info = STATE.inspect(context.scene.haarvol.source, refresh=True)
         if isinstance(info, str):
             self.report({"ERROR"}, info)
             return {"CANCELLED"}
@@ -259,56 +209,22 @@ class HAARVOL_OT_inspect(bpy.types.Operator):
 
 
 class HAARVOL_OT_show_facing(bpy.types.Operator):
-    """Show the plane stack that faces the scene camera (or the active view)"""
+    """Turn the HaarVol volumes to the scene camera (or the active view): plane stacks show the stack facing it"""
 
     bl_idname = "haarvol.show_facing"
     bl_label = "Face the Camera"
 
-    use_camera: BoolProperty(name="Scene camera", default=True)
+    use_camera: BoolProperty(name="Scene camera", default=True)  # type: ignore[valid-type]
 
-    def execute(self, context):
+    def execute(self, context: Any) -> set[str]:
         try:
             view = view_params(context, self.use_camera)
         except HaarvolError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
-        for root in [o for o in context.scene.objects if props.is_root(o)]:
-            planes.set_facing(root, view.forward)
+        for root in props.roots(context.scene):
+            face(root, view.forward)
         return {"FINISHED"}
-
-
-def cache_files_in_use() -> set[str]:
-    used = set()
-    for obj in bpy.data.objects:
-        if props.is_root(obj):
-            used |= volume.files_in_use(obj) | planes.files_in_use(obj)
-            store = props.get(obj, "store")
-            if store and "://" not in store:
-                used.add(os.path.abspath(store))
-    return used
-
-
-def clear_cache(folder: str, keep_in_use: bool = True) -> tuple[int, int]:
-    """Delete level files and encoded stores under ``folder`` (those the open scene uses
-    stay, unless ``keep_in_use`` is False); returns (files, bytes) removed."""
-    used = cache_files_in_use() if keep_in_use else set()
-    removed = size = 0
-    for sub in ("levels", "stores"):
-        base = os.path.join(folder, sub)
-        if not os.path.isdir(base):
-            continue
-        for name in sorted(os.listdir(base)):
-            path = os.path.abspath(os.path.join(base, name))
-            if path in used:
-                continue
-            if os.path.isdir(path):
-                size += sum(os.path.getsize(os.path.join(d, f)) for d, _, fs in os.walk(path) for f in fs)
-                shutil.rmtree(path, ignore_errors=True)
-            else:
-                size += os.path.getsize(path)
-                os.remove(path)
-            removed += 1
-    return removed, size
 
 
 class HAARVOL_OT_clear_cache(bpy.types.Operator):
@@ -317,19 +233,14 @@ class HAARVOL_OT_clear_cache(bpy.types.Operator):
     bl_idname = "haarvol.clear_cache"
     bl_label = "Clear Cache"
 
-    keep_in_use: BoolProperty(name="Keep files in use", default=True)
+    keep_in_use: BoolProperty(name="Keep files in use", default=True)  # type: ignore[valid-type]
 
-    def execute(self, context):
+    def execute(self, context: Any) -> set[str]:
         if session.running():
             self.report({"ERROR"}, "cancel the streaming first")
             return {"CANCELLED"}
-        folders = {props.cache_root(context)} | {props.get(o, "cache") for o in bpy.data.objects
-                                                  if props.is_root(o) and props.get(o, "cache")}
-        removed = size = 0
         try:
-            for folder in folders:
-                r, s = clear_cache(folder, self.keep_in_use)
-                removed, size = removed + r, size + s
+            removed, size = cache.clear(cache.folders(context), self.keep_in_use)
         except OSError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
@@ -346,7 +257,7 @@ class HAARVOL_OT_watch(bpy.types.Operator):
 
     _timer = None
 
-    def invoke(self, context, event):
+    def invoke(self, context: Any, event: Any) -> set[str]:
         self._watched = [s.root_name for s in session.running()]
         if not self._watched:
             return {"CANCELLED"}
@@ -354,63 +265,28 @@ class HAARVOL_OT_watch(bpy.types.Operator):
         context.window_manager.modal_handler_add(self)
         return {"RUNNING_MODAL"}
 
-    def _finish(self, context):
+    def _finish(self, context: Any) -> None:
         if self._timer is not None:
             context.window_manager.event_timer_remove(self._timer)
             self._timer = None
 
-    def modal(self, context, event):
+    def modal(self, context: Any, event: Any) -> set[str]:
         if event.type == "ESC" and event.value == "PRESS":
             count = session.cancel_all()
             self.report({"WARNING"}, f"HaarVol: cancelled {count} stream(s)")
             self._finish(context)
             return {"CANCELLED"}
         if event.type == "TIMER":
-            runs = [session.get(name) for name in self._watched]
-            if not any(r is not None and r.running for r in runs):
+            runs = [r for r in (session.get(name) for name in self._watched) if r is not None]
+            if not any(r.running for r in runs):
                 for r in runs:
-                    if r is not None and r.state == "failed":
+                    if r.state is session.SessionState.FAILED:
                         self.report({"ERROR"}, f"HaarVol: {r.error}")
-                    elif r is not None and r.warning:
+                    elif r.warning:
                         self.report({"WARNING"}, f"HaarVol: {r.warning}")
                 self._finish(context)
                 return {"FINISHED"}
         return {"PASS_THROUGH"}
-
-
-# --- automatic mode: follow the view --------------------------------------------------
-
-
-def auto_refine(context, root, view, *, use_timer: bool = True):
-    """Start refining ``root`` if ``view`` resolves a finer level than the one shown
-    (never coarsening, within the budget); returns the session or None."""
-    current = session.get(root.name)
-    if current is not None and current.running:
-        return None
-    if props.get(root, "levels") is None or int(props.get(root, "level", -1)) < 0:
-        return None
-    if view_level(root, view) >= int(props.get(root, "level")):
-        return None
-    return session.start(root, session.Goal("auto", view=view), budget=_budget(context), use_timer=use_timer)
-
-
-def watch_views() -> float:
-    """A persistent timer (UI only): plane stacks face the active view, and roots in
-    automatic mode refine when the view comes closer."""
-    context = bpy.context
-    try:
-        scene = context.scene
-        roots = [o for o in scene.objects if props.is_root(o)] if scene is not None else []
-        if roots:
-            view = view_params(context, False)
-            for root in roots:
-                if props.get(root, "target") == planes.KIND:
-                    planes.set_facing(root, view.forward)
-                if props.get(root, "auto"):
-                    auto_refine(context, root, view)
-    except (HaarvolError, ValueError, AttributeError, ReferenceError):
-        pass
-    return 0.25
 
 
 CLASSES = (HAARVOL_OT_load_preview, HAARVOL_OT_refine_one, HAARVOL_OT_refine_to_target, HAARVOL_OT_cancel,
@@ -420,12 +296,8 @@ CLASSES = (HAARVOL_OT_load_preview, HAARVOL_OT_refine_one, HAARVOL_OT_refine_to_
 def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
-    if not bpy.app.timers.is_registered(watch_views):
-        bpy.app.timers.register(watch_views, first_interval=1.0, persistent=True)
 
 
 def unregister() -> None:
-    if bpy.app.timers.is_registered(watch_views):
-        bpy.app.timers.unregister(watch_views)
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import bpy
+
 from haarvol.scene.limits import BLENDER_MEMORY_LIMIT
 from haarvol.scene.sources import SourceInfo
 
-from . import operators, props, session
-from .targets import ramp_node
+from . import props, session
+from .state import NOT_INSPECTED, STATE
+from .targets.registry import REGISTRY
+from .targets.shading import ramp_node
 
 
-def _progress(layout, run) -> None:
+def _progress(layout: Any, run: session.Session) -> None:
     text = run.status()
     if hasattr(layout, "progress"):
         layout.progress(factor=float(run.progress), type="BAR", text=text)
@@ -25,16 +30,16 @@ class HAARVOL_PT_main(bpy.types.Panel):
     bl_region_type = "UI"
     bl_category = "HaarVol"
 
-    def draw(self, context):
+    def draw(self, context: Any) -> None:
         layout = self.layout
         settings = context.scene.haarvol
         layout.prop(settings, "source")
-        info = operators.inspect_cached(settings.source, compute=False)
+        info = STATE.inspect(settings.source, compute=False)
         box = layout.box()
         if info is None:
             box.label(text="Choose a store, a URL or a volume file", icon="INFO")
         elif isinstance(info, str):
-            box.label(text=info, icon="INFO" if info.startswith("not inspected") else "ERROR")
+            box.label(text=info, icon="INFO" if info == NOT_INSPECTED else "ERROR")
         else:
             assert isinstance(info, SourceInfo)
             for i, line in enumerate(info.lines()):
@@ -43,16 +48,14 @@ class HAARVOL_PT_main(bpy.types.Panel):
 
         col = layout.column(align=True)
         col.prop(settings, "target")
-        if settings.target == "PLANES":
-            col.prop(settings, "stacks")
-            if settings.stacks == "ONE":
-                col.prop(settings, "axis", expand=True)
-            col.prop(settings, "planes")
+        target = REGISTRY.find(settings.target)
+        if target is not None:
+            target.draw_settings(col, settings)
         col.prop(settings, "size")
 
         col = layout.column(align=True)
         col.prop(settings, "level_mode")
-        if settings.level_mode == "TARGET":
+        if settings.level_mode == props.LevelMode.TARGET:
             col.prop(settings, "target_level")
         else:
             col.prop(settings, "use_camera")
@@ -78,21 +81,24 @@ class HAARVOL_PT_main(bpy.types.Panel):
             box = layout.box()
             level = int(props.get(root, "level", -1))
             levels = props.get(root, "levels")
-            box.label(text=f"{root.name}: level {level if level >= 0 else '-'} of {levels if levels is not None else '?'}"
+            shown = level if level >= 0 else "-"
+            box.label(text=f"{root.name}: level {shown} of {levels if levels is not None else '?'}"
                            f" ({props.get(root, 'target', '')})")
             run = session.get(root.name)
             if run is not None:
                 _progress(box, run)
                 if run.warning:
                     box.label(text=run.warning, icon="INFO")
-            if root.get("haarvol_error"):
-                box.label(text=str(root["haarvol_error"]), icon="ERROR")
-            if props.get(root, "target") == "PLANES":
-                box.operator("haarvol.show_facing")
+            error = props.get(root, "error")
+            if error:
+                box.label(text=str(error), icon="ERROR")
+            root_target = props.find_target(root)
+            if root_target is not None:
+                root_target.draw_root(box, root)
         layout.operator("haarvol.clear_cache", icon="TRASH")
 
 
-def draw_status(self, context) -> None:
+def draw_status(self: Any, context: Any) -> None:
     """Appended to the status bar: the progress of every stream running."""
     for run in session.running():
         row = self.layout.row()

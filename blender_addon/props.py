@@ -1,12 +1,23 @@
 """Settings (the panel's, per scene), add-on preferences, and the state a loaded volume
-keeps in its root object's custom properties (saved with the .blend)."""
+keeps in its root object's custom properties (saved with the .blend).
 
-import os
-import tempfile
+The Target list comes from the target registry, and each registered target's own
+settings (:attr:`.targets.base.Target.properties`) are added to the panel's settings
+while it is registered.
+"""
+
+import enum
+from typing import Any
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
+
+from haarvol.errors import InvalidInputError
 from haarvol.scene.limits import MAX_GRID_AXIS, default_memory_budget
+
+from .state import STATE
+from .targets.base import Target, TargetKind
+from .targets.registry import REGISTRY
 
 MIB = 1 << 20
 ADDON_ID = __package__  # "blender_addon" from a checkout, "bl_ext.<repo>.haarvol" installed
@@ -22,35 +33,41 @@ KEYS = {
     "roi": "haarvol_roi",              # (z0, z1, y0, y1, x0, x1) full-resolution voxels
     "preset": "haarvol_preset",        # MRI, CT or CUSTOM
     "window": "haarvol_window",        # (low, high) data values the ramp spans
-    "target": "haarvol_target",        # VOLUME or PLANES
-    "stacks": "haarvol_stacks",        # THREE or ONE
-    "axis": "haarvol_axis",            # Z, Y or X (ONE)
-    "planes": "haarvol_planes",        # planes per stack, 0 = one per slice
+    "target": "haarvol_target",        # the target's kind (VOLUME, PLANES, or a registered one)
     "cache": "haarvol_cache",          # the cache folder the level files went to
     "max_axis": "haarvol_max_grid_axis",
     "dtype": "haarvol_dtype",
     "centre": "haarvol_centre",        # frame point (x, y, z) at the root's origin: the volume's centre
     "auto": "haarvol_auto",            # refined in automatic mode: the view decides the level
+    "size": "haarvol_size",            # longest side in the scene asked for on Load Preview
+    "error": "haarvol_error",          # the last stream's error (the panel shows it)
 }
+SETTING = "haarvol_{}"                 # a target's own setting NAME on the root
 
-TARGETS = [("VOLUME", "Volume object", "An OpenVDB volume object with a Principled Volume material"),
-           ("PLANES", "Plane stack", "Axis-aligned planes textured with the slices (the thesis' 2-D texture stacks)")]
-STACKS = [("THREE", "Three stacks", "One stack per axis; the one facing the view is shown"),
-          ("ONE", "One axis", "A single stack along one axis")]
-AXES = [("Z", "Z", "Planes across z (axial for most scans)"), ("Y", "Y", "Planes across y"), ("X", "X", "Planes across x")]
+
+class LevelMode(enum.StrEnum):
+    TARGET = "TARGET"
+    AUTO = "AUTO"
+
+
 PRESETS = [("MRI", "MRI", "Window from the data; background clear, tissue warm"),
            ("CT", "CT", "Hounsfield window -1000..2000: air clear, bone white"),
            ("CUSTOM", "Custom ramp", "Edit the colour ramp below (colour, and opacity per voxel in alpha)")]
-LEVEL_MODES = [("TARGET", "Target level", "Refine to the level set here"),
-               ("AUTO", "Automatic", "The level the view resolves: the active 3D view, or the scene camera "
-                                     "for final renders; within the region and the memory budget")]
+LEVEL_MODES = [(LevelMode.TARGET.value, "Target level", "Refine to the level set here"),
+               (LevelMode.AUTO.value, "Automatic", "The level the view resolves: the active 3D view, or the scene "
+                                                   "camera for final renders; within the region and the memory budget")]
 
 
-def is_root(obj) -> bool:
+def is_root(obj: Any) -> bool:
     return obj is not None and ROOT in obj.keys()
 
 
-def root_of(obj):
+def roots(scene: Any) -> list[Any]:
+    """The roots in ``scene`` (none without a scene)."""
+    return [o for o in scene.objects if is_root(o)] if scene is not None else []
+
+
+def root_of(obj: Any) -> Any:
     """The root a (child) object belongs to, or None."""
     while obj is not None:
         if is_root(obj):
@@ -59,19 +76,16 @@ def root_of(obj):
     return None
 
 
-def active_root(context):
+def active_root(context: Any) -> Any:
+    """The root of the active object, else the scene's last root, else None."""
     root = root_of(getattr(context, "active_object", None))
     if root is not None:
         return root
-    scene = getattr(context, "scene", None)
-    if scene is not None:
-        roots = [o for o in scene.objects if is_root(o)]
-        if roots:
-            return roots[-1]
-    return None
+    found = roots(getattr(context, "scene", None))
+    return found[-1] if found else None
 
 
-def get(root, key, default=None):
+def get(root: Any, key: str, default: Any = None) -> Any:
     value = root.get(KEYS[key], default)
     if hasattr(value, "to_list"):
         return value.to_list()
@@ -80,74 +94,106 @@ def get(root, key, default=None):
     return value
 
 
-def put(root, key, value) -> None:
+def put(root: Any, key: str, value: Any) -> None:
     root[KEYS[key]] = value
 
 
-def addon_prefs(context=None):
+def drop(root: Any, key: str) -> None:
+    if KEYS[key] in root.keys():
+        del root[KEYS[key]]
+
+
+def setting(root: Any, name: str, default: Any = None) -> Any:
+    """A target's own setting ``name`` as Load Preview stored it on the root."""
+    return root.get(SETTING.format(name), default)
+
+
+def put_settings(root: Any, target: Target, settings: Any) -> None:
+    """Store the target's settings from the panel on the root (and which target it is)."""
+    put(root, "target", target.kind)
+    for name in target.properties:
+        root[SETTING.format(name)] = getattr(settings, name)
+
+
+def target_of(root: Any) -> Target:
+    """The target showing ``root`` (roots from before targets had a name show a volume)."""
+    return REGISTRY.get(str(get(root, "target", TargetKind.VOLUME)))
+
+
+def find_target(root: Any) -> Target | None:
+    """The target showing ``root``, or None when its kind is not registered."""
+    return REGISTRY.find(str(get(root, "target", TargetKind.VOLUME)))
+
+
+def addon_prefs(context: Any = None) -> Any:
     context = context or bpy.context
     addon = context.preferences.addons.get(ADDON_ID)
     return getattr(addon, "preferences", None)
 
 
-def cache_root(context=None) -> str:
-    """The cache folder: the preferences' choice, else beside the saved .blend, else the
-    temporary folder (an unsaved scene)."""
-    prefs = addon_prefs(context)
-    chosen = getattr(prefs, "cache_dir", "") if prefs is not None else ""
-    if chosen:
-        return bpy.path.abspath(chosen)
-    if bpy.data.filepath:
-        stem = os.path.splitext(os.path.basename(bpy.data.filepath))[0]
-        return os.path.join(os.path.dirname(bpy.data.filepath), f"{stem}_haarvol_cache")
-    return os.path.join(tempfile.gettempdir(), "haarvol_cache")
+def target_items(self: Any, context: Any) -> list[tuple[str, str, str, int]]:
+    """The Target list: the registered targets."""
+    return REGISTRY.enum_items()
 
 
-def _on_source(self, context) -> None:
-    from . import operators
-
-    operators.inspect_cached(self.source, refresh=True)
+def _on_source(self: Any, context: Any) -> None:
+    STATE.inspect(self.source, refresh=True)
 
 
 class HAARVOL_AddonPreferences(bpy.types.AddonPreferences):
     bl_idname = ADDON_ID
 
-    cache_dir: StringProperty(
+    cache_dir: StringProperty(  # type: ignore[valid-type]
         name="Cache folder", subtype="DIR_PATH", default="",
         description="Where level files and encoded stores go; empty: beside the .blend "
                     "(NAME_haarvol_cache), or the temporary folder while the scene is unsaved")
 
-    def draw(self, context):
+    def draw(self, context: Any) -> None:
         self.layout.prop(self, "cache_dir")
 
 
 class HAARVOL_Settings(bpy.types.PropertyGroup):
-    source: StringProperty(
+    source: StringProperty(  # type: ignore[valid-type]
         name="Source", subtype="FILE_PATH", default="", update=_on_source,
         description="A haarvol store (folder or URL) or any volume file haarvol reads (.vols, .nii, DICOM, "
                     "TIFF, .npy...), encoded once into the cache")
-    target: EnumProperty(name="Target", items=TARGETS, default="VOLUME")
-    stacks: EnumProperty(name="Stacks", items=STACKS, default="THREE")
-    axis: EnumProperty(name="Axis", items=AXES, default="Z")
-    planes: IntProperty(name="Planes", default=0, min=0, soft_max=1024,
-                        description="Planes per stack; 0: one per slice of the level (at most 512)")
-    level_mode: EnumProperty(name="Level", items=LEVEL_MODES, default="TARGET")
-    target_level: IntProperty(name="Target level", default=0, min=0, max=31,
-                              description="The level Refine to Target stops at (0: full resolution)")
-    use_camera: BoolProperty(name="Scene camera", default=False,
-                             description="Automatic mode: the scene camera and render resolution (final renders) "
-                                         "instead of the active 3D view")
-    roi_object: PointerProperty(name="Region", type=bpy.types.Object,
-                                description="Load only the part inside this object's bounding box")
-    memory_budget_mib: IntProperty(
+    target: EnumProperty(name="Target", items=target_items, default=0)  # type: ignore[valid-type]
+    level_mode: EnumProperty(name="Level", items=LEVEL_MODES, default=LevelMode.TARGET.value)  # type: ignore[valid-type]
+    target_level: IntProperty(  # type: ignore[valid-type]
+        name="Target level", default=0, min=0, max=31,
+        description="The level Refine to Target stops at (0: full resolution)")
+    use_camera: BoolProperty(  # type: ignore[valid-type]
+        name="Scene camera", default=False,
+        description="Automatic mode: the scene camera and render resolution (final renders) "
+                    "instead of the active 3D view")
+    roi_object: PointerProperty(  # type: ignore[valid-type]
+        name="Region", type=bpy.types.Object, description="Load only the part inside this object's bounding box")
+    memory_budget_mib: IntProperty(  # type: ignore[valid-type]
         name="Memory budget (MiB)", default=max(16, default_memory_budget() // MIB), min=16,
         description="Largest level loaded into the scene: float32 voxels of the grids, or the plane textures. "
                     "The default (an eighth of the RAM, at most 4 GiB) stays inside Blender's limits")
-    preset: EnumProperty(name="Transfer function", items=PRESETS, default="MRI")
-    size: FloatProperty(name="Size", default=2.0, min=0.0, unit="LENGTH",
-                        description="Longest side of the volume in the scene; 0: the spacing's units")
-    max_grid_axis: IntProperty(name="Max grid axis", default=MAX_GRID_AXIS, min=8, max=1 << 16,
-                               description="Longer level axes are split into bricks that line up exactly")
+    preset: EnumProperty(name="Transfer function", items=PRESETS, default="MRI")  # type: ignore[valid-type]
+    size: FloatProperty(  # type: ignore[valid-type]
+        name="Size", default=2.0, min=0.0, unit="LENGTH",
+        description="Longest side of the volume in the scene; 0: the spacing's units")
+    max_grid_axis: IntProperty(  # type: ignore[valid-type]
+        name="Max grid axis", default=MAX_GRID_AXIS, min=8, max=1 << 16,
+        description="Longer level axes are split into bricks that line up exactly")
+
+
+def _target_settings(targets: list[Target] | None = None) -> None:
+    """Make the settings hold exactly the settings of ``targets`` (the registered ones)."""
+    own = set(HAARVOL_Settings.__annotations__) | {"rna_type", "name"}
+    targets = REGISTRY.targets() if targets is None else targets
+    wanted = {name: prop for target in targets for name, prop in target.properties.items()}
+    clash = sorted(own & set(wanted))
+    if clash:
+        raise InvalidInputError(f"target settings {clash}: the panel has settings of these names already")
+    present = set(HAARVOL_Settings.bl_rna.properties.keys()) - own
+    for name in sorted(present - set(wanted)):
+        delattr(HAARVOL_Settings, name)
+    for name in sorted(set(wanted) - present):
+        setattr(HAARVOL_Settings, name, wanted[name])
 
 
 CLASSES = (HAARVOL_AddonPreferences, HAARVOL_Settings)
@@ -156,10 +202,14 @@ CLASSES = (HAARVOL_AddonPreferences, HAARVOL_Settings)
 def register() -> None:
     for cls in CLASSES:
         bpy.utils.register_class(cls)
+    _target_settings()
+    REGISTRY.add_listener(_target_settings)
     bpy.types.Scene.haarvol = PointerProperty(type=HAARVOL_Settings)
 
 
 def unregister() -> None:
     del bpy.types.Scene.haarvol
+    REGISTRY.remove_listener(_target_settings)
+    _target_settings([])
     for cls in reversed(CLASSES):
         bpy.utils.unregister_class(cls)

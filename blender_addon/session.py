@@ -3,8 +3,9 @@
 A :class:`Session` takes one root object from where it is to a goal level: it encodes a
 volume file into the cache first when needed, opens the store, asks for the region at
 the goal level (:meth:`haarvol.stream.refine.HaarStore.request`) and refines coarse to fine
-with ``Refinement.step()``; each level finer than the one shown becomes a list of
-units from the target (file writes, texture packing, then one commit). :meth:`tick`
+with ``Refinement.step()``; each level finer than the one shown becomes the units of
+its target's :class:`.targets.base.LevelPlan` (file writes, texture packing, then the
+commit). :meth:`tick`
 does units until a time slice (~50 ms) is used up, so the viewport stays interactive.
 
 In the UI a ``bpy.app.timers`` callback, :func:`timer_tick`, ticks every running
@@ -14,7 +15,7 @@ stops after the unit under way; the scene keeps the last level committed. An err
 ends the session with a message (shown in the panel and status bar, and reported by
 the operator watching the session) and leaves the scene at the last level committed.
 
-A level's scene update (its "load" units) always runs to its end within one tick, so
+A level's scene update (its ``LOAD`` units) always runs to its end within one tick, so
 nothing from outside (a cancel, the deletion of the object, opening another .blend:
 all run between timer calls) ever meets half a level. Deleting the object ends its
 session quietly; loading a file ends every session (:func:`clear`, from ``load_pre``).
@@ -23,36 +24,43 @@ The timer unregisters itself once no session runs.
 
 from __future__ import annotations
 
+import enum
 import math
 import threading
 import time
 import traceback
 from dataclasses import dataclass, field
+from typing import Any
 
 import bpy
-import haarvol
 import numpy as np
+from mathutils import Vector
+
 from haarvol.errors import HaarvolError
-from haarvol.scene.frames import fit_scale, level_box_xyz, volume_box_xyz
-from haarvol.scene.limits import planes_bytes
+from haarvol.scene.frames import fit_scale, volume_box_xyz
+from haarvol.scene.levels import GoalKind, budget_level, goal_level, region_shapes
 from haarvol.scene.sources import ensure_store, is_store
-from haarvol.scene.views import automatic_level, level_for_memory, level_for_view, roi_from_points_xyz
+from haarvol.scene.views import ViewParams, roi_from_points_xyz
 
 from . import props
-from .targets import frame_to_world, planes, volume
+from .state import STATE
+from .targets.objects import frame_to_world
+from .units import Unit, UnitKind
+from .views import view_level
 
 SLICE_SECONDS = 0.05
-TARGETS = {volume.KIND: volume, planes.KIND: planes}
-
-_sessions: dict[str, "Session"] = {}
-_stores: dict[str, object] = {}
 
 
-def open_store(url: str):
-    store = _stores.get(url)
-    if store is None:
-        store = _stores[url] = haarvol.open(url)
-    return store
+class SessionState(enum.StrEnum):
+    STARTING = "starting"
+    ENCODING = "encoding"        # a volume file into the cache, in a worker thread
+    REFINING = "refining"
+    DONE = "done"
+    CANCELLED = "cancelled"
+    FAILED = "failed"
+
+
+RUNNING = frozenset({SessionState.STARTING, SessionState.ENCODING, SessionState.REFINING})
 
 
 @dataclass
@@ -60,17 +68,23 @@ class LevelTiming:
     level: int
     fetch: float = 0.0           # step()s that read chunks
     reconstruct: float = 0.0     # step()s that ran an inverse cycle
-    export: float = 0.0          # .vdb writes / texture packing
-    load: float = 0.0            # the commit into Blender
+    export: float = 0.0          # the plan's prepare units (.vdb writes, texture packing)
+    load: float = 0.0            # its commit units (the scene update)
     bytes_fetched: int = 0
     committed_at: float = 0.0    # seconds since the session started
 
 
 @dataclass
 class Goal:
-    kind: str                    # "preview", "one" (one level finer), "level", "auto"
+    """Where a session goes: ``kind`` (a :class:`haarvol.scene.levels.GoalKind` or its
+    name), the level for ``LEVEL``, the view for ``AUTO``."""
+
+    kind: GoalKind
     level: int | None = None
-    view: object = None          # haarvol.scene.views.ViewParams for "auto"
+    view: ViewParams | None = None
+
+    def __post_init__(self) -> None:
+        self.kind = GoalKind(self.kind)      # scripts name it: Goal("level", 0)
 
 
 @dataclass
@@ -79,7 +93,7 @@ class Session:
     goal: Goal
     budget: int                          # bytes
     roi_object: str | None = None        # take the region from this object when opening
-    state: str = "starting"              # encoding, refining, done, cancelled, failed
+    state: SessionState = SessionState.STARTING
     error: str = ""
     warning: str = ""
     progress: float = 0.0
@@ -87,17 +101,17 @@ class Session:
     level_goal: int | None = None
     bytes_fetched: int = 0
     started: float = field(default_factory=time.perf_counter)
-    slices: list = field(default_factory=list)       # seconds of each tick
-    timings: dict = field(default_factory=dict)      # level -> LevelTiming
-    first_commit: float | None = None                # seconds from start to the first level in the scene
+    slices: list[float] = field(default_factory=list)             # seconds of each tick
+    timings: dict[int, LevelTiming] = field(default_factory=dict)
+    first_commit: float | None = None                             # seconds from start to the first level in the scene
     _encode_thread: threading.Thread | None = None
-    _encode_result: list = field(default_factory=list)
-    _store: object = None
-    _refinement: object = None
-    _results: object = None
-    _seen: object = None
-    _units: list = field(default_factory=list)
-    _unit_level: int | None = None
+    _encode_result: list[Any] = field(default_factory=list)
+    _store: Any = None
+    _refinement: Any = None
+    _results: Any = None
+    _seen: Any = None
+    _units: list[Unit] = field(default_factory=list)
+    _unit_level: int = -1
     _committing: bool = False
     _threads: bool = True
 
@@ -105,18 +119,18 @@ class Session:
 
     @property
     def running(self) -> bool:
-        return self.state in ("starting", "encoding", "refining")
+        return self.state in RUNNING
 
     @property
-    def root(self):
+    def root(self) -> Any:
         return bpy.data.objects.get(self.root_name)
 
     def status(self) -> str:
-        if self.state == "failed":
+        if self.state is SessionState.FAILED:
             return f"failed: {self.error}"
-        if self.state == "cancelled":
+        if self.state is SessionState.CANCELLED:
             return f"cancelled at level {self.level_shown}"
-        if self.state == "encoding":
+        if self.state is SessionState.ENCODING:
             return f"encoding into the cache: {self.progress * 100:.0f}%"
         goal = "" if self.level_goal is None else f" -> {self.level_goal}"
         return (f"level {self.level_shown if self.level_shown >= 0 else '-'}{goal}, {self.progress * 100:.0f}%, "
@@ -127,7 +141,7 @@ class Session:
         the scene shows the last level committed, whole)."""
         if not self.running:
             return
-        self.state = "cancelled"
+        self.state = SessionState.CANCELLED
         self._drop()
 
     def _drop(self) -> None:
@@ -135,12 +149,12 @@ class Session:
         self._units = []
 
     def _fail(self, exc: BaseException) -> None:
-        self.state = "failed"
+        self.state = SessionState.FAILED
         self.error = str(exc) if isinstance(exc, (HaarvolError, OSError)) else f"{type(exc).__name__}: {exc}"
         traceback.print_exception(type(exc), exc, exc.__traceback__)
         root = self.root
         if root is not None:
-            root["haarvol_error"] = self.error
+            props.put(root, "error", self.error)
         self._drop()
 
     # -- driving -------------------------------------------------------------------
@@ -165,14 +179,14 @@ class Session:
         """One unit of work; False when waiting on a worker thread (end the slice)."""
         root = self.root
         if root is None:  # deleted while streaming: nothing to show it in, no error
-            self.state = "cancelled"
+            self.state = SessionState.CANCELLED
             self.warning = f"the object {self.root_name!r} was deleted: streaming stopped"
             self._drop()
-            _sessions.pop(self.root_name, None)
+            STATE.sessions.pop(self.root_name, None)
             return False
-        if self.state == "starting":
+        if self.state is SessionState.STARTING:
             self._start_encode(root, self._threads)
-        elif self.state == "encoding":
+        elif self.state is SessionState.ENCODING:
             return self._poll_encode(root)
         elif self._units:
             return self._run_unit(root)
@@ -180,12 +194,12 @@ class Session:
             self._step(root)
         return True
 
-    def _start_encode(self, root, threads: bool) -> None:
+    def _start_encode(self, root: Any, threads: bool) -> None:
         source = str(props.get(root, "store") or root[props.ROOT])
         if is_store(source):
             self._open(root, source)
             return
-        self.state = "encoding"
+        self.state = SessionState.ENCODING
         cache = props.get(root, "cache")
 
         def progress(done: int, total: int) -> None:
@@ -203,7 +217,7 @@ class Session:
         else:
             work()
 
-    def _poll_encode(self, root) -> bool:
+    def _poll_encode(self, root: Any) -> bool:
         if not self._encode_result:
             if self._encode_thread is not None:
                 self._encode_thread.join(0.02)
@@ -215,10 +229,10 @@ class Session:
         self._open(root, result)
         return True
 
-    def _open(self, root, url: str) -> None:
-        store = open_store(url)
+    def _open(self, root: Any, url: str) -> None:
+        store = STATE.store(url)
         self._store = store
-        self.state = "refining"
+        self.state = SessionState.REFINING
         fresh = props.get(root, "levels") is None
         props.put(root, "store", url)
         props.put(root, "levels", int(store.levels))
@@ -228,7 +242,7 @@ class Session:
         if fresh:
             low, high = volume_box_xyz(store.shape, store.spacing)
             props.put(root, "centre", [float(v) for v in (low + high) / 2.0])
-            scale = fit_scale(store.shape, store.spacing, float(root.get("haarvol_size", 0.0)))
+            scale = fit_scale(store.shape, store.spacing, float(props.get(root, "size", 0.0)))
             root.scale = (scale, scale, scale)
             bpy.context.view_layer.update()
         if self.roi_object:
@@ -236,9 +250,9 @@ class Session:
             if obj is None:
                 raise HaarvolError(f"the region object {self.roi_object!r} does not exist")
             to_frame = np.linalg.inv(np.array(frame_to_world(root)))
-            corners = np.array([(to_frame @ np.array([*(obj.matrix_world @ _vec(c)), 1.0]))[:3]
+            corners = np.array([(to_frame @ np.array([*(obj.matrix_world @ Vector(c)), 1.0]))[:3]
                                 for c in obj.bound_box])
-            roi = roi_from_points_xyz(corners, store.shape, store.spacing)
+            roi = roi_from_points_xyz(corners.tolist(), store.shape, store.spacing)
             flat = [v for pair in roi for v in pair]
             if flat != props.get(root, "roi"):
                 props.put(root, "roi", flat)
@@ -254,48 +268,27 @@ class Session:
         self._refinement = store.refine(request)
         self._results = iter(self._refinement)
 
-    def _goal_level(self, root, store, lo, hi) -> int:
-        levels = store.levels
-        shapes = [store.level_shape(k)[:3] for k in range(levels + 1)]
-        target = props.get(root, "target", "VOLUME")
-        if target == planes.KIND:
-            axes = planes.stack_axes(root)
-            fits = [k for k in range(levels + 1)
-                    if planes_bytes([b - a for a, b in zip(*_level_box(lo, hi, k, shapes[k]))], axes) <= self.budget]
-            memory = fits[0] if fits else levels
-        else:
-            memory = level_for_memory(lo, hi, levels, shapes, self.budget)
-        shown = self.level_shown
-        if self.goal.kind == "preview":
-            wanted = levels
-        elif self.goal.kind == "one":
-            wanted = (shown if shown >= 0 else levels + 1) - 1
-        elif self.goal.kind == "auto":
-            low, high = level_box_xyz(_sub(hi, lo), store.spacing, 0, lo)
-            view_level = level_for_view(self.goal.view, np.array(frame_to_world(root)), store.spacing, levels,
-                                        low, high)
-            wanted = automatic_level(view_level, memory)
-        else:
-            wanted = int(self.goal.level if self.goal.level is not None else 0)
-        wanted = max(0, min(levels, wanted))
-        if wanted < memory:
-            mib = self.budget / (1 << 20)
-            self.warning = (f"level {wanted} of this region is over the memory budget "
-                            f"({mib:.0f} MiB): level {memory} instead" if mib >= 10 else
-                            f"level {wanted} of this region is over the memory budget "
-                            f"({mib:.2g} MiB): level {memory} instead")
-            wanted = memory
-        if shown >= 0 and wanted >= shown and self.goal.kind != "preview":
-            wanted = shown       # nothing finer needed: the session ends without work
-        return wanted
+    def _goal_level(self, root: Any, store: Any, lo: tuple[int, ...], hi: tuple[int, ...]) -> int:
+        """The level this session refines to (the root's region, level and view are set)."""
+        levels = int(store.levels)
+        target = props.target_of(root)
+        shapes = region_shapes(lo, hi, [store.level_shape(k)[:3] for k in range(levels + 1)])
+        memory = budget_level([target.level_bytes(root, shape) for shape in shapes], self.budget)
+        view = view_level(root, self.goal.view) if self.goal.kind is GoalKind.AUTO and self.goal.view else None
+        choice = goal_level(self.goal.kind, levels=levels, shown=self.level_shown, memory=memory,
+                            budget=self.budget, level=self.goal.level, view=view)
+        if choice.warning:
+            self.warning = choice.warning
+        return choice.level
 
-    def _step(self, root) -> None:
+    def _step(self, root: Any) -> None:
         refinement = self._refinement
         if refinement is None:
-            self.state = "done"
+            self.state = SessionState.DONE
             return
-        if self.level_goal is not None and 0 <= self.level_shown <= self.level_goal and self.goal.kind != "preview":
-            self.state = "done"
+        preview = self.goal.kind is GoalKind.PREVIEW
+        if self.level_goal is not None and 0 <= self.level_shown <= self.level_goal and not preview:
+            self.state = SessionState.DONE
             self._drop()
             return
         stats = refinement.store.reader.stats
@@ -317,66 +310,58 @@ class Session:
         if current is not None and current is not self._seen:
             self._seen = current
             result = next(self._results)      # hand the level over: the refinement forgets it
-            finer = self.level_shown < 0 or result.level < self.level_shown or self.goal.kind == "preview"
-            if finer and result.level >= self.level_goal:
+            finer = self.level_shown < 0 or result.level < self.level_shown or preview
+            if finer and self.level_goal is not None and result.level >= self.level_goal:
                 level_timing = self.timings.setdefault(result.level, LevelTiming(result.level))
                 level_timing.bytes_fetched = result.bytes_fetched
-                module = TARGETS[props.get(root, "target", "VOLUME")]
-                self._units, _ = module.plan(root, refinement.store, result, bpy.context)
+                plan = props.target_of(root).plan(root, refinement.store, result)
+                if not plan.commit:
+                    raise HaarvolError(f"target {props.get(root, 'target')}: its plan of level {result.level} "
+                                       "commits nothing to the scene")
+                self._units = ([Unit(fn, UnitKind.EXPORT) for fn in plan.prepare] +
+                               [Unit(fn, UnitKind.LOAD) for fn in plan.commit])
                 self._unit_level = result.level
         if report.done and not self._units:
-            self.state = "done"
+            self.state = SessionState.DONE
             self._drop()
 
-    def _run_unit(self, root) -> bool:
+    def _run_unit(self, root: Any) -> bool:
         unit = self._units[0]
         if not unit(self._threads):
             return False
         self._units.pop(0)
         timing = self.timings.setdefault(self._unit_level, LevelTiming(self._unit_level))
-        setattr(timing, unit.kind, getattr(timing, unit.kind) + unit.seconds)
-        if unit.kind == "load":
+        setattr(timing, unit.kind.value, getattr(timing, unit.kind.value) + unit.seconds)
+        if unit.kind is UnitKind.LOAD:
             self._committing = True
-        if unit.kind == "load" and not self._units:     # the level is in the scene
-            self._committing = False
-            timing.committed_at = time.perf_counter() - self.started
-            if self.first_commit is None:
-                self.first_commit = timing.committed_at
-            self.level_shown = self._unit_level
-            if "haarvol_error" in root.keys():
-                del root["haarvol_error"]
-            if self.level_shown <= self.level_goal:
-                self.state = "done"
-                self._drop()
+            if not self._units:     # the level is in the scene
+                self._committed(root, timing)
         return True
 
-
-def _vec(c):
-    from mathutils import Vector
-
-    return Vector(c)
-
-
-def _sub(hi, lo):
-    return tuple(b - a for a, b in zip(lo, hi))
-
-
-def _level_box(lo, hi, level, shape):
-    from haarvol.stream.lod import box_at_level
-
-    return box_at_level(lo, hi, level, shape)
+    def _committed(self, root: Any, timing: LevelTiming) -> None:
+        """The last commit unit of a level ran: the root shows that level now."""
+        self._committing = False
+        timing.committed_at = time.perf_counter() - self.started
+        if self.first_commit is None:
+            self.first_commit = timing.committed_at
+        self.level_shown = self._unit_level
+        props.put(root, "level", int(self._unit_level))
+        props.drop(root, "error")
+        if self.level_goal is not None and self.level_shown <= self.level_goal:
+            self.state = SessionState.DONE
+            self._drop()
 
 
-# --- the registry and the timer ---------------------------------------------------------
+# --- the sessions and the timer ---------------------------------------------------------
 
 
-def start(root, goal: Goal, *, budget: int, roi_object: str | None = None, use_timer: bool = True) -> Session:
+def start(root: Any, goal: Goal, *, budget: int, roi_object: str | None = None, use_timer: bool = True) -> Session:
     """A new session for ``root`` (cancelling one already running there)."""
-    old = _sessions.get(root.name)
+    old = get(root.name)
     if old is not None and old.running:
         old.cancel()
     session = Session(root.name, goal, int(budget), roi_object)
-    _sessions[root.name] = session
+    STATE.sessions[root.name] = session
     if use_timer and not bpy.app.timers.is_registered(timer_tick):
         bpy.app.timers.register(timer_tick, first_interval=0.0)
     return session
@@ -393,9 +378,8 @@ def timer_tick() -> float | None:
     """The ``bpy.app.timers`` callback: one slice of every running session; called
     again soon while any runs, unregistered (None) when all are done."""
     busy = False
-    for session in list(_sessions.values()):
-        if session.running:
-            busy = session.tick(SLICE_SECONDS) or busy
+    for session in running():
+        busy = session.tick(SLICE_SECONDS) or busy
     _redraw()
     if busy:
         return 0.0
@@ -422,25 +406,21 @@ def _redraw() -> None:
 
 
 def get(root_name: str) -> Session | None:
-    return _sessions.get(root_name)
+    session = STATE.sessions.get(root_name)
+    return session if isinstance(session, Session) else None
 
 
 def running() -> list[Session]:
-    return [s for s in _sessions.values() if s.running]
+    return [s for s in STATE.running() if isinstance(s, Session)]
 
 
 def cancel_all() -> int:
-    count = 0
-    for session in _sessions.values():
-        if session.running:
-            session.cancel()
-            count += 1
+    count = STATE.cancel_all()
     _stop_timer()
     return count
 
 
 def clear() -> None:
     """End every session and forget them (another file is opened, the add-on goes)."""
-    cancel_all()
-    _sessions.clear()
-    _stores.clear()
+    STATE.clear()
+    _stop_timer()

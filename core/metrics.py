@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 __all__ = ["ErrorStats", "ErrorSums", "LevelFigures", "error_stats", "level_error_sums", "expand"]
 
@@ -36,7 +38,7 @@ class LevelFigures:
     error: ErrorStats
 
 
-def expand(approx: np.ndarray, shape: tuple[int, ...], factors: tuple[int, ...]) -> np.ndarray:
+def expand(approx: NDArray[Any], shape: tuple[int, ...], factors: tuple[int, ...]) -> NDArray[Any]:
     """Upsample ``approx`` by repetition (``factors`` per axis) and crop to ``shape``."""
     out = approx
     for axis, factor in enumerate(factors):
@@ -62,7 +64,7 @@ class ErrorSums:
     high: float = -math.inf
     scale_exp: int = 0
 
-    def add(self, reference: np.ndarray, estimate: np.ndarray) -> None:
+    def add(self, reference: NDArray[Any], estimate: NDArray[Any]) -> None:
         """Add the voxels of ``reference`` and ``estimate`` (same shape) finite in both."""
         if reference.dtype.kind in "iu" and estimate.dtype.kind in "iu" and max(
                 reference.dtype.itemsize, estimate.dtype.itemsize) <= 2:
@@ -120,7 +122,7 @@ class ErrorSums:
         return ErrorStats(self.max_abs, rmse, psnr)
 
 
-def error_stats(reference: np.ndarray, estimate: np.ndarray, *, slab: int = 16) -> ErrorStats:
+def error_stats(reference: NDArray[Any], estimate: NDArray[Any], *, slab: int = 16) -> ErrorStats:
     """Error of ``estimate`` against ``reference`` (same shape), in float64 slabs."""
     if reference.shape != estimate.shape:
         raise ValueError(f"shapes differ: {reference.shape} vs {estimate.shape}")
@@ -130,7 +132,7 @@ def error_stats(reference: np.ndarray, estimate: np.ndarray, *, slab: int = 16) 
     return sums.stats()
 
 
-def level_error_sums(reference: np.ndarray, approx: np.ndarray, level: int) -> ErrorSums:
+def level_error_sums(reference: NDArray[Any], approx: NDArray[Any], level: int) -> ErrorSums:
     """:class:`ErrorSums` of a level-``level`` approximation against ``reference``
     (``(z, y, x[, c])``), expanding the approximation one slab at a time."""
     step = max(1 << level, 8)

@@ -23,55 +23,55 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from functools import partial
+from typing import Any
 
 import bpy
 import numpy as np
-from haarvol.scene.limits import MAX_PLANES, transparent_bounces
+from bpy.props import EnumProperty, IntProperty
+
+from haarvol.scene.limits import MAX_PLANES, planes_bytes, transparent_bounces
 from haarvol.scene.names import region_key
 from haarvol.scene.shading import plane_opacity_exponent
-from haarvol.scene.stacks import atlas_pages, atlas_pixels, facing_axis, stack_layout
+from haarvol.scene.stacks import AtlasPage, StackLayout, atlas_pages, atlas_pixels, facing_axis, stack_layout
 
 from .. import props
-from . import (
-    Unit,
-    attach,
-    children,
-    frame_to_world,
-    level_dir,
-    math_node,
-    new_material,
-    opacity_unit,
-    remove_object,
-    tf_group,
-    transfer_function,
-)
+from .base import LevelPlan, Target, TargetKind
+from .objects import attach, children, frame_to_world, level_dir, remove_object
+from .shading import math_node, new_material, opacity_unit, tf_group, transfer_function
 
-KIND = "PLANES"
+PART = "planes"
+AXIS_KEY = "haarvol_axis"      # on each stack's object: the axis its planes cross
 AXIS_NAMES = {0: "Z", 1: "Y", 2: "X"}
 AXIS_OF = {"Z": 0, "Y": 1, "X": 2}
+STACKS = [("THREE", "Three stacks", "One stack per axis; the one facing the view is shown"),
+          ("ONE", "One axis", "A single stack along one axis")]
+AXES = [("Z", "Z", "Planes across z (axial for most scans)"), ("Y", "Y", "Planes across y"),
+        ("X", "X", "Planes across x")]
 
 
-def stack_axes(root) -> tuple[int, ...]:
-    if props.get(root, "stacks", "THREE") == "ONE":
-        return (AXIS_OF[str(props.get(root, "axis", "Z"))],)
+def stack_axes(root: Any) -> tuple[int, ...]:
+    """The axes (0 z, 1 y, 2 x) the root's stacks cross."""
+    if props.setting(root, "stacks", "THREE") == "ONE":
+        return (AXIS_OF[str(props.setting(root, "axis", "Z"))],)
     return (0, 1, 2)
 
 
 @dataclass
 class StackPending:
     axis: int
-    layout: object
-    pages: list
-    pixels: list = field(default_factory=list)
+    layout: StackLayout
+    pages: list[AtlasPage]
+    pixels: list[np.ndarray] = field(default_factory=list)
 
 
 @dataclass
 class Pending:
     level: int
-    stacks: list = field(default_factory=list)
+    stacks: list[StackPending] = field(default_factory=list)
 
 
-def material(root, tf, axis: int, page: int, image, exponent: float):
+def material(root: Any, tf: Any, axis: int, page: int, image: Any, exponent: float) -> Any:
     name = f"HaarVol Planes.{root.name}.{AXIS_NAMES[axis]}.p{page:02d}"
     group = tf_group(root, tf)
     mat = bpy.data.materials.get(name)
@@ -124,21 +124,23 @@ def material(root, tf, axis: int, page: int, image, exponent: float):
     return mat
 
 
-def plane_count(root, n: int) -> int | None:
-    wanted = int(props.get(root, "planes", 0) or 0)
+def plane_count(root: Any, n: int) -> int | None:
+    """Planes per stack across ``n`` slices: the root's setting, else one per slice (at most
+    :data:`MAX_PLANES`); None: every slice."""
+    wanted = int(props.setting(root, "planes", 0) or 0)
     if wanted <= 0:
         return None if n <= MAX_PLANES else MAX_PLANES
     return wanted
 
 
-def plan(root, store, result, context) -> tuple[list, Pending]:
-    """Units: the atlas pixels of each stack (numpy), then one commit of them all."""
+def plan(root: Any, store: Any, result: Any) -> LevelPlan:
+    """The atlas pixels of each stack (numpy), then one commit per stack and the level's bookkeeping."""
     tf = transfer_function(root, result.data)
     pending = Pending(result.level)
     data = result.data if result.data.ndim == 3 else result.data[..., 0]
-    units = []
+    level_plan = LevelPlan()
     for axis in stack_axes(root):
-        def build(axis=axis):
+        def build(axis: int = axis) -> None:
             layout = stack_layout(axis, data.shape, store.spacing, result.level, result.lo,
                                   plane_count(root, data.shape[axis]))
             tile_w, tile_h = data.shape[layout.u_axis], data.shape[layout.v_axis]
@@ -146,15 +148,15 @@ def plan(root, store, result, context) -> tuple[list, Pending]:
             stack = StackPending(axis, layout, pages, [atlas_pixels(data, layout, page) for page in pages])
             pending.stacks.append(stack)
 
-        units.append(Unit(build, "export"))
-    # one load unit per stack (each a few hundred ms for a large level), then the level's bookkeeping
+        level_plan.prepare.append(build)
+    # one commit per stack (each a few hundred ms for a large level), then the level's bookkeeping
     for axis in stack_axes(root):
-        units.append(Unit(lambda axis=axis: commit_stack(root, pending, tf, axis), "load"))
-    units.append(Unit(lambda: finish_level(root, pending), "load"))
-    return units, pending
+        level_plan.commit.append(partial(commit_stack, root, pending, tf, axis))
+    level_plan.commit.append(lambda: finish_level(root, pending))
+    return level_plan
 
 
-def _image(name: str, width: int, height: int):
+def _image(name: str, width: int, height: int) -> Any:
     image = bpy.data.images.get(name)
     if image is None:
         image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=True)
@@ -164,7 +166,7 @@ def _image(name: str, width: int, height: int):
     return image
 
 
-def _mesh_data(stack: StackPending) -> tuple[np.ndarray, list, np.ndarray, np.ndarray]:
+def _mesh_data(stack: StackPending) -> tuple[np.ndarray, list[tuple[int, int, int, int]], np.ndarray, np.ndarray]:
     layout = stack.layout
     n = len(layout.indices)
     verts = np.zeros((n, 4, 3))
@@ -187,9 +189,9 @@ def _mesh_data(stack: StackPending) -> tuple[np.ndarray, list, np.ndarray, np.nd
     return verts.reshape(-1, 3), faces, uvs.reshape(-1, 2), material_index
 
 
-def commit_stack(root, pending: Pending, tf, axis: int) -> None:
+def commit_stack(root: Any, pending: Pending, tf: Any, axis: int) -> None:
     """Show the level on the stack along ``axis``: its images in place, its quads."""
-    existing = {str(o[props.KEYS["axis"]]): o for o in children(root, "planes")}
+    existing = {str(o[AXIS_KEY]): o for o in children(root, PART)}
     for stack in [s for s in pending.stacks if s.axis == axis]:
         name = AXIS_NAMES[stack.axis]
         exponent = plane_opacity_exponent(stack.layout.step, opacity_unit(root))
@@ -205,8 +207,8 @@ def commit_stack(root, pending: Pending, tf, axis: int) -> None:
         if obj is None:
             mesh = bpy.data.meshes.new(f"{root.name}.planes.{name}")
             obj = bpy.data.objects.new(f"{root.name}.planes.{name}", mesh)
-            attach(root, obj, "planes")
-            obj[props.KEYS["axis"]] = name
+            attach(root, obj, PART)
+            obj[AXIS_KEY] = name
         mesh = obj.data
         verts, faces, uvs, material_index = _mesh_data(stack)
         mesh.clear_geometry()
@@ -230,12 +232,13 @@ def commit_stack(root, pending: Pending, tf, axis: int) -> None:
         stack.pixels = []  # in the images now
 
 
-def finish_level(root, pending: Pending) -> None:
+def finish_level(root: Any, pending: Pending) -> None:
+    """Remove stacks along axes no longer shown, raise Cycles' bounces, face the view."""
     axes = {s.axis for s in pending.stacks}
-    for obj in children(root, "planes"):
-        if AXIS_OF.get(str(obj.get(props.KEYS["axis"], "")), -1) not in axes:
+    for obj in children(root, PART):
+        if AXIS_OF.get(str(obj.get(AXIS_KEY, "")), -1) not in axes:
             remove_object(obj)
-    most = max((int(o.get("haarvol_planes", 0)) for o in children(root, "planes")), default=0)
+    most = max((int(o.get("haarvol_planes", 0)) for o in children(root, PART)), default=0)
     for scene in bpy.data.scenes:
         if root.name in scene.objects and hasattr(scene, "cycles"):
             scene.cycles.transparent_max_bounces = transparent_bounces(most, scene.cycles.transparent_max_bounces)
@@ -243,16 +246,15 @@ def finish_level(root, pending: Pending) -> None:
             # composited exactly instead of with noise (measured: 20 planes came out 15% dark)
             scene.cycles.min_transparent_bounces = max(scene.cycles.min_transparent_bounces,
                                                        scene.cycles.transparent_max_bounces)
-    props.put(root, "level", int(pending.level))
     facing = root.get("haarvol_facing")
     set_facing(root, axis=int(facing) if facing is not None else None)
 
 
-def stack_objects(root) -> dict[int, object]:
-    return {AXIS_OF[str(o[props.KEYS["axis"]])]: o for o in children(root, "planes")}
+def stack_objects(root: Any) -> dict[int, Any]:
+    return {AXIS_OF[str(o[AXIS_KEY])]: o for o in children(root, PART)}
 
 
-def set_facing(root, forward_world=None, axis: int | None = None) -> int:
+def set_facing(root: Any, forward_world: Any = None, axis: int | None = None) -> int:
     """Show the stack that faces a view looking along ``forward_world`` (or ``axis``),
     hide the others; returns the axis shown. A root hidden from renders keeps all its
     stacks hidden from renders."""
@@ -261,7 +263,7 @@ def set_facing(root, forward_world=None, axis: int | None = None) -> int:
         return -1
     if forward_world is not None:
         m = np.array(frame_to_world(root))[:3, :3]
-        axis = facing_axis(np.linalg.solve(m, np.asarray(forward_world, np.float64)))
+        axis = facing_axis(np.linalg.solve(m, np.asarray(forward_world, np.float64)).tolist())
     if axis is None or axis not in stacks:
         axis = 0 if 0 in stacks else next(iter(stacks))
     for a, obj in stacks.items():
@@ -274,25 +276,17 @@ def set_facing(root, forward_world=None, axis: int | None = None) -> int:
     return int(axis)
 
 
-def camera_forward(scene):
-    camera = scene.camera
-    if camera is None:
-        return None
-    m = np.array(camera.matrix_world)
-    return -m[:3, 2]
-
-
-def save_images(root, folder: str | None = None) -> list[str]:
+def save_images(root: Any, folder: str | None = None) -> list[str]:
     """Write every plane image whose pixels are not on disk yet to the cache (OpenEXR,
     one float32 channel, ZIP: exact, a tenth of RGBA's size; a new name per level and
     region) and point the image at that file, so a saved .blend shows the level again."""
-    written = []
+    written: list[str] = []
     folder = folder or level_dir(root)
     os.makedirs(folder, exist_ok=True)
     roi = props.get(root, "roi") or []
-    key = region_key(props.get(root, "store", ""), roi[0::2], roi[1::2], props.get(root, "planes", 0))
+    key = region_key(props.get(root, "store", ""), roi[0::2], roi[1::2], props.setting(root, "planes", 0))
     images = []
-    for obj in children(root, "planes"):
+    for obj in children(root, PART):
         for slot in obj.material_slots:
             mat = slot.material
             if mat is None or mat.node_tree is None or "Slices" not in mat.node_tree.nodes:
@@ -323,9 +317,9 @@ def save_images(root, folder: str | None = None) -> list[str]:
     return written
 
 
-def files_in_use(root) -> set[str]:
+def files_in_use(root: Any) -> set[str]:
     out = set()
-    for obj in children(root, "planes"):
+    for obj in children(root, PART):
         for slot in obj.material_slots:
             mat = slot.material
             if mat is not None and mat.node_tree is not None and "Slices" in mat.node_tree.nodes:
@@ -333,3 +327,41 @@ def files_in_use(root) -> set[str]:
                 if image is not None and image.filepath:
                     out.add(os.path.abspath(bpy.path.abspath(image.filepath)))
     return out
+
+
+class PlanesTarget(Target):
+    """Each level as stacks of textured planes, the stack facing the view shown."""
+
+    kind = TargetKind.PLANES
+    label = "Plane stack"
+    description = "Axis-aligned planes textured with the slices (the thesis' 2-D texture stacks)"
+    properties = {
+        "stacks": EnumProperty(name="Stacks", items=STACKS, default="THREE"),
+        "axis": EnumProperty(name="Axis", items=AXES, default="Z"),
+        "planes": IntProperty(name="Planes", default=0, min=0, soft_max=1024,
+                              description=f"Planes per stack; 0: one per slice of the level (at most {MAX_PLANES})"),
+    }
+
+    def level_bytes(self, root: Any, block_shape: tuple[int, int, int]) -> int:
+        return planes_bytes(block_shape, stack_axes(root))
+
+    def plan(self, root: Any, store: Any, result: Any) -> LevelPlan:
+        return plan(root, store, result)
+
+    def files_in_use(self, root: Any) -> set[str]:
+        return files_in_use(root)
+
+    def face_view(self, root: Any, forward_world: Any) -> None:
+        set_facing(root, forward_world)
+
+    def save_files(self, root: Any, folder: str) -> None:
+        save_images(root, folder)
+
+    def draw_settings(self, layout: Any, settings: Any) -> None:
+        layout.prop(settings, "stacks")
+        if settings.stacks == "ONE":
+            layout.prop(settings, "axis", expand=True)
+        layout.prop(settings, "planes")
+
+    def draw_root(self, layout: Any, root: Any) -> None:
+        layout.operator("haarvol.show_facing")

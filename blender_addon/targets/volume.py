@@ -11,46 +11,41 @@ each, all with the same transform, so they line up exactly.
 The material is a Principled Volume driven by the grid through the transfer function:
 emission and absorption only (no scattering colour), extinction
 ``sigma = -ln(1 - alpha) / unit`` per frame unit (Cycles measures a volume object's
-density in object space) where ``alpha`` is the ramp's opacity per full-resolution voxel, and emission ``sigma * colour``, the continuous form of the
-thesis' compositing, so that a Cycles render is the same picture as the plane stacks.
+density in object space) where ``alpha`` is the ramp's opacity per full-resolution
+voxel, and emission ``sigma * colour``, the continuous form of the thesis'
+compositing, so that a Cycles render is the same picture as the plane stacks.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 from dataclasses import dataclass, field
+from typing import Any
 
 import bpy
+
 from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
-from haarvol.scene.limits import split_bricks
+from haarvol.scene.limits import GRID_VOXEL_BYTES, split_bricks
 from haarvol.scene.names import level_file_stem, region_key
 
 from .. import props
-from . import (
-    Unit,
-    attach,
-    blend_path,
-    children,
-    level_dir,
-    math_node,
-    new_material,
-    opacity_unit,
-    remove_object,
-    tf_group,
-    transfer_function,
-)
+from .base import LevelPlan, Target, TargetKind
+from .objects import attach, blend_path, children, level_dir, remove_object
+from .shading import math_node, new_material, opacity_unit, tf_group, transfer_function
 
-KIND = "VOLUME"
+PART = "volume"
 
 
 @dataclass
 class Pending:
     level: int
     paths: list[str] = field(default_factory=list)
-    boxes: list = field(default_factory=list)
+    boxes: list[tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
 
 
-def material(root, tf):
+def material(root: Any, tf: Any) -> Any:
     """``HaarVol Volume.<root>``: Attribute density -> TF -> Principled Volume."""
     name = f"HaarVol Volume.{root.name}"
     group = tf_group(root, tf)
@@ -100,17 +95,15 @@ def material(root, tf):
     return mat
 
 
-def store_identity(store) -> str:
+def store_identity(store: Any) -> str:
     """What changes when a store at the same place is encoded again (its metadata holds
     every level's stored bytes and errors), so stale level files are never reused."""
-    import json
-
     return json.dumps(store.meta.to_attrs(), sort_keys=True, default=str)
 
 
-def plan(root, store, result, context) -> tuple[list, Pending]:
-    """The units that show ``result`` (a LevelResult): one file write per brick, then the
-    commit. Files of this level and region written before are reused as they are."""
+def plan(root: Any, store: Any, result: Any) -> LevelPlan:
+    """One file write per brick, then the commit. Files of this level and region
+    written before are reused as they are."""
     tf = transfer_function(root, result.data)
     load_openvdb()  # here, on the main thread: finding Blender's bundled module calls bpy
     lo = tuple(int(v) for v in result.lo)
@@ -122,7 +115,7 @@ def plan(root, store, result, context) -> tuple[list, Pending]:
     folder = level_dir(root)
     number = sequence_number(store.levels, result.level)
     pending = Pending(result.level)
-    units = []
+    level_plan = LevelPlan(commit=[lambda: commit_level(root, pending, tf)])
     for b, (blo, bhi) in enumerate(bricks):
         path = os.path.join(folder, level_file_name(level_file_stem(root.name, key, b, len(bricks)), number))
         pending.paths.append(path)
@@ -131,18 +124,18 @@ def plan(root, store, result, context) -> tuple[list, Pending]:
             continue
         block = tuple(slice(a - o, b_ - o) for a, b_, o in zip(blo, bhi, lo))
 
-        def write(path=path, block=block, blo=blo):
+        def write(path: str = path, block: tuple[slice, ...] = block, blo: tuple[int, ...] = blo) -> None:
             write_vdb(path, result.data[block], spacing=store.spacing, level=result.level, lo=blo,
                       source=store.url, levels=store.levels)
 
-        units.append(Unit(write, "export"))
-    units.append(Unit(lambda: commit_level(root, pending, tf), "load"))
-    return units, pending
+        level_plan.prepare.append(write)
+    return level_plan
 
 
-def commit_level(root, pending: Pending, tf) -> None:
+def commit_level(root: Any, pending: Pending, tf: Any) -> None:
+    """Point the root's volume objects (one per brick) at the level's files."""
     mat = material(root, tf)
-    objects = children(root, "volume")
+    objects = children(root, PART)
     many = len(pending.paths) > 1
     for extra in objects[len(pending.paths):]:
         remove_object(extra)
@@ -155,7 +148,7 @@ def commit_level(root, pending: Pending, tf) -> None:
         else:
             vol = bpy.data.volumes.new(name)
             obj = bpy.data.objects.new(name, vol)
-            attach(root, obj, "volume")
+            attach(root, obj, PART)
         vol.filepath = blend_path(path)       # a new file: Blender loads it afresh
         if not vol.grids.load():
             raise RuntimeError(f"Blender could not load {path}: {vol.grids.error_message}")
@@ -163,9 +156,38 @@ def commit_level(root, pending: Pending, tf) -> None:
             vol.materials.clear()
             vol.materials.append(mat)
         obj["haarvol_brick"] = [int(v) for v in pending.boxes[b][0] + pending.boxes[b][1]]
-    props.put(root, "level", int(pending.level))
 
 
-def files_in_use(root) -> set[str]:
-    return {os.path.abspath(bpy.path.abspath(o.data.filepath)) for o in children(root, "volume")
-            if o.data is not None and o.data.filepath}
+def grid_file(obj: Any) -> str:
+    return os.path.abspath(bpy.path.abspath(obj.data.filepath))
+
+
+class VolumeTarget(Target):
+    """Each level as OpenVDB files on volume objects."""
+
+    kind = TargetKind.VOLUME
+    label = "Volume object"
+    description = "An OpenVDB volume object with a Principled Volume material"
+
+    def level_bytes(self, root: Any, block_shape: tuple[int, int, int]) -> int:
+        z, y, x = block_shape
+        return GRID_VOXEL_BYTES * z * y * x
+
+    def plan(self, root: Any, store: Any, result: Any) -> LevelPlan:
+        return plan(root, store, result)
+
+    def files_in_use(self, root: Any) -> set[str]:
+        return {grid_file(o) for o in children(root, PART) if o.data is not None and o.data.filepath}
+
+    def save_files(self, root: Any, folder: str) -> None:
+        """Copy level files shown from elsewhere (an unsaved scene's temporary cache) into
+        ``folder`` and point the volumes at the copies."""
+        for obj in children(root, PART):
+            old = grid_file(obj)
+            new = os.path.join(folder, os.path.basename(old))
+            if old == os.path.abspath(new):
+                continue
+            if os.path.isfile(old) and not os.path.exists(new):
+                shutil.copy2(old, new)
+            if os.path.exists(new):
+                obj.data.filepath = new

@@ -12,17 +12,19 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.data import save_source
 from haarvol.bench.rate import STORE_CODECS, coef_label, slices_coded, whole_coded
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
 from haarvol.bench.speed import timed_refinement
-from haarvol.codecs.blosc import StoreCodec
-from haarvol.codecs.coef import CoefCodec, encode_chunk
+from haarvol.codecs.coef import CoefCodec
 from haarvol.store.chunks import check_array_meta, decode_stored_chunk
 
 __all__ = ["run", "speed_rows", "DEVELOPMENT"]
@@ -93,7 +95,7 @@ def samples(ctx: Context) -> tuple[list[Volume], list[str]]:
     return found, missing
 
 
-def _anchors(data: np.ndarray, codecs: Any) -> dict[str, tuple[int, float, bool] | str]:
+def _anchors(data: NDArray[Any], codecs: Any) -> dict[str, tuple[int, float, bool] | str]:
     """(bytes, seconds, exact) of the volume in the lossless anchors."""
     names = (JPEG_LS, "JPEG 2000 reversible, z slices", "HTJ2K reversible, z slices", "zstd level 3, whole volume")
     if codecs is None:
@@ -168,17 +170,6 @@ def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     return cpu, wall
 
 
-def _encoder(codec: StoreCodec | CoefCodec) -> Callable[[np.ndarray], bytes]:
-    """What the store's serializer and compressor do to one chunk (without the checksum)."""
-    if isinstance(codec, CoefCodec):
-        return lambda a: encode_chunk(a, codec)
-    import numcodecs
-
-    blosc = numcodecs.Blosc(cname=codec.cname, clevel=codec.clevel, shuffle=getattr(numcodecs.Blosc,
-                                                                                    codec.shuffle.upper()))
-    return lambda a: blosc.encode(a.tobytes())
-
-
 def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
     """Decode and encode speed of each store codec on every chunk of the volume's store
     (read into memory first: no I/O timed), in MB/s of coefficients, CPU time."""
@@ -192,8 +183,7 @@ def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
                                 for info in {id(info): info for _, info, _ in chunks}.values())
         compressed = sum(len(raw) for raw, _, _ in chunks)
         dec_cpu, dec_wall = _best(lambda: [decode_stored_chunk(raw, info, where) for raw, info, where in chunks], repeats)
-        encode = _encoder(codec)
-        enc_cpu, _ = _best(lambda: [encode(a) for a in decoded], repeats)
+        enc_cpu, _ = _best(lambda: [codec.encode_chunk(a) for a in decoded], repeats)
         table.add(label, len(chunks), compressed * 8 / volume.data.size, coefficient_bytes / dec_cpu / 1e6,
                   coefficient_bytes / dec_wall / 1e6, coefficient_bytes / enc_cpu / 1e6,
                   volume.data.size / dec_cpu / 1e6, compressed * 8 / dec_cpu / 1e6)

@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.report import Volume
 from haarvol.errors import FormatError
 from haarvol.io.sources.formats import open_volume
@@ -54,7 +57,7 @@ def save_source(work: Path, volume: Volume) -> Volume:
     return volume
 
 
-def phantom_hu(n: int, x0: int, x1: int) -> np.ndarray:
+def phantom_hu(n: int, x0: int, x1: int) -> NDArray[Any]:
     """Columns ``x0:x1`` of ``shepp_logan((n, n, n))``, painted with the same ellipsoids
     and float64 arithmetic, restricted to each ellipsoid's bounding box."""
     axis = np.linspace(-1.0, 1.0, n, dtype=np.float64) if n > 1 else np.zeros(1)

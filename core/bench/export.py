@@ -7,10 +7,13 @@ from __future__ import annotations
 
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, median_of, optional, save_plot
 from haarvol.errors import MissingDependencyError
 
@@ -37,7 +40,7 @@ def file_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file()) if path.is_dir() else path.stat().st_size
 
 
-def equal(back: np.ndarray, data: np.ndarray) -> str:
+def equal(back: NDArray[Any], data: NDArray[Any]) -> str:
     return "equal" if back.shape == data.shape and np.array_equal(back, data) else "DIFFERENT"
 
 

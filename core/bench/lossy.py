@@ -12,11 +12,14 @@ from __future__ import annotations
 
 import shutil
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.rate import STORE_CODECS
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, save_plot
 from haarvol.errors import MissingDependencyError
@@ -42,7 +45,7 @@ class Row:
     error: str = ""
 
 
-def synthetic_field(n: int = 256, *, sigma: float = 1.0, seed: int = 0) -> np.ndarray:
+def synthetic_field(n: int = 256, *, sigma: float = 1.0, seed: int = 0) -> NDArray[Any]:
     """A smooth 3-D field (sinusoids and a ramp, amplitude about 100) plus Gaussian noise
     of standard deviation ``sigma``, float32, ``n``**3 voxels."""
     axis = np.linspace(0.0, 1.0, n, dtype=np.float32)
@@ -52,7 +55,7 @@ def synthetic_field(n: int = 256, *, sigma: float = 1.0, seed: int = 0) -> np.nd
     return (field + noise).astype(np.float32)
 
 
-def cases(ctx: Context) -> list[tuple[str, np.ndarray, tuple[float, ...]]]:
+def cases(ctx: Context) -> list[tuple[str, NDArray[Any], tuple[float, ...]]]:
     """``(name, data, bounds)``: a float field, the bench's MRI, a noisy CT phantom
     (tiny with ``quick``, two bounds each)."""
     n = 32 if ctx.quick else 256
@@ -65,11 +68,11 @@ def cases(ctx: Context) -> list[tuple[str, np.ndarray, tuple[float, ...]]]:
     return [(name, data, bounds[::2] if ctx.quick else bounds) for name, data, bounds in found]
 
 
-def _max_error(reference: np.ndarray, estimate: np.ndarray) -> float:
+def _max_error(reference: NDArray[Any], estimate: NDArray[Any]) -> float:
     return float(np.max(np.abs(reference.astype(np.float64) - estimate.astype(np.float64))))
 
 
-def _haarvol(data: np.ndarray, bound: float, label: str, codec: Any, work: Path) -> Row:
+def _haarvol(data: NDArray[Any], bound: float, label: str, codec: Any, work: Path) -> Row:
     import haarvol
 
     source, store = work / "lossy-source.npy", work / "lossy-store.zarr"
@@ -86,7 +89,7 @@ def _haarvol(data: np.ndarray, bound: float, label: str, codec: Any, work: Path)
                data.nbytes / decoded / 1e6, _max_error(data, restored))
 
 
-def _imagecodecs(name: str, data: np.ndarray, bound: float) -> Row:
+def _imagecodecs(name: str, data: NDArray[Any], bound: float) -> Row:
     try:
         import imagecodecs
     except ImportError:
@@ -108,7 +111,7 @@ def _imagecodecs(name: str, data: np.ndarray, bound: float) -> Row:
                data.nbytes / decoded / 1e6, _max_error(data, restored))
 
 
-def measure(found: Sequence[tuple[str, np.ndarray, Sequence[float]]], work: Path, *,
+def measure(found: Sequence[tuple[str, NDArray[Any], Sequence[float]]], work: Path, *,
             codecs: Sequence[tuple[str, Any]] = STORE_CODECS,
             progress: Callable[[str], None] | None = None) -> list[Row]:
     """haarvol with each ``(label, store codec)``, SZ3 and ZFP on every ``(name, data,

@@ -93,7 +93,7 @@ class Load:
     def __init__(self) -> None:
         self.load_start = os.getloadavg()
         self.busy0, self.own0 = _machine_busy(), _own_cpu()
-        self.t0 = _dt.datetime.now(_dt.timezone.utc)
+        self.t0 = _dt.datetime.now(_dt.UTC)
 
     def line(self, elapsed: float) -> str:
         busy, own = _machine_busy() - self.busy0, _own_cpu() - self.own0
@@ -120,7 +120,7 @@ def machine_lines(command: str) -> list[str]:
         "## Machine",
         "",
         f"- Command: `{command}`",
-        f"- Date: {_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M:%S} UTC",
+        f"- Date: {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M:%S} UTC",
         f"- Platform: {platform.platform()} ({platform.machine()})",
         f"- CPU: {cpu_model()}; logical CPUs {os.cpu_count()} (usable {usable}); memory {memory_total()}",
         f"- Python {platform.python_version()} ({platform.python_implementation()}), `{sys.executable}`",

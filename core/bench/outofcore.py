@@ -33,10 +33,11 @@ def peak_kib() -> int:
 
 def _warm_worker() -> int:
     """Run on each Dask worker before the timing: import what a brick task needs."""
-    import haarvol.encoder.runner  # noqa: F401
-    import haarvol.io.sources.formats  # noqa: F401
     import numcodecs  # noqa: F401
     import zarr  # noqa: F401
+
+    import haarvol.encoder.runner  # noqa: F401
+    import haarvol.io.sources.formats  # noqa: F401
 
     return peak_kib()
 
@@ -45,9 +46,10 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
     """One encode, in this (fresh) process: the figures as a dict for JSON."""
     import logging
 
-    import haarvol
     import numcodecs  # noqa: F401 - imported before the baseline, as the encode needs them
     import zarr  # noqa: F401
+
+    import haarvol
 
     out: dict[str, Any] = {}
     cluster = client = None

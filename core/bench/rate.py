@@ -13,10 +13,13 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CoefCodec
@@ -96,8 +99,8 @@ def box_pyramid(ctx: Context, volume: Volume, codec: Any, levels: int, chunk: in
     return [Point(sum(b for b, _ in own[k:]), own[k][1]) for k in range(levels + 1)], exact
 
 
-def _round_trip(volume: Volume, encode: Callable[[np.ndarray], bytes],
-                decode: Callable[[bytes], np.ndarray], floats: np.ndarray) -> Point:
+def _round_trip(volume: Volume, encode: Callable[[NDArray[Any]], bytes],
+                decode: Callable[[bytes], NDArray[Any]], floats: NDArray[Any]) -> Point:
     """Bytes and error of a float codec on the volume; the decoded values are rounded and
     clipped to the source dtype, as an integer volume would be stored back."""
     t0 = time.perf_counter()
@@ -108,7 +111,7 @@ def _round_trip(volume: Volume, encode: Callable[[np.ndarray], bytes],
     return Point(len(blob), error_stats(volume.data, decoded), seconds)
 
 
-def lossy_codecs(volume: Volume, max_abs: float, bits_per_voxel: float, floats: np.ndarray,
+def lossy_codecs(volume: Volume, max_abs: float, bits_per_voxel: float, floats: NDArray[Any],
                  codecs: Any) -> dict[str, Point | str]:
     """ZFP fixed accuracy and SZ3 with the level's max abs error as the bound, ZFP fixed
     rate at the level's bits per voxel."""
@@ -147,7 +150,7 @@ def lossless_codecs(volume: Volume, codecs: Any) -> dict[str, tuple[int, float, 
             names[3]: slices_coded(data, lambda p: codecs.jpegls_encode(p, level=0), codecs.jpegls_decode)}
 
 
-def whole_coded(data: np.ndarray, encode: Callable[[np.ndarray], bytes],
+def whole_coded(data: NDArray[Any], encode: Callable[[NDArray[Any]], bytes],
                 decode: Callable[[bytes], bytes]) -> tuple[int, float, bool]:
     """Bytes, encode seconds and exactness of the whole volume in a byte codec."""
     t0 = time.perf_counter()
@@ -156,8 +159,8 @@ def whole_coded(data: np.ndarray, encode: Callable[[np.ndarray], bytes],
     return len(blob), seconds, bytes(decode(blob)) == data.tobytes()
 
 
-def slices_coded(data: np.ndarray, encode: Callable[[np.ndarray], bytes],
-                 decode: Callable[[bytes], np.ndarray]) -> tuple[int, float, bool]:
+def slices_coded(data: NDArray[Any], encode: Callable[[NDArray[Any]], bytes],
+                 decode: Callable[[bytes], NDArray[Any]]) -> tuple[int, float, bool]:
     """Bytes, encode seconds and exactness of the volume in an image codec, z slice by
     z slice (signed 16-bit offset to unsigned, losslessly: the image codecs' input)."""
     unsigned = data if data.dtype.kind == "u" else (data.view(np.uint16) ^ np.uint16(0x8000))
@@ -168,7 +171,7 @@ def slices_coded(data: np.ndarray, encode: Callable[[np.ndarray], bytes],
     return sum(map(len, blobs)), seconds, exact
 
 
-def _blosc2(codecs: Any, data: np.ndarray) -> bytes:
+def _blosc2(codecs: Any, data: NDArray[Any]) -> bytes:
     """Blosc2 zstd level 5 with byte shuffle; imagecodecs renamed the keywords in 2026
     (``compressor``/``shuffle`` became ``codec``/``filters``), and CI meets both."""
     if hasattr(codecs.BLOSC2, "CODEC"):

@@ -10,11 +10,14 @@ import os
 import shutil
 import subprocess
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.data import SAMPLE_VOLS, write_ct_vols
 from haarvol.bench.report import Context, Section, Table, save_plot
 from haarvol.io.sources.vol import open_vol
@@ -25,7 +28,7 @@ __all__ = ["run", "drop_os_cache", "resident_fraction"]
 MiB = 1 << 20
 SEED = 20240607
 Box = tuple[int, int, int, int, int, int]   # z0, z1, y0, y1, x0, x1
-Reader = Callable[[Box], np.ndarray]
+Reader = Callable[[Box], NDArray[Any]]
 Prepare = Callable[[], tuple[Reader, Callable[[], Any]]]   # untimed: a fresh reader and what closes it
 MEMMAP = "np.memmap"
 
@@ -82,7 +85,7 @@ def voxels(boxes: list[Box]) -> int:
 @dataclass
 class Pass:
     seconds: float
-    ends: list[np.ndarray]   # the first and last region of the last pass, for the check
+    ends: list[NDArray[Any]]   # the first and last region of the last pass, for the check
     pages: int = 0           # haarvol: pages its cache read from the file in that pass
     bytes_read: int = 0
 
@@ -111,9 +114,9 @@ def best_pass(prepare: Prepare, boxes: list[Box], repeat: int) -> Pass:
     return best
 
 
-def file_reader(array: np.ndarray, layout: RawLayout) -> Reader:
+def file_reader(array: NDArray[Any], layout: RawLayout) -> Reader:
     """Regions of a file-order array as C-contiguous ``(z, y, x)``: the copy VolumeProxy makes too."""
-    def read(box: Box) -> np.ndarray:
+    def read(box: Box) -> NDArray[Any]:
         file_slices: list[slice] = [slice(0)] * 3
         for axis in range(3):
             file_slices[layout.axes[axis]] = slice(box[2 * axis], box[2 * axis + 1])
@@ -189,7 +192,7 @@ def measure(ctx: Context, case: Case, slab: int, count: int, repeat: int) -> Mea
             if drop:
                 drop_os_cache(case.path)
 
-            def read(box: Box) -> np.ndarray:   # the whole payload, whatever the box
+            def read(box: Box) -> NDArray[Any]:   # the whole payload, whatever the box
                 with open(case.path, "rb") as handle:
                     handle.seek(layout.offset)
                     return np.fromfile(handle, dtype=layout.dtype).reshape(layout.file_shape)

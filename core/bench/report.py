@@ -13,11 +13,14 @@ import gc
 import math
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.atomic import atomic_path
 
 __all__ = ["RATIO", "NOT_INSTALLED", "Table", "Section", "Context", "Volume", "fmt", "median_of", "save_plot",
@@ -110,7 +113,7 @@ class Volume:
     name: str
     slug: str
     source: str
-    data: np.ndarray
+    data: NDArray[Any]
     description: str
 
 

@@ -9,8 +9,8 @@ import shlex
 import sys
 import tempfile
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 from haarvol.atomic import atomic_write_text
 from haarvol.bench.data import load_volumes

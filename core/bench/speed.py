@@ -14,11 +14,13 @@ import http.server
 import math
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
+
 from haarvol.bench.report import Context, Section, Table, Volume, median_of, save_plot
 
 __all__ = ["run", "timed_refinement", "plain_http_server"]

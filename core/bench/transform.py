@@ -6,10 +6,13 @@ from __future__ import annotations
 import gc
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, optional, save_plot
 
 __all__ = ["run", "methods"]
@@ -20,8 +23,8 @@ SLOW_SECONDS = 2.0
 @dataclass
 class Method:
     label: str
-    forward: Callable[[np.ndarray, int], Any]
-    inverse: Callable[[Any], np.ndarray]
+    forward: Callable[[NDArray[Any], int], Any]
+    inverse: Callable[[Any], NDArray[Any]]
     levels: Callable[[tuple[int, ...], int], int] = lambda shape, levels: levels   # the levels it runs
 
 
@@ -65,7 +68,7 @@ def methods() -> list[Method | str]:
     return out
 
 
-def exact(method: Method, x: np.ndarray, decomposition: Any) -> bool | float:
+def exact(method: Method, x: NDArray[Any], decomposition: Any) -> bool | float:
     """haarvol: bit-exact round trip; PyWavelets (float64 for integers): its max abs error."""
     rec = method.inverse(decomposition)[tuple(slice(0, n) for n in x.shape)]   # pywt pads odd lengths
     if method.label.startswith("haarvol"):
@@ -73,13 +76,13 @@ def exact(method: Method, x: np.ndarray, decomposition: Any) -> bool | float:
     return float(np.max(np.abs(rec.astype(np.float64) - x)))
 
 
-def copy_mb_s(x: np.ndarray, repeat: int) -> float:
+def copy_mb_s(x: NDArray[Any], repeat: int) -> float:
     dst = np.empty_like(x)
     np.copyto(dst, x)   # fault the pages in, untimed
     return x.nbytes / best_time(lambda: np.copyto(dst, x), repeat) / 1e6
 
 
-def throughput(method: Method, x: np.ndarray, levels: int, repeat: int) -> tuple[float, float, bool | float, int]:
+def throughput(method: Method, x: NDArray[Any], levels: int, repeat: int) -> tuple[float, float, bool | float, int]:
     """Forward and inverse MB/s, the warm-up round trip's check, and the repeats used:
     one when the warm-up took over :data:`SLOW_SECONDS` (the full run stays short)."""
     t0 = time.perf_counter()

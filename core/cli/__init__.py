@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 from haarvol._version import __version__
 from haarvol.cli.bench import add_bench

@@ -5,7 +5,8 @@ from __future__ import annotations
 
 import argparse
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from haarvol.errors import InvalidInputError
 from haarvol.stream.requests import parse_roi

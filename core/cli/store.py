@@ -9,8 +9,21 @@ import time
 from typing import Any
 
 from haarvol.cli.args import add_json, add_memory_budget, add_roi
+from haarvol.codecs.blosc import StoreCodec
+from haarvol.codecs.registry import codec_classes, codec_for_cli, codec_names
 from haarvol.store.meta import StoreMeta
 from haarvol.transform.plan import MODES
+
+
+DEFAULT_CODEC = StoreCodec.cli_name
+
+
+def _codec_help() -> str:
+    """``--codec``'s help: every registered codec, in its own words."""
+    choices = [f"{c.cli_name} ({c.cli_help}{'; default' if c.cli_name == DEFAULT_CODEC else ''})"
+               for c in codec_classes()]
+    listed = f"{', '.join(choices[:-1])} or {choices[-1]}" if len(choices) > 1 else choices[0]
+    return f"chunk codec: {listed}".replace("%", "%%")  # argparse %-formats help
 
 
 def _values_line(meta: StoreMeta) -> str:
@@ -18,8 +31,8 @@ def _values_line(meta: StoreMeta) -> str:
     q = meta.quantizer
     if q is None:
         return "values: exact (lossless)" if meta.mode == "lossless" else "values: float64 averages (average mode)"
-    return (f"values: lossy, every voxel within max error {q.max_error:g} (step {q.step:g}, {q.index_dtype} "
-            f"indices, {q.exceptions:,} voxels stored exactly)")
+    return (f"values: lossy, every voxel within max error {q.max_error:g} ({q.describe()}, {q.exceptions:,} "
+            "voxels stored exactly)")
 
 
 def _store_info(args: argparse.Namespace) -> int:
@@ -53,8 +66,6 @@ def _store_info(args: argparse.Namespace) -> int:
 
 
 def _encode(args: argparse.Namespace) -> int:
-    from haarvol.codecs.blosc import StoreCodec
-    from haarvol.codecs.coef import CoefCodec
     from haarvol.encoder.runner import encode
     from haarvol.volume.ops import stderr_progress
 
@@ -62,7 +73,7 @@ def _encode(args: argparse.Namespace) -> int:
     meta = encode(args.source, args.store, levels=args.levels, mode=args.mode, chunk=args.chunk,
                   budget=args.memory_budget, workers=args.workers, scheduler=args.scheduler,
                   overwrite=args.overwrite, resume=args.resume, max_error=args.max_error,
-                  codec=CoefCodec() if args.codec == "coef" else StoreCodec(),
+                  codec=codec_for_cli(args.codec),
                   progress=stderr_progress("encode", 0, 1) if sys.stderr.isatty() else None)
     seconds = time.perf_counter() - start
     raw = math.prod(meta.shape) * meta.dtype.itemsize
@@ -159,9 +170,7 @@ def add_encode(commands: Any) -> None:
     encode.add_argument("--workers", type=int, default=None, help="encode on a local Dask cluster of N processes")
     encode.add_argument("--scheduler", default=None, help="encode on the Dask scheduler at ADDRESS")
     encode.add_argument("--overwrite", action="store_true", help="replace an existing store")
-    encode.add_argument("--codec", choices=("blosc", "coef"), default="blosc",
-                        help="chunk codec: blosc (Blosc zstd, fast to decode; default) or coef (context-adaptive "
-                             "range coding: 5-30%% smaller, about 10x slower to decode; docs/BENCHMARKS.md section 7)")
+    encode.add_argument("--codec", choices=codec_names(), default=DEFAULT_CODEC, help=_codec_help())
     encode.add_argument("--max-error", type=float, default=None, metavar="E",
                         help="lossy: every voxel of the reconstruction within E of the source (default: exact)")
     encode.add_argument("--resume", action="store_true",
@@ -185,7 +194,8 @@ def add_decode(commands: Any) -> None:
     decode.add_argument("store")
     decode.add_argument("--level", type=int, default=0)
     add_roi(decode)
-    decode.add_argument("-o", "--output", required=True, help="a .vols, .volb, .volc, .hdr, .npy, .nii or .tif path")
+    from haarvol.io.sources.writers import WRITE_FORMATS
+    decode.add_argument("-o", "--output", required=True, help="a format haarvol writes: " + WRITE_FORMATS.as_help())
     decode.set_defaults(run=_decode)
 
 

@@ -9,12 +9,14 @@ import time
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.metrics import LevelFigures, error_stats, expand
 from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
 from haarvol.transform.plan import MODES, max_levels
 
 
-def level_figures(data: np.ndarray, decomposition: Decomposition) -> list[LevelFigures]:
+def level_figures(data: NDArray[Any], decomposition: Decomposition) -> list[LevelFigures]:
     """Bytes, reconstruction seconds and voxel error of every level, coarsest first."""
     p = decomposition.plan
     figures = []

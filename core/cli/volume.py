@@ -8,10 +8,13 @@ from typing import Any
 
 from haarvol.cli.args import add_json, add_memory_budget
 from haarvol.cli.store import _store_info
+from haarvol.io.sources.formats import READ_FORMATS, open_volume
+from haarvol.io.sources.writers import WRITE_FORMATS
 from haarvol.store.bytes import is_store
+from haarvol.volume.source import VolumeProxy
 
 
-def _describe(proxy) -> dict:
+def _describe(proxy: VolumeProxy) -> dict[str, Any]:
     source = proxy.source
     return {
         "path": source.name,
@@ -28,8 +31,6 @@ def _describe(proxy) -> dict:
 
 def _info(args: argparse.Namespace) -> int:
     import json
-
-    from haarvol.io.sources.formats import open_volume
 
     if is_store(args.path):
         return _store_info(args)
@@ -51,7 +52,6 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from haarvol.io.sources.formats import open_volume
     from haarvol.volume.ops import convert, stderr_progress
 
     proxy = open_volume(args.source, budget=args.memory_budget)
@@ -68,7 +68,7 @@ def add_info(commands: Any) -> None:
     """``haarvol info PATH``."""
     info = commands.add_parser("info", help="describe a volume file: format, shape, dtype, spacing, value range",
                                description="Describe PATH; the value range is computed out-of-core.")
-    info.add_argument("path", help="volume file or DICOM folder")
+    info.add_argument("path", help="a haarvol store, or a volume: " + READ_FORMATS.as_help())
     add_json(info, "print JSON for machines")
     add_memory_budget(info)
     info.set_defaults(run=_info)
@@ -78,7 +78,7 @@ def add_convert(commands: Any) -> None:
     """``haarvol convert SOURCE DESTINATION``."""
     convert = commands.add_parser("convert", help="convert a volume between formats, slab by slab",
                                   description="Convert SOURCE to DESTINATION; formats follow the extensions.")
-    convert.add_argument("source")
-    convert.add_argument("destination", help="a .vols, .volb, .volc, .hdr (+ .raw), .npy or .nii path")
+    convert.add_argument("source", help="a volume: " + READ_FORMATS.as_help())
+    convert.add_argument("destination", help="a path of a format haarvol writes: " + WRITE_FORMATS.as_help())
     add_memory_budget(convert)
     convert.set_defaults(run=_convert)

@@ -1,5 +1,6 @@
-"""Chunk codecs: takes one chunk of coefficients, gives its stored bytes and back; a
-registry by name so that stores, the CLI and zarr-python find every codec in one place."""
+"""Chunk codecs: takes one chunk of coefficients, gives its stored bytes and back; the
+lossy stores' value transform; a registry by name so that stores, the CLI and the
+reader find every codec in one place (:mod:`haarvol.codecs.registry`)."""
 
-# the built-in codecs register themselves on import
-from haarvol.codecs import blosc, coef  # noqa: F401, E402
+# the built-ins register themselves on import
+from haarvol.codecs import blosc, coef, quantize  # noqa: F401, E402

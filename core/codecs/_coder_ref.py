@@ -5,12 +5,16 @@ microsecond per binary decision). Same interface as ``_coder.decode``."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 N_ACT, N_NONZERO, N_UNARY, N_MANT, N_MANT2, N_SIGN = 32, 4, 24, 65, 130, 27
 MAG_CAP = 65535
 # predictor -> the two neighbour axes (0 = x/W, 1 = y/N, 2 = z/U), None where absent
 PRED_AXES = ((None, None), (0, 1), (0, 2), (1, 2), (0, None), (1, None), (2, None))
+# the coefficients' memoryview format by (itemsize, signed)
+_FORMATS: dict[tuple[int, bool], Literal["b", "B", "h", "H", "i", "I", "q", "Q"]] = {
+    (1, True): "b", (1, False): "B", (2, True): "h", (2, False): "H",
+    (4, True): "i", (4, False): "I", (8, True): "q", (8, False): "Q"}
 
 
 class _Stream:
@@ -73,8 +77,7 @@ def decode(coded: Any, dst: Any, shape: tuple[int, int, int], itemsize: int, is_
     bits = itemsize * 8
     if itemsize not in (1, 2, 4, 8):
         raise ValueError("itemsize must be 1, 2, 4 or 8")
-    letter = {1: "b", 2: "h", 4: "i", 8: "q"}[itemsize]
-    out = memoryview(dst).cast("B").cast(letter if is_signed else letter.upper())
+    out = memoryview(dst).cast("B").cast(_FORMATS[itemsize, bool(is_signed)])
     if len(out) != nz * ny * nx:
         raise ValueError("the buffer does not hold nz * ny * nx items")
     if not 0 <= predictor < len(PRED_AXES):
@@ -97,15 +100,13 @@ def decode(coded: Any, dst: Any, shape: tuple[int, int, int], itemsize: int, is_
 
     def predict(i: int, pos: tuple[int, int, int]) -> int:
         p, q = PRED_AXES[predictor]
-        has_p = p is not None and pos[p] > 0
-        has_q = q is not None and pos[q] > 0
-        if has_p and has_q:
+        if p is not None and q is not None and pos[p] > 0 and pos[q] > 0:
             a, b, c = out[i - steps[p]], out[i - steps[q]], out[i - steps[p] - steps[q]]
             lo, hi = min(a, b), max(a, b)
             return lo if c >= hi else hi if c <= lo else a + b - c
-        if has_p:
+        if p is not None and pos[p] > 0:
             return out[i - steps[p]]
-        if has_q:
+        if q is not None and pos[q] > 0:
             return out[i - steps[q]]
         return 0
 

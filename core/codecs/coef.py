@@ -17,17 +17,19 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, ClassVar
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.codecs import _coder_ref
-from haarvol.codecs.base import refuse_unknown_parameters
+from haarvol.codecs.base import Codec, array_from_bytes, little_endian_bytes
 from haarvol.codecs.registry import register_codec
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
 try:  # the compiled coder; without it stores of this codec are read by the slow reference decoder
-    from haarvol.codecs import _coder
+    import haarvol.codecs._coder as _coder
 except ImportError:  # pragma: no cover - exercised where no compiler was available
     _coder = None
 
@@ -49,7 +51,7 @@ _PREDICTORS = 7
 
 @register_codec
 @dataclass(frozen=True)
-class CoefCodec:
+class CoefCodec(Codec):
     """The ``haarvol-coef`` codec's parameters: the two adaptation rates of every
     probability (each bin's estimate is the mean of one moving ``1/2**rate_fast`` and one
     ``1/2**rate_slow`` of the way to each coded bit). (5, 8) measured best of
@@ -62,6 +64,10 @@ class CoefCodec:
     existed read as ``predict=False``."""
 
     name: ClassVar[str] = CODEC_NAME
+    cli_name: ClassVar[str] = "coef"
+    cli_help: ClassVar[str] = ("context-adaptive range coding: 5-30% smaller, about 10x slower to decode; "
+                               "docs/BENCHMARKS.md section 7")
+    zarr_chain: ClassVar[tuple[str, ...]] = (CODEC_NAME, "crc32c")
 
     rate_fast: int = 5
     rate_slow: int = 8
@@ -75,24 +81,17 @@ class CoefCodec:
         if not isinstance(self.predict, bool):
             raise InvalidInputError(f"codec predict {self.predict!r} is not true or false")
 
-    @property
-    def zigzag(self) -> bool:
-        return False
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"name": CODEC_NAME, "rate_fast": self.rate_fast, "rate_slow": self.rate_slow,
-                "predict": self.predict}
-
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> CoefCodec:
-        if not isinstance(data, dict) or data.get("name") != CODEC_NAME:
-            raise FormatError(f"codec {data!r}: expected name {CODEC_NAME!r}")
-        refuse_unknown_parameters(data, ("rate_fast", "rate_slow", "predict"))
-        try:  # no "predict" key: a store written before prediction existed
-            return cls(**{k: data[k] for k in ("rate_fast", "rate_slow") if k in data},
-                       predict=data.get("predict", False))
-        except InvalidInputError as exc:
-            raise FormatError(f"codec {data!r}: {exc}") from None
+    def from_dict(cls, data: Any) -> CoefCodec:
+        """No ``predict`` key: a store written before prediction existed."""
+        codec = super().from_dict(data)
+        return codec if "predict" in data else replace(codec, predict=False)
+
+    def encode_chunk(self, chunk: NDArray[Any]) -> bytes:
+        return encode_chunk(chunk, self)
+
+    def decode_chunk(self, body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str) -> NDArray[Any]:
+        return decode_chunk(body, shape, dtype, where, self)
 
     def zarr_serializer(self) -> Any:
         return _zarr_codec_class()(rate_fast=self.rate_fast, rate_slow=self.rate_slow)
@@ -102,6 +101,14 @@ class CoefCodec:
         from zarr.codecs import Crc32cCodec
 
         return [Crc32cCodec()]
+
+    @classmethod
+    def from_chain(cls, codecs: list[dict[str, Any]], where: str) -> CoefCodec:
+        """The chain's rates (``predict`` is the group's: it changes what the reader adds, not the bytes)."""
+        try:
+            return cls(**(codecs[0].get("configuration") or {}))
+        except (TypeError, InvalidInputError) as exc:
+            raise FormatError(f"{where}: field codecs: {CODEC_NAME} configuration: {exc}") from None
 
 
 def _require_coder() -> Any:
@@ -124,16 +131,17 @@ def _blosc() -> Any:
     return numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
 
 
-def encode_chunk(chunk: np.ndarray, codec: CoefCodec = CoefCodec()) -> bytes:
+def encode_chunk(chunk: NDArray[Any], codec: CoefCodec = CoefCodec()) -> bytes:
     """The coded bytes of a whole chunk (without the crc32c the store appends)."""
     data = np.ascontiguousarray(chunk, dtype=chunk.dtype.newbyteorder("="))
     if data.size == 0:
         raise InvalidInputError("an empty chunk cannot be coded")
-    raw = data.astype(data.dtype.newbyteorder("<"), copy=False).tobytes()
+    raw = little_endian_bytes(data)
     if data.dtype.kind == "f":
-        return bytes([CHUNK_VERSION, METHOD_BLOSC]) + _blosc().encode(raw)
+        return bytes([CHUNK_VERSION, METHOD_BLOSC]) + bytes(_blosc().encode(raw))
     if data.dtype.kind not in "iu":
         raise InvalidInputError(f"{CODEC_NAME} codes integer or float chunks, not {data.dtype}")
+    coded: bytes
     predictor, coded = _require_coder().encode(data, _as_3d(data.shape), data.dtype.itemsize,
                                                data.dtype.kind == "i", codec.rate_fast, codec.rate_slow)
     if len(coded) + 1 >= len(raw):  # incompressible (e.g. full-range noise): stored as it is
@@ -141,12 +149,11 @@ def encode_chunk(chunk: np.ndarray, codec: CoefCodec = CoefCodec()) -> bytes:
     return bytes([CHUNK_VERSION, METHOD_CODED, predictor]) + coded
 
 
-def decode_chunk(body: bytes, shape: tuple[int, ...], dtype: np.dtype, where: str,
-                 codec: CoefCodec = CoefCodec()) -> np.ndarray:
+def decode_chunk(body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str,
+                 codec: CoefCodec = CoefCodec()) -> NDArray[Any]:
     """The chunk of ``shape`` and ``dtype`` coded in ``body``; a :class:`FormatError`
     naming ``where`` for any malformed byte string, never a crash or a wrong size."""
     dtype = np.dtype(dtype).newbyteorder("=")
-    nbytes = math.prod(shape) * dtype.itemsize
     if len(body) < 2 or body[0] != CHUNK_VERSION:
         found = body[0] if body else "nothing"
         raise FormatError(f"{where}: {CODEC_NAME} chunk header: expected version {CHUNK_VERSION}, found {found}")
@@ -158,10 +165,7 @@ def decode_chunk(body: bytes, shape: tuple[int, ...], dtype: np.dtype, where: st
                 payload = _blosc().decode(payload)
             except Exception as exc:  # blosc raises RuntimeError/ValueError variants
                 raise FormatError(f"{where}: cannot decompress the chunk's Blosc payload: {exc}") from None
-        if len(payload) != nbytes:
-            raise FormatError(f"{where}: chunk payload is {len(payload)} bytes, expected {nbytes} "
-                              f"({list(shape)} x {dtype})")
-        return np.frombuffer(payload, dtype.newbyteorder("<")).reshape(shape).astype(dtype)
+        return array_from_bytes(payload, shape, dtype.newbyteorder("<"), where, "chunk payload")
     if method != METHOD_CODED:
         raise FormatError(f"{where}: {CODEC_NAME} chunk header: unknown method {method} (expected 0, 1 or 2)")
     if dtype.kind not in "iu":

@@ -29,10 +29,15 @@ it (of a source that changed after its range was read) is an exception as well.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any, Sequence
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any, ClassVar
 
 import numpy as np
+from numpy.typing import NDArray
+
+from haarvol.codecs.base import ValueTransform
+from haarvol.codecs.registry import register_transform
 from haarvol.errors import FormatError, InvalidInputError
 
 __all__ = ["Quantizer", "EXCEPTIONS_PATH", "EXCEPTION_CHUNK", "MAX_EXCEPTION_FRACTION", "apply_exceptions",
@@ -59,21 +64,22 @@ STEP_SHRINK = 1 - 2.0**-10   # float step = 2E * STEP_SHRINK: headroom for the r
 SPECIAL_CODES = 4            # reserved lowest indices of a float quantiser: +Inf, -Inf, +NaN, -NaN
 
 
-_INDEX_DTYPES = (np.dtype(np.int8), np.dtype(np.int16), np.dtype(np.int32), np.dtype(np.int64))
+_INDEX_DTYPES: tuple[np.dtype[Any], ...] = (np.dtype(np.int8), np.dtype(np.int16), np.dtype(np.int32),
+                                            np.dtype(np.int64))
 
 
-_FLOAT_INDEX = {2: np.dtype(np.int16), 4: np.dtype(np.int32), 8: np.dtype(np.int64)}
+_FLOAT_INDEX: dict[int, np.dtype[Any]] = {2: np.dtype(np.int16), 4: np.dtype(np.int32), 8: np.dtype(np.int64)}
 
 
 _INT_E_CAP = 1 << 61  # keeps v % d + E and q * d inside int64 / uint64
 
 
-def _narrowest(low: int, high: int, fallback: np.dtype) -> np.dtype:
+def _narrowest(low: int, high: int, fallback: np.dtype[Any]) -> np.dtype[Any]:
     """The narrowest index dtype holding ``[low, high]``, else ``fallback``."""
     return next((t for t in _INDEX_DTYPES if np.iinfo(t).min <= low and high <= np.iinfo(t).max), fallback)
 
 
-def _specials(dtype: np.dtype) -> np.ndarray:
+def _specials(dtype: np.dtype[Any]) -> NDArray[Any]:
     """The reserved non-finite values of a float dtype, in code order, as unsigned bits."""
     bits = dtype.itemsize * 8
     mant = np.finfo(dtype).nmant
@@ -83,8 +89,9 @@ def _specials(dtype: np.dtype) -> np.ndarray:
     return np.array([inf, sign | inf, quiet, sign | quiet], dtype=f"u{dtype.itemsize}")
 
 
+@register_transform
 @dataclass(frozen=True)
-class Quantizer:
+class Quantizer(ValueTransform):
     """A uniform scalar quantiser with a guaranteed per-voxel bound ``max_error``.
 
     ``step`` is ``d = 2E + 1`` (an odd integer) for integer sources and ``s`` for float
@@ -92,8 +99,10 @@ class Quantizer:
     transform codes; ``exceptions`` counts the voxels stored exactly beside them.
     """
 
-    source_dtype: np.dtype
-    index_dtype: np.dtype
+    name: ClassVar[str] = "uniform"
+
+    source_dtype: np.dtype[Any]
+    index_dtype: np.dtype[Any]
     max_error: float
     step: float | int
     exceptions: int = 0
@@ -122,7 +131,7 @@ class Quantizer:
     # --- construction ------------------------------------------------------------------
 
     @classmethod
-    def for_source(cls, dtype: np.dtype | str, max_error: Any,
+    def for_source(cls, dtype: np.dtype[Any] | str, max_error: Any,
                    value_range: tuple[float, float] | None = None) -> Quantizer | None:
         """The quantiser for ``dtype`` and the bound ``max_error``; ``None`` when the only
         reconstruction within the bound is the exact one (then the lossless path is used).
@@ -138,10 +147,10 @@ class Quantizer:
             raise InvalidInputError(f"max_error must be a finite number >= 0, got {max_error!r}")
         dt = np.dtype(dtype).newbyteorder("=")
         if dt.kind == "f":
-            info = np.finfo(dt)
-            if float(max_error) < float(info.smallest_subnormal):  # distinct floats differ by more: exact only
+            finfo = np.finfo(dt)
+            if float(max_error) < float(finfo.smallest_subnormal):  # distinct floats differ by more: exact only
                 return None
-            step = 2 * min(float(max_error), float(info.max) / 2) * STEP_SHRINK
+            step = 2 * min(float(max_error), float(finfo.max) / 2) * STEP_SHRINK
             index = _FLOAT_INDEX[dt.itemsize]
             if value_range is not None:
                 low, high = value_range
@@ -165,13 +174,13 @@ class Quantizer:
         return cls(dt, index, float(max_error), d)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"name": "uniform", "source_dtype": self.source_dtype.str, "index_dtype": self.index_dtype.str,
+        return {"name": self.name, "source_dtype": self.source_dtype.str, "index_dtype": self.index_dtype.str,
                 "max_error": self.max_error, "step": self.step, "exceptions": self.exceptions}
 
     @classmethod
     def from_dict(cls, data: Any) -> Quantizer:
-        if not isinstance(data, dict) or data.get("name") != "uniform":
-            raise FormatError(f"field quantizer: expected {{'name': 'uniform', ...}}, found {data!r}")
+        if not isinstance(data, dict) or data.get("name") != cls.name:
+            raise FormatError(f"field quantizer: expected {{'name': {cls.name!r}, ...}}, found {data!r}")
         try:
             step = data["step"]
             return cls(np.dtype(data["source_dtype"]), np.dtype(data["index_dtype"]), float(data["max_error"]),
@@ -182,16 +191,22 @@ class Quantizer:
         except (TypeError, ValueError) as exc:  # InvalidInputError is a ValueError
             raise FormatError(f"field quantizer {data!r}: {exc}") from None
 
+    def with_exceptions(self, count: int) -> Quantizer:
+        return replace(self, exceptions=count)
+
+    def describe(self) -> str:
+        return f"step {self.step:g}, {self.index_dtype} indices"
+
     # --- the maps --------------------------------------------------------------------------
 
     @property
-    def _wide(self) -> np.dtype:
+    def _wide(self) -> np.dtype[Any]:
         # 8/16-bit sources: |v| + 3E and |index| * d stay below 2**31 (E <= 32767, |index| <= 2**15)
         if self.source_dtype.itemsize <= 2:
             return np.dtype(np.int32)
         return np.dtype(np.uint64 if self.source_dtype == np.uint64 else np.int64)
 
-    def quantize(self, data: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def quantize(self, data: NDArray[Any]) -> tuple[NDArray[Any], NDArray[Any], NDArray[Any]]:
         """``(indices, positions, bits)``: the index of every voxel, and the flat positions
         (C order in ``data``) and unsigned bit patterns of the exceptions. Works in blocks
         of :data:`BLOCK` voxels, so its float64/int64 temporaries stay small."""
@@ -205,7 +220,7 @@ class Quantizer:
             bits.append(part.view(f"u{part.itemsize}")[found].astype(np.uint64))
         return index.reshape(np.shape(data)), np.concatenate(positions), np.concatenate(bits)
 
-    def _quantize_block(self, data: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _quantize_block(self, data: NDArray[Any]) -> tuple[NDArray[Any], NDArray[Any]]:
         """Indices of a 1-D block and the positions of its exceptions."""
         info = np.iinfo(self.index_dtype)
         if self.source_dtype.kind in "iu":
@@ -234,7 +249,7 @@ class Quantizer:
             within = np.abs(restored.astype(np.float64) - data.astype(np.float64)) <= self.max_error * (1 - 2.0**-50)
         return index, np.flatnonzero(~special & ~(np.isfinite(data) & within))
 
-    def dequantize(self, indices: np.ndarray) -> np.ndarray:
+    def dequantize(self, indices: NDArray[Any]) -> NDArray[Any]:
         """Values in the source dtype for indices (or floor averages of indices: coarse
         levels), in blocks of :data:`BLOCK` voxels."""
         flat = np.asarray(indices).reshape(-1)
@@ -243,7 +258,7 @@ class Quantizer:
             out[start : start + BLOCK] = self._dequantize_block(flat[start : start + BLOCK])
         return out.reshape(np.shape(indices))
 
-    def _dequantize_block(self, indices: np.ndarray) -> np.ndarray:
+    def _dequantize_block(self, indices: NDArray[Any]) -> NDArray[Any]:
         if self.source_dtype.kind in "iu":
             info, d = np.iinfo(self.source_dtype), int(self.step)
             q = indices.astype(self._wide)
@@ -263,7 +278,7 @@ class Quantizer:
             out[special] = table[(indices[special].astype(np.int64) - low)]
         return out
 
-    def reconstruct(self, indices: np.ndarray, positions: np.ndarray, bits: np.ndarray) -> np.ndarray:
+    def reconstruct(self, indices: NDArray[Any], positions: NDArray[Any], bits: NDArray[Any]) -> NDArray[Any]:
         """Full-resolution values: dequantised indices with the exceptions put back."""
         out = self.dequantize(indices)
         if positions.size:
@@ -279,7 +294,7 @@ class Quantizer:
                 "would be stored exactly, 16 bytes each): use a larger --max-error or the lossless mode")
 
 
-def apply_exceptions(block: np.ndarray, flat: np.ndarray, bits: np.ndarray, shape: Sequence[int],
+def apply_exceptions(block: NDArray[Any], flat: NDArray[Any], bits: NDArray[Any], shape: Sequence[int],
                      lo: Sequence[int], channels: Sequence[int] | None) -> None:
     """Write the exceptions that fall in ``block`` (full-resolution voxels from ``lo``, the
     volume ``shape``; ``channels`` the volume channels of the block's last axis)."""
@@ -300,8 +315,8 @@ def apply_exceptions(block: np.ndarray, flat: np.ndarray, bits: np.ndarray, shap
     block[tuple(target)] = values
 
 
-def volume_positions(positions: np.ndarray, brick_shape: Sequence[int], lo: Sequence[int],
-                     shape: Sequence[int]) -> np.ndarray:
+def volume_positions(positions: NDArray[Any], brick_shape: Sequence[int], lo: Sequence[int],
+                     shape: Sequence[int]) -> NDArray[Any]:
     """Flat positions in a brick at ``lo`` -> flat C-order positions in the volume ``shape``."""
     coords = np.unravel_index(positions, tuple(brick_shape))
     offsets = tuple(lo) + (0,) * (len(shape) - 3)

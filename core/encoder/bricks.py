@@ -7,8 +7,9 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from haarvol.codecs.base import ValueTransform
 from haarvol.codecs.blosc import zigzag
-from haarvol.codecs.quantize import Quantizer, volume_positions
+from haarvol.codecs.quantize import volume_positions
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import journal_key, pack_brick
 from haarvol.encoder.layout import brick_chunk_keys
@@ -87,7 +88,7 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
     return results
 
 
-def _reconstruct(quantizer: Quantizer | None, coded: np.ndarray, level: int, exceptions: Sequence[np.ndarray]
+def _reconstruct(quantizer: ValueTransform | None, coded: np.ndarray, level: int, exceptions: Sequence[np.ndarray]
                  ) -> np.ndarray:
     """A brick's level ``level`` (``coded``, as the inverse transform returns it) in source
     values (what the reader returns for it)."""

@@ -25,6 +25,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer
 from haarvol.encoder.bricks import encode_bricks
@@ -56,7 +57,7 @@ def encode(
     mode: str = "lossless",
     chunk: int | None = None,
     budget: int | None = None,
-    codec: StoreCodec = StoreCodec(),
+    codec: Codec = StoreCodec(),
     workers: int | None = None,
     scheduler: str | None = None,
     overwrite: bool = False,
@@ -89,7 +90,9 @@ def encode(
         shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, tuple(src.spacing)
     finally:
         src.close()
-    quantizer = None if max_error is None else _quantizer(str(source), dtype, max_error, budget)
+    quantizer: ValueTransform | None = None  # the lossy mode's map of values to the indices coded
+    if max_error is not None:
+        quantizer = _quantizer(str(source), dtype, max_error, budget)
     if quantizer is not None and mode != "lossless":
         raise InvalidInputError(f"max_error needs mode 'lossless' (the transform of the indices), not {mode!r}")
     spatial = shape[:3]
@@ -213,7 +216,7 @@ def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: B
     return tuple(info)
 
 
-def _write_exceptions(group: Any, files: ByteStore, meta: StoreMeta, results: list[BrickResult]) -> Quantizer:
+def _write_exceptions(group: Any, files: ByteStore, meta: StoreMeta, results: list[BrickResult]) -> ValueTransform:
     """Write a lossy store's exceptions, sorted by position, as the array ``exceptions``;
     return the quantiser recording their count."""
     table = np.concatenate([result.exceptions for result in results], axis=1)
@@ -229,4 +232,4 @@ def _write_exceptions(group: Any, files: ByteStore, meta: StoreMeta, results: li
             root = Path(files.path(EXCEPTIONS_PATH))
             files.sync([str(p.relative_to(files.root)) for p in root.rglob("*") if p.is_file()])
     assert meta.quantizer is not None
-    return replace(meta.quantizer, exceptions=count)
+    return meta.quantizer.with_exceptions(count)

@@ -15,9 +15,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError
 
 __all__ = ["Camera", "Frame", "look_at", "orthographic", "perspective"]
@@ -25,7 +27,7 @@ __all__ = ["Camera", "Frame", "look_at", "orthographic", "perspective"]
 Projection = Literal["orthographic", "perspective"]
 
 
-def look_at(eye: Sequence[float], forward: Sequence[float], up: Sequence[float]) -> np.ndarray:
+def look_at(eye: ArrayLike, forward: ArrayLike, up: ArrayLike) -> NDArray[np.float64]:
     """The view matrix of an eye at ``eye`` (world xyz) looking along ``forward``."""
     f = np.asarray(forward, np.float64)
     f = f / np.linalg.norm(f)
@@ -40,7 +42,7 @@ def look_at(eye: Sequence[float], forward: Sequence[float], up: Sequence[float])
     return view
 
 
-def orthographic(half_width: float, half_height: float, near: float, far: float) -> np.ndarray:
+def orthographic(half_width: float, half_height: float, near: float, far: float) -> NDArray[np.float64]:
     proj = np.zeros((4, 4))
     proj[0, 0], proj[1, 1] = 1.0 / half_width, 1.0 / half_height
     proj[2, 2], proj[2, 3] = -2.0 / (far - near), -(far + near) / (far - near)
@@ -48,7 +50,7 @@ def orthographic(half_width: float, half_height: float, near: float, far: float)
     return proj
 
 
-def perspective(focal_x: float, focal_y: float, near: float, far: float) -> np.ndarray:
+def perspective(focal_x: float, focal_y: float, near: float, far: float) -> NDArray[np.float64]:
     """``focal_*`` = 1 / tan(half field of view) per image axis."""
     proj = np.zeros((4, 4))
     proj[0, 0], proj[1, 1] = focal_x, focal_y
@@ -61,24 +63,24 @@ def perspective(focal_x: float, focal_y: float, near: float, far: float) -> np.n
 class Frame:
     """A camera resolved for one box and image size: what both renderers draw with."""
 
-    view: np.ndarray          # 4x4, world xyz -> eye
-    projection: np.ndarray    # 4x4, eye -> clip
-    eye: np.ndarray           # world xyz
-    forward: np.ndarray       # unit view direction, world xyz
+    view: NDArray[np.float64]          # 4x4, world xyz -> eye
+    projection: NDArray[np.float64]    # 4x4, eye -> clip
+    eye: NDArray[np.float64]           # world xyz
+    forward: NDArray[np.float64]       # unit view direction, world xyz
     orthographic: bool
     near: float
     far: float
     size: tuple[int, int]     # (width, height) in pixels
 
     @property
-    def view_projection(self) -> np.ndarray:
+    def view_projection(self) -> NDArray[np.float64]:
         return self.projection @ self.view
 
-    def depth(self, points: np.ndarray) -> np.ndarray:
+    def depth(self, points: ArrayLike) -> NDArray[np.float64]:
         """Distance of world points in front of the eye, along ``forward``."""
         return (np.asarray(points, np.float64) - self.eye) @ self.forward
 
-    def rays(self) -> tuple[np.ndarray, np.ndarray]:
+    def rays(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Origins and unit directions ``(height, width, 3)`` through every pixel centre,
         row 0 at the top of the image (as the GL image is returned)."""
         width, height = self.size
@@ -87,9 +89,9 @@ class Frame:
         ndc_x, ndc_y = np.meshgrid(x, y)
         inverse = np.linalg.inv(self.view_projection)
 
-        def unproject(z: float) -> np.ndarray:
+        def unproject(z: float) -> NDArray[np.float64]:
             clip = np.stack([ndc_x, ndc_y, np.full_like(ndc_x, z), np.ones_like(ndc_x)], axis=-1)
-            world = clip @ inverse.T
+            world: NDArray[np.float64] = clip @ inverse.T
             return world[..., :3] / world[..., 3:]
 
         near, far = unproject(-1.0), unproject(1.0)
@@ -117,7 +119,7 @@ class Camera:
     fov_y: float = 30.0
     zoom: float = 1.0
     ortho_height: float | None = None
-    view: np.ndarray | None = None
+    view: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         if self.projection not in ("orthographic", "perspective"):
@@ -135,14 +137,15 @@ class Camera:
             object.__setattr__(self, "view", view)
 
     @classmethod
-    def orbit(cls, azimuth: float = 30.0, elevation: float = 20.0, distance: float | None = None, **kwargs) -> Camera:
+    def orbit(cls, azimuth: float = 30.0, elevation: float = 20.0, distance: float | None = None,
+              **kwargs: Any) -> Camera:
         return cls(azimuth=azimuth, elevation=elevation, distance=distance, **kwargs)
 
     @classmethod
-    def from_view_matrix(cls, view: np.ndarray, **kwargs) -> Camera:
+    def from_view_matrix(cls, view: ArrayLike, **kwargs: Any) -> Camera:
         return cls(view=np.asarray(view, np.float64), **kwargs)
 
-    def frame(self, box: Sequence[float], size: tuple[int, int]) -> Frame:
+    def frame(self, box: ArrayLike, size: tuple[int, int]) -> Frame:
         """Resolve for a volume box ``[0, box]`` (world xyz) and an image ``(width, height)``."""
         box = np.asarray(box, np.float64)
         width, height = int(size[0]), int(size[1])

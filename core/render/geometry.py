@@ -12,10 +12,13 @@ data ``float32``. :func:`view_planes` places the view-aligned planes and
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError, UnsupportedDtypeError
 from haarvol.render.camera import Frame
 from haarvol.render.transfer import auto_window
@@ -24,6 +27,8 @@ from haarvol.stream.lod import slice_indices
 __all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "stack_slices", "Slices", "METHODS"]
 
 METHODS = ("planes3d", "stacks2d")
+
+Texels = NDArray[np.uint16 | np.float32]
 
 # the 12 edges of the unit cube, as pairs of corner indices (corner i = bits x, y, z)
 _CORNERS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], np.float64)
@@ -42,16 +47,16 @@ class Prepared:
     and is drawn at the full volume's size.
     """
 
-    texels: np.ndarray                 # (z, y, x) or (z, y, x, 4), uint16 or float32, C-contiguous
+    texels: Texels                     # (z, y, x) or (z, y, x, 4), uint16 or float32, C-contiguous
     gl_dtype: str                      # "nu2" or "f4"
     offset: float
     scale: float
     spacing: tuple[float, float, float]  # (dz, dy, dx)
-    tex_extent: np.ndarray             # world xyz
-    box: np.ndarray                    # world xyz
+    tex_extent: NDArray[np.float64]    # world xyz
+    box: NDArray[np.float64]           # world xyz
     rgba: bool
     value_range: tuple[float, float]   # of the data (scalar volumes)
-    _memo: dict = field(default_factory=dict, repr=False)
+    _memo: dict[str, tuple[float, float]] = field(default_factory=dict, repr=False)
 
     @property
     def shape_xyz(self) -> tuple[int, int, int]:
@@ -62,7 +67,7 @@ class Prepared:
     def components(self) -> int:
         return 4 if self.rgba else 1
 
-    def normalised(self) -> np.ndarray:
+    def normalised(self) -> NDArray[np.float64]:
         """The texels as the sampler returns them, float64."""
         if self.gl_dtype == "nu2":
             return self.texels.astype(np.float64) / 65535.0
@@ -82,7 +87,7 @@ class Prepared:
         return float(min(self.spacing))
 
 
-def prepare(volume: np.ndarray, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+def prepare(volume: ArrayLike, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
             extent: Sequence[float] | None = None) -> Prepared:
     """Texels of ``volume`` with ``spacing`` ``(dz, dy, dx)``; ``extent`` ``(z, y, x)``
     is the world size to draw (default ``shape * spacing``)."""
@@ -118,7 +123,7 @@ def prepare(volume: np.ndarray, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
                     value_range)
 
 
-def _scalar_texels(data: np.ndarray) -> tuple[np.ndarray, str, float, float, tuple[float, float]]:
+def _scalar_texels(data: NDArray[Any]) -> tuple[Texels, str, float, float, tuple[float, float]]:
     if data.dtype.kind in "ui":
         low, high = int(data.min()), int(data.max())
         if high - low <= 65535:
@@ -133,15 +138,15 @@ def _scalar_texels(data: np.ndarray) -> tuple[np.ndarray, str, float, float, tup
     finite = np.isfinite(data)
     if not finite.any():
         raise InvalidInputError("the volume has no finite values")
-    low, high = float(data[finite].min()), float(data[finite].max())
+    lowest, highest = float(data[finite].min()), float(data[finite].max())
     # non-finite voxels would poison the filtering of their neighbours: show them as the minimum
-    texels = np.where(finite, data, low).astype(np.float32) if not finite.all() else data.astype(np.float32)
-    return texels, "f4", 0.0, 1.0, (low, high)
+    texels = np.where(finite, data, lowest).astype(np.float32) if not finite.all() else data.astype(np.float32)
+    return texels, "f4", 0.0, 1.0, (lowest, highest)
 
 
-def _rgba_texels(data: np.ndarray) -> tuple[np.ndarray, str, float, float, tuple[float, float]]:
+def _rgba_texels(data: NDArray[Any]) -> tuple[Texels, str, float, float, tuple[float, float]]:
     if data.dtype == np.uint8:
-        return data.astype(np.uint16) * 257, "nu2", 0.0, 1.0, (0.0, 1.0)
+        return data.astype(np.uint16) * np.uint16(257), "nu2", 0.0, 1.0, (0.0, 1.0)
     if data.dtype == np.uint16:
         return data, "nu2", 0.0, 1.0, (0.0, 1.0)
     if data.dtype.kind == "f":
@@ -149,13 +154,13 @@ def _rgba_texels(data: np.ndarray) -> tuple[np.ndarray, str, float, float, tuple
     raise UnsupportedDtypeError(f"RGBA volumes must be uint8, uint16 or float in [0, 1], got {data.dtype}")
 
 
-def default_planes(frame: Frame, box: np.ndarray, spacing: float) -> int:
+def default_planes(frame: Frame, box: NDArray[np.float64], spacing: float) -> int:
     """One view-aligned plane per ``spacing`` (the smallest voxel spacing) of depth."""
     depths = frame.depth(_CORNERS * box)
-    return max(1, math.ceil((depths.max() - depths.min()) / spacing - 1e-9))
+    return max(1, math.ceil((float(depths.max()) - float(depths.min())) / spacing - 1e-9))
 
 
-def view_planes(frame: Frame, box: np.ndarray, planes: int) -> tuple[np.ndarray, float]:
+def view_planes(frame: Frame, box: NDArray[np.float64], planes: int) -> tuple[NDArray[np.float64], float]:
     """Depths (along ``frame.forward``, from the eye) of ``planes`` evenly spaced planes
     through the box, back to front, and their spacing. Each plane sits in the middle of
     its slab of depth, so ``planes`` slabs tile the box exactly."""
@@ -170,7 +175,7 @@ def view_planes(frame: Frame, box: np.ndarray, planes: int) -> tuple[np.ndarray,
     return centres, step
 
 
-def clip_planes(frame: Frame, box: np.ndarray, depths: np.ndarray) -> np.ndarray:
+def clip_planes(frame: Frame, box: NDArray[np.float64], depths: NDArray[np.float64]) -> NDArray[np.float64]:
     """Triangles ``(n, 3, 3)`` (world xyz, float64) of the planes ``depth = d`` cut by
     the box ``[0, box]``, plane after plane in the order of ``depths``."""
     corners = _CORNERS * box
@@ -203,8 +208,9 @@ def clip_planes(frame: Frame, box: np.ndarray, depths: np.ndarray) -> np.ndarray
         has = count > k + 1
         tri = np.stack([ordered[:, 0], ordered[:, k], ordered[:, k + 1]], axis=1)
         fans.append(np.where(has[:, None, None], tri, np.nan))
-    triangles = np.stack(fans, axis=1).reshape(-1, 3, 3)      # plane-major: drawing order is kept
-    return triangles[~np.isnan(triangles[:, 0, 0])]
+    triangles: NDArray[np.float64] = np.stack(fans, axis=1).reshape(-1, 3, 3)  # plane-major: drawing order is kept
+    drawn: NDArray[np.float64] = triangles[~np.isnan(triangles[:, 0, 0])]
+    return drawn
 
 
 def stack_axis(frame: Frame) -> int:
@@ -214,9 +220,11 @@ def stack_axis(frame: Frame) -> int:
 
 @dataclass(frozen=True)
 class Slices:
-    axis: int                 # world axis, 0 x, 1 y, 2 z
-    indices: np.ndarray       # texel layers drawn, back to front
-    positions: np.ndarray     # their world coordinate along the axis
+    """The slices of the stack facing the viewer, as :func:`stack_slices` picks them."""
+
+    axis: int                           # world axis, 0 x, 1 y, 2 z
+    indices: NDArray[np.integer[Any]]   # texel layers drawn, back to front
+    positions: NDArray[np.float64]      # their world coordinate along the axis
     step: float               # world distance between drawn slices
 
 

@@ -26,13 +26,25 @@ spacing is honoured because every position is in world units.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.render.camera import Camera, Frame
-from haarvol.render.geometry import METHODS, Prepared, clip_planes, default_planes, prepare, stack_slices, view_planes
+from haarvol.render.geometry import (
+    METHODS,
+    Prepared,
+    Slices,
+    clip_planes,
+    default_planes,
+    prepare,
+    stack_slices,
+    view_planes,
+)
 from haarvol.render.reference import resolve_transfer
 from haarvol.render.transfer import TransferFunction
 
@@ -140,8 +152,8 @@ class GLVolume:
         if axis not in self._stacks:
             p = self.prepared
             order, _, _ = _STACK_LAYOUT[axis]
-            order = order + (3,) if p.rgba else order
-            layers = np.ascontiguousarray(p.texels.transpose(order))   # (layer, rows, cols[, c])
+            axes = order + (3,) if p.rgba else order
+            layers = np.ascontiguousarray(p.texels.transpose(axes))   # (layer, rows, cols[, c])
             size = (layers.shape[2], layers.shape[1], layers.shape[0])
             self.renderer._check_size(size[:2], "GL_MAX_TEXTURE_SIZE", "2-D texture")
             self.renderer._check_size(size[2:], "GL_MAX_ARRAY_TEXTURE_LAYERS", "texture array")
@@ -187,7 +199,7 @@ class Renderer:
         self.program3d = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT_3D)
         self.program2d = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT_2D)
         self._lut: Any = None
-        self._lut_table: np.ndarray | None = None
+        self._lut_table: NDArray[np.float32] | None = None
         self._fbo: Any = None
         self.size = (0, 0)
         self.resize(size)
@@ -225,14 +237,14 @@ class Renderer:
             raise InvalidInputError(f"the {what} would be {'x'.join(map(str, sizes))}, beyond this GL's "
                                     f"{limit_name} = {limit}; render a coarser level")
 
-    def upload(self, volume: np.ndarray | Prepared, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+    def upload(self, volume: NDArray[Any] | Prepared, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
                extent: Sequence[float] | None = None) -> GLVolume:
         """Prepare and keep ``volume`` (``(z, y, x)`` or ``(z, y, x, 4)``, any dtype);
         ``spacing`` is ``(dz, dy, dx)``, ``extent`` the world size to draw (``(z, y, x)``)."""
         prepared = volume if isinstance(volume, Prepared) else prepare(volume, spacing, extent=extent)
         return GLVolume(self, prepared)
 
-    def _lut_texture(self, table: np.ndarray) -> Any:
+    def _lut_texture(self, table: NDArray[np.float32]) -> Any:
         if self._lut_table is None or not np.array_equal(table, self._lut_table):
             if self._lut is not None:
                 self._lut.release()
@@ -292,20 +304,23 @@ class Renderer:
         return frame
 
     def _set_uniforms(self, program: Any, frame: Frame, prepared: Prepared, tf: TransferFunction, step: float,
-                      axis: np.ndarray) -> None:
+                      axis: NDArray[np.float64]) -> None:
+        unit = tf.unit
+        assert unit is not None  # resolve_transfer always sets it
         values = {
             "mvp": tuple(frame.view_projection.astype(np.float32).T.ravel()),   # column-major for GL
             "lut_n": len(tf.table),
             "rgba_mode": int(prepared.rgba),
-            "ratio": step / tf.unit,  # type: ignore[operator]
+            "ratio": step / unit,
             "perspective": int(not frame.orthographic),
             "eye": tuple(frame.eye),
             "forward": tuple(frame.forward),
             "axis": tuple(float(a) for a in axis),
         }
         if not prepared.rgba:
-            span = tf.high - tf.low  # type: ignore[operator]
-            values["c0"] = (prepared.offset - tf.low) / span  # type: ignore[operator]
+            low, high = tf.window_ends()
+            span = high - low
+            values["c0"] = (prepared.offset - low) / span
             values["c1"] = prepared.scale / span
         sampler = "volume" if program is self.program3d else "stack"
         values[sampler] = 0
@@ -315,7 +330,7 @@ class Renderer:
             if member is not None:
                 member.value = value
 
-    def read(self) -> np.ndarray:
+    def read(self) -> NDArray[np.float32]:
         """The framebuffer as ``(height, width, 4)`` float32 premultiplied RGBA, top row first."""
         width, height = self.size
         raw = self._fbo.read(components=4, dtype="f4")
@@ -324,10 +339,10 @@ class Renderer:
     def finish(self) -> None:
         self.ctx.finish()
 
-    def render(self, volume: np.ndarray | Prepared | GLVolume, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+    def render(self, volume: NDArray[Any] | Prepared | GLVolume, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
                transfer: TransferFunction | str | None = None, camera: Camera | None = None,
                method: str = "planes3d", planes: int | None = None, extent: Sequence[float] | None = None
-               ) -> np.ndarray:
+               ) -> NDArray[np.float32]:
         """Render and read back one image (see the module docstring).
 
         ``volume``: an uploaded :class:`GLVolume`, or an array (``(z, y, x)`` scalar of
@@ -337,20 +352,19 @@ class Renderer:
         values, else MRI). ``planes``: view-aligned planes (default one per smallest
         voxel spacing of depth) or slices of the stack (default all of them).
         """
-        temporary = not isinstance(volume, GLVolume)
-        handle = self.upload(volume, spacing, extent=extent) if temporary else volume
+        handle = volume if isinstance(volume, GLVolume) else self.upload(volume, spacing, extent=extent)
         try:
-            self.draw(handle, transfer=transfer, camera=camera, method=method, planes=planes)  # type: ignore[arg-type]
+            self.draw(handle, transfer=transfer, camera=camera, method=method, planes=planes)
             return self.read()
         finally:
-            if temporary:
-                handle.release()  # type: ignore[union-attr]
+            if handle is not volume:  # uploaded for this frame only
+                handle.release()
 
     def release(self) -> None:
         if getattr(self, "ctx", None) is None:
             return
         self.ctx.release()
-        self.ctx = None  # type: ignore[assignment]
+        self.ctx = None
 
     def __enter__(self) -> Renderer:
         return self
@@ -359,7 +373,7 @@ class Renderer:
         self.release()
 
 
-def _slice_rectangles(prepared: Prepared, slices: Any) -> tuple[np.ndarray, np.ndarray]:
+def _slice_rectangles(prepared: Prepared, slices: Slices) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Two triangles per slice (world xyz) and their (u, v, layer) texture coordinates."""
     axis = slices.axis
     _, col_axis, row_axis = _STACK_LAYOUT[axis]

@@ -12,9 +12,12 @@ orthographic view, one pixel per voxel, with no resampling at all.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError
 from haarvol.render.camera import Camera
 from haarvol.render.geometry import METHODS, Prepared, default_planes, prepare, stack_slices, view_planes
@@ -41,23 +44,23 @@ def resolve_transfer(transfer: TransferFunction | str | None, prepared: Prepared
     return transfer
 
 
-def classify(prepared: Prepared, transfer: TransferFunction, samples: np.ndarray) -> np.ndarray:
+def classify(prepared: Prepared, transfer: TransferFunction, samples: NDArray[np.float64]) -> NDArray[np.float64]:
     """Non-premultiplied RGBA of normalised texel samples (``(..., 1)`` or ``(..., 4)``)."""
     if prepared.rgba:
         return samples
     return transfer.lookup(prepared.offset + prepared.scale * samples[..., 0])
 
 
-def _linear(coord: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _linear(coord: NDArray[np.float64], n: int) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]:
     """GL linear filtering along one axis: the two texels and the weight of the second."""
     x = coord * n - 0.5
-    i0 = np.floor(x)
-    w = x - i0
-    i0 = i0.astype(np.int64)
+    floor = np.floor(x)
+    w = x - floor
+    i0 = floor.astype(np.int64)
     return np.clip(i0, 0, n - 1), np.clip(i0 + 1, 0, n - 1), w
 
 
-def trilinear(texels: np.ndarray, tex: np.ndarray) -> np.ndarray:
+def trilinear(texels: NDArray[np.float64], tex: NDArray[np.float64]) -> NDArray[np.float64]:
     """Sample ``texels`` ``(z, y, x[, c])`` at texture coordinates ``tex`` ``(..., 3)`` (xyz)."""
     values = texels if texels.ndim == 4 else texels[..., None]
     nz, ny, nx = values.shape[:3]
@@ -66,13 +69,16 @@ def trilinear(texels: np.ndarray, tex: np.ndarray) -> np.ndarray:
     z0, z1, wz = _linear(tex[..., 2], nz)
     wx, wy, wz = wx[..., None], wy[..., None], wz[..., None]
 
-    def at(z: np.ndarray, y: np.ndarray) -> np.ndarray:
-        return values[z, y, x0] * (1 - wx) + values[z, y, x1] * wx
+    def at(z: NDArray[np.int64], y: NDArray[np.int64]) -> NDArray[np.float64]:
+        along_x: NDArray[np.float64] = values[z, y, x0] * (1 - wx) + values[z, y, x1] * wx
+        return along_x
 
-    return (at(z0, y0) * (1 - wy) + at(z0, y1) * wy) * (1 - wz) + (at(z1, y0) * (1 - wy) + at(z1, y1) * wy) * wz
+    sample: NDArray[np.float64] = ((at(z0, y0) * (1 - wy) + at(z0, y1) * wy) * (1 - wz)
+                                   + (at(z1, y0) * (1 - wy) + at(z1, y1) * wy) * wz)
+    return sample
 
 
-def bilinear(layer: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+def bilinear(layer: NDArray[np.float64], u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
     """Sample a ``(rows, cols[, c])`` slice at ``u`` (along cols) and ``v`` (along rows)."""
     values = layer if layer.ndim == 3 else layer[..., None]
     rows, cols = values.shape[:2]
@@ -81,10 +87,11 @@ def bilinear(layer: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     wu, wv = wu[..., None], wv[..., None]
     top = values[r0, c0] * (1 - wu) + values[r0, c1] * wu
     bottom = values[r1, c0] * (1 - wu) + values[r1, c1] * wu
-    return top * (1 - wv) + bottom * wv
+    sample: NDArray[np.float64] = top * (1 - wv) + bottom * wv
+    return sample
 
 
-def _stack_layer(texels: np.ndarray, axis: int, index: int) -> tuple[np.ndarray, int, int]:
+def _stack_layer(texels: NDArray[np.float64], axis: int, index: int) -> tuple[NDArray[np.float64], int, int]:
     """Slice ``index`` of the stack along world ``axis``, and the world axes of its cols and rows."""
     if axis == 0:   # x: a (z, y) image
         return texels[:, :, index], 1, 2
@@ -93,10 +100,10 @@ def _stack_layer(texels: np.ndarray, axis: int, index: int) -> tuple[np.ndarray,
     return texels[index], 0, 1   # z: a (y, x) image
 
 
-def render_reference(volume: np.ndarray | Prepared, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
+def render_reference(volume: NDArray[Any] | Prepared, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
                      transfer: TransferFunction | str | None = None, camera: Camera | None = None,
                      size: tuple[int, int] = (64, 64), method: str = "planes3d", planes: int | None = None,
-                     extent: Sequence[float] | None = None, margin: float = 0.0) -> np.ndarray:
+                     extent: Sequence[float] | None = None, margin: float = 0.0) -> NDArray[np.float64]:
     """The image ``(height, width, 4)`` (premultiplied RGBA, float64, row 0 at the top)
     the GL renderer draws for the same arguments; see :meth:`Renderer.render`.
 
@@ -109,6 +116,8 @@ def render_reference(volume: np.ndarray | Prepared, spacing: Sequence[float] = (
         raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
     prepared = volume if isinstance(volume, Prepared) else prepare(volume, spacing, extent=extent)
     tf = resolve_transfer(transfer, prepared)
+    unit = tf.unit
+    assert unit is not None  # resolve_transfer always sets it
     frame = (camera or Camera()).frame(prepared.box, size)
     origins, directions = frame.rays()
     texels = prepared.normalised()
@@ -119,7 +128,7 @@ def render_reference(volume: np.ndarray | Prepared, spacing: Sequence[float] = (
         depths, step = view_planes(frame, box, count)
         along = directions @ frame.forward                         # cos of the ray to the view axis
         start = (origins - frame.eye) @ frame.forward
-        ratio = step / (tf.unit * np.abs(along))
+        ratio = step / (unit * np.abs(along))
         for depth in depths:
             t = (depth - start) / along
             points = origins + t[..., None] * directions
@@ -132,7 +141,7 @@ def render_reference(volume: np.ndarray | Prepared, spacing: Sequence[float] = (
         slices = stack_slices(frame, prepared, planes)
         a = slices.axis
         along = directions[..., a]
-        ratio = slices.step / (tf.unit * np.abs(along))
+        ratio = slices.step / (unit * np.abs(along))
         for index, position in zip(slices.indices, slices.positions):
             with np.errstate(divide="ignore", invalid="ignore"):
                 t = (position - origins[..., a]) / along
@@ -148,27 +157,32 @@ def render_reference(volume: np.ndarray | Prepared, spacing: Sequence[float] = (
     return image
 
 
-def _in_plane(points: np.ndarray, box: np.ndarray, axis: int, margin: float) -> np.ndarray:
+def _in_plane(points: NDArray[np.float64], box: NDArray[np.float64], axis: int, margin: float
+              ) -> NDArray[np.bool_]:
     """Inside the box's cross-section (the slice's own coordinate is on the plane by construction)."""
     others = [k for k in range(3) if k != axis]
-    return np.all((points[..., others] >= -margin) & (points[..., others] <= box[others] + margin), axis=-1)
+    inside: NDArray[np.bool_] = np.all((points[..., others] >= -margin) & (points[..., others] <= box[others] + margin),
+                                       axis=-1)
+    return inside
 
 
-def _over(image: np.ndarray, where: np.ndarray, rgba: np.ndarray, ratio: np.ndarray) -> None:
+def _over(image: NDArray[np.float64], where: NDArray[np.bool_], rgba: NDArray[np.float64], ratio: NDArray[np.float64]
+          ) -> None:
     """Composite ``rgba`` (non-premultiplied, per unit length) over ``image[where]``."""
     alpha = correct_opacity(rgba[:, 3], ratio)
     source = np.concatenate([rgba[:, :3] * alpha[:, None], alpha[:, None]], axis=1)
     image[where] = source + (1.0 - alpha[:, None]) * image[where]
 
 
-def composite_along_axis(volume: np.ndarray, spacing: Sequence[float], transfer: TransferFunction, *,
-                         axis: int = 0, towards_higher: bool = False) -> np.ndarray:
+def composite_along_axis(volume: NDArray[Any], spacing: Sequence[float], transfer: TransferFunction, *,
+                         axis: int = 0, towards_higher: bool = False) -> NDArray[np.float64]:
     """Premultiplied RGBA of every ray through voxel centres along array ``axis``
     (``(z, y, x)`` numbering), without resampling. The viewer sits on the high side of
     the axis (``towards_higher=False``: looking towards index 0) or the low side; the
     result keeps the other two array axes in their order."""
     prepared = prepare(volume, spacing)
     tf = resolve_transfer(transfer, prepared)
+    assert tf.unit is not None  # resolve_transfer always sets it
     rgba = classify(prepared, tf, prepared.normalised()[..., None] if not prepared.rgba else prepared.normalised())
     ratio = float(spacing[axis]) / tf.unit
     slabs = np.moveaxis(rgba, axis, 0)

@@ -14,17 +14,24 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.render.camera import Camera
 from haarvol.render.geometry import default_planes, prepare
 from haarvol.render.reference import resolve_transfer
 from haarvol.render.transfer import TransferFunction
 from haarvol.store.bytes import is_store
+
+if TYPE_CHECKING:
+    from haarvol.render.gl import Renderer
+    from haarvol.stream.refine import HaarStore
 
 __all__ = ["ImageError", "image_error", "ssim", "LevelData", "LevelRender", "iter_levels", "render_levels",
            "contact_sheet", "to_rgb8", "save_png", "require_pillow"]
@@ -40,13 +47,14 @@ class ImageError:
     ssim: float    # 1 when identical
 
 
-def display(image: np.ndarray, background: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+def display(image: ArrayLike, background: Sequence[float] = (0.0, 0.0, 0.0)) -> NDArray[np.float64]:
     """Premultiplied RGBA composited over ``background``: float64 RGB."""
-    image = np.asarray(image, np.float64)
-    return image[..., :3] + (1.0 - image[..., 3:4]) * np.asarray(background, np.float64)
+    rgba = np.asarray(image, np.float64)
+    rgb: NDArray[np.float64] = rgba[..., :3] + (1.0 - rgba[..., 3:4]) * np.asarray(background, np.float64)
+    return rgb
 
 
-def _gaussian_filter(image: np.ndarray, sigma: float = 1.5, truncate: float = 3.5) -> np.ndarray:
+def _gaussian_filter(image: NDArray[np.float64], sigma: float = 1.5, truncate: float = 3.5) -> NDArray[np.float64]:
     """Separable Gaussian filter over the first two axes, edges mirrored as scipy's
     ``mode="reflect"``."""
     radius = int(truncate * sigma + 0.5)
@@ -62,7 +70,7 @@ def _gaussian_filter(image: np.ndarray, sigma: float = 1.5, truncate: float = 3.
     return out
 
 
-def ssim(reference: np.ndarray, image: np.ndarray, *, data_range: float = 1.0) -> float:
+def ssim(reference: ArrayLike, image: ArrayLike, *, data_range: float = 1.0) -> float:
     """Mean structural similarity of two ``(h, w[, c])`` float images (see the module)."""
     x = np.asarray(reference, np.float64)
     y = np.asarray(image, np.float64)
@@ -80,7 +88,7 @@ def ssim(reference: np.ndarray, image: np.ndarray, *, data_range: float = 1.0) -
     return float(s.mean())
 
 
-def image_error(reference: np.ndarray, image: np.ndarray) -> ImageError:
+def image_error(reference: ArrayLike, image: ArrayLike) -> ImageError:
     """Error of ``image`` against ``reference`` (both premultiplied RGBA), over black."""
     a, b = display(reference), display(image)
     if a.shape != b.shape:
@@ -99,15 +107,14 @@ class LevelData:
     """One level of a source, coarsest first."""
 
     level: int
-    data: np.ndarray
-    spacing: tuple[float, float, float]   # (dz, dy, dx) of this level: the full spacing times 2**level
-    extent: tuple[float, float, float]    # (z, y, x) world size of the full-resolution volume
-    nbytes: int                           # bytes needed to reach this level (cumulative)
+    data: NDArray[Any]
+    spacing: tuple[float, ...]   # (dz, dy, dx) of this level: the full spacing times 2**level
+    extent: tuple[float, ...]    # (z, y, x) world size of the full-resolution volume
+    nbytes: int                  # bytes needed to reach this level (cumulative)
 
 
-
-
-def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None = None) -> Iterator[LevelData]:
+def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, spacing: Sequence[float] | None = None
+                ) -> Iterator[LevelData]:
     """The levels of ``source`` from the coarsest down to ``level``.
 
     ``source``: a store (opened, or a path or URL to one: bytes are those fetched), or a
@@ -123,8 +130,7 @@ def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None 
         extent = tuple(n * s for n, s in zip(source.shape[:3], full))
         for result in source.refine(source.request(level)):
             scale = 1 << result.level
-            yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent,  # type: ignore[arg-type]
-                            result.bytes_fetched)
+            yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent, result.bytes_fetched)
         return
     from haarvol.encoder.layout import default_levels
     from haarvol.transform.haar import forward, inverse
@@ -149,7 +155,7 @@ def iter_levels(source: Any, *, level: int = 0, spacing: Sequence[float] | None 
     for k in range(levels, level - 1, -1):
         cumulative += p.approx_nbytes(levels) if k == levels else p.detail_nbytes(k + 1)
         scaled = tuple(s * (1 << k) for s in full)
-        yield LevelData(k, data if k == 0 else inverse(dec, k), scaled, extent, cumulative)  # type: ignore[arg-type]
+        yield LevelData(k, data if k == 0 else inverse(dec, k), scaled, extent, cumulative)
 
 
 @dataclass(frozen=True, eq=False)
@@ -159,12 +165,12 @@ class LevelRender:
     level: int
     shape: tuple[int, ...]
     nbytes: int
-    image: np.ndarray             # (h, w, 4) float32, premultiplied RGBA
+    image: NDArray[np.float32]    # (h, w, 4), premultiplied RGBA
     seconds: float                # texture upload + draw + read back
     error: ImageError | None      # against the finest level rendered
 
 
-def render_levels(source: Any, renderer: Any, *, camera: Camera | None = None,
+def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer, *, camera: Camera | None = None,
                   transfer: TransferFunction | str | None = None, method: str = "planes3d",
                   planes: int | None = None, spacing: Sequence[float] | None = None,
                   level: int = 0, every: bool = True) -> list[LevelRender]:
@@ -201,8 +207,8 @@ def render_levels(source: Any, renderer: Any, *, camera: Camera | None = None,
                                    time.perf_counter() - start, None))
     if not every:
         return renders
-    finest = renders[-1].image
-    return [LevelRender(r.level, r.shape, r.nbytes, r.image, r.seconds, image_error(finest, r.image))
+    reference = renders[-1].image
+    return [LevelRender(r.level, r.shape, r.nbytes, r.image, r.seconds, image_error(reference, r.image))
             for r in renders]
 
 
@@ -217,12 +223,12 @@ def require_pillow() -> Any:
     return Image, ImageDraw, ImageFont
 
 
-def to_rgb8(image: np.ndarray, background: Sequence[float] = (0.0, 0.0, 0.0)) -> np.ndarray:
+def to_rgb8(image: ArrayLike, background: Sequence[float] = (0.0, 0.0, 0.0)) -> NDArray[np.uint8]:
     """Premultiplied float RGBA over ``background``, as ``(h, w, 3)`` uint8."""
     return np.clip(display(image, background) * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
-def save_png(image: np.ndarray, path: str | Path, background: Sequence[float] = (0.0, 0.0, 0.0)) -> Path:
+def save_png(image: ArrayLike, path: str | Path, background: Sequence[float] = (0.0, 0.0, 0.0)) -> Path:
     Image, _, _ = require_pillow()
     path = Path(path)
     Image.fromarray(to_rgb8(image, background), "RGB").save(path)

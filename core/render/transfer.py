@@ -15,10 +15,13 @@ so the image does not change with the plane count, only its sampling does.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError
 
 __all__ = ["TransferFunction", "preset", "PRESETS", "correct_opacity", "auto_window"]
@@ -34,7 +37,7 @@ class TransferFunction:
     minimum and its 99.5th percentile, which suits MRI, whose intensities have no units.
     """
 
-    table: np.ndarray            # (n, 4) float32, non-premultiplied RGBA in [0, 1]
+    table: NDArray[np.float32]   # (n, 4), non-premultiplied RGBA in [0, 1]
     low: float | None = None     # the value at table[0]
     high: float | None = None    # the value at table[-1]
     unit: float | None = None    # world length the opacities refer to; None: smallest spacing
@@ -65,7 +68,7 @@ class TransferFunction:
             raise InvalidInputError("control point positions must rise from 0 to 1")
         grid = np.linspace(0.0, 1.0, size)
         table = np.stack([np.interp(grid, pts[:, 0], pts[:, 1 + c]) for c in range(4)], axis=1)
-        return cls(table, low, high, unit, name)
+        return cls(table.astype(np.float32), low, high, unit, name)
 
     @property
     def resolved_window(self) -> bool:
@@ -74,8 +77,8 @@ class TransferFunction:
     @property
     def window(self) -> tuple[float, float]:
         """``(width, centre)`` of the window."""
-        self._need_window()
-        return float(self.high - self.low), float(self.high + self.low) / 2.0  # type: ignore[operator]
+        low, high = self.window_ends()
+        return float(high - low), float(high + low) / 2.0
 
     def with_window(self, width: float, centre: float) -> TransferFunction:
         """The same table over ``[centre - width / 2, centre + width / 2]``."""
@@ -89,41 +92,47 @@ class TransferFunction:
     def with_unit(self, unit: float | None) -> TransferFunction:
         return replace(self, unit=unit)
 
-    def resolved(self, data: np.ndarray | None = None, *, value_range: tuple[float, float] | None = None
+    def resolved(self, data: ArrayLike | None = None, *, value_range: tuple[float, float] | None = None
                  ) -> TransferFunction:
         """This function with a concrete window: kept if set, else from ``data`` (its
         minimum and 99.5th percentile, on every second voxel per axis for speed)."""
         if self.resolved_window:
             return self
-        if data is None and value_range is None:
+        if value_range is not None:
+            low, high = value_range
+        elif data is not None:
+            low, high = auto_window(data)
+        else:
             raise InvalidInputError(f"transfer function {self.name!r} has no window and no data to take it from")
-        low, high = auto_window(data) if value_range is None else value_range
         low = low if self.low is None else self.low
         high = high if self.high is None else self.high
         if not high > low:
             high = low + 1.0  # a constant volume: any window shows it
         return replace(self, low=float(low), high=float(high))
 
-    def coordinates(self, values: np.ndarray) -> np.ndarray:
+    def coordinates(self, values: ArrayLike) -> NDArray[np.float64]:
         """Window coordinate ``t`` in ``[0, 1]`` of each value (float64)."""
-        self._need_window()
-        t = (np.asarray(values, np.float64) - self.low) / (self.high - self.low)  # type: ignore[operator]
+        low, high = self.window_ends()
+        t = (np.asarray(values, np.float64) - low) / (high - low)
         return np.clip(t, 0.0, 1.0)
 
-    def lookup(self, values: np.ndarray) -> np.ndarray:
+    def lookup(self, values: ArrayLike) -> NDArray[np.float64]:
         """Non-premultiplied RGBA (float64, shape ``values.shape + (4,)``) of each value."""
         x = self.coordinates(values) * (len(self.table) - 1)
         i0 = np.minimum(np.floor(x).astype(np.int64), len(self.table) - 2)
         w = (x - i0)[..., None]
         table = self.table.astype(np.float64)
-        return table[i0] * (1.0 - w) + table[i0 + 1] * w
+        rgba: NDArray[np.float64] = table[i0] * (1.0 - w) + table[i0 + 1] * w
+        return rgba
 
-    def _need_window(self) -> None:
-        if not self.resolved_window:
+    def window_ends(self) -> tuple[float, float]:
+        """``(low, high)`` of the window; refused while it is open (see :meth:`resolved`)."""
+        if self.low is None or self.high is None:
             raise InvalidInputError(f"transfer function {self.name!r} has no window yet: call resolved(data)")
+        return self.low, self.high
 
 
-def auto_window(data: np.ndarray) -> tuple[float, float]:
+def auto_window(data: ArrayLike) -> tuple[float, float]:
     """The open window's ends for ``data``: its minimum and 99.5th percentile (on every
     second voxel per axis of a large volume, for speed)."""
     sample = np.asarray(data)
@@ -135,7 +144,7 @@ def auto_window(data: np.ndarray) -> tuple[float, float]:
     return float(finite.min()), float(np.percentile(finite, 99.5))
 
 
-def correct_opacity(alpha: np.ndarray | float, ratio: np.ndarray | float) -> np.ndarray:
+def correct_opacity(alpha: NDArray[Any] | float, ratio: NDArray[Any] | float) -> NDArray[Any]:
     """Opacity of a slab ``ratio`` units thick whose one-unit opacity is ``alpha``."""
     return 1.0 - np.power(1.0 - np.clip(alpha, 0.0, 1.0), ratio)
 
@@ -167,7 +176,7 @@ _MRI_POINTS = (
 
 def _ct() -> TransferFunction:
     points = [((hu - _CT_LOW) / (_CT_HIGH - _CT_LOW), *rest) for hu, *rest in _CT_POINTS_HU]
-    return TransferFunction.from_points(points, low=_CT_LOW, high=_CT_HIGH, name="ct")  # type: ignore[arg-type]
+    return TransferFunction.from_points(points, low=_CT_LOW, high=_CT_HIGH, name="ct")
 
 
 def _mri() -> TransferFunction:

@@ -1,15 +1,16 @@
-"""TODO docstring."""
+"""Scene cameras that frame a volume's box, orbiting it as haarvol's renderer does."""
 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 def orbit_camera(box_min: Sequence[float], box_max: Sequence[float], *, azimuth: float = 60.0,
-                 elevation: float = 15.0, fov: float = math.radians(40.0), margin: float = 1.05) -> np.ndarray:
+                 elevation: float = 15.0, fov: float = math.radians(40.0), margin: float = 1.05) -> NDArray[np.float64]:
     """A camera-to-world matrix (Blender's: the camera looks down its -z, +y up) that
     frames the world box ``[min, max]`` (xyz) from ``azimuth`` (degrees, in the x-y plane
     from +x towards +y) and ``elevation`` (degrees towards +z), as haarvol's renderer

@@ -1,9 +1,10 @@
-"""TODO docstring."""
+"""What a scene can hold: grid and texture sizes, plane counts, the memory budget, and the
+bricks a block is cut into to stay within them."""
 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 from haarvol.errors import InvalidInputError
 from haarvol.stream.lod import box_at_level

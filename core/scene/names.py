@@ -1,9 +1,9 @@
-"""TODO docstring."""
+"""Names of level files that are never reused for other content."""
 
 from __future__ import annotations
 
 import hashlib
-from typing import Sequence
+from collections.abc import Sequence
 
 
 def region_key(source: str, lo: Sequence[int], hi: Sequence[int], *extra: object) -> str:

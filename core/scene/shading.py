@@ -1,36 +1,39 @@
-"""TODO docstring."""
+"""A transfer function as scene shading: a colour ramp, the extinction of a volume and the
+opacity of a plane standing for a slab."""
 
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError
 
 
-def ramp_points(table: np.ndarray, max_points: int = 32, tolerance: float = 1e-4) -> list[tuple[float, ...]]:
+def ramp_points(table: ArrayLike, max_points: int = 32, tolerance: float = 1e-4) -> list[tuple[float, ...]]:
     """Control points ``(t, r, g, b, a)`` of a piecewise-linear colour ramp (Blender's holds
     at most 32) that reproduces the transfer ``table`` (n x 4, evenly spaced over ``t``
     in ``[0, 1]``) within ``tolerance`` where it can: the table's corners, then the
     points that most reduce the error until ``max_points``."""
-    table = np.asarray(table, np.float64)
-    if table.ndim != 2 or table.shape[1] != 4 or len(table) < 2:
-        raise InvalidInputError(f"a transfer table must be (n >= 2, 4), got {table.shape}")
+    rgba = np.asarray(table, np.float64)
+    if rgba.ndim != 2 or rgba.shape[1] != 4 or len(rgba) < 2:
+        raise InvalidInputError(f"a transfer table must be (n >= 2, 4), got {rgba.shape}")
     if max_points < 2:
         raise InvalidInputError(f"a ramp needs at least 2 points, got {max_points}")
-    n = len(table)
+    n = len(rgba)
     t = np.linspace(0.0, 1.0, n)
     keep = {0, n - 1}
     while len(keep) < max_points:
         idx = sorted(keep)
-        approx = np.stack([np.interp(t, t[idx], table[idx, c]) for c in range(4)], axis=1)
-        error = np.abs(approx - table).max(axis=1)
+        approx = np.stack([np.interp(t, t[idx], rgba[idx, c]) for c in range(4)], axis=1)
+        error = np.abs(approx - rgba).max(axis=1)
         worst = int(np.argmax(error))
         if error[worst] <= tolerance:
             break
         keep.add(worst)
-    return [(float(t[i]), *(float(v) for v in table[i])) for i in sorted(keep)]
+    return [(float(t[i]), *(float(v) for v in rgba[i])) for i in sorted(keep)]
 
 
-def extinction_scale(alpha: np.ndarray | float, unit: float) -> np.ndarray:
+def extinction_scale(alpha: ArrayLike, unit: float) -> NDArray[np.float64]:
     """Extinction (per frame unit) of a medium whose slab ``unit`` thick has opacity
     ``alpha``: ``-ln(1 - alpha) / unit`` (alpha kept below 1)."""
     if not unit > 0:

@@ -1,18 +1,21 @@
-"""TODO docstring."""
+"""What a scene reads: a source's summary for a panel, and the store it streams from (a
+volume file is encoded once into a cache folder)."""
 
 from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 from haarvol.store.bytes import is_store
 
 
 @dataclass(frozen=True)
 class LevelSummary:
+    """One level of a source, for a panel: its shape and, for a store, its bytes and error."""
+
     level: int
     shape: tuple[int, ...]
     stored_bytes: int | None
@@ -66,21 +69,22 @@ def inspect_source(source: str) -> SourceInfo:
         store = open_store(text)
         per_level = tuple(LevelSummary(i.level, tuple(i.shape), i.stored_bytes, i.psnr, i.rmse)
                           for i in store.meta.level_info)
-        return SourceInfo(text, "store", tuple(store.shape), tuple(store.spacing), str(store.meta.dtype),
+        return SourceInfo(text, "store", tuple(store.shape), store.spacing, str(store.meta.dtype),
                           store.levels, per_level)
     from haarvol.encoder.layout import default_levels
     from haarvol.io.sources.formats import open_source
 
     src = open_source(text)
     try:
-        shape, spacing, dtype = tuple(src.shape), tuple(float(s) for s in src.spacing), str(src.dtype)
+        dz, dy, dx = (float(s) for s in src.spacing)
+        shape, spacing, dtype = tuple(src.shape), (dz, dy, dx), str(src.dtype)
         kind = str(getattr(src, "format", "") or Path(text).suffix.lstrip(".") or "volume")
     finally:
         src.close()
     levels = default_levels(shape[:3])
     p = plan(shape, levels, dtype, channel_axis=-1 if len(shape) == 4 else None)
     per_level = tuple(LevelSummary(k, tuple(p.approx_shape(k)), None, None, None) for k in range(levels, -1, -1))
-    return SourceInfo(text, kind, shape, spacing, dtype, levels, per_level)  # type: ignore[arg-type]
+    return SourceInfo(text, kind, shape, spacing, dtype, levels, per_level)
 
 
 def cached_store_path(source: str, cache_dir: str | Path) -> Path:
@@ -110,7 +114,6 @@ def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = Non
     from haarvol.stream.refine import open_store
 
     target = cached_store_path(source, cache_dir)
-    options = {} if levels is None else {"levels": levels}
     if (target / "zarr.json").is_file():
         try:
             open_store(str(target))
@@ -118,10 +121,10 @@ def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = Non
         except FormatError:
             pass
         try:  # an interrupted encode (Blender closed, a crash): finish what it wrote
-            encode(source, target, resume=True, progress=progress, **options)
+            encode(source, target, levels=levels, resume=True, progress=progress)
             return str(target)
         except HaarvolError:
             pass  # damaged, or other options: encode again
     target.parent.mkdir(parents=True, exist_ok=True)
-    encode(source, target, overwrite=True, progress=progress, **options)
+    encode(source, target, levels=levels, overwrite=True, progress=progress)
     return str(target)

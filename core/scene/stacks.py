@@ -1,12 +1,16 @@
-"""TODO docstring."""
+"""Stacks of planes for a volume drawn as images: which stack faces a view, where its planes
+go, and the texture atlases that hold their slices."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError
 from haarvol.scene.limits import MAX_TEXTURE_SIDE
 from haarvol.stream.lod import slice_indices
@@ -26,8 +30,8 @@ class StackLayout:
     """Planes of a stack along haarvol axis ``axis`` through a level block."""
 
     axis: int                   # 0 z, 1 y, 2 x
-    indices: np.ndarray         # the block slice each plane shows
-    positions: np.ndarray       # frame coordinate of each plane along the axis (a voxel centre)
+    indices: NDArray[np.integer[Any]]  # the block slice each plane shows
+    positions: NDArray[np.float64]     # frame coordinate of each plane along the axis (a voxel centre)
     step: float                 # frame distance between neighbouring planes
     u_axis: int                 # haarvol axis along the image's width
     v_axis: int                 # haarvol axis along the image's height
@@ -49,11 +53,16 @@ def stack_layout(axis: int, block_shape: Sequence[int], spacing: Sequence[float]
     scale = float(1 << level)
     s = [float(v) * scale for v in spacing]
     offset = [(scale - 1.0) / 2.0 * float(v) for v in spacing]
-    centre = lambda ax, i: offset[ax] + (int(lo[ax]) + np.asarray(i, np.float64)) * s[ax]  # noqa: E731
+
+    def centre(ax: int, i: ArrayLike) -> NDArray[np.float64]:
+        return offset[ax] + (int(lo[ax]) + np.asarray(i, np.float64)) * s[ax]
+
+    def edge(ax: int) -> tuple[float, float]:
+        return float(centre(ax, 0) - s[ax] / 2), float(centre(ax, shape[ax] - 1) + s[ax] / 2)
+
     positions = centre(axis, indices)
     step = s[axis] * n / len(indices)
     u_axis, v_axis = {0: (2, 1), 1: (2, 0), 2: (1, 0)}[axis]
-    edge = lambda ax: (float(centre(ax, 0) - s[ax] / 2), float(centre(ax, shape[ax] - 1) + s[ax] / 2))  # noqa: E731
     return StackLayout(axis, indices, positions, float(step), u_axis, v_axis, edge(u_axis), edge(v_axis))
 
 
@@ -100,17 +109,18 @@ def atlas_pages(planes: int, tile_w: int, tile_h: int, max_side: int = MAX_TEXTU
     return pages
 
 
-def slice_image(block: np.ndarray, layout: StackLayout, plane: int) -> np.ndarray:
+def slice_image(block: NDArray[Any], layout: StackLayout, plane: int) -> NDArray[Any]:
     """The ``(height, width)`` image of one plane: rows follow ``v_axis`` upward (row 0
     at the bottom, as Blender stores pixels), columns ``u_axis``."""
     index = int(layout.indices[plane])
     taken = np.take(block, index, axis=layout.axis)          # the two remaining axes, in zyx order
     remaining = [a for a in (0, 1, 2) if a != layout.axis]
     # taken's axes are (remaining[0], remaining[1]); rows must be v_axis, columns u_axis
-    return taken if (remaining[0], remaining[1]) == (layout.v_axis, layout.u_axis) else taken.T
+    image: NDArray[Any] = taken if (remaining[0], remaining[1]) == (layout.v_axis, layout.u_axis) else taken.T
+    return image
 
 
-def atlas_pixels(block: np.ndarray, layout: StackLayout, page: AtlasPage) -> np.ndarray:
+def atlas_pixels(block: ArrayLike, layout: StackLayout, page: AtlasPage) -> NDArray[np.float32]:
     """The page's pixels, ``(height, width, 4)`` float32 rows bottom-up: each slice's
     values (unchanged, float32) in R, G and B, alpha 1, tiles padded by their edges."""
     data = np.asarray(block)

@@ -1,12 +1,15 @@
-"""TODO docstring."""
+"""Which level a scene view needs: viewport and camera views, the size of a pixel where
+they meet the volume, the memory budget, and the region an object's bounding box marks."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError
 from haarvol.scene.limits import GRID_VOXEL_BYTES
 from haarvol.stream.lod import level_for_budget, level_for_pixel
@@ -18,22 +21,22 @@ VIEWPORT_SENSOR_MM = 72.0       # Blender's 3D viewport: a 36 mm sensor at zoom 
 class ViewParams:
     """A view in scene (world) coordinates: what decides the level it needs."""
 
-    eye: np.ndarray             # world xyz
-    forward: np.ndarray         # unit view direction, world xyz
+    eye: NDArray[np.float64]      # world xyz
+    forward: NDArray[np.float64]  # unit view direction, world xyz
     fov: float                  # radians across ``pixels`` (perspective)
     pixels: int                 # pixels across the same image side
     orthographic: bool = False
     ortho_width: float = 0.0    # world units across ``pixels`` (orthographic)
 
 
-def _matrix(m: Sequence[Sequence[float]]) -> np.ndarray:
+def _matrix(m: Sequence[Sequence[float]]) -> NDArray[np.float64]:
     a = np.asarray(m, np.float64)
     if a.shape != (4, 4) or not np.all(np.isfinite(a)):
         raise InvalidInputError("expected a finite 4x4 matrix")
     return a
 
 
-def _eye_forward(camera_to_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _eye_forward(camera_to_world: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     eye = camera_to_world[:3, 3].copy()
     forward = -camera_to_world[:3, 2]  # cameras look down their -z
     norm = np.linalg.norm(forward)
@@ -75,7 +78,7 @@ def pixel_size_at(view: ViewParams, frame_to_world: Sequence[Sequence[float]], b
     box's size away, so an eye inside the box asks for full resolution)."""
     m = _matrix(frame_to_world)
     linear = m[:3, :3]
-    scale = abs(np.linalg.det(linear)) ** (1.0 / 3.0)
+    scale = float(abs(np.linalg.det(linear)) ** (1.0 / 3.0))
     if scale == 0:
         raise InvalidInputError("the object's matrix is singular")
     if view.orthographic:
@@ -128,4 +131,6 @@ def roi_from_points_xyz(points: Sequence[Sequence[float]], shape: Sequence[int],
     stop = np.minimum(np.ceil(high / s + 0.5), n).astype(np.int64)
     if np.any(stop <= start):
         raise InvalidInputError("the region object's bounding box does not meet the volume")
-    return tuple((int(a), int(b)) for a, b in zip(start, stop))  # type: ignore[return-value]
+    z0, y0, x0 = (int(a) for a in start)
+    z1, y1, x1 = (int(b) for b in stop)
+    return (z0, z1), (y0, y1), (x0, x1)

@@ -1,4 +1,7 @@
-"""TODO docstring."""
+"""Reading a store: its metadata documents, parsed and checked, and its chunks, each
+fetched, its crc32c verified and decoded by the codec its array's ``zarr.json`` names
+(:func:`read_chunk`, the one way every reader of chunks goes), through an LRU cache
+(:class:`ChunkReader`)."""
 
 from __future__ import annotations
 
@@ -7,13 +10,17 @@ import json
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
+from haarvol.codecs.base import Codec
 from haarvol.codecs.blosc import unzigzag
-from haarvol.codecs.coef import CODEC_NAME, CoefCodec, decode_chunk
 from haarvol.codecs.quantize import EXCEPTIONS_PATH
+from haarvol.codecs.registry import codec_for_chain
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.store.bytes import ByteStore
 from haarvol.store.checksum import crc32c
@@ -82,7 +89,7 @@ class ChunkReader:
         self.meta = meta
         self.cache_bytes = cache_bytes
         self.stats = FetchStats()
-        self._cache: OrderedDict[tuple[str, tuple[int, ...]], np.ndarray] = OrderedDict()
+        self._cache: OrderedDict[tuple[str, tuple[int, ...]], NDArray[Any]] = OrderedDict()
         self._cached = 0
         self.peak_cached = 0  # the most bytes held after an insertion: <= max(cache_bytes, one chunk)
         self._lock = threading.Lock()
@@ -100,7 +107,7 @@ class ChunkReader:
             self._arrays[path] = info
         return self._arrays[path]
 
-    def chunk(self, level: int, key: str | None, index: tuple[int, ...]) -> np.ndarray:
+    def chunk(self, level: int, key: str | None, index: tuple[int, ...]) -> NDArray[Any]:
         """The decoded chunk ``index`` of an array, cropped to the array's bounds."""
         path = array_path(level, key)
         cache_key = (path, index)
@@ -115,10 +122,7 @@ class ChunkReader:
         if len(index) != len(shape) or any(not 0 <= i < -(-n // c) for i, n, c in zip(index, shape, chunk_shape)):
             raise InvalidInputError(f"{path}: chunk {index} is outside the chunk grid")
         key_name = f"{path}/c/" + "/".join(str(i) for i in index)
-        found = self.store.get_checked(key_name, lambda raw: decode_stored_chunk(raw, info, f"{self.store.url}/{key_name}"))
-        if found is None:
-            raise FormatError(f"{self.store.url}/{key_name}: chunk missing (the store is damaged or incomplete)")
-        raw, decoded = found
+        raw, decoded = _required(self.store, key_name, info)
         crop = tuple(slice(0, min(c, n - i * c)) for i, n, c in zip(index, shape, chunk_shape))
         data = decoded[crop]
         data = unzigzag(data, self.meta.detail_dtype) if info["zigzag"] else data
@@ -144,7 +148,7 @@ class ChunkReader:
         return list(itertools.product(*(range(l // c, -(-h // c)) for l, h, c in zip(lo, hi, chunk_shape))))
 
     def read_box_steps(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]
-                       ) -> Iterator[None]:
+                       ) -> Generator[None, None, NDArray[Any]]:
         """Assemble the box ``[lo, hi)`` of an array chunk by chunk, yielding after each
         chunk; the generator's return value is the box (all axes, channels included)."""
         info = self.array_meta(array_path(level, key))
@@ -160,14 +164,15 @@ class ChunkReader:
             yield None
         return out
 
-    def read_box(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> np.ndarray:
+    def read_box(self, level: int, key: str | None, lo: Sequence[int], hi: Sequence[int]) -> NDArray[Any]:
         """The box ``[lo, hi)`` of an array, from its chunks."""
         steps = self.read_box_steps(level, key, lo, hi)
         while True:
             try:
                 next(steps)
             except StopIteration as done:
-                return done.value
+                box: NDArray[Any] = done.value
+                return box
 
 
 def _level_key(path: str) -> tuple[int, str | None]:
@@ -213,44 +218,46 @@ def check_array_meta(document: Any, where: str) -> dict[str, Any]:
     separator = encoding.get("configuration", {}).get("separator", "/")
     if encoding.get("name") != "default" or separator != "/":
         raise FormatError(f"{where}: field chunk_key_encoding: expected default with '/' separator")
-    names = [c.get("name") if isinstance(c, dict) else None for c in codecs]
-    coef = None
-    if names == [CODEC_NAME, "crc32c"]:
-        try:
-            coef = CoefCodec(**(codecs[0].get("configuration") or {}))
-        except (TypeError, InvalidInputError) as exc:
-            raise FormatError(f"{where}: field codecs: {CODEC_NAME} configuration: {exc}") from None
-    elif names != ["bytes", "blosc", "crc32c"]:
-        raise FormatError(f"{where}: field codecs: expected bytes, blosc, crc32c or {CODEC_NAME}, crc32c, "
-                          f"found {names}")
-    endian = "little" if coef is not None else codecs[0].get("configuration", {}).get("endian", "little")
+    codec = codec_for_chain(codecs, where)
+    # zarr's bytes codec says the byte order; a codec serializing the array itself writes little-endian
+    serializer = (codecs[0].get("configuration") or {}) if codecs[0].get("name") == "bytes" else {}
+    endian = serializer.get("endian", "little")
     return {"shape": shape, "chunks": chunks, "dtype": dtype.newbyteorder("<" if endian == "little" else ">"),
-            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False)), "coef": coef,
+            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False)), "codec": codec,
             "codecs": codecs}
 
 
-def decode_stored_chunk(raw: bytes, info: dict[str, Any], where: str) -> np.ndarray:
-    import numcodecs
-
+def decode_stored_chunk(raw: bytes, info: dict[str, Any], where: str) -> NDArray[Any]:
+    """The whole chunk (padding included) that the stored bytes ``raw`` of an array
+    (``info``: :func:`read_array_meta`'s) hold, its crc32c verified; a :class:`FormatError`
+    naming ``where`` for a corrupt chunk. :func:`read_chunk` passes it to the byte store,
+    which fetches again when it fails."""
     if len(raw) < 4:
         raise FormatError(f"{where}: chunk of {len(raw)} bytes is too short to hold its checksum")
     body, stored = raw[:-4], int.from_bytes(raw[-4:], "little")
     computed = crc32c(body)
     if computed != stored:
         raise FormatError(f"{where}: corrupt chunk: stored crc32c {stored:#010x}, computed {computed:#010x}")
-    if info["coef"] is not None:
-        return decode_chunk(body, tuple(info["chunks"]), info["dtype"], where, info["coef"])
-    try:
-        decoded = numcodecs.Blosc().decode(body)
-    except Exception as exc:  # blosc raises RuntimeError/ValueError variants
-        raise FormatError(f"{where}: cannot decompress the chunk: {exc}") from None
-    expected = math.prod(info["chunks"]) * info["dtype"].itemsize
-    if len(decoded) != expected:
-        raise FormatError(f"{where}: decoded chunk is {len(decoded)} bytes, expected {expected}")
-    return np.frombuffer(decoded, info["dtype"]).reshape(info["chunks"]).astype(info["dtype"].newbyteorder("="))
+    codec: Codec = info["codec"]
+    return codec.decode_chunk(body, tuple(info["chunks"]), info["dtype"], where)
 
 
-def read_exceptions(reader: ChunkReader, count: int) -> tuple[np.ndarray, np.ndarray]:
+def read_chunk(store: ByteStore, key: str, info: dict[str, Any]) -> tuple[bytes, NDArray[Any]] | None:
+    """The stored bytes and the decoded values (:func:`decode_stored_chunk`) of the chunk
+    ``key`` of an array, fetched again while they fail to verify; None if the store has no
+    such chunk."""
+    return store.get_checked(key, lambda raw: decode_stored_chunk(raw, info, f"{store.url}/{key}"))
+
+
+def _required(store: ByteStore, key: str, info: dict[str, Any]) -> tuple[bytes, NDArray[Any]]:
+    """:func:`read_chunk` where a missing chunk is damage (in a reader; ``verify`` counts them)."""
+    found = read_chunk(store, key, info)
+    if found is None:
+        raise FormatError(f"{store.url}/{key}: chunk missing (the store is damaged or incomplete)")
+    return found
+
+
+def read_exceptions(reader: ChunkReader, count: int) -> tuple[NDArray[Any], NDArray[Any]]:
     """``(flat positions, bits)`` of a store's ``count`` exceptions, through a
     :class:`ChunkReader`'s byte store (verified, counted in its stats)."""
     if count == 0:
@@ -264,11 +271,7 @@ def read_exceptions(reader: ChunkReader, count: int) -> tuple[np.ndarray, np.nda
     out = np.empty((2, count), np.uint64)
     width = info["chunks"][1]
     for i in range(-(-count // width)):
-        key = f"{EXCEPTIONS_PATH}/c/0/{i}"
-        found = store.get_checked(key, lambda body: decode_stored_chunk(body, info, f"{store.url}/{key}"))
-        if found is None:
-            raise FormatError(f"{store.url}/{key}: chunk missing (the store is damaged or incomplete)")
-        body, decoded = found
+        body, decoded = _required(store, f"{EXCEPTIONS_PATH}/c/0/{i}", info)
         out[:, i * width : (i + 1) * width] = decoded[:, : min(width, count - i * width)]
         reader.stats.chunks_read += 1
         reader.stats.bytes_fetched += len(body)

@@ -14,10 +14,9 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from haarvol.codecs.blosc import StoreCodec
-from haarvol.codecs.coef import CoefCodec
-from haarvol.codecs.quantize import Quantizer
-from haarvol.codecs.registry import codec_from_dict
+
+from haarvol.codecs.base import Codec, ValueTransform
+from haarvol.codecs.registry import codec_from_dict, transform_from_dict
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.transform.plan import Plan, plan
 
@@ -74,14 +73,14 @@ class StoreMeta:
     mode: str
     approx_dtype: np.dtype
     detail_dtype: np.dtype
-    codec: StoreCodec | CoefCodec
+    codec: Codec
     brick: int
     chunks: tuple[tuple[int, ...], ...]  # chunk shape of level k's subbands at [k - 1]; approx last
     level_info: tuple[LevelInfo, ...] = ()  # coarsest first
     complete: bool = False
     source: str = ""
     format_version: int = FORMAT_VERSION
-    quantizer: Quantizer | None = None  # error-bounded lossy store: the coefficients code its indices
+    quantizer: ValueTransform | None = None  # error-bounded lossy store: the coefficients code its indices
 
     @property
     def plan(self) -> Plan:
@@ -150,7 +149,7 @@ class StoreMeta:
                 complete=_bool(data["complete"], "complete"),
                 source=str(data.get("source", "")),
                 format_version=version,
-                quantizer=Quantizer.from_dict(data["quantizer"]) if "quantizer" in data else None,
+                quantizer=transform_from_dict(data["quantizer"]) if "quantizer" in data else None,
             )
         except KeyError as exc:
             raise FormatError(f"{where}: field {exc.args[0]} is missing") from None

@@ -15,7 +15,7 @@ from typing import Any
 from haarvol.codecs.quantize import EXCEPTIONS_PATH
 from haarvol.errors import FormatError, HaarvolError
 from haarvol.store.bytes import open_byte_store
-from haarvol.store.chunks import ChunkReader, decode_stored_chunk, read_exceptions, read_group_meta
+from haarvol.store.chunks import ChunkReader, read_chunk, read_exceptions, read_group_meta
 from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
 
@@ -102,10 +102,9 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     grid = [range(-(-n // c)) for n, c in zip(info["shape"], info["chunks"])]
     for index in itertools.product(*grid):
         chunk_key = f"{path}/c/" + "/".join(str(i) for i in index)
-        where = f"{reader.store.url}/{chunk_key}"
         counts["chunks_expected"] += 1
         try:
-            found = reader.store.get_checked(chunk_key, lambda raw, where=where: decode_stored_chunk(raw, info, where))
+            found = read_chunk(reader.store, chunk_key, info)
         except HaarvolError as exc:
             problems.append(Problem(chunk_key, str(exc)))
             stored = None
@@ -113,7 +112,8 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
         if found is None:
             counts["chunks_missing"] += 1
             if meta.complete:
-                problems.append(Problem(chunk_key, f"{where}: chunk missing from a complete store"))
+                problems.append(Problem(chunk_key, f"{reader.store.url}/{chunk_key}: chunk missing from a complete "
+                                                   "store"))
                 stored = None
             continue
         counts["chunks_checked"] += 1
@@ -139,7 +139,7 @@ def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: s
 
 def _check_exceptions(reader: ChunkReader, meta: StoreMeta, problems: list[Problem], counts: dict[str, int]) -> None:
     """A lossy store's exactly stored voxels: present, checksummed, decodable, in order
-    (the reader's own checks, :func:`haarvol.codecs.quantize.read_exceptions`)."""
+    (the reader's own checks, :func:`haarvol.store.chunks.read_exceptions`)."""
     count = 0 if meta.quantizer is None else meta.quantizer.exceptions
     if not count:
         return

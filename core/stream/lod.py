@@ -4,13 +4,24 @@ voxel or memory budget. Pure functions, no data."""
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
+from typing import Any, TypedDict
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError
 
-__all__ = ["pixel_footprint", "level_for_pixel", "level_for_camera", "level_for_budget", "box_at_level",
+__all__ = ["CameraView", "pixel_footprint", "level_for_pixel", "level_for_camera", "level_for_budget", "box_at_level",
            "slice_indices"]
+
+
+class CameraView(TypedDict):
+    """A perspective camera, as :func:`level_for_camera` takes it (keyword arguments)."""
+
+    distance: float
+    fov_y_degrees: float
+    viewport_pixels: int
 
 
 def pixel_footprint(distance: float, fov_y_degrees: float, viewport_pixels: int) -> float:
@@ -40,11 +51,15 @@ def level_for_camera(spacing: Sequence[float], levels: int, *, distance: float, 
     return level_for_pixel(spacing, levels, pixel_footprint(distance, fov_y_degrees, viewport_pixels))
 
 
-def box_at_level(lo: Sequence[int], hi: Sequence[int], level: int, shape: Sequence[int]) -> tuple[tuple[int, ...], tuple[int, ...]]:
-    """The level-``level`` box covering full-resolution box ``[lo, hi)``; ``shape`` is
-    that level's shape (ceil of the full shape by ``2**level``)."""
+def box_at_level(lo: Sequence[int], hi: Sequence[int], level: int, shape: Sequence[int]
+                 ) -> tuple[tuple[int, int, int], tuple[int, int, int]]:
+    """The level-``level`` box covering full-resolution box ``[lo, hi)`` (spatial
+    ``(z, y, x)``); ``shape`` is that level's spatial shape (ceil of the full shape by
+    ``2**level``)."""
     scale = 1 << level
-    return (tuple(l // scale for l in lo), tuple(min(-(-h // scale), n) for h, n in zip(hi, shape)))
+    z0, y0, x0 = (l // scale for l in lo)
+    z1, y1, x1 = (min(-(-h // scale), n) for h, n in zip(hi, shape))
+    return (z0, y0, x0), (z1, y1, x1)
 
 
 def level_for_budget(lo: Sequence[int], hi: Sequence[int], levels: int, shapes: Sequence[Sequence[int]],
@@ -60,11 +75,12 @@ def level_for_budget(lo: Sequence[int], hi: Sequence[int], levels: int, shapes: 
     return levels
 
 
-def slice_indices(n: int, planes: int | None) -> np.ndarray:
+def slice_indices(n: int, planes: int | None) -> NDArray[np.integer[Any]]:
     """Which of ``n`` slices a stack of ``planes`` shows: all of them (``None`` or at
     least ``n``), else ``planes`` evenly chosen, each the middle one of its share."""
     if planes is None or planes >= n:
         return np.arange(n)
     if planes < 1:
         raise InvalidInputError(f"the number of planes must be at least 1, got {planes}")
-    return np.floor((np.arange(planes) + 0.5) * n / planes).astype(np.int64)
+    chosen: NDArray[np.int64] = np.floor((np.arange(planes) + 0.5) * n / planes).astype(np.int64)
+    return chosen

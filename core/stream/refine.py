@@ -13,21 +13,27 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Iterator, Sequence
+from collections import deque
+from collections.abc import Generator, Iterator, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.codecs.quantize import apply_exceptions
 from haarvol.errors import FormatError, InvalidInputError, LevelError
 from haarvol.store.bytes import open_byte_store
 from haarvol.store.chunks import ChunkReader, read_exceptions, read_group_meta
 from haarvol.store.meta import LevelInfo, StoreMeta
-from haarvol.stream.lod import box_at_level, level_for_budget, level_for_camera
+from haarvol.stream.lod import CameraView, box_at_level, level_for_budget, level_for_camera
 from haarvol.stream.requests import LevelResult, Request, StepReport
 from haarvol.transform.haar import from_work_domain, inverse_cycle_block
 from haarvol.transform.plan import subband_keys
 from haarvol.transform.prediction import prediction, predicts
 
 _SLAB_VOXELS = 1 << 21  # voxels of output per inverse step: a few MB, tens of milliseconds
+
+Box = tuple[tuple[int, ...], tuple[int, ...]]  # a block's corners: [lo, hi) along each axis
 
 
 class HaarStore:
@@ -42,17 +48,28 @@ class HaarStore:
                               "(its encode did not finish)")
         self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes)
         self.plan = self.meta.plan
-        self._exceptions: tuple[np.ndarray, np.ndarray] | None = None
+        self._exceptions: tuple[NDArray[Any], NDArray[Any]] | None = None
 
-    levels = property(lambda self: self.meta.levels)
-    shape = property(lambda self: self.meta.shape)
-    spacing = property(lambda self: self.meta.spacing)
-    channels = property(lambda self: self.meta.channels)
+    @property
+    def levels(self) -> int:
+        return self.meta.levels
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.meta.shape
+
+    @property
+    def spacing(self) -> tuple[float, float, float]:
+        return self.meta.spacing
+
+    @property
+    def channels(self) -> int:
+        return self.meta.channels
 
     def level_shape(self, level: int) -> tuple[int, ...]:
         return self.plan.approx_shape(level)
 
-    def exceptions(self) -> tuple[np.ndarray, np.ndarray]:
+    def exceptions(self) -> tuple[NDArray[Any], NDArray[Any]]:
         """A lossy store's exactly stored voxels, ``(flat positions, value bits)``; fetched once."""
         if self._exceptions is None:
             quantizer = self.meta.quantizer
@@ -69,7 +86,7 @@ class HaarStore:
         roi: Sequence[Sequence[int]] | None = None,
         world_roi: Sequence[Sequence[float]] | None = None,
         channels: Sequence[int] | None = None,
-        camera: dict | None = None,
+        camera: CameraView | None = None,
         voxel_budget: int | None = None,
         memory_budget: int | None = None,
     ) -> Request:
@@ -86,38 +103,38 @@ class HaarStore:
         box = [(0, n) for n in spatial] if roi is None else [tuple(int(v) for v in r) for r in roi]
         if len(box) != 3:
             raise InvalidInputError(f"roi must have three (start, stop) pairs, got {roi!r}")
-        lo = tuple(max(0, a) for a, _ in box)
-        hi = tuple(min(n, b) for (_, b), n in zip(box, spatial))
+        z0, y0, x0 = (max(0, a) for a, _ in box)
+        z1, y1, x1 = (min(n, b) for (_, b), n in zip(box, spatial))
+        lo, hi = (z0, y0, x0), (z1, y1, x1)
         if any(b <= a for a, b in zip(lo, hi)):
             raise InvalidInputError(f"roi {roi!r} does not intersect the volume {spatial}")
-        if channels is not None:
-            channels = tuple(int(c) for c in channels)
-            if not channels or any(not 0 <= c < self.channels for c in channels):
-                raise InvalidInputError(f"channels {channels} are outside 0..{self.channels - 1}")
+        chosen = None if channels is None else tuple(int(c) for c in channels)
+        if chosen is not None and (not chosen or any(not 0 <= c < self.channels for c in chosen)):
+            raise InvalidInputError(f"channels {chosen} are outside 0..{self.channels - 1}")
         if level is None:
             shapes = [self.level_shape(k)[:3] for k in range(self.levels + 1)]
             if camera is not None:
                 level = level_for_camera(self.spacing, self.levels, **camera)
-            elif voxel_budget is not None or memory_budget is not None:
-                per_voxel = self.meta.dtype.itemsize * (len(channels) if channels else self.channels)
-                budget = voxel_budget if voxel_budget is not None else max(1, memory_budget // per_voxel)
-                level = level_for_budget(lo, hi, self.levels, shapes, budget)
+            elif voxel_budget is not None:
+                level = level_for_budget(lo, hi, self.levels, shapes, voxel_budget)
+            elif memory_budget is not None:
+                per_voxel = self.meta.dtype.itemsize * (len(chosen) if chosen else self.channels)
+                level = level_for_budget(lo, hi, self.levels, shapes, max(1, memory_budget // per_voxel))
             else:
                 level = 0
         if not 0 <= level <= self.levels:
             raise LevelError(f"level {level} is outside 0..{self.levels} of {self.url}")
-        return Request(level, lo, hi, channels)  # type: ignore[arg-type]
+        return Request(level, lo, hi, chosen)
 
     def refine(self, request: Request | None = None) -> Refinement:
         return Refinement(self, request or self.request())
 
-    def read(self, level: int = 0, **kwargs) -> np.ndarray:
-        """The region at ``level``, refined all the way (no intermediate results kept)."""
-        result = None
-        for result in self.refine(self.request(level, **kwargs)):
-            pass
-        assert result is not None
-        return result.data
+    def read(self, level: int = 0, **kwargs: Any) -> NDArray[Any]:
+        """The region at ``level``, refined all the way (no intermediate results kept);
+        ``kwargs`` are :meth:`request`'s."""
+        last = deque(self.refine(self.request(level, **kwargs)), maxlen=1)
+        assert last, "a refinement yields at least its coarsest level"
+        return last[0].data
 
 
 def open_store(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> HaarStore:
@@ -136,12 +153,14 @@ class Refinement:
         meta = store.meta
         self._channels = request.channels or (tuple(range(meta.channels)) if meta.channels > 1 else None)
         # the block each level's result covers, from the region upward
-        self._boxes = []
+        self._boxes: list[tuple[tuple[int, int, int], tuple[int, int, int]]] = []
         lo, hi = request.lo, request.hi
         for level in range(meta.levels + 1):
             self._boxes.append(box_at_level(lo, hi, level, store.level_shape(level)[:3]))
         self._predict = predicts(meta.codec, meta.mode)
         # the approximation held at each level, and the details needed (more when predicting)
+        self._held: Sequence[Box]
+        self._needed: Sequence[Box]
         self._held, self._needed = self._working_boxes() if self._predict else (self._boxes, self._boxes)
         self._started = time.perf_counter()
         self._fetched0 = store.reader.stats.bytes_fetched
@@ -157,21 +176,22 @@ class Refinement:
     def done(self) -> bool:
         return self._finished
 
-    def _working_boxes(self) -> tuple[list, list]:
+    def _working_boxes(self) -> tuple[list[Box], list[Box]]:
         """The blocks held, and the detail boxes needed, when the store predicts: the details
         are needed over the next finer block halved, and the prediction of a detail reads the
         approximation one voxel either side inside its brick share, so the approximation is
         held one voxel further where an end of the detail range is not a share's edge (the
         block never leaves the region's bricks); only that outer voxel is then
         reconstructed wrong, outside what the finer level needs."""
-        held, needed = list(self._boxes), list(self._boxes)
+        held: list[Box] = list(self._boxes)
+        needed: list[Box] = list(self._boxes)
         for level in range(self.request.level + 1, self.store.meta.levels + 1):
             share = self.store.meta.brick >> level
             shape, parent = self.store.level_shape(level)[:3], self.store.level_shape(level - 1)[:3]
             lo, hi = held[level - 1]
             lo, hi = tuple(a // 2 for a in lo), tuple(-(-b // 2) for b in hi)
             needed[level] = lo, hi
-            box = [], []
+            box: tuple[list[int], list[int]] = [], []
             for a, b, n, p in zip(lo, hi, shape, parent):
                 c = min(b, p // 2)  # the detail range along this axis is [a, c)
                 box[0].append(a - 1 if c > a and a % share else a)
@@ -179,7 +199,7 @@ class Refinement:
             held[level] = tuple(box[0]), tuple(box[1])
         return held, needed
 
-    def _box_parts(self, level: int, key: str | None, boxes: list | None = None
+    def _box_parts(self, level: int, key: str | None, boxes: Sequence[Box] | None = None
                    ) -> tuple[tuple[int, ...], tuple[int, ...]]:
         """The box of an array (approx at ``level``, or a subband of ``level``) of the block
         held (or of ``boxes``) at that level."""
@@ -217,11 +237,11 @@ class Refinement:
         step = max(2, (_SLAB_VOXELS // plane) // 2 * 2)
         return [(s, min(s + step, z1)) for s in range(z0, z1, step)]
 
-    def _fetch(self, level: int, key: str | None) -> Iterator[None]:
+    def _fetch(self, level: int, key: str | None) -> Generator[None, None, NDArray[Any]]:
         """Yield after each chunk fetched; return the assembled box (of the held block;
         details outside the needed box are 0)."""
         reader = self.store.reader
-        parts = []
+        parts: list[NDArray[Any]] = []
         boxes = self._held if key is None else self._needed
         for lo, hi in self._channel_boxes(*self._box_parts(level, key, boxes)):
             steps = reader.read_box_steps(level, key, lo, hi)
@@ -241,7 +261,7 @@ class Refinement:
         held[tuple(slice(n - a, n - a + m) for n, a, m in zip(need_lo, lo, data.shape))] = data
         return held
 
-    def _result(self, level: int, block: np.ndarray) -> LevelResult:
+    def _result(self, level: int, block: NDArray[Any]) -> LevelResult:
         stats = self.store.reader.stats
         target_lo, target_hi = self._boxes[level]
         work_lo, _ = self._held[level]
@@ -256,12 +276,12 @@ class Refinement:
                            stats.chunks_read - self._chunks0, time.perf_counter() - self._started,
                            self.store.level_info(level))
 
-    def _run(self) -> Iterator[LevelResult | None]:
+    def _run(self) -> Generator[LevelResult | None, None, None]:
         meta = self.store.meta
         block = yield from self._fetch(meta.levels, None)
         yield self._result(meta.levels, block)
         for level in range(meta.levels, self.request.level, -1):
-            details = {}
+            details: dict[str, NDArray[Any]] = {}
             for key in subband_keys(3):
                 details[key] = yield from self._fetch(level, key)
             lo, hi = self._held[level]
@@ -286,8 +306,8 @@ class Refinement:
             block = parent[crop]
             yield self._result(level - 1, block)
 
-    def _add_prediction(self, level: int, block: np.ndarray, lo: tuple[int, ...], row: int,
-                        residuals: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def _add_prediction(self, level: int, block: NDArray[Any], lo: tuple[int, ...], row: int,
+                        residuals: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
         """The details of a slab: ``residuals`` (from block row ``row``) plus their
         prediction from ``block``, the level's approximation over the working box at ``lo``
         (rows one either side of the slab included), modulo the detail dtype's width."""

@@ -1,10 +1,13 @@
-"""TODO docstring."""
+"""What a reader asks of a store and what it gets back: requests, per-level results and
+progress reports."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
-import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError
 from haarvol.store.meta import LevelInfo
 
@@ -24,7 +27,7 @@ class LevelResult:
     """One refinement: the region at ``level`` and the figures of getting there."""
 
     level: int
-    data: np.ndarray            # (z, y, x[, c]) in the source dtype (float64 in average mode)
+    data: NDArray[Any]            # (z, y, x[, c]) in the source dtype (float64 in average mode)
     lo: tuple[int, int, int]    # the block's position at this level
     bytes_fetched: int          # cumulative, since the refinement started
     chunks_read: int
@@ -34,6 +37,8 @@ class LevelResult:
 
 @dataclass(frozen=True)
 class StepReport:
+    """Where a refinement stands after one :meth:`~haarvol.stream.refine.Refinement.step`."""
+
     done: bool
     level: int | None            # the level last completed
     units_done: int
@@ -49,4 +54,4 @@ def parse_roi(text: str) -> tuple[tuple[int, int], ...]:
         raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 (integers)") from None
     if len(parts) != 3 or any(len(p) != 2 or p[1] <= p[0] or p[0] < 0 for p in parts):
         raise InvalidInputError(f"roi {text!r}: expected z0:z1,y0:y1,x0:x1 with 0 <= start < stop")
-    return tuple(parts)  # type: ignore[return-value]
+    return tuple((a, b) for a, b in parts)

@@ -18,14 +18,16 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError, UnsupportedDtypeError
 from haarvol.transform.plan import Mode, Plan, plan, subband_keys
 
 try:  # the fused C kernel; the numpy path below is the reference and the fallback
-    from haarvol.transform import _kernel
+    import haarvol.transform._kernel as _kernel
 except ImportError:  # pragma: no cover - exercised where no compiler was available
     _kernel = None
 
@@ -48,8 +50,8 @@ class Decomposition:
     """
 
     plan: Plan
-    approx: np.ndarray
-    details: tuple[dict[str, np.ndarray], ...]
+    approx: NDArray[Any]
+    details: tuple[dict[str, NDArray[Any]], ...]
 
     @property
     def levels(self) -> int:
@@ -64,7 +66,7 @@ class Decomposition:
         return self.plan.shape
 
     @property
-    def dtype(self) -> np.dtype:
+    def dtype(self) -> np.dtype[Any]:
         return self.plan.dtype
 
 
@@ -76,7 +78,7 @@ def compiled_kernel_available() -> bool:
 # --- the working integer domain ------------------------------------------------------
 
 
-def _float_to_ordered(bits: np.ndarray) -> np.ndarray:
+def _float_to_ordered(bits: NDArray[np.signedinteger[Any]]) -> NDArray[np.signedinteger[Any]]:
     """Order-preserving, self-inverse map of float bit patterns viewed as signed ints."""
     width = bits.dtype.itemsize * 8
     magnitude_mask = bits.dtype.type((1 << (width - 1)) - 1)
@@ -84,14 +86,14 @@ def _float_to_ordered(bits: np.ndarray) -> np.ndarray:
     return bits
 
 
-def _to_work(data: np.ndarray, approx_dtype: np.dtype) -> np.ndarray:
+def _to_work(data: NDArray[Any], approx_dtype: np.dtype[Any]) -> NDArray[Any]:
     native = data.astype(data.dtype.newbyteorder("="), copy=False)
     if native.dtype.kind == "f":
         return _float_to_ordered(native.view(approx_dtype).copy())
     return native.view(approx_dtype) if native.dtype.itemsize == 8 else native
 
 
-def _from_work(work: np.ndarray, dtype: np.dtype) -> np.ndarray:
+def _from_work(work: NDArray[Any], dtype: np.dtype[Any]) -> NDArray[Any]:
     if dtype.kind == "f":
         return _float_to_ordered(work.copy()).view(dtype.newbyteorder("="))
     return work.view(dtype.newbyteorder("=")) if dtype.itemsize == 8 else work
@@ -104,7 +106,8 @@ def _along(axis: int, index: slice) -> tuple[slice, ...]:
     return (slice(None),) * axis + (index,)
 
 
-def _split(x: np.ndarray, axis: int, detail_dtype: np.dtype, lossless: bool) -> tuple[np.ndarray, np.ndarray]:
+def _split(x: NDArray[Any], axis: int, detail_dtype: np.dtype[Any], lossless: bool
+           ) -> tuple[NDArray[Any], NDArray[Any]]:
     n = x.shape[axis]
     m = n // 2
     even = x[_along(axis, slice(0, 2 * m, 2))]
@@ -124,7 +127,7 @@ def _split(x: np.ndarray, axis: int, detail_dtype: np.dtype, lossless: bool) -> 
     return low, high
 
 
-def _halved(total: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+def _halved(total: NDArray[Any], a: NDArray[Any], b: NDArray[Any]) -> NDArray[Any]:
     """``total / 2`` for ``total = a + b``; where the sum overflowed, ``a / 2 + b / 2``.
 
     Halving first everywhere would flush subnormals to zero; adding first overflows
@@ -137,7 +140,8 @@ def _halved(total: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return total
 
 
-def _merge(low: np.ndarray, high: np.ndarray, axis: int, n: int, out_dtype: np.dtype, lossless: bool) -> np.ndarray:
+def _merge(low: NDArray[Any], high: NDArray[Any], axis: int, n: int, out_dtype: np.dtype[Any], lossless: bool
+           ) -> NDArray[Any]:
     m = n // 2
     pair_low = low[_along(axis, slice(0, m))]
     shape = list(low.shape)
@@ -166,7 +170,8 @@ def _slab_planes(shape: tuple[int, ...], itemsize: int) -> int:
 # Inside these functions arrays are canonical: transformed axes first, channels last.
 
 
-def _forward_cycle_numpy(src: np.ndarray, n_axes: int, p: Plan, level: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _forward_cycle_numpy(src: NDArray[Any], n_axes: int, p: Plan, level: int
+                         ) -> tuple[NDArray[Any], dict[str, NDArray[Any]]]:
     lossless = p.mode == "lossless"
     shapes = _canonical_shapes(p, level)
     approx = np.empty(_canonical(p, p.approx_shape(level)), p.approx_dtype)
@@ -176,7 +181,7 @@ def _forward_cycle_numpy(src: np.ndarray, n_axes: int, p: Plan, level: int) -> t
     for start in range(0, src.shape[0], step):
         bands = {all_low: src[start : start + step]}
         for axis in reversed(range(n_axes)):
-            split: dict[str, np.ndarray] = {}
+            split: dict[str, NDArray[Any]] = {}
             for key, band in bands.items():
                 low, high = _split(band, axis, p.detail_dtype, lossless)
                 split[key] = low
@@ -189,8 +194,8 @@ def _forward_cycle_numpy(src: np.ndarray, n_axes: int, p: Plan, level: int) -> t
     return approx, details
 
 
-def _inverse_cycle_numpy(approx: np.ndarray, details: dict[str, np.ndarray], n_axes: int, p: Plan,
-                         parent: tuple[int, ...]) -> np.ndarray:
+def _inverse_cycle_numpy(approx: NDArray[Any], details: dict[str, NDArray[Any]], n_axes: int, p: Plan,
+                         parent: tuple[int, ...]) -> NDArray[Any]:
     lossless = p.mode == "lossless"
     out = np.empty(parent, p.approx_dtype)
     all_low = "a" * n_axes
@@ -202,7 +207,7 @@ def _inverse_cycle_numpy(approx: np.ndarray, details: dict[str, np.ndarray], n_a
         bands[all_low] = approx[rows]
         for axis in range(n_axes):
             n = stop - start if axis == 0 else parent[axis]
-            merged: dict[str, np.ndarray] = {}
+            merged: dict[str, NDArray[Any]] = {}
             for key, band in bands.items():
                 if key[axis] == "d":
                     continue
@@ -239,8 +244,8 @@ def _kernel_code(p: Plan) -> int | None:
 
 
 def _as_3d(shape: tuple[int, ...], n_axes: int, channels: bool) -> tuple[int, int, int, int]:
-    spatial = (1,) * (3 - n_axes) + tuple(shape[:n_axes])
-    return spatial + ((shape[-1] if channels else 1),)  # type: ignore[return-value]
+    z, y, x = (1,) * (3 - n_axes) + tuple(shape[:n_axes])
+    return z, y, x, (shape[-1] if channels else 1)
 
 
 def _keys_3d(n_axes: int) -> list[str]:
@@ -249,22 +254,25 @@ def _keys_3d(n_axes: int) -> list[str]:
     return [k[pad:] if k[:pad] == "a" * pad else "" for k in subband_keys(3)]
 
 
-def _forward_cycle_compiled(src: np.ndarray, n_axes: int, p: Plan, level: int, code: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def _forward_cycle_compiled(src: NDArray[Any], n_axes: int, p: Plan, level: int, code: int
+                            ) -> tuple[NDArray[Any], dict[str, NDArray[Any]]]:
     shapes = _canonical_shapes(p, level)
     approx = np.empty(_canonical(p, p.approx_shape(level)), p.approx_dtype)
     details = {k: np.empty(s, p.detail_dtype) for k, s in shapes.items()}
     empty = np.empty(0, p.detail_dtype)
     outs = tuple(details[k] if k else empty for k in _keys_3d(n_axes))
-    _kernel.forward_cycle(code, _as_3d(src.shape, n_axes, p.channel_axis is not None), np.ascontiguousarray(src), approx, outs)
+    shape = _as_3d(src.shape, n_axes, p.channel_axis is not None)
+    _kernel.forward_cycle(code, shape, np.ascontiguousarray(src), approx, outs)
     return approx, details
 
 
-def _inverse_cycle_compiled(approx: np.ndarray, details: dict[str, np.ndarray], n_axes: int, p: Plan,
-                            parent: tuple[int, ...], code: int) -> np.ndarray:
+def _inverse_cycle_compiled(approx: NDArray[Any], details: dict[str, NDArray[Any]], n_axes: int, p: Plan,
+                            parent: tuple[int, ...], code: int) -> NDArray[Any]:
     out = np.empty(parent, p.approx_dtype)
     empty = np.empty(0, p.detail_dtype)
     ins = tuple(np.ascontiguousarray(details[k]) if k else empty for k in _keys_3d(n_axes))
-    _kernel.inverse_cycle(code, _as_3d(parent, n_axes, p.channel_axis is not None), np.ascontiguousarray(approx), ins, out)
+    shape = _as_3d(parent, n_axes, p.channel_axis is not None)
+    _kernel.inverse_cycle(code, shape, np.ascontiguousarray(approx), ins, out)
     return out
 
 
@@ -286,7 +294,7 @@ def _use_kernel(p: Plan, backend: Backend) -> int | None:
 # --- public API ----------------------------------------------------------------------
 
 
-def _check_array(data: object) -> np.ndarray:
+def _check_array(data: object) -> NDArray[Any]:
     if isinstance(data, np.ndarray):
         array = data
     else:
@@ -307,7 +315,7 @@ def _check_array(data: object) -> np.ndarray:
 
 
 def forward(
-    data: np.ndarray,
+    data: NDArray[Any],
     levels: int,
     *,
     mode: Mode = "lossless",
@@ -325,7 +333,7 @@ def forward(
     return decompose(array, p, backend=backend)
 
 
-def decompose(array: np.ndarray, p: Plan, *, backend: Backend = "auto") -> Decomposition:
+def decompose(array: NDArray[Any], p: Plan, *, backend: Backend = "auto") -> Decomposition:
     """:func:`forward` for a given plan (which may come from a larger volume: a brick of
     it may have fewer levels than ``p.levels`` would need, and then gets empty cycles)."""
     n_axes = len(p.axes)
@@ -333,7 +341,7 @@ def decompose(array: np.ndarray, p: Plan, *, backend: Backend = "auto") -> Decom
     work = to_work_domain(array, p)
     if p.channel_axis is not None:
         work = np.moveaxis(work, p.channel_axis, -1)
-    details: list[dict[str, np.ndarray]] = []
+    details: list[dict[str, NDArray[Any]]] = []
     current = work
     for level in range(1, p.levels + 1):
         if code is None:
@@ -346,7 +354,7 @@ def decompose(array: np.ndarray, p: Plan, *, backend: Backend = "auto") -> Decom
     return Decomposition(p, _user_axes(p, current), tuple(details))
 
 
-def inverse(decomposition: Decomposition, level: int = 0, *, backend: Backend = "auto") -> np.ndarray:
+def inverse(decomposition: Decomposition, level: int = 0, *, backend: Backend = "auto") -> NDArray[Any]:
     """Reconstruct the approximation after ``level`` cycles (0 = the full-resolution data).
 
     Lossless mode returns the input dtype (in native byte order) at every level, exact
@@ -364,15 +372,15 @@ def inverse(decomposition: Decomposition, level: int = 0, *, backend: Backend = 
     return from_work_domain(_user_axes(p, current), p)
 
 
-def _inverse_cycle(approx: np.ndarray, details: dict[str, np.ndarray], p: Plan, parent: tuple[int, ...],
-                   code: int | None) -> np.ndarray:
+def _inverse_cycle(approx: NDArray[Any], details: dict[str, NDArray[Any]], p: Plan, parent: tuple[int, ...],
+                   code: int | None) -> NDArray[Any]:
     if code is None:
         return _inverse_cycle_numpy(approx, details, len(p.axes), p, parent)
     return _inverse_cycle_compiled(approx, details, len(p.axes), p, parent, code)
 
 
-def inverse_cycle_block(approx: np.ndarray, details: dict[str, np.ndarray], p: Plan, parent: tuple[int, ...],
-                        *, backend: Backend = "auto") -> np.ndarray:
+def inverse_cycle_block(approx: NDArray[Any], details: dict[str, NDArray[Any]], p: Plan, parent: tuple[int, ...],
+                        *, backend: Backend = "auto") -> NDArray[Any]:
     """Undo one cycle on a block: ``approx`` and ``details`` cover coefficients
     ``[lo, hi)`` of one level (canonical layout: transformed axes, then channels) and
     ``parent`` is the block's shape one level finer, starting at ``2 * lo``.
@@ -383,19 +391,19 @@ def inverse_cycle_block(approx: np.ndarray, details: dict[str, np.ndarray], p: P
     return _inverse_cycle(approx, details, p, tuple(parent), _use_kernel(p, backend))
 
 
-def to_work_domain(data: np.ndarray, p: Plan) -> np.ndarray:
+def to_work_domain(data: NDArray[Any], p: Plan) -> NDArray[Any]:
     """``data`` in the integers the lossless transform works on (floats bit-mapped)."""
     return _to_work(data, p.approx_dtype) if p.mode == "lossless" else data.astype(np.float64, copy=False)
 
 
-def from_work_domain(work: np.ndarray, p: Plan) -> np.ndarray:
+def from_work_domain(work: NDArray[Any], p: Plan) -> NDArray[Any]:
     """The inverse of :func:`to_work_domain` (average mode stays float64)."""
     return _from_work(work, p.dtype) if p.mode == "lossless" else work
 
 
-def _canonical_array(p: Plan, array: np.ndarray) -> np.ndarray:
+def _canonical_array(p: Plan, array: NDArray[Any]) -> NDArray[Any]:
     return array if p.channel_axis is None else np.moveaxis(array, p.channel_axis, -1)
 
 
-def _user_axes(p: Plan, array: np.ndarray) -> np.ndarray:
+def _user_axes(p: Plan, array: NDArray[Any]) -> NDArray[Any]:
     return array if p.channel_axis is None else np.moveaxis(array, -1, p.channel_axis)

@@ -17,10 +17,13 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Any, Literal
 
 import numpy as np
+from numpy.typing import DTypeLike
+
 from haarvol.errors import InvalidInputError, LevelError, UnsupportedDtypeError
 
 Mode = Literal["lossless", "average"]
@@ -52,7 +55,7 @@ def max_levels(shape: Sequence[int], channel_axis: int | None = None) -> int:
     return max((shape[a] - 1).bit_length() for a in axes)  # exact ceil(log2 n), no floats
 
 
-def coefficient_dtypes(dtype: np.dtype | type | str, mode: Mode, n_axes: int) -> tuple[np.dtype, np.dtype]:
+def coefficient_dtypes(dtype: DTypeLike, mode: Mode, n_axes: int) -> tuple[np.dtype[Any], np.dtype[Any]]:
     """The (approximation, detail) dtypes for input ``dtype`` in ``mode``.
 
     Lossless: the approximation keeps the input's integer type (a floor average never
@@ -81,7 +84,7 @@ def coefficient_dtypes(dtype: np.dtype | type | str, mode: Mode, n_axes: int) ->
     return approx, np.dtype(np.int64)
 
 
-def _checked_dtype(dtype: np.dtype | type | str) -> np.dtype:
+def _checked_dtype(dtype: DTypeLike) -> np.dtype[Any]:
     dt = np.dtype(dtype)
     if dt.kind not in "iuf" or (dt.kind == "f" and dt.itemsize not in (2, 4, 8)):
         raise UnsupportedDtypeError(
@@ -96,13 +99,13 @@ class Plan:
     """Every level's and subband's shape and dtype for a decomposition, without data."""
 
     shape: tuple[int, ...]
-    dtype: np.dtype
+    dtype: np.dtype[Any]
     levels: int
     mode: str
     channel_axis: int | None
     axes: tuple[int, ...]
-    approx_dtype: np.dtype
-    detail_dtype: np.dtype
+    approx_dtype: np.dtype[Any]
+    detail_dtype: np.dtype[Any]
 
     def approx_shape(self, level: int) -> tuple[int, ...]:
         """Shape of the approximation after ``level`` cycles (0 = the input)."""
@@ -147,7 +150,7 @@ def subband_keys(n_axes: int) -> tuple[str, ...]:
 def plan(
     shape: Sequence[int],
     levels: int,
-    dtype: np.dtype | type | str = np.uint8,
+    dtype: DTypeLike = np.uint8,
     *,
     mode: Mode = "lossless",
     channel_axis: int | None = None,

@@ -1,21 +1,23 @@
-"""TODO docstring."""
+"""Cross-level prediction of detail subbands from their level's approximation."""
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 
-def predicts(codec: Any, mode: str) -> bool:
+def predicts(codec: object, mode: str) -> bool:
     """Whether a store of ``codec`` in ``mode`` holds prediction residuals: only integer
     details are predicted (the ``average`` mode's float64 details never are, whatever
     ``predict`` says: a float sum would not undo exactly)."""
     return bool(getattr(codec, "predict", False)) and mode == "lossless"
 
 
-def prediction(approx: np.ndarray, approx_lo: Sequence[int], key: str, lo: Sequence[int], shape: Sequence[int],
-               share: int, extent: Sequence[int], dtype: np.dtype) -> np.ndarray:
+def prediction(approx: NDArray[np.integer[Any]], approx_lo: Sequence[int], key: str, lo: Sequence[int],
+               shape: Sequence[int], share: int, extent: Sequence[int], dtype: np.dtype[Any]) -> NDArray[Any]:
     """The cross-level prediction ``P`` of subband ``key`` at the level's spatial box
     ``[lo, lo + shape)``, from ``approx``: the level's approximation over
     ``[approx_lo, approx_lo + approx.shape[:3])`` (work-domain integers, channels last).
@@ -31,7 +33,7 @@ def prediction(approx: np.ndarray, approx_lo: Sequence[int], key: str, lo: Seque
     Positions with a neighbour outside ``approx`` get 0 (the caller crops what they reach).
     """
     # approximations of up to 16 bits never leave int32 (|P * 4**m| < 2**22): same values, half the bytes
-    work = np.int32 if approx.dtype.itemsize <= 2 else np.int64
+    work: type[np.signedinteger[Any]] = np.int32 if approx.dtype.itemsize <= 2 else np.int64
     crop = tuple(slice(lo[a] - approx_lo[a], lo[a] - approx_lo[a] + shape[a]) if letter == "a" else slice(None)
                  for a, letter in enumerate(key))
     pred = approx[crop].astype(work)
@@ -45,8 +47,8 @@ def prediction(approx: np.ndarray, approx_lo: Sequence[int], key: str, lo: Seque
     return pred.astype(dtype)
 
 
-def _limited_difference(x: np.ndarray, axis: int, start: int, n: int, origin: int, share: int, extent: int
-                        ) -> np.ndarray:
+def _limited_difference(x: NDArray[np.signedinteger[Any]], axis: int, start: int, n: int, origin: int, share: int,
+                        extent: int) -> NDArray[np.signedinteger[Any]]:
     """One axis of :func:`prediction`: the limited ``X[i-1] - X[i+1]`` at local positions
     ``[start, start + n)`` along ``axis`` (global ``origin + i``); 0 where a neighbour is
     clamped (a brick share's edge gives ``l = 0`` or ``r = 0``; the edge of ``x`` is the

@@ -69,17 +69,10 @@ def convert(source: VolumeSource, destination: str | Path, *, budget: int | None
     destination that is one of the source's files (``source.name`` and ``source_paths``)."""
     from haarvol.io.sources.writers import create_writer
 
-    _refuse_writing_over_source([source.name, *source_paths], destination)
-
-    if str(destination).lower().endswith((".tif", ".tiff")):  # written page by page
-        from haarvol.io.sources.tiff import write_tiff_stack
-        from haarvol.volume.source import VolumeProxy
-
-        return write_tiff_stack(destination, VolumeProxy(source), spacing=tuple(source.spacing))
-
     writer = create_writer(destination, tuple(source.shape), source.dtype, spacing=tuple(source.spacing),
                            budget=budget)
     with writer:
+        _refuse_writing_over_source([source.name, *source_paths], destination, writer.paths)
         boxes = list(iter_slabs(source.shape, writer.slab_axis, _slab_bytes(budget), _voxel_bytes(source)))
         for done, (start, stop) in enumerate(boxes, start=1):
             writer.write_box(start, source.read_box(start, stop))
@@ -88,11 +81,10 @@ def convert(source: VolumeSource, destination: str | Path, *, budget: int | None
     return Path(destination)
 
 
-def _refuse_writing_over_source(source_paths: Sequence[str | Path], destination: str | Path) -> None:
-    """A conversion never rewrites its own source: the writer would read the voxels it is
-    replacing, and the user's file is theirs."""
-    target = Path(destination)
-    written = [target] + ([target.with_suffix(".raw")] if target.suffix.lower() == ".hdr" else [])
+def _refuse_writing_over_source(source_paths: Sequence[str | Path], destination: str | Path,
+                                written: Sequence[Path]) -> None:
+    """A conversion never rewrites its own source (``written`` are the files the writer
+    makes): the writer would read the voxels it is replacing, and the user's file is theirs."""
     for path in written:
         for source_path in source_paths:
             if os.path.exists(path) and os.path.exists(source_path) and os.path.samefile(path, source_path):

@@ -40,7 +40,7 @@ class PositionalFile(Protocol):
 
     def read_at(self, offset: int, length: int) -> bytes: ...
 
-    def write_at(self, offset: int, data: bytes | memoryview) -> None: ...
+    def write_at(self, offset: int, data: bytes | bytearray | memoryview) -> None: ...
 
     def close(self) -> None: ...
 
@@ -65,7 +65,7 @@ class LocalFile:
     def read_at(self, offset: int, length: int) -> bytes:
         return os.pread(self._fd, length, offset)
 
-    def write_at(self, offset: int, data: bytes | memoryview) -> None:
+    def write_at(self, offset: int, data: bytes | bytearray | memoryview) -> None:
         view = memoryview(data)
         while view:
             written = os.pwrite(self._fd, view, offset)
@@ -242,7 +242,7 @@ class MemoryFile:
     def read_at(self, offset: int, length: int) -> bytes:
         return bytes(self._data[offset : offset + length])
 
-    def write_at(self, offset: int, data: bytes | memoryview) -> None:
+    def write_at(self, offset: int, data: bytes | bytearray | memoryview) -> None:
         raise InvalidInputError(f"{self.name}: an in-memory file is read-only")
 
     def close(self) -> None:

@@ -7,9 +7,11 @@ result has the sharp air/bone/soft-tissue edges and the wide int16 range of a CT
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
+from numpy.typing import NDArray
+
 from haarvol.errors import InvalidInputError
 
 __all__ = ["shepp_logan"]
@@ -33,7 +35,7 @@ _ELLIPSOIDS: tuple[tuple[tuple[float, float, float], tuple[float, float, float],
 )
 
 
-def shepp_logan(shape: Sequence[int] = (128, 128, 128), *, noise_hu: float = 0.0, seed: int = 0) -> np.ndarray:
+def shepp_logan(shape: Sequence[int] = (128, 128, 128), *, noise_hu: float = 0.0, seed: int = 0) -> NDArray[np.int16]:
     """A ``(z, y, x)`` int16 head phantom of ``shape``, optionally with Gaussian noise."""
     shape = tuple(int(n) for n in shape)
     if len(shape) != 3 or any(n < 1 for n in shape):

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import math
 import operator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from numpy.typing import DTypeLike, NDArray
+
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.volume.paged import PagedFile
 
@@ -25,14 +28,26 @@ __all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource
 class VolumeSource(Protocol):
     """What every reader provides; ``read_box`` takes spatial ``(z, y, x)`` bounds."""
 
-    shape: tuple[int, ...]
-    dtype: np.dtype
-    spacing: tuple[float, float, float]
-    channels: int
-    format: str
-    name: str
+    # read-only: a reader may hold these as attributes or compute them as properties
+    @property
+    def shape(self) -> tuple[int, ...]: ...
 
-    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray: ...
+    @property
+    def dtype(self) -> np.dtype[Any]: ...
+
+    @property
+    def spacing(self) -> tuple[float, float, float]: ...
+
+    @property
+    def channels(self) -> int: ...
+
+    @property
+    def format(self) -> str: ...
+
+    @property
+    def name(self) -> str: ...
+
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]: ...
 
     def close(self) -> None: ...
 
@@ -47,11 +62,25 @@ class VolumeProxy:
     def __init__(self, source: VolumeSource) -> None:
         self.source = source
 
-    shape = property(lambda self: self.source.shape)
-    dtype = property(lambda self: self.source.dtype)
-    spacing = property(lambda self: self.source.spacing)
-    channels = property(lambda self: self.source.channels)
-    ndim = property(lambda self: len(self.source.shape))
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return self.source.shape
+
+    @property
+    def dtype(self) -> np.dtype[Any]:
+        return self.source.dtype
+
+    @property
+    def spacing(self) -> tuple[float, float, float]:
+        return self.source.spacing
+
+    @property
+    def channels(self) -> int:
+        return self.source.channels
+
+    @property
+    def ndim(self) -> int:
+        return len(self.source.shape)
 
     @property
     def nbytes(self) -> int:
@@ -63,19 +92,22 @@ class VolumeProxy:
     def __repr__(self) -> str:
         return f"VolumeProxy({self.source.format} {self.source.name!r}, shape={self.shape}, dtype={self.dtype})"
 
-    def __array__(self, dtype: Any = None, copy: Any = None) -> np.ndarray:
+    def __array__(self, dtype: DTypeLike = None, copy: bool | None = None) -> NDArray[Any]:
         data = self[...]
         return data if dtype is None else data.astype(dtype, copy=False)
 
-    def __getitem__(self, key: Any) -> np.ndarray:
+    def __getitem__(self, key: Any) -> NDArray[Any]:
         index = _normalise_index(key, self.shape)
         spatial = 3
-        start, stop, local = [], [], []
+        start: list[int] = []
+        stop: list[int] = []
+        local: list[int | slice] = []
         for axis, item in enumerate(index):
             if axis >= spatial:  # channels: read_box returns them all, so select absolutely
                 lo, hi, step = (item, item + 1, 1) if isinstance(item, int) else item
                 local.append(item if isinstance(item, int) else slice(lo, hi if hi >= 0 else None, step))
                 continue
+            sel: int | slice
             if isinstance(item, int):
                 lo, hi, sel = item, item + 1, 0
             else:
@@ -147,7 +179,7 @@ class RawLayout:
     offset: int
     file_shape: tuple[int, int, int]
     axes: tuple[int, int, int]
-    dtype: np.dtype
+    dtype: np.dtype[Any]
     samples: int = 1
 
     @property
@@ -160,7 +192,8 @@ class RawLayout:
 
     @property
     def shape(self) -> tuple[int, int, int]:
-        return tuple(self.file_shape[a] for a in self.axes)  # type: ignore[return-value]
+        z, y, x = self.axes
+        return self.file_shape[z], self.file_shape[y], self.file_shape[x]
 
     def check_fits(self, name: str, file_size: int, *, exact: bool) -> None:
         """Refuse a payload that the file cannot hold (before anything is allocated)."""
@@ -191,12 +224,12 @@ class RawVolume:
         paged: PagedFile,
         layout: RawLayout,
         *,
-        dtype: np.dtype,
+        dtype: np.dtype[Any],
         channels: int,
         spacing: tuple[float, float, float] = (1.0, 1.0, 1.0),
         format: str = "raw",
-        decode: Any = None,
-        encode: Any = None,
+        decode: Callable[[NDArray[Any]], NDArray[Any]] | None = None,
+        encode: Callable[[NDArray[Any]], NDArray[Any]] | None = None,
     ) -> None:
         self.paged = paged
         self.layout = layout
@@ -211,7 +244,7 @@ class RawVolume:
         # the haarvol axis stored slowest in the file: slabs along it are contiguous
         self.slab_axis = layout.axes.index(0)
 
-    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         lay = self.layout
         fstart = [0, 0, 0]
         fstop = [0, 0, 0]
@@ -227,7 +260,7 @@ class RawVolume:
         out = raw.transpose(order)
         return out if self.channels > 1 else out[..., 0]
 
-    def _read_file_box(self, start: list[int], stop: list[int]) -> np.ndarray:
+    def _read_file_box(self, start: list[int], stop: list[int]) -> NDArray[Any]:
         lay = self.layout
         s0, s1, s2 = lay.file_shape
         vb = lay.voxel_bytes
@@ -250,7 +283,7 @@ class RawVolume:
                 )
         return out
 
-    def write_box(self, start: Sequence[int], data: np.ndarray) -> None:
+    def write_box(self, start: Sequence[int], data: NDArray[Any]) -> None:
         """Write ``data`` (haarvol order, this source's dtype) with its corner at ``start``."""
         lay = self.layout
         data = np.asarray(data)
@@ -288,7 +321,7 @@ class RawVolume:
 class ArraySource:
     """An in-memory (or memory-mapped) array as a source; already in haarvol order."""
 
-    array: np.ndarray
+    array: NDArray[Any]
     spacing: tuple[float, float, float] = (1.0, 1.0, 1.0)
     format: str = "array"
     name: str = "<array>"
@@ -305,17 +338,18 @@ class ArraySource:
         return self.array.shape
 
     @property
-    def dtype(self) -> np.dtype:
+    def dtype(self) -> np.dtype[Any]:
         return self.array.dtype
 
-    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         return np.asarray(self.array[tuple(slice(a, b) for a, b in zip(start, stop))])
 
     def close(self) -> None:
         pass
 
 
-def iter_slabs(shape: Sequence[int], axis: int, max_bytes: int, voxel_bytes: int):
+def iter_slabs(shape: Sequence[int], axis: int, max_bytes: int, voxel_bytes: int
+               ) -> Iterator[tuple[tuple[int, ...], tuple[int, ...]]]:
     """``(start, stop)`` spatial boxes of whole slabs along ``axis``, each within ``max_bytes``."""
     spatial = list(shape[:3])
     plane = max(1, math.prod(n for a, n in enumerate(spatial) if a != axis) * voxel_bytes)

@@ -22,13 +22,21 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
+
 from haarvol.errors import InvalidInputError
 from haarvol.stream.requests import parse_roi
+
+if TYPE_CHECKING:
+    from haarvol.io.exports.openvdb import VdbReport
+    from haarvol.io.exports.usd import UsdLevel
+    from haarvol.io.sources.slices import SliceReport
+    from haarvol.stream.refine import HaarStore
 
 Progress = Callable[[int, int], None]
 
@@ -44,10 +52,10 @@ class LevelExport:
     shape: tuple[int, ...]
     lo: tuple[int, int, int]
     seconds: float = 0.0
-    vdb: Any = None                  # haarvol.io.exports.openvdb.VdbReport
+    vdb: VdbReport | None = None
     tiff: Path | None = None
     tiff_bytes: int = 0
-    slices: Any = None               # haarvol.io.sources.slices.SliceReport
+    slices: SliceReport | None = None
 
     @property
     def file_bytes(self) -> int:
@@ -57,6 +65,8 @@ class LevelExport:
 
 @dataclass
 class ExportReport:
+    """What :func:`export` wrote: one entry per level, the stage, and the time taken."""
+
     store: str
     levels: list[LevelExport] = field(default_factory=list)   # in the order written: coarsest first
     usd: Path | None = None
@@ -80,7 +90,7 @@ def _per_level(path: Path, level: int, many: bool, *, folder: bool) -> Path:
 
 
 def export(
-    store: Any,
+    store: HaarStore | str | Path,
     *,
     level: int | None = None,
     all_levels: bool = False,
@@ -168,7 +178,7 @@ def export(
     done_writes = 0
     total = extra + 1
     seen = None
-    usd_levels = []
+    usd_levels: list[UsdLevel] = []
     while not refinement.done:
         began = time.perf_counter()
         step = refinement.step()
@@ -183,10 +193,11 @@ def export(
         if result.level not in wanted:
             continue
         many = all_levels and len(wanted) > 1
-        item = LevelExport(result.level, tuple(result.data.shape), tuple(result.lo))  # type: ignore[arg-type]
+        item = LevelExport(result.level, tuple(result.data.shape), result.lo)
         began = time.perf_counter()
         scale = 1 << result.level
-        level_spacing = tuple(s * scale for s in opened.spacing)
+        dz, dy, dx = opened.spacing
+        level_spacing = (dz * scale, dy * scale, dx * scale)
         if vdb_dir is not None:
             from haarvol.io.exports.openvdb import level_box, level_file_name, sequence_number, write_vdb
 
@@ -198,7 +209,7 @@ def export(
                 from haarvol.io.exports.usd import UsdLevel
 
                 low, high = level_box(result.data.shape, opened.spacing, result.level, origin, result.lo)
-                usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))  # type: ignore[arg-type]
+                usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))
             done_writes += 1
         if tiff_path is not None:
             from haarvol.io.sources.tiff import write_tiff_stack

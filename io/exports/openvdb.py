@@ -35,11 +35,14 @@ import math
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol._version import __version__
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
@@ -152,7 +155,7 @@ def grid_names(channels: int) -> list[str]:
     return ["density"] + [f"channel_{c}" for c in range(1, channels)]
 
 
-def _xyz(values: Sequence[float], what: str) -> np.ndarray:
+def _xyz(values: Sequence[float], what: str) -> NDArray[np.float64]:
     out = np.asarray([float(v) for v in values], np.float64)
     if out.shape != (3,) or not np.all(np.isfinite(out)):
         raise InvalidInputError(f"{what} must be three finite numbers (z, y, x), got {tuple(values)}")
@@ -160,7 +163,7 @@ def _xyz(values: Sequence[float], what: str) -> np.ndarray:
 
 
 def level_transform(spacing: Sequence[float], level: int = 0, origin: Sequence[float] = (0.0, 0.0, 0.0)
-                    ) -> np.ndarray:
+                    ) -> NDArray[np.float64]:
     """The 4x4 index-to-world matrix of a level, OpenVDB's row-vector layout
     (``world = [i, j, k, 1] @ M``); ``spacing`` and ``origin`` are ``(z, y, x)``."""
     s = _xyz(spacing, "spacing")
@@ -177,7 +180,7 @@ def level_transform(spacing: Sequence[float], level: int = 0, origin: Sequence[f
 
 def level_box(shape: Sequence[int], spacing: Sequence[float], level: int = 0,
               origin: Sequence[float] = (0.0, 0.0, 0.0), lo: Sequence[int] = (0, 0, 0)
-              ) -> tuple[np.ndarray, np.ndarray]:
+              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """World ``(min, max)`` corners, ``(x, y, z)``, of the voxel cells of a level block
     of ``shape`` ``(z, y, x)`` whose first voxel has level index ``lo`` ``(z, y, x)``."""
     matrix = level_transform(spacing, level, origin)
@@ -233,7 +236,7 @@ def _set_meta(grid: Any, key: str, value: Any) -> None:
 
 def write_vdb(
     path: str | Path,
-    data: np.ndarray,
+    data: ArrayLike,
     *,
     spacing: Sequence[float] = (1.0, 1.0, 1.0),
     level: int = 0,
@@ -334,7 +337,7 @@ class VdbGrid:
     """A grid read back: its voxels as the dense ``(z, y, x)`` block that was written."""
 
     name: str
-    data: np.ndarray
+    data: NDArray[np.float32]
     lo: tuple[int, int, int]                 # level indices (z, y, x) of data[0, 0, 0]
     grid_class: str
     active_voxels: int
@@ -343,7 +346,7 @@ class VdbGrid:
     grid: Any = None                         # the openvdb grid, for its transform
 
     def index_to_world(self, index_xyz: Sequence[float]) -> tuple[float, float, float]:
-        return tuple(self.grid.transform.indexToWorld(tuple(float(v) for v in index_xyz)))  # type: ignore[return-value]
+        return tuple(self.grid.transform.indexToWorld(tuple(float(v) for v in index_xyz)))
 
 
 def read_vdb(path: str | Path, name: str | None = None) -> dict[str, VdbGrid]:
@@ -362,18 +365,19 @@ def read_vdb(path: str | Path, name: str | None = None) -> dict[str, VdbGrid]:
         raise FormatError(f"{path}: no grid named {name!r}") from None
     except (OSError, RuntimeError, ValueError) as exc:
         raise FormatError(f"{path}: not a readable VDB file: {exc}") from None
-    out = {}
+    out: dict[str, VdbGrid] = {}
     for grid in grids:
         meta = dict(grid.metadata)
         if "haarvol_shape_zyx" in meta and "haarvol_lo_zyx" in meta:
             shape = tuple(int(v) for v in meta["haarvol_shape_zyx"])
-            lo = tuple(int(v) for v in meta["haarvol_lo_zyx"])
+            z0, y0, x0 = (int(v) for v in meta["haarvol_lo_zyx"])
+            lo = z0, y0, x0
         else:
             (x0, y0, z0), (x1, y1, z1) = grid.evalActiveVoxelBoundingBox()
             lo, shape = (z0, y0, x0), (z1 - z0 + 1, y1 - y0 + 1, x1 - x0 + 1)
         dense = np.zeros(shape[::-1], np.float32)
         grid.copyToArray(dense, ijk=lo[::-1])
-        out[grid.name] = VdbGrid(grid.name, np.ascontiguousarray(dense.transpose(2, 1, 0)), lo,  # type: ignore[arg-type]
+        out[grid.name] = VdbGrid(grid.name, np.ascontiguousarray(dense.transpose(2, 1, 0)), lo,
                                  str(grid.gridClass), int(grid.activeVoxelCount()),
                                  tuple(grid.transform.voxelSize()), meta, grid)
     return out

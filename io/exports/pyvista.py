@@ -20,9 +20,12 @@ from __future__ import annotations
 
 import math
 import os
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
 from haarvol.errors import InvalidInputError, MissingDependencyError
 
 __all__ = ["level_geometry", "to_pyvista", "render_volume", "coverage", "silhouette", "iou"]
@@ -35,7 +38,8 @@ def _pyvista() -> Any:
     try:
         import pyvista
     except ImportError as exc:
-        raise MissingDependencyError(f"pyvista export needs pyvista and vtk ({exc}): pip install 'haarvol[io]'") from exc
+        raise MissingDependencyError(
+            f"pyvista export needs pyvista and vtk ({exc}): pip install 'haarvol[io]'") from exc
     return pyvista
 
 
@@ -85,7 +89,7 @@ def to_pyvista(data: Any, spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Se
     return grid
 
 
-def _orbit(azimuth: float, elevation: float) -> tuple[np.ndarray, np.ndarray]:
+def _orbit(azimuth: float, elevation: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Unit vector towards the eye and the image's up vector, haarvol.render's convention."""
     az, el = math.radians(azimuth), math.radians(elevation)
     toward = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
@@ -106,7 +110,7 @@ def render_volume(
     unit: float | None = None,
     ortho_height: float | None = None,
     name: str = "density",
-) -> np.ndarray:
+) -> NDArray[np.float32]:
     """Render ``volume`` (an array as for :func:`to_pyvista`, or an ``ImageData``) off
     screen; returns ``(height, width, 4)`` float32 RGBA in ``[0, 1]``, top row first,
     over a transparent background.
@@ -169,37 +173,41 @@ def render_volume(
         image = plotter.screenshot(transparent_background=True, return_img=True)
     finally:
         plotter.close()
-    return np.asarray(image, np.float32) / 255.0
+    rgba: NDArray[np.float32] = np.asarray(image, np.float32) / np.float32(255.0)
+    return rgba
 
 
-def coverage(image: np.ndarray, threshold: float = 0.05) -> np.ndarray:
+def coverage(image: ArrayLike, threshold: float = 0.05) -> NDArray[np.bool_]:
     """Where an ``(h, w, 4)`` RGBA image is covered: alpha above ``threshold``."""
-    image = np.asarray(image)
-    if image.ndim != 3 or image.shape[2] != 4:
-        raise InvalidInputError(f"coverage needs an (h, w, 4) RGBA image, got {image.shape}")
-    return image[..., 3] > threshold
+    rgba = np.asarray(image)
+    if rgba.ndim != 3 or rgba.shape[2] != 4:
+        raise InvalidInputError(f"coverage needs an (h, w, 4) RGBA image, got {rgba.shape}")
+    return rgba[..., 3] > threshold
 
 
-def silhouette(data: np.ndarray, axis: int, threshold: float) -> np.ndarray:
+def silhouette(data: ArrayLike, axis: int, threshold: float) -> NDArray[np.bool_]:
     """Orthographic silhouette of ``data > threshold`` along array ``axis`` (0 = z,
     1 = y, 2 = x), oriented as :func:`render_volume` shows it from that axis' positive
     side (azimuth 0 for x, 90 for y, elevation 90 for z): rows top to bottom."""
     mask = np.asarray(data) > threshold
     if mask.ndim != 3:
         raise InvalidInputError(f"silhouette needs a (z, y, x) volume, got {mask.shape}")
+    seen: NDArray[np.bool_]
     if axis == 2:    # looking down -x: columns +y, rows from +z down
-        return mask.any(axis=2)[::-1, :]
-    if axis == 1:    # looking down -y from +y: right is -x, rows from +z down
-        return mask.any(axis=1)[::-1, ::-1]
-    if axis == 0:    # looking down -z from above, azimuth 0: right is +y, up is -x (rows rise in x)
-        return mask.any(axis=0).T
-    raise InvalidInputError(f"axis must be 0, 1 or 2, got {axis}")
+        seen = mask.any(axis=2)[::-1, :]
+    elif axis == 1:  # looking down -y from +y: right is -x, rows from +z down
+        seen = mask.any(axis=1)[::-1, ::-1]
+    elif axis == 0:  # looking down -z from above, azimuth 0: right is +y, up is -x (rows rise in x)
+        seen = mask.any(axis=0).T
+    else:
+        raise InvalidInputError(f"axis must be 0, 1 or 2, got {axis}")
+    return seen
 
 
-def iou(a: np.ndarray, b: np.ndarray) -> float:
+def iou(a: ArrayLike, b: ArrayLike) -> float:
     """Intersection over union of two boolean masks of one shape (1 for two empty ones)."""
-    a, b = np.asarray(a, bool), np.asarray(b, bool)
-    if a.shape != b.shape:
-        raise InvalidInputError(f"masks differ in shape: {a.shape} and {b.shape}")
-    union = np.logical_or(a, b).sum()
-    return 1.0 if union == 0 else float(np.logical_and(a, b).sum() / union)
+    x, y = np.asarray(a, bool), np.asarray(b, bool)
+    if x.shape != y.shape:
+        raise InvalidInputError(f"masks differ in shape: {x.shape} and {y.shape}")
+    union = np.logical_or(x, y).sum()
+    return 1.0 if union == 0 else float(np.logical_and(x, y).sum() / union)

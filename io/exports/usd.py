@@ -28,11 +28,13 @@ import os
 import re
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
@@ -179,7 +181,8 @@ def validate_stage(path: str | Path) -> tuple[list[str], list[str]]:
         raise FormatError(f"{path}: USD cannot open the stage")
     registry = UsdValidation.ValidationRegistry()
     context = UsdValidation.ValidationContext(registry.GetOrLoadAllValidators())
-    errors, warnings = [], []
+    errors: list[str] = []
+    warnings: list[str] = []
     for issue in context.Validate(stage):
         text = f"{issue.GetName()}: {issue.GetMessage()}"
         (errors if issue.GetType() == UsdValidation.ValidationErrorType.Error else warnings).append(text)

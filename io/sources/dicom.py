@@ -40,14 +40,17 @@ then the shared functional groups, then the top-level attributes.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
-from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
-__all__ = ["DicomSeries", "open_dicom_series", "SPACING_TOLERANCE", "SPACING_TOLERANCE_MM"]
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
+from haarvol.io.sources.base import Format
+
+__all__ = ["DicomSeries", "open_dicom_series", "SPACING_TOLERANCE", "SPACING_TOLERANCE_MM", "FORMAT"]
 
 # Slice positions are decimal strings (DS) that writers often round to 0.01 mm, and a
 # missing slice shows as a deviation of a whole gap; 1% of the gap (at least 0.01 mm)
@@ -311,7 +314,7 @@ def _frames(folder: Path, file: Path, header: Any) -> list[_Slice]:
         groups = per_frame[frame] if per_frame is not None else None
         where = label if single else f"{label} frame {frame + 1}"
 
-        def item(sequence: str) -> Any:
+        def item(sequence: str, groups: Any = groups) -> Any:
             # the per-frame group overrides the shared one, which overrides the top level
             for source in (groups, shared):
                 found = _first_item(source, sequence)
@@ -463,3 +466,10 @@ def _output_dtype(slices: Sequence[_Slice]) -> np.dtype:
         if info.min <= lo and hi <= info.max:
             return dtype
     return np.dtype(np.float64)  # beyond 64-bit integers: only a float can hold the range
+
+
+# a folder is DICOM unless a format before this one in the table claims it
+FORMAT: Format = Format(
+    name="dicom", description="DICOM: a multi-frame file, or a folder holding one series", suffixes=(".dcm",),
+    detect=Path.is_dir, open=lambda path, budget: open_dicom_series(path), extra="io",
+)

@@ -1,76 +1,132 @@
-"""Open any supported volume source by path as a lazy ``(z, y, x[, c])`` proxy."""
+"""The one table of volume formats, and opening any source by path through it.
+
+Every format haarvol reads is a :class:`~haarvol.io.sources.base.Format` that its module
+declares as ``FORMAT``; the table lists them in lookup order, and :func:`register_format`
+adds one from outside. :func:`open_source` (so ``open_volume``, ``encode`` and every
+command that takes a volume), :func:`haarvol.io.sources.writers.create_writer` (so
+``convert`` and ``decode -o``), the command-line help and the "unknown format" errors all
+read the table: a new format is its module's ``FORMAT`` and one line here (or one
+:func:`register_format` call outside haarvol).
+
+Lookup: the first format in table order whose ``detect`` claims the path; failing that,
+for an existing path, the format with the longest suffix that ends its name. DICOM claims
+every folder that no format before it claims. Format modules are light to import; their
+backends (pydicom, OpenImageIO) are imported only when a file is opened.
+"""
 
 from __future__ import annotations
 
-import re
+from collections.abc import Sequence
 from pathlib import Path
+from typing import overload
 
-import numpy as np
-from haarvol.errors import FormatError
-from haarvol.volume.phantom import shepp_logan
-from haarvol.volume.source import ArraySource, VolumeProxy, VolumeSource
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.io.sources import dicom, hdr, nifti, npy, phantom, slices, tiff, vol
+from haarvol.io.sources.base import Format
+from haarvol.volume.source import VolumeProxy, VolumeSource
 
-__all__ = ["open_volume", "open_source", "READ_FORMATS"]
+__all__ = ["READ_FORMATS", "FormatLabels", "register_format", "unregister_format", "formats", "find_format",
+           "by_suffix", "open_source", "open_volume"]
 
-_PHANTOM = re.compile(r"phantom:(\d+)(?:x(\d+)x(\d+))?$")
+_TABLE: list[Format] = []
 
-READ_FORMATS = (
-    ".vols / .volb / .volc (SDSC VOL v1)",
-    ".hdr (Mesh Viewer header + raw data)",
-    ".nii / .nii.gz (NIfTI-1)",
-    ".npy (memory-mapped)",
-    ".tif / .tiff (multi-page TIFF stack, one page per slice; needs haarvol[io])",
-    "a folder of image slices with slices.json (EXR/PNG/TIFF, as haarvol export --slices writes)",
-    "a folder of DICOM files (one series) or a multi-frame .dcm (needs haarvol[io])",
-    "phantom:N or phantom:ZxYxX (the synthetic CT phantom)",
-)
+
+def register_format(fmt: Format) -> Format:
+    """Add ``fmt`` at the end of the table; its name and suffixes must not be taken."""
+    for known in _TABLE:
+        if known.name == fmt.name:
+            raise InvalidInputError(f"format {fmt.name!r} is already registered ({known.label})")
+        taken = sorted(set(known.suffixes) & set(fmt.suffixes))
+        if taken:
+            raise InvalidInputError(f"format {fmt.name!r}: suffix(es) {', '.join(taken)} already belong to "
+                                    f"format {known.name!r}")
+    _TABLE.append(fmt)
+    return fmt
+
+
+def unregister_format(name: str) -> Format:
+    """Remove the format called ``name`` from the table and return it."""
+    for fmt in _TABLE:
+        if fmt.name == name:
+            _TABLE.remove(fmt)
+            return fmt
+    raise InvalidInputError(f"no format {name!r} is registered; the formats are "
+                            + ", ".join(f.name for f in _TABLE))
+
+
+def formats() -> tuple[Format, ...]:
+    """The table, in lookup order."""
+    return tuple(_TABLE)
+
+
+class FormatLabels(Sequence[str]):
+    """The labels of the registered formats (of those with a writer, ``writable``), read
+    from the table at every use, so that a format registered later is listed too."""
+
+    def __init__(self, *, writable: bool) -> None:
+        self._writable = writable
+
+    def _labels(self) -> tuple[str, ...]:
+        if self._writable:
+            return tuple(f.write_label for f in _TABLE if f.writer is not None)
+        return tuple(f.label for f in _TABLE)
+
+    @overload
+    def __getitem__(self, index: int) -> str: ...
+
+    @overload
+    def __getitem__(self, index: slice) -> tuple[str, ...]: ...
+
+    def __getitem__(self, index: int | slice) -> str | tuple[str, ...]:
+        return self._labels()[index]
+
+    def __len__(self) -> int:
+        return len(self._labels())
+
+    def __repr__(self) -> str:
+        return repr(self._labels())
+
+    def as_help(self) -> str:
+        """The labels as one line of command-line help (``%`` escaped: argparse formats help with it)."""
+        return "; ".join(self._labels()).replace("%", "%%")
+
+
+READ_FORMATS = FormatLabels(writable=False)
+
+
+def by_suffix(path: Path, *, writable: bool = False) -> Format | None:
+    """The format whose suffix (a suffix its writer writes, ``writable``) is the longest
+    that ends ``path``'s name, or None."""
+    matches = [(len(suffix), fmt) for fmt in _TABLE
+               if (suffix := fmt.suffix_of(path, fmt.writes if writable else fmt.suffixes))]
+    return max(matches, key=lambda match: match[0])[1] if matches else None
+
+
+def find_format(source: str | Path) -> Format:
+    """The format that reads ``source`` (see the module docs for the order)."""
+    path = Path(source)
+    for fmt in _TABLE:
+        if fmt.detect is not None and fmt.detect(path):
+            return fmt
+    if not path.exists():
+        raise FormatError(f"{path}: no such file or folder")
+    found = by_suffix(path)
+    if found is None:
+        raise FormatError(f"{path}: unknown volume format; haarvol reads: " + "; ".join(READ_FORMATS))
+    return found
 
 
 def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSource:
-    """The :class:`VolumeSource` for a path (or ``phantom:N``), chosen by its name."""
-    text = str(source)
-    match = _PHANTOM.match(text)
-    if match:
-        z = int(match.group(1))
-        shape = (z, int(match.group(2)), int(match.group(3))) if match.group(2) else (z, z, z)
-        return ArraySource(shepp_logan(shape), format="phantom", name=text)
-    path = Path(text)
-    if not path.exists():
-        raise FormatError(f"{path}: no such file or folder")
-    name = path.name.lower()
-    if path.is_dir() and (path / "slices.json").is_file():
-        from haarvol.io.sources.slices import open_slices
-
-        return open_slices(path)
-    if path.is_dir() or name.endswith(".dcm"):
-        from haarvol.io.sources.dicom import open_dicom_series
-
-        return open_dicom_series(path)
-    if name.endswith((".vols", ".volb", ".volc")):
-        from haarvol.io.sources.vol import open_vol
-
-        return open_vol(path, budget=budget)
-    if name.endswith(".hdr"):
-        from haarvol.io.sources.hdr import open_hdr
-
-        return open_hdr(path, budget=budget)
-    if name.endswith((".nii", ".nii.gz")):
-        from haarvol.io.sources.nifti import open_nifti
-
-        return open_nifti(path, budget=budget)
-    if name.endswith(".npy"):
-        try:
-            data = np.load(path, mmap_mode="r", allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise FormatError(f"{path}: not a readable .npy file: {exc}") from exc
-        return ArraySource(data, format="npy", name=str(path))
-    if name.endswith((".tif", ".tiff")):
-        from haarvol.io.sources.tiff import open_tiff_stack
-
-        return open_tiff_stack(path)
-    raise FormatError(f"{path}: unknown volume format; haarvol reads: " + "; ".join(READ_FORMATS))
+    """The :class:`VolumeSource` for a path (or ``phantom:N``), opened by its format."""
+    return find_format(source).open(Path(source), budget)
 
 
 def open_volume(source: str | Path, *, budget: int | None = None) -> VolumeProxy:
     """Open any supported source lazily; slicing the proxy reads only what it needs."""
     return VolumeProxy(open_source(source, budget=budget))
+
+
+# phantom:N before any folder; DICOM, which claims every folder, last
+for _built_in in (vol.FORMAT, hdr.FORMAT, nifti.FORMAT, npy.FORMAT, tiff.FORMAT, phantom.FORMAT, slices.FORMAT,
+                  dicom.FORMAT):
+    register_format(_built_in)

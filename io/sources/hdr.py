@@ -17,14 +17,18 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
 from haarvol.atomic import atomic_write_text
 from haarvol.errors import FormatError
+from haarvol.io.sources.base import Format
+from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
-__all__ = ["MeshHeader", "read_hdr", "write_hdr", "open_hdr", "VOL_AXES"]
+__all__ = ["MeshHeader", "read_hdr", "write_hdr", "open_hdr", "create_raw_with_header", "VOL_AXES", "FORMAT"]
 
 # haarvol axis (z, y, x) -> file axis, for files stored X slowest and Z fastest.
 VOL_AXES = (2, 1, 0)
@@ -91,7 +95,8 @@ class MeshHeader:
             if not sep or canonical is None:
                 raise FormatError(f"{name}: line {number}: unknown key {key!r}; expected one of {', '.join(_KEYS)}")
             if canonical in values:
-                raise FormatError(f"{name}: line {number}: {canonical} given twice (first on line {values[canonical][0]})")
+                raise FormatError(f"{name}: line {number}: {canonical} given twice "
+                                  f"(first on line {values[canonical][0]})")
             values[canonical] = (number, value)
         for required in ("Datafile", "Resolution"):
             if required not in values:
@@ -208,3 +213,20 @@ def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype, spaci
     order = "LSB" if dt.byteorder == "<" or (dt.byteorder in "=|" and np.little_endian and dt.itemsize > 1) else "MSB"
     return replace(MeshHeader(datafile, (x, y, z)), spacing=(dx, dy, dz), channels=channels, voxel_type=voxel,
                    field_type=field, byte_order=order, skip_bytes=skip_bytes)
+
+
+def create_raw_with_header(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any],
+                           spacing: tuple[float, float, float], budget: int | None) -> RawVolumeWriter:
+    """A writer of raw data in VOL order to ``path`` with suffix ``.raw``, described by the
+    header ``path`` that is written after the data."""
+    data_path = path.with_suffix(".raw")
+    header = header_for(data_path.name, shape, dtype, spacing)  # validates the dtype
+    layout = RawLayout(0, header.resolution, VOL_AXES, header.dtype, header.channels)
+    return RawVolumeWriter(data_path, layout, b"", dtype=dtype, channels=header.channels, budget=budget, format="hdr",
+                           sidecar=(path, header.to_text()))
+
+
+FORMAT: Format = Format(
+    name="hdr", description="Mesh Viewer header + raw data", suffixes=(".hdr",),
+    open=lambda path, budget: open_hdr(path, budget=budget), writer=create_raw_with_header, writes=(".hdr",),
+)

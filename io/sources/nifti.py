@@ -1,4 +1,5 @@
-"""NIfTI-1 (``.nii``, ``.nii.gz``) as a lazy source; numpy and the standard library only.
+"""NIfTI-1 (``.nii``, ``.nii.gz``) as a lazy source, and ``.nii`` written box by box;
+numpy and the standard library only.
 
 NIfTI stores x fastest, so the voxel bytes in C order are already haarvol's
 ``(z, y, x)``; ``pixdim[3], pixdim[2], pixdim[1]`` give ``(dz, dy, dx)``. A ``.nii`` is
@@ -17,19 +18,24 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from haarvol.errors import FormatError
+
+from haarvol.errors import FormatError, InvalidInputError
+from haarvol.io.sources.base import Format
+from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
-__all__ = ["NiftiHeader", "open_nifti", "HEADER_BYTES"]
+__all__ = ["NiftiHeader", "open_nifti", "create_nifti", "HEADER_BYTES", "FORMAT"]
 
 HEADER_BYTES = 348
 _DATATYPES = {
     2: "u1", 4: "i2", 8: "i4", 16: "f4", 64: "f8", 256: "i1", 512: "u2", 768: "u4",
     1024: "i8", 1280: "u8",
 }
+_DATATYPE_CODES = {code: number for number, code in _DATATYPES.items()}
 _CHUNK = 16 << 20
 
 
@@ -147,3 +153,36 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> RawVolume:
 
 def _missing(path: Path):
     raise FormatError(f"{path}: cannot open: no such file")
+
+
+def create_nifti(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
+                 budget: int | None) -> RawVolumeWriter:
+    """A writer of a scalar, uncompressed single-file NIfTI-1 with an sform of the spacing."""
+    if len(shape) == 4:
+        raise InvalidInputError(f"{path}: haarvol writes scalar NIfTI only; the volume has {shape[3]} channels")
+    code = _DATATYPE_CODES.get(dtype.str[1:])
+    if code is None:
+        raise InvalidInputError(f"{path}: NIfTI-1 has no datatype for {dtype}")
+    z, y, x = shape
+    dz, dy, dx = spacing
+    header = bytearray(HEADER_BYTES + 4)
+    struct.pack_into("<i", header, 0, HEADER_BYTES)
+    struct.pack_into("<8h", header, 40, 3, x, y, z, 1, 1, 1, 1)
+    struct.pack_into("<2h", header, 70, code, dtype.itemsize * 8)
+    struct.pack_into("<8f", header, 76, 1.0, dx, dy, dz, 1.0, 1.0, 1.0, 1.0)
+    struct.pack_into("<f", header, 108, float(HEADER_BYTES + 4))
+    struct.pack_into("<2f", header, 112, 1.0, 0.0)
+    struct.pack_into("<B", header, 123, 2)  # xyzt_units: mm
+    struct.pack_into("<2h", header, 252, 0, 1)  # qform_code 0, sform_code 1 (scanner)
+    struct.pack_into("<4f", header, 280, dx, 0.0, 0.0, 0.0)
+    struct.pack_into("<4f", header, 296, 0.0, dy, 0.0, 0.0)
+    struct.pack_into("<4f", header, 312, 0.0, 0.0, dz, 0.0)
+    header[344:348] = b"n+1\x00"
+    layout = RawLayout(len(header), (z, y, x), (0, 1, 2), dtype.newbyteorder("<"))
+    return RawVolumeWriter(path, layout, bytes(header), dtype=dtype, channels=1, budget=budget, format="nifti")
+
+
+FORMAT: Format = Format(
+    name="nifti", description="NIfTI-1", suffixes=(".nii", ".nii.gz"),
+    open=lambda path, budget: open_nifti(path, budget=budget), writer=create_nifti, writes=(".nii",),
+)

@@ -22,17 +22,20 @@ import json
 import math
 import re
 import threading
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
+
 from haarvol.atomic import atomic_path, atomic_write_text
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.io.sources.base import Format
 from haarvol.io.sources.tiff import _OIIO_NAMES, _TYPES, WRITE_DTYPES, _oiio
 
 __all__ = ["SLICE_FORMATS", "MANIFEST", "SliceStack", "SliceReport", "write_slices", "open_slices",
-           "check_slice_dtype"]
+           "check_slice_dtype", "FORMAT"]
 
 MANIFEST = "slices.json"
 _EXTENSIONS = {"png": ".png", "exr": ".exr", "tif": ".tif", "tiff": ".tif"}
@@ -323,3 +326,10 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
     if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
         raise InvalidInputError(f"{folder}: spacing {spacing} must be three positive numbers")
     return SliceStack(folder, files, axis, (height, width), channels, np.dtype(_TYPES[fmt]), spacing)  # type: ignore[arg-type]
+
+
+FORMAT: Format = Format(
+    name="slices", description="a folder of EXR/PNG/TIFF slices with a slices.json, as haarvol export --slices "
+    "writes it", suffixes=(), detect=lambda path: (path / MANIFEST).is_file(),
+    open=lambda path, budget: open_slices(path), extra="io",
+)

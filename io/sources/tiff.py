@@ -21,14 +21,18 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
-from haarvol.atomic import atomic_path
-from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 
-__all__ = ["TiffStack", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS"]
+from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.io.sources.base import Format
+from haarvol.io.sources.raw import AtomicWriter
+
+__all__ = ["TiffStack", "TiffStackWriter", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS",
+           "FORMAT"]
 
 # OpenImageIO's names for its TypeDesc base types
 _TYPES = {
@@ -132,7 +136,7 @@ def open_tiff_stack(path: str | Path) -> TiffStack:
         while image_input.seek_subimage(pages, 0):
             _check_page(path, pages, image_input.spec(), first)
             pages += 1
-        image_input.geterror()  # seeking past the last page leaves an error message behind
+        _check_page_count(path, pages, first, image_input.geterror())
         return TiffStack(path, image_input, pages, first, first.format)
     except BaseException:
         image_input.close()
@@ -155,11 +159,30 @@ def _check_page(path: Path, page: int, spec: Any, first: Any) -> None:
         raise FormatError(f"{path}: page {page}: deep or volumetric TIFF pages are not supported")
 
 
-def _spacing(path: Path, spec: Any) -> tuple[float, float, float]:
+def _check_page_count(path: Path, pages: int, first: Any, seek_error: str) -> None:
+    """Refuse a stack that lost pages: libtiff's message for a page directory past the end
+    of the file (seeking past the last page always leaves some message behind), or fewer
+    pages than an ImageJ description counts."""
+    if "Failed to read directory" in seek_error:
+        raise FormatError(f"{path}: page {pages}: {seek_error.removeprefix('Err: ')} (is the file truncated?)")
+    declared = _imagej_fields(first).get("images", "").strip()
+    if declared.isdigit() and int(declared) != pages:
+        raise FormatError(f"{path}: the ImageJ description counts images={declared}, the file holds {pages} "
+                          "pages (is the file truncated?)")
+
+
+def _imagej_fields(spec: Any) -> dict[str, str]:
+    """The ``key=value`` lines of an ImageJ description, or nothing without one."""
     description = spec.getattribute("ImageDescription")
     if not isinstance(description, str) or not description.startswith("ImageJ="):
+        return {}
+    return dict(line.split("=", 1) for line in description.splitlines() if "=" in line)
+
+
+def _spacing(path: Path, spec: Any) -> tuple[float, float, float]:
+    fields = _imagej_fields(spec)
+    if not fields:
         return (1.0, 1.0, 1.0)
-    fields = dict(line.split("=", 1) for line in description.splitlines() if "=" in line)
     factor = _MM_PER_UNIT.get(fields.get("unit", "").strip().lower(), 1.0)
 
     def size(value: Any, invert: bool, name: str) -> float:
@@ -180,6 +203,96 @@ def _spacing(path: Path, spec: Any) -> tuple[float, float, float]:
     )
 
 
+class TiffStackWriter(AtomicWriter):
+    """A multi-page TIFF of a ``(z, y, x[, c])`` volume, written page by page (a
+    :class:`~haarvol.io.sources.base.VolumeWriter`): ``write_box`` takes whole pages in
+    order, one z slice each, lossless (see :data:`COMPRESSIONS`) in the volume's dtype (see
+    :data:`WRITE_DTYPES`). ``spacing`` ``(dz, dy, dx)`` in mm is stored ImageJ-style so that
+    :func:`open_tiff_stack` (and ImageJ) read it back. The file appears at ``path`` when
+    every page is written and the writer is committed."""
+
+    slab_axis = 0  # one page is one z slice
+
+    def __init__(self, path: str | Path, shape: Sequence[int], dtype: Any, *, compression: str = "zip",
+                 spacing: Sequence[float] | None = None) -> None:
+        oiio = _oiio()
+        path = Path(path)
+        shape = tuple(int(n) for n in shape)
+        if len(shape) not in (3, 4) or 0 in shape:
+            raise InvalidInputError(f"{path}: expected a non-empty (z, y, x) or (z, y, x, c) array, got shape {shape}")
+        given = np.dtype(dtype)
+        self.dtype = given.newbyteorder("=")
+        if self.dtype not in WRITE_DTYPES:
+            raise UnsupportedDtypeError(
+                f"{path}: cannot write {given} to TIFF; supported: " + ", ".join(str(t) for t in WRITE_DTYPES)
+            )
+        if compression not in COMPRESSIONS:
+            raise InvalidInputError(f"{path}: compression {compression!r} is not one of {COMPRESSIONS} (lossless)")
+        self.shape = shape
+        depth, height, width = shape[:3]
+        self._page_shape = (height, width, shape[3] if len(shape) == 4 else 1)
+        spec = oiio.ImageSpec(width, height, self._page_shape[2], _OIIO_NAMES[self.dtype])
+        spec.attribute("compression", compression)
+        if spacing is not None:
+            dz, dy, dx = (float(s) for s in spacing)
+            if not all(math.isfinite(s) and s > 0 for s in (dz, dy, dx)):
+                raise InvalidInputError(f"{path}: spacing {spacing} must be three positive numbers")
+            spec.attribute("ImageDescription",
+                           f"ImageJ=1.11a\nimages={depth}\nslices={depth}\nunit=mm\nspacing={dz!r}\n")
+            spec.attribute("XResolution", 1.0 / dx)
+            spec.attribute("YResolution", 1.0 / dy)
+            # OpenImageIO writes YResolution as XResolution * PixelAspectRatio, ignoring the above
+            spec.attribute("PixelAspectRatio", dx / dy)
+            spec.attribute("ResolutionUnit", "none")
+        super().__init__(path)
+        self._spec = spec
+        self.pages_written = 0
+        try:
+            self._output = oiio.ImageOutput.create("tiff")
+            if self._output is None:
+                raise MissingDependencyError(f"OpenImageIO has no TIFF writer: {oiio.geterror()}; "
+                                             "pip install haarvol[io]")
+            self._closers.append(self._output.close)
+            # success is judged by return values: libtiff leaves a spurious Exif message
+            # in geterror() after every page even when the file is fine
+            if not self._output.open(str(self._temp), [spec] * depth):
+                raise FormatError(f"{path}: cannot create the TIFF: {self._output.geterror()}")
+        except BaseException as exc:
+            self.abort(exc)
+            raise
+
+    def write_box(self, start: Sequence[int], data: Any) -> None:
+        """Write the pages ``start[0]..`` of ``data``, a ``(pages, y, x[, c])`` box that spans
+        whole pages and starts at the next unwritten one."""
+        height, width, channels = self._page_shape
+        if tuple(start)[:3] != (self.pages_written, 0, 0) or tuple(data.shape[1:3]) != (height, width):
+            raise InvalidInputError(
+                f"{self.path}: a TIFF stack is written in whole pages, in order: expected a box at "
+                f"({self.pages_written}, 0, 0) of pages {height}x{width}, got {tuple(data.shape)} at {tuple(start)}"
+            )
+        if self.pages_written + len(data) > self.shape[0]:
+            raise InvalidInputError(f"{self.path}: page {self.shape[0]} and on are outside a stack of "
+                                    f"{self.shape[0]} pages")
+        for k in range(len(data)):
+            page = self.pages_written
+            if page and not self._output.open(str(self._temp), self._spec, "AppendSubimage"):
+                raise FormatError(f"{self.path}: cannot start page {page}: {self._output.geterror()}")
+            # (h, w, channels): OpenImageIO scrambles a 2-D array
+            pixels = np.ascontiguousarray(data[k], dtype=self.dtype).reshape(height, width, channels)
+            if not self._output.write_image(pixels):
+                raise FormatError(f"{self.path}: writing page {page} failed: {self._output.geterror()}")
+            self.pages_written += 1
+
+    def _finish(self) -> None:
+        if self.pages_written != self.shape[0]:
+            raise InvalidInputError(f"{self.path}: {self.pages_written} of {self.shape[0]} pages written")
+        if not self._output.close():
+            raise FormatError(f"{self.path}: closing the TIFF failed: {self._output.geterror()}")
+
+    def __enter__(self) -> TiffStackWriter:
+        return self
+
+
 def write_tiff_stack(
     path: str | Path,
     array: Any,
@@ -187,59 +300,26 @@ def write_tiff_stack(
     compression: str = "zip",
     spacing: tuple[float, float, float] | None = None,
 ) -> Path:
-    """Write a ``(z, y, x)`` or ``(z, y, x, c)`` array as a lossless multi-page TIFF.
+    """Write a ``(z, y, x)`` or ``(z, y, x, c)`` array as a lossless multi-page TIFF (see
+    :class:`TiffStackWriter`), written to a temporary file beside ``path`` and renamed over
+    it only when complete.
 
     ``array`` is a numpy array or anything with ``shape``, ``dtype`` and basic slicing
     (a :class:`haarvol.volume.source.VolumeProxy` streams: one slice is read per page).
-    One page per z slice, in the array's dtype (see :data:`WRITE_DTYPES`); written to a
-    temporary file beside ``path`` and renamed over it only when complete. ``spacing``
-    ``(dz, dy, dx)`` in mm is stored ImageJ-style so that :func:`open_tiff_stack` (and
-    ImageJ) read it back.
     """
-    oiio = _oiio()
-    path = Path(path)
     data = array if hasattr(array, "shape") and hasattr(array, "dtype") else np.asarray(array)
-    if len(data.shape) not in (3, 4) or 0 in data.shape:
-        raise InvalidInputError(f"{path}: expected a non-empty (z, y, x) or (z, y, x, c) array, got shape {data.shape}")
-    dtype = data.dtype.newbyteorder("=")
-    if dtype not in WRITE_DTYPES:
-        raise UnsupportedDtypeError(
-            f"{path}: cannot write {data.dtype} to TIFF; supported: " + ", ".join(str(t) for t in WRITE_DTYPES)
-        )
-    if compression not in COMPRESSIONS:
-        raise InvalidInputError(f"{path}: compression {compression!r} is not one of {COMPRESSIONS} (lossless)")
-    depth, height, width = data.shape[:3]
-    channels = data.shape[3] if len(data.shape) == 4 else 1
-    spec = oiio.ImageSpec(width, height, channels, _OIIO_NAMES[dtype])
-    spec.attribute("compression", compression)
-    if spacing is not None:
-        dz, dy, dx = (float(s) for s in spacing)
-        if not all(math.isfinite(s) and s > 0 for s in (dz, dy, dx)):
-            raise InvalidInputError(f"{path}: spacing {spacing} must be three positive numbers")
-        spec.attribute("ImageDescription", f"ImageJ=1.11a\nimages={depth}\nslices={depth}\nunit=mm\nspacing={dz!r}\n")
-        spec.attribute("XResolution", 1.0 / dx)
-        spec.attribute("YResolution", 1.0 / dy)
-        # OpenImageIO writes YResolution as XResolution * PixelAspectRatio, ignoring the above
-        spec.attribute("PixelAspectRatio", dx / dy)
-        spec.attribute("ResolutionUnit", "none")
-    with atomic_path(path) as temp:
-        output = oiio.ImageOutput.create("tiff")
-        if output is None:
-            raise MissingDependencyError(f"OpenImageIO has no TIFF writer: {oiio.geterror()}; pip install haarvol[io]")
-        try:
-            # success is judged by return values: libtiff leaves a spurious Exif message
-            # in geterror() after every page even when the file is fine
-            if not output.open(str(temp), [spec] * depth):
-                raise FormatError(f"{path}: cannot create the TIFF: {output.geterror()}")
-            for z in range(depth):
-                if z and not output.open(str(temp), spec, "AppendSubimage"):
-                    raise FormatError(f"{path}: cannot start page {z}: {output.geterror()}")
-                # (h, w, channels): OpenImageIO scrambles a 2-D array
-                page = np.ascontiguousarray(data[z], dtype=dtype).reshape(height, width, channels)
-                if not output.write_image(page):
-                    raise FormatError(f"{path}: writing page {z} failed: {output.geterror()}")
-        finally:
-            closed = output.close()
-        if not closed:
-            raise FormatError(f"{path}: closing the TIFF failed: {output.geterror()}")
-    return path
+    with TiffStackWriter(path, data.shape, data.dtype, compression=compression, spacing=spacing) as writer:
+        for z in range(data.shape[0]):
+            writer.write_box((z, 0, 0), data[z : z + 1])
+    return Path(path)
+
+
+def _create_writer(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
+                   budget: int | None) -> TiffStackWriter:
+    return TiffStackWriter(path, shape, dtype, spacing=spacing)  # one page at a time: no budget to share
+
+
+FORMAT: Format = Format(
+    name="tiff", description="multi-page TIFF stack, one page per z slice", suffixes=(".tif", ".tiff"),
+    open=lambda path, budget: open_tiff_stack(path), writer=_create_writer, writes=(".tif", ".tiff"), extra="io",
+)

@@ -14,16 +14,19 @@ from __future__ import annotations
 import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.io.sources.hdr import VOL_AXES, header_for, read_hdr, write_hdr
+from haarvol.io.sources.base import Format
+from haarvol.io.sources.hdr import VOL_AXES, header_for, read_hdr
 from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
 __all__ = ["VolFlavour", "FLAVOURS", "VOLC_BITS", "open_vol", "create_vol", "decode_volc", "encode_volc",
-           "volc_to_rgb8", "flavour_for_path"]
+           "volc_to_rgb8", "flavour_for_path", "FORMAT"]
 
 VOLC_BITS = (10, 12, 10, 16, 16)
 _VOLC_NAMES = ("red", "green", "blue", "alpha", "beta")
@@ -188,9 +191,31 @@ def create_vol(
         stored = (z, y, x) + ((chosen.samples,) if chosen.samples > 1 else ())
         sample = np.dtype(">i4") if chosen.name == "VOLC" else np.dtype(chosen.sample)
         header = header_for(path.name, stored, sample, spacing, skip_bytes=len(prefix))
-        sidecar = lambda: write_hdr(path.with_suffix(".hdr"), header)  # noqa: E731
+        sidecar = (path.with_suffix(".hdr"), header.to_text())
     return RawVolumeWriter(
         path, layout, prefix, dtype=np.dtype(chosen.dtype), channels=chosen.channels,
         encode=encode_volc if chosen.name == "VOLC" else None, budget=budget, format=chosen.name.lower(),
-        after_commit=sidecar,
+        sidecar=sidecar,
     )
+
+
+def _writer(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
+            budget: int | None) -> RawVolumeWriter:
+    """The table's VOL writer: refuses a volume the suffix's flavour cannot hold."""
+    flavour = flavour_for_path(path)
+    assert flavour is not None, path  # the table gives this writer VOL suffixes only
+    channels = shape[3] if len(shape) == 4 else 1
+    if dtype != np.dtype(flavour.dtype) or channels != flavour.channels:
+        raise InvalidInputError(
+            f"{path}: {flavour.name} holds {flavour.channels} channel(s) of {np.dtype(flavour.dtype)}; "
+            f"the volume has {channels} of {dtype} (write .hdr, .npy or .nii instead)"
+        )
+    # V1 cannot store spacing; a .hdr sidecar carries it when there is any to keep
+    return create_vol(path, shape, spacing=None if spacing == (1.0, 1.0, 1.0) else spacing, budget=budget)
+
+
+FORMAT: Format = Format(
+    name="vol", description="SDSC VOL v1", suffixes=tuple(f.suffix for f in FLAVOURS.values()),
+    open=lambda path, budget: open_vol(path, budget=budget),
+    writer=_writer, writes=tuple(f.suffix for f in FLAVOURS.values()),
+)

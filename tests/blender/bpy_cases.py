@@ -42,7 +42,8 @@ def fresh(enable: bool = True):
     import importlib
 
     return {name: importlib.import_module(f"{ADDON}.{name}")
-            for name in ("session", "props", "operators", "headless", "targets", "targets.volume", "targets.planes")}
+            for name in ("session", "state", "props", "operators", "headless", "views", "follow", "targets.objects",
+                         "targets.shading", "targets.registry", "targets.base", "targets.volume", "targets.planes")}
 
 
 def load(m, source: str, target: str = "VOLUME", **settings) -> object:
@@ -94,7 +95,7 @@ def case_register_twice(work: Path) -> dict:
                 "settings": hasattr(bpy.types.Scene, "haarvol"),
                 "handlers": any(f.__name__ == "_save_pre" for f in bpy.app.handlers.save_pre),
                 "status_bar": any(getattr(f, "__name__", "") == "draw_status" for f in draw_funcs),
-                "watch_timer": bpy.app.timers.is_registered(blender_addon.operators.watch_views)}
+                "watch_timer": bpy.app.timers.is_registered(blender_addon.follow.watch_views)}
 
     seen = []
     for _ in range(2):
@@ -137,7 +138,7 @@ def case_volume_levels(work: Path, store: str, max_axis: int = 2048) -> dict:
     while True:
         level = int(root["haarvol_level"])
         expected = opened.read(level)
-        objects = m["targets"].children(root, "volume")
+        objects = m["targets.objects"].children(root, "volume")
         grids = [grid_of(o) for o in objects]
         assembled = np.zeros(expected.shape, np.float64)
         covered = np.zeros(expected.shape, np.int32)
@@ -171,7 +172,7 @@ def case_planes_levels(work: Path, store: str) -> dict:
         level = int(root["haarvol_level"])
         data = opened.read(level)
         stacks = {}
-        for obj in m["targets"].children(root, "planes"):
+        for obj in m["targets.objects"].children(root, "planes"):
             axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
             layout = stack_layout(axis, data.shape, opened.spacing, level)
             pages = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis])
@@ -272,12 +273,12 @@ def shown_against_store(m, root, store: str, target: str, level: int, objects=No
     if target == "VOLUME":
         expected = haarvol.open(store).read(level)
         worst = 0.0
-        for obj in objects if objects is not None else m["targets"].children(root, "volume"):
+        for obj in objects if objects is not None else m["targets.objects"].children(root, "volume"):
             data, lo = vdb_values(grid_of(obj)["file"])
             box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
             worst = max(worst, float(np.abs(expected[box] - data).max()))
         return {"max_abs": worst}
-    objects = objects if objects is not None else m["targets"].children(root, "planes")
+    objects = objects if objects is not None else m["targets.objects"].children(root, "planes")
     return {"stack_levels": sorted({int(o["haarvol_level"]) for o in objects})}
 
 
@@ -304,7 +305,7 @@ def case_stream_faults(work: Path, store: str, target: str) -> dict:
                 session.timer_tick()
                 ticks += 1
             state_before, shown = run.state, int(root["haarvol_level"])
-            parts = [o.name for o in m["targets"].children(root)]
+            parts = [o.name for o in m["targets.objects"].children(root)]
             if fault == "cancel":
                 assert bpy.ops.haarvol.cancel() == {"FINISHED"}
             elif fault == "delete":
@@ -318,7 +319,7 @@ def case_stream_faults(work: Path, store: str, target: str) -> dict:
         left = bpy.data.objects.get(name)
         seen = {"ticks": ticks, "state_before": state_before, "state": run.state, "warning": run.warning,
                 "shown_before": shown, "log": log.getvalue(), "timer": bpy.app.timers.is_registered(session.timer_tick),
-                "running": len(session.running()), "registry": sorted(session._sessions),
+                "running": len(session.running()), "registry": sorted(m["state"].STATE.sessions),
                 "object_left": left is not None, "parts_left": [p for p in parts if p in bpy.data.objects]}
         if fault == "cancel":
             seen.update(shown_after=int(left["haarvol_level"]), **shown_against_store(m, left, store, target, shown))
@@ -350,7 +351,7 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
     level = int(root["haarvol_level"])
     out = {"before": before, "after": after, "level": level}
     if target == "VOLUME":
-        g = grid_of(m["targets"].children(root, "volume")[0])
+        g = grid_of(m["targets.objects"].children(root, "volume")[0])
         data, _ = vdb_values(g["file"])
         out["reopened_max_abs"] = float(np.abs(data - opened.read(level)).max())
         out["file_beside_blend"] = os.path.commonpath([g["file"], str(work)]) == str(work)
@@ -360,7 +361,7 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
         data = opened.read(level)
         worst = 0.0
         files = []
-        for obj in m["targets"].children(root, "planes"):
+        for obj in m["targets.objects"].children(root, "planes"):
             axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
             layout = stack_layout(axis, data.shape, opened.spacing, level)
             (page,) = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis])
@@ -377,7 +378,7 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
     out["continued"] = sorted(result)
     out["level_after"] = int(root["haarvol_level"])
     if target == "VOLUME":
-        g = grid_of(m["targets"].children(root, "volume")[0])
+        g = grid_of(m["targets.objects"].children(root, "volume")[0])
         data, _ = vdb_values(g["file"])
         out["continued_max_abs"] = float(np.abs(data - opened.read(out["level_after"])).max())
     return out
@@ -475,19 +476,19 @@ def case_auto_level(work: Path, store: str) -> dict:
     import math
 
     m = fresh()
-    ops, headless = m["operators"], m["headless"]
+    views, follow, headless = m["views"], m["follow"], m["headless"]
     scene = bpy.context.scene
     root = load(m, store, "VOLUME")
     camera = headless.frame_camera(scene, root, azimuth=30, elevation=20)
     scene.render.resolution_x = scene.render.resolution_y = 64
-    far = ops.view_params(bpy.context, True)
-    level_far = ops.view_level(root, far)
+    far = views.view_params(bpy.context, True)
+    level_far = views.view_level(root, far)
     # closer and a bigger image: finer
     scene.render.resolution_x = scene.render.resolution_y = 2048
     camera.location = camera.location * 0.5
     bpy.context.view_layer.update()
-    near = ops.view_params(bpy.context, True)
-    level_near = ops.view_level(root, near)
+    near = views.view_params(bpy.context, True)
+    level_near = views.view_level(root, near)
     scene.haarvol.level_mode = "AUTO"
     scene.haarvol.use_camera = True
     scene.render.resolution_x = scene.render.resolution_y = 64
@@ -495,12 +496,12 @@ def case_auto_level(work: Path, store: str) -> dict:
     bpy.context.view_layer.update()
     assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
     after_far = int(root["haarvol_level"])
-    no_more = m["operators"].auto_refine(bpy.context, root, ops.view_params(bpy.context, True), use_timer=False)
+    no_more = follow.auto_refine(bpy.context, root, views.view_params(bpy.context, True), use_timer=False)
     # zooming in starts a refinement (the persistent timer's job in the UI)
     scene.render.resolution_x = scene.render.resolution_y = 2048
     camera.location = camera.location * 0.5
     bpy.context.view_layer.update()
-    started = m["operators"].auto_refine(bpy.context, root, ops.view_params(bpy.context, True), use_timer=False)
+    started = follow.auto_refine(bpy.context, root, views.view_params(bpy.context, True), use_timer=False)
     if started is not None:
         m["session"].run(started)
     after_near = int(root["haarvol_level"])
@@ -526,15 +527,15 @@ def case_facing(work: Path, store: str) -> dict:
     for label, az, el in (("from_x", 0.0, 0.0), ("from_y", 90.0, 0.0), ("from_z", 0.0, 89.0), ("az_30", 30.0, 10.0)):
         headless.frame_camera(scene, root, azimuth=az, elevation=el)
         bpy.context.view_layer.update()
-        axis = planes.set_facing(root, planes.camera_forward(scene))
-        out[label] = {"axis": axis, "shown": sorted(o["haarvol_axis"] for o in m["targets"].children(root, "planes")
+        axis = planes.set_facing(root, m["views"].camera_forward(scene))
+        out[label] = {"axis": axis, "shown": sorted(o["haarvol_axis"] for o in m["targets.objects"].children(root, "planes")
                                                     if not o.hide_render)}
     # the root turned 90 degrees about z: a camera on world x looks along the volume's y
     root.rotation_euler = (0.0, 0.0, math.radians(90.0))
     bpy.context.view_layer.update()
     headless.frame_camera(scene, root, azimuth=0.0, elevation=0.0)
     bpy.context.view_layer.update()
-    out["rotated"] = planes.set_facing(root, planes.camera_forward(scene))
+    out["rotated"] = planes.set_facing(root, m["views"].camera_forward(scene))
     # render_pre does the same switch before a final render
     root.rotation_euler = (0.0, 0.0, 0.0)
     headless.frame_camera(scene, root, azimuth=0.0, elevation=89.0)
@@ -615,17 +616,20 @@ class RecordingLayout:
         self.log.append(("ramp", name))
 
 
+def draw_panel() -> list:
+    """What the add-on's panel draws now, as a RecordingLayout log."""
+    log = []
+    fake = type("FakePanel", (), {})()
+    fake.layout = RecordingLayout(log)
+    sys.modules[f"{ADDON}.panel"].HAARVOL_PT_main.draw(fake, bpy.context)
+    return log
+
+
 def case_panel_draw(work: Path, store: str) -> dict:
     m = fresh()
-    panel_module = __import__(f"{ADDON}.panel", fromlist=["x"])
+    panel_module = sys.modules[f"{ADDON}.panel"]
     scene = bpy.context.scene
-
-    def draw() -> list:
-        log = []
-        fake = type("FakePanel", (), {})()
-        fake.layout = RecordingLayout(log)
-        panel_module.HAARVOL_PT_main.draw(fake, bpy.context)
-        return log
+    draw = draw_panel
 
     empty = draw()
     scene.haarvol.source = store          # the update callback inspects the source
@@ -640,7 +644,7 @@ def case_panel_draw(work: Path, store: str) -> dict:
     m["session"].timer_tick()
     loaded = draw()
     debug = {"active": getattr(bpy.context.active_object, "name", None),
-             "ramp": m["targets"].ramp_node(root) is not None, "preset": scene.haarvol.preset}
+             "ramp": m["targets.shading"].ramp_node(root) is not None, "preset": scene.haarvol.preset}
     status = []
     fake = type("FakeHeader", (), {})()
     fake.layout = RecordingLayout(status)
@@ -658,7 +662,7 @@ def case_region_and_custom_ramp(work: Path, store: str) -> dict:
     scene = bpy.context.scene
     # a cube over part of the volume, placed in world space after the preview set the frame up
     root = load(m, store, "VOLUME", preset="CUSTOM")
-    frame = np.array(m["targets"].frame_to_world(root))
+    frame = np.array(m["targets.objects"].frame_to_world(root))
     bpy.ops.mesh.primitive_cube_add(size=1.0)
     cube = bpy.context.active_object
     # the cube covers frame x 3..10, y 6..15, z 8..20 (spacing units)
@@ -668,7 +672,7 @@ def case_region_and_custom_ramp(work: Path, store: str) -> dict:
     cube.matrix_world = Matrix(frame) @ Matrix.LocRotScale((low + high) / 2, None, high - low)
     bpy.context.view_layer.update()
     scene.haarvol.roi_object = cube
-    ramp = m["targets"].ramp_node(root).color_ramp
+    ramp = m["targets.shading"].ramp_node(root).color_ramp
     ramp.elements[-1].color = (0.2, 0.4, 0.6, 0.5)      # the user's edit
     bpy.context.view_layer.objects.active = root
     assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT") == {"FINISHED"}   # the same root, the region
@@ -677,9 +681,9 @@ def case_region_and_custom_ramp(work: Path, store: str) -> dict:
     assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
     opened = haarvol.open(store)
     region = [(roi[0], roi[1]), (roi[2], roi[3]), (roi[4], roi[5])]
-    data, lo = vdb_values(grid_of(m["targets"].children(root, "volume")[0])["file"])
+    data, lo = vdb_values(grid_of(m["targets.objects"].children(root, "volume")[0])["file"])
     expected = opened.read(0, roi=region)
-    last = m["targets"].ramp_node(root).color_ramp.elements[-1]
+    last = m["targets.shading"].ramp_node(root).color_ramp.elements[-1]
     return {"roi": roi, "level": int(root["haarvol_level"]), "lo": list(lo), "shape": list(data.shape),
             "max_abs": float(np.abs(data - expected).max()) if data.shape == expected.shape else -1.0,
             "ramp_kept": [round(v, 4) for v in last.color]}
@@ -712,9 +716,127 @@ def case_watch_views(work: Path, store: str) -> dict:
     root = load(m, store, "PLANES")
     headless.frame_camera(scene, root, azimuth=0.0, elevation=0.0)
     bpy.context.view_layer.update()
-    interval = m["operators"].watch_views()           # no 3D view here: it falls back to the camera
+    interval = m["follow"].watch_views()           # no 3D view here: it falls back to the camera
     return {"interval": interval, "facing": int(root["haarvol_facing"]),
-            "shown": sorted(o["haarvol_axis"] for o in m["targets"].children(root, "planes") if not o.hide_viewport)}
+            "shown": sorted(o["haarvol_axis"] for o in m["targets.objects"].children(root, "planes") if not o.hide_viewport)}
+
+
+def case_toy_target(work: Path, store: str) -> dict:
+    """A target defined here, outside the add-on, and added through the registry only: each
+    level is one mesh cube spanning the level's box. It streams, the panel lists and
+    draws it, and unregistering it leaves the add-on as it was."""
+    from bpy.props import BoolProperty
+    from haarvol.errors import InvalidInputError
+    from haarvol.scene.frames import level_box_xyz
+    from mathutils import Vector
+
+    m = fresh()
+    base, registry, objects, props = m["targets.base"], m["targets.registry"], m["targets.objects"], m["props"]
+    scene = bpy.context.scene
+    plans = []
+
+    class CubeTarget(base.Target):
+        kind = "CUBE"
+        label = "Box"
+        description = "The level's box as one mesh cube"
+        properties = {"cube_wire": BoolProperty(name="Wire", default=False)}
+
+        def level_bytes(self, root, block_shape) -> int:
+            return 8 * 3 * 4                      # eight float vertices, whatever the level
+
+        def plan(self, root, store, result):
+            box = []
+
+            def measure() -> None:                # no Blender data: may run in a worker thread
+                box.extend(level_box_xyz(result.data.shape[:3], store.spacing, result.level, result.lo))
+
+            def commit() -> None:
+                obj = next(iter(objects.children(root, "cube")), None)
+                if obj is None:
+                    mesh = bpy.data.meshes.new(f"{root.name}.cube")
+                    corners = [(x, y, z) for z in (0, 1) for y in (0, 1) for x in (0, 1)]
+                    mesh.from_pydata(corners, [], [(0, 1, 3, 2), (4, 5, 7, 6), (0, 1, 5, 4), (2, 3, 7, 6),
+                                                   (0, 2, 6, 4), (1, 3, 7, 5)])
+                    obj = bpy.data.objects.new(f"{root.name}.cube", mesh)
+                    objects.attach(root, obj, "cube")
+                low, high = box
+                obj.location = Vector(low) - objects.centre(root)
+                obj.scale = tuple(high - low)
+                obj.display_type = "WIRE" if props.setting(root, "cube_wire") else "SOLID"
+
+            plans.append(result.level)
+            return base.LevelPlan(prepare=[measure], commit=[commit])
+
+        def files_in_use(self, root) -> set:
+            return set()
+
+    def kinds() -> list:
+        return [item[0] for item in props.target_items(scene.haarvol, bpy.context)]
+
+    def cube_box(root) -> list:
+        """The cube's corners in the volume's frame (x, y, z)."""
+        (cube,) = objects.children(root, "cube")
+        bpy.context.view_layer.update()
+        to_frame = np.linalg.inv(np.array(objects.frame_to_world(root)))
+        corners = np.array([(to_frame @ np.array([*(cube.matrix_world @ Vector(c)), 1.0]))[:3]
+                            for c in cube.bound_box])
+        return [[float(v) for v in corners.min(axis=0)], [float(v) for v in corners.max(axis=0)]]
+
+    out = {"kinds_before": kinds()}
+    assert registry.register_target(CubeTarget) is CubeTarget
+    out["kinds_registered"] = kinds()
+    out["setting_added"] = "cube_wire" in scene.haarvol.bl_rna.properties
+    refused = {}
+    for name, attributes in (("same kind", {"kind": "CUBE"}), ("a built-in's setting", {"kind": "C2", "properties": {
+            "planes": BoolProperty()}}), ("a panel setting", {"kind": "C3", "properties": {"size": BoolProperty()}}),
+            ("not an identifier", {"kind": "two words"})):
+        try:
+            registry.register_target(type("Other", (CubeTarget,), attributes))
+            refused[name] = "registered"
+        except InvalidInputError as exc:
+            refused[name] = str(exc)
+    out["refused"] = refused
+    out["kinds_after_refusals"] = kinds()
+    scene.haarvol.target = "CUBE"
+    scene.haarvol.cube_wire = True
+    out["panel_settings"] = draw_panel()
+    root = load(m, store, "CUBE")
+    levels = []
+
+    def seen() -> None:
+        levels.append({"level": int(root["haarvol_level"]), "box": cube_box(root),
+                       "children": sorted([c.type, c["haarvol_part"]] for c in root.children),
+                       "wire": objects.children(root, "cube")[0].display_type})
+
+    seen()
+    assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+    seen()
+    # through the timer, as in the UI: the prepare unit runs in a worker thread
+    assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
+    while m["session"].timer_tick() is not None:
+        pass
+    seen()
+    out["levels"] = levels
+    out["plans"] = plans
+    out["state"] = m["session"].get(root.name).state
+    out["panel_loaded"] = draw_panel()
+    out["clear_cache"] = sorted(bpy.ops.haarvol.clear_cache())
+    scene.haarvol.target = "VOLUME"
+    registry.unregister_target(CubeTarget)
+    out["kinds_after"] = kinds()
+    out["setting_after"] = "cube_wire" in scene.haarvol.bl_rna.properties
+    try:
+        scene.haarvol.target = "CUBE"
+        out["unknown_after"] = "accepted"
+    except TypeError as exc:
+        out["unknown_after"] = str(exc)
+    out["panel_after"] = draw_panel()               # the root of the unregistered target stays, drawn plainly
+    try:
+        bpy.ops.haarvol.refine_one(mode="WAIT")
+        out["refine_after"] = "no error"
+    except RuntimeError as exc:
+        out["refine_after"] = str(exc)
+    return out
 
 
 def main() -> int:

@@ -18,8 +18,9 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import haarvol
 import pytest
+
+import haarvol
 from haarvol.io.sources.writers import create_writer
 from haarvol.volume.phantom import shepp_logan
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import math
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.scene.frames import level_box_xyz, volume_box_xyz
 
 
@@ -263,3 +264,34 @@ def test_a_volume_file_is_encoded_in_a_thread_while_the_timer_runs(bpy_case, ani
 def test_the_view_watcher_turns_plane_stacks(bpy_case, aniso) -> None:
     out = bpy_case("watch_views", store=aniso.url)
     assert out["interval"] == 0.25 and out["facing"] == 2 and out["shown"] == ["X"]
+
+
+def test_a_target_registered_from_outside_streams_and_unregisters_cleanly(bpy_case, aniso) -> None:
+    out = bpy_case("toy_target", store=aniso.url)
+    assert out["kinds_before"] == ["VOLUME", "PLANES"]
+    assert out["kinds_registered"] == ["VOLUME", "PLANES", "CUBE"]          # the panel's Target list
+    assert out["setting_added"]
+    refused = out["refused"]
+    assert "'CUBE' is registered already" in refused["same kind"]
+    assert "['planes'] are PlanesTarget's" in refused["a built-in's setting"]
+    assert "['size']: the panel has settings" in refused["a panel setting"]
+    assert "must be an identifier" in refused["not an identifier"]
+    assert out["kinds_after_refusals"] == out["kinds_registered"]            # a refused target leaves no trace
+    drawn = [name for kind, name in out["panel_settings"] if kind == "prop"]
+    assert "cube_wire" in drawn and not {"stacks", "axis", "planes"} & set(drawn)
+    levels = out["levels"]
+    assert [item["level"] for item in levels] == list(range(aniso.levels, -1, -1))
+    assert out["plans"] == [item["level"] for item in levels]
+    for item in levels:
+        k = item["level"]
+        assert item["children"] == [["MESH", "cube"]] and item["wire"] == "WIRE"
+        low, high = level_box_xyz(_level_shape(aniso.shape, k), aniso.spacing, k)
+        assert item["box"][0] == pytest.approx(list(low)) and item["box"][1] == pytest.approx(list(high))
+    assert out["state"] == "done"
+    assert f"level 0 of {aniso.levels} (CUBE)" in " | ".join(name for kind, name in out["panel_loaded"]
+                                                            if kind == "label")
+    assert out["clear_cache"] == ["FINISHED"]
+    assert out["kinds_after"] == ["VOLUME", "PLANES"] and not out["setting_after"]
+    assert "enum \"CUBE\" not found" in out["unknown_after"]
+    assert "cube_wire" not in [name for kind, name in out["panel_after"] if kind == "prop"]
+    assert "no target of kind 'CUBE' is registered" in out["refine_after"]

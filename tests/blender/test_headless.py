@@ -10,8 +10,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from haarvol.scene.sources import inspect_source
 from PIL import Image
+
+from haarvol.scene.sources import inspect_source
 
 REPO = Path(__file__).resolve().parents[2]
 SCRIPT = REPO / "samples" / "stream_to_blend.py"

@@ -9,9 +9,10 @@ import sys
 import time
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.errors import InvalidInputError
 from haarvol.io.exports.openvdb import level_file_name, sequence_number
 from haarvol.render.transfer import correct_opacity, preset

@@ -17,7 +17,7 @@ import OpenImageIO as oiio
 import pytest
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io import open_volume
-from haarvol.io.sources.tiff import TiffStack, open_tiff_stack, write_tiff_stack
+from haarvol.io.sources.tiff import TiffStack, TiffStackWriter, open_tiff_stack, write_tiff_stack
 from haarvol.volume.phantom import shepp_logan
 from haarvol.volume.source import VolumeProxy
 
@@ -226,6 +226,35 @@ def test_plain_resolution_tags_do_not_set_the_spacing(tmp_path: Path) -> None:
     source = open_tiff_stack(path)
     assert source.spacing == (1.0, 1.0, 1.0)
     assert source.resolution == (pytest.approx(72.0), pytest.approx(72.0), "in")
+
+
+def test_a_stack_that_lost_pages_is_refused_not_shortened(tmp_path: Path) -> None:
+    path = write_tiff_stack(tmp_path / "cut.tif", random_volume((7, 10, 13), np.uint16, seed=4))  # no ImageJ text
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # the later pages' directories are gone
+    with pytest.raises(FormatError, match=r"cut.tif: page \d: Failed to read directory .* truncated"):
+        open_tiff_stack(path)
+    counted = tmp_path / "counted.tif"
+    description = "ImageJ=1.54f\nimages=3\nslices=3\n"
+    counted.write_bytes(tiff_bytes(list(np.zeros((2, 3, 4), np.uint8)), description=description))
+    with pytest.raises(FormatError, match="counted.tif: the ImageJ description counts images=3, the file holds 2"):
+        open_tiff_stack(counted)
+
+
+def test_the_writer_takes_whole_pages_in_order_and_commits_only_a_full_stack(tmp_path: Path) -> None:
+    data = random_volume((3, 4, 5), np.uint16, seed=8)
+    target = tmp_path / "pages.tif"
+    with pytest.raises(InvalidInputError, match=r"whole pages, in order: expected a box at \(0, 0, 0\)"):
+        with TiffStackWriter(target, data.shape, data.dtype) as writer:
+            writer.write_box((1, 0, 0), data[1:2])
+    with pytest.raises(InvalidInputError, match=r"pages.tif: 2 of 3 pages written"):
+        with TiffStackWriter(target, data.shape, data.dtype) as writer:
+            writer.write_box((0, 0, 0), data[:2])
+    assert list(tmp_path.iterdir()) == []
+    with TiffStackWriter(target, data.shape, data.dtype) as writer:
+        assert writer.slab_axis == 0 and writer.paths == (target,)
+        writer.write_box((0, 0, 0), data[:2])
+        writer.write_box((2, 0, 0), data[2:])
+    np.testing.assert_array_equal(VolumeProxy(open_tiff_stack(target))[...], data, strict=True)
 
 
 def test_pages_of_different_size_or_format_are_refused(tmp_path: Path) -> None:

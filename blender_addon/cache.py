@@ -1,0 +1,79 @@
+"""The cache folder in Blender: which one a scene uses, which files its roots use,
+clearing the rest, and moving an unsaved scene's cache beside the .blend on its first
+save. The decisions are :mod:`haarvol.scene.cache`'s."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable
+from typing import Any
+
+import bpy
+
+from haarvol.scene.cache import cache_folder, cache_on_save, remove_entries, unused_entries
+
+from . import props
+from .targets.objects import level_dir
+
+
+def chosen_cache(context: Any = None) -> str:
+    """The preferences' cache folder (absolute), or empty."""
+    prefs = props.addon_prefs(context)
+    chosen = getattr(prefs, "cache_dir", "") if prefs is not None else ""
+    return str(bpy.path.abspath(chosen)) if chosen else ""
+
+
+def cache_root(context: Any = None) -> str:
+    """The cache folder: the preferences' choice, else beside the saved .blend, else the
+    temporary folder (an unsaved scene)."""
+    return cache_folder(bpy.data.filepath, chosen_cache(context))
+
+
+def all_roots() -> list[Any]:
+    return [o for o in bpy.data.objects if props.is_root(o)]
+
+
+def folders(context: Any = None) -> set[str]:
+    """Every cache folder in use: the current one and each root's."""
+    return {cache_root(context)} | {props.get(o, "cache") for o in all_roots() if props.get(o, "cache")}
+
+
+def files_in_use() -> set[str]:
+    """The files the open scene's roots read: their targets' level files, their local stores."""
+    used: set[str] = set()
+    for root in all_roots():
+        target = props.find_target(root)
+        if target is not None:
+            used |= target.files_in_use(root)
+        store = props.get(root, "store")
+        if store and "://" not in store:
+            used.add(os.path.abspath(store))
+    return used
+
+
+def clear(cache_folders: Iterable[str], keep_in_use: bool = True) -> tuple[int, int]:
+    """Delete level files and encoded stores in ``cache_folders`` (those the open scene
+    uses stay, unless ``keep_in_use`` is False); returns (entries, bytes) removed."""
+    used = files_in_use() if keep_in_use else set()
+    removed = size = 0
+    for folder in cache_folders:
+        count, freed = remove_entries(unused_entries(folder, used))
+        removed, size = removed + count, size + freed
+    return removed, size
+
+
+def before_save(blend: str) -> None:
+    """A .blend is about to be saved at ``blend``: a root whose cache is the temporary one
+    takes a cache beside it (or the preferences' one), and each root's target puts the
+    files it shows in its levels folder."""
+    chosen = chosen_cache()
+    for root in all_roots():
+        try:
+            moved = cache_on_save(props.get(root, "cache") or "", blend, chosen)
+            if moved is not None:
+                props.put(root, "cache", moved)
+            target = props.find_target(root)
+            if target is not None:
+                target.save_files(root, level_dir(root))
+        except (OSError, RuntimeError) as exc:
+            print(f"HaarVol: could not save the level files of {root.name}: {exc}")

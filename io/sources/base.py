@@ -1,0 +1,94 @@
+"""What a volume file format declares: the :class:`Format` record that each format module
+fills in and :mod:`haarvol.io.sources.formats` keeps in its table, and the
+:class:`VolumeWriter` protocol that its writer (if any) follows."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from haarvol.errors import InvalidInputError
+from haarvol.volume.source import VolumeSource
+
+__all__ = ["Format", "VolumeWriter", "Opener", "WriterFactory"]
+
+
+class VolumeWriter(Protocol):
+    """A volume being written: ``write_box`` voxels, committed on a clean exit of the
+    ``with`` block, abandoned (nothing left at the target) on an error."""
+
+    slab_axis: int                # the haarvol axis along which slabs are cheapest to write, in order
+    paths: tuple[Path, ...]       # every file the committed writer creates or replaces
+
+    def write_box(self, start: Sequence[int], data: NDArray[Any]) -> None: ...
+
+    def __enter__(self) -> VolumeWriter: ...
+
+    def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> None: ...
+
+
+# open(path, budget): the lazy source; ``budget`` bounds the page cache of readers that have one
+Opener = Callable[[Path, int | None], VolumeSource]
+# writer(path, shape (z, y, x[, c]), dtype, spacing (dz, dy, dx), budget)
+WriterFactory = Callable[[Path, tuple[int, ...], np.dtype[Any], tuple[float, float, float], int | None], VolumeWriter]
+
+
+@dataclass(frozen=True)
+class Format:
+    """One readable volume format.
+
+    A path is this format's when ``detect(path)`` says so (folders, magic numbers, names
+    that are not files such as ``phantom:N``; it must be cheap and say False for a missing
+    path), or else when its name ends with one of ``suffixes`` (lower case, compared
+    case-insensitively). ``writer`` writes the suffixes in ``writes``; ``extra`` is the
+    ``haarvol[...]`` pip extra whose backend the format needs.
+    """
+
+    name: str
+    description: str
+    suffixes: tuple[str, ...]
+    open: Opener
+    detect: Callable[[Path], bool] | None = None
+    writer: WriterFactory | None = None
+    writes: tuple[str, ...] = ()
+    extra: str | None = None
+
+    def __post_init__(self) -> None:
+        where = f"format {self.name!r}"
+        if not self.name or not self.description:
+            raise InvalidInputError(f"{where}: name and description must not be empty")
+        bad = [s for s in self.suffixes + self.writes if not s.startswith(".") or s != s.lower() or len(s) < 2]
+        if bad:
+            raise InvalidInputError(f"{where}: suffixes {bad} must be lower case and start with '.'")
+        if not self.suffixes and self.detect is None:
+            raise InvalidInputError(f"{where}: give suffixes or a detect function, or no path is ever this format")
+        if (self.writer is not None) != bool(self.writes) or not set(self.writes) <= set(self.suffixes):
+            raise InvalidInputError(f"{where}: writes {self.writes} must be some of the suffixes {self.suffixes}, "
+                                    "given exactly when there is a writer")
+
+    def suffix_of(self, path: Path, suffixes: Sequence[str] | None = None) -> str | None:
+        """The longest of ``suffixes`` (default: all this format's) that ends ``path``'s name."""
+        name = path.name.lower()
+        return max((s for s in (self.suffixes if suffixes is None else suffixes) if name.endswith(s)),
+                   key=len, default=None)
+
+    @property
+    def label(self) -> str:
+        """The format as listings name it: its suffixes, description and extra."""
+        return self._label(self.suffixes)
+
+    @property
+    def write_label(self) -> str:
+        """The label of what the writer writes."""
+        return self._label(self.writes)
+
+    def _label(self, suffixes: tuple[str, ...]) -> str:
+        needs = f"needs haarvol[{self.extra}]" if self.extra else ""
+        if not suffixes:
+            return f"{self.description} ({needs})" if needs else self.description
+        return f"{' / '.join(suffixes)} ({'; '.join(filter(None, (self.description, needs)))})"
