@@ -22,7 +22,7 @@ from .targets.planes import PlanesTarget
 from .targets.registry import REGISTRY
 from .targets.volume import VolumeTarget
 
-TARGETS = (VolumeTarget, PlanesTarget)
+TARGETS = (VolumeTarget, PlanesTarget)      # the targets the add-on ships, registered while it is enabled
 _MODULES = (props, operators, panel, follow)
 
 

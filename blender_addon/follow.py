@@ -18,11 +18,6 @@ from .views import face, view_level, view_params
 INTERVAL = 0.25      # seconds between looks at the view
 
 
-def budget(context: Any) -> int:
-    """The panel's memory budget in bytes."""
-    return int(context.scene.haarvol.memory_budget_mib) * props.MIB
-
-
 def auto_refine(context: Any, root: Any, view: ViewParams, *, use_timer: bool = True) -> session.Session | None:
     """Start refining ``root`` if ``view`` resolves a finer level than the one shown
     (never coarsening, within the budget); returns the session or None."""
@@ -33,7 +28,8 @@ def auto_refine(context: Any, root: Any, view: ViewParams, *, use_timer: bool = 
         return None
     if view_level(root, view) >= int(props.get(root, "level")):
         return None
-    return session.start(root, session.Goal(GoalKind.AUTO, view=view), budget=budget(context), use_timer=use_timer)
+    return session.start(root, session.Goal(GoalKind.AUTO, view=view), budget=props.memory_budget(context),
+                         use_timer=use_timer)
 
 
 def watch_views() -> float:

@@ -19,7 +19,6 @@ from haarvol.scene.cameras import orbit_camera
 from haarvol.scene.frames import volume_box_xyz
 
 from . import props, session
-from .follow import budget as panel_budget
 from .targets.objects import frame_to_world
 from .views import camera_forward, face
 
@@ -125,7 +124,7 @@ def stream(root: Any, goal: session.Goal, *, budget: int | None = None, roi_obje
     """Stream ``root`` to ``goal`` here and now; ``on_level(level)`` after each level
     reaches the scene (e.g. to render it)."""
     if budget is None:
-        budget = panel_budget(bpy.context)
+        budget = props.memory_budget(bpy.context)
     run = session.start(root, goal, budget=budget, roi_object=roi_object, use_timer=False)
     shown = int(props.get(root, "level", -1))
     while True:

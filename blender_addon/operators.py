@@ -19,7 +19,6 @@ from haarvol.errors import HaarvolError
 from haarvol.scene.levels import GoalKind
 
 from . import cache, props, session
-from .follow import budget
 from .state import STATE
 from .targets.objects import children, remove_object
 from .targets.registry import target_for
@@ -58,7 +57,8 @@ class _Streaming:
         return self.mode == RunMode.WAIT or (self.mode == RunMode.AUTO and bpy.app.background)
 
     def _go(self, context: Any, root: Any, goal: session.Goal, roi_object: str | None = None) -> set[str]:
-        run = session.start(root, goal, budget=budget(context), roi_object=roi_object, use_timer=not self._wait())
+        run = session.start(root, goal, budget=props.memory_budget(context), roi_object=roi_object,
+                            use_timer=not self._wait())
         if self._wait():
             session.run(run)
             if run.state is session.SessionState.FAILED:

@@ -125,6 +125,11 @@ def find_target(root: Any) -> Target | None:
     return REGISTRY.find(str(get(root, "target", TargetKind.VOLUME)))
 
 
+def memory_budget(context: Any) -> int:
+    """The panel's memory budget in bytes."""
+    return int(context.scene.haarvol.memory_budget_mib) * MIB
+
+
 def addon_prefs(context: Any = None) -> Any:
     context = context or bpy.context
     addon = context.preferences.addons.get(ADDON_ID)

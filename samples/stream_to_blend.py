@@ -118,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
     headless = importlib.import_module(f"{addon.__name__}.headless")
     session = importlib.import_module(f"{addon.__name__}.session")
     props = importlib.import_module(f"{addon.__name__}.props")
+    views = importlib.import_module(f"{addon.__name__}.views")
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     addon = enable_addon()  # factory settings disable add-ons
@@ -204,9 +205,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  strip of {len(images)} levels: {path}")
     if save:
         headless.frame_camera(scene, list(roots.values()), azimuth=args.azimuth, elevation=args.elevation)
-        for root in roots.values():
-            if props.get(root, "target") == "PLANES":
-                headless.planes.set_facing(root, headless.planes.camera_forward(scene))
+        views.face_camera(scene)            # each target as the camera sees it (plane stacks face it)
         os.makedirs(os.path.dirname(save), exist_ok=True)
         bpy.ops.wm.save_as_mainfile(filepath=save)
         print(f"saved {save} (open it with: blender {save})")

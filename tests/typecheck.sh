@@ -10,4 +10,6 @@ for entry in core/*; do
 done
 ln -s ../../io .typecheck/haarvol/io
 "$python" -m mypy -p haarvol "$@"
-"$python" -m mypy --no-strict --ignore-missing-imports --follow-imports=silent blender_addon "$@"
+# the add-on: the default (non-strict) checks, bpy and mathutils untyped, haarvol as it is
+MYPYPATH=.typecheck "$python" -m mypy --config-file /dev/null --python-version 3.11 --ignore-missing-imports \
+    --follow-imports=silent blender_addon "$@"

@@ -36,7 +36,9 @@ class TargetRegistry:
     def __init__(self) -> None:
         self._targets: dict[str, Target] = {}
         self._numbers: dict[str, int] = {}            # a kind keeps its enum number for the process
-        self._items: list[EnumItem] = []              # held here: Blender keeps only pointers to the strings
+        # held here, and every list handed out before too: Blender keeps only pointers to the strings
+        self._items: list[EnumItem] = []
+        self._retired: list[list[EnumItem]] = []
         self._listeners: list[Callable[[], None]] = []
 
     def register(self, cls: T) -> T:
@@ -99,6 +101,7 @@ class TargetRegistry:
             self._listeners.remove(listener)
 
     def _changed(self) -> None:
+        self._retired.append(self._items)
         self._items = [(t.kind, t.label, t.description, self._numbers[t.kind]) for t in self._targets.values()]
         for listener in list(self._listeners):
             listener()

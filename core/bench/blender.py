@@ -29,7 +29,8 @@ def run_child(store: Path, target: str) -> dict[str, Any]:
         result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
         if result.returncode != 0:
             raise RuntimeError(f"Blender child {command} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
-        return json.loads(result.stdout.strip().splitlines()[-1])
+        figures: dict[str, Any] = json.loads(result.stdout.strip().splitlines()[-1])
+        return figures
 
 
 def run(ctx: Context) -> Section:

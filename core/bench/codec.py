@@ -14,6 +14,7 @@ import json
 import time
 from collections.abc import Callable
 from dataclasses import replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,7 @@ from haarvol.bench.data import save_source
 from haarvol.bench.rate import STORE_CODECS, coef_label, slices_coded, whole_coded
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
 from haarvol.bench.speed import timed_refinement
+from haarvol.codecs.base import Codec
 from haarvol.codecs.coef import CoefCodec
 from haarvol.store.chunks import check_array_meta, decode_stored_chunk
 
@@ -46,7 +48,7 @@ unless the row says otherwise; quoted from the codec's development, not re-measu
 | unary bins also by the non-zero count of W, N, U; sign also by U's sign (ch2better: 1.092 -> 1.069) | 2.617 | 2.592 | yes |
 | cross-level prediction (`predict`): the per-sample tables' two `store: haarvol-coef` rows | | | yes, measured above |
 | reference: the coder (before row flags) on the voxels directly, in-plane MED, no levels | | 2.388 | (JPEG-LS: 2.509) |
-"""
+"""  # noqa: E501 - the rows of a markdown table cannot wrap
 
 
 def _nibabel_anatomical() -> Path:
@@ -58,7 +60,10 @@ def _nibabel_anatomical() -> Path:
 def _emri_small() -> Path:
     from pydicom.data import get_testdata_file
 
-    return Path(get_testdata_file("emri_small.dcm"))
+    found = get_testdata_file("emri_small.dcm")
+    if not isinstance(found, str):  # None: pydicom's test data does not have it
+        raise FileNotFoundError("emri_small.dcm is not in pydicom's test data")
+    return Path(found)
 
 
 # real scans of the full run besides the bench volumes: (name, slug, locate, note); mricron-data's
@@ -159,6 +164,14 @@ def _chunks(store: Path) -> list[tuple[bytes, dict[str, Any], str]]:
     return out
 
 
+def _decode_all(chunks: list[tuple[bytes, dict[str, Any], str]]) -> list[NDArray[Any]]:
+    return [decode_stored_chunk(raw, info, where) for raw, info, where in chunks]
+
+
+def _encode_all(codec: Codec, arrays: list[NDArray[Any]]) -> list[bytes]:
+    return [codec.encode_chunk(a) for a in arrays]
+
+
 def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     """The best (CPU seconds, wall seconds) of ``repeats`` runs. CPU time is the figure
     reported: a shared machine's wall time also measures the neighbours."""
@@ -177,13 +190,13 @@ def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
                    "decoded Mvoxel/s", "network it keeps up with, Mbit/s"])
     for label, codec in STORE_CODECS:
         chunks = _chunks(ctx.store(volume, codec))
-        decoded = [decode_stored_chunk(raw, info, where) for raw, info, where in chunks]
+        decoded = _decode_all(chunks)
         # the arrays' coefficients (edge chunks are decoded whole, padding included, by both codecs)
         coefficient_bytes = sum(int(np.prod(info["shape"])) * info["dtype"].itemsize
                                 for info in {id(info): info for _, info, _ in chunks}.values())
         compressed = sum(len(raw) for raw, _, _ in chunks)
-        dec_cpu, dec_wall = _best(lambda: [decode_stored_chunk(raw, info, where) for raw, info, where in chunks], repeats)
-        enc_cpu, _ = _best(lambda: [codec.encode_chunk(a) for a in decoded], repeats)
+        dec_cpu, dec_wall = _best(partial(_decode_all, chunks), repeats)
+        enc_cpu, _ = _best(partial(_encode_all, codec, decoded), repeats)
         table.add(label, len(chunks), compressed * 8 / volume.data.size, coefficient_bytes / dec_cpu / 1e6,
                   coefficient_bytes / dec_wall / 1e6, coefficient_bytes / enc_cpu / 1e6,
                   volume.data.size / dec_cpu / 1e6, compressed * 8 / dec_cpu / 1e6)
@@ -271,7 +284,8 @@ def run(ctx: Context) -> Section:
         table, bits, levels = size_table(ctx, volume, codecs)
         sizes[volume.name] = bits
         shape = "×".join(map(str, volume.data.shape))
-        section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} level{'s' * (levels != 1)}: lossless size", table)
+        section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} level{'s' * (levels != 1)}: "
+                      "lossless size", table)
     speeds = []
     for volume in (volumes[0], volumes[len(ctx.volumes)]):   # the MRI and the noisy phantom
         ctx.log(f"[7] speed, {volume.name}")

@@ -9,13 +9,17 @@ import statistics
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, median_of, optional, save_plot
 from haarvol.errors import MissingDependencyError
+
+if TYPE_CHECKING:
+    from haarvol.stream.refine import HaarStore
+    from haarvol.stream.requests import LevelResult
 
 __all__ = ["run"]
 
@@ -44,22 +48,24 @@ def equal(back: NDArray[Any], data: NDArray[Any]) -> str:
     return "equal" if back.shape == data.shape and np.array_equal(back, data) else "DIFFERENT"
 
 
-def writers(store: Any) -> list[Writer | tuple[str, str]]:
+def writers(store: HaarStore) -> list[Writer | tuple[str, str]]:
     """The outputs, in table order; an output whose module is missing is (label, why)."""
     from haarvol.io.exports.openvdb import level_box, read_vdb, sequence_number, write_vdb
     from haarvol.io.sources.formats import open_volume
 
     spacing, levels, url = store.spacing, store.levels, store.url
 
-    def level_spacing(result: Any) -> tuple[float, ...]:
-        return tuple(s * (1 << result.level) for s in spacing)
+    def level_spacing(result: LevelResult) -> tuple[float, float, float]:
+        dz, dy, dx = spacing
+        scale = 1 << result.level
+        return dz * scale, dy * scale, dx * scale
 
     def vdb(window: tuple[float, float] | None, tolerance: float) -> Callable[[Path, Any], Any]:
         return lambda path, r: write_vdb(path, r.data, spacing=spacing, level=r.level, lo=r.lo, window=window,
                                          tolerance=tolerance, source=url, levels=levels)
 
     def check_vdb(windowed: bool) -> Callable[[Any, Any], str]:
-        def check(report: Any, r: Any) -> str:
+        def check(report: Any, r: LevelResult) -> str:
             back = read_vdb(report.path)["density"].data
             if not windowed:
                 return equal(back, r.data.astype(np.float32))
@@ -69,50 +75,52 @@ def writers(store: Any) -> list[Writer | tuple[str, str]]:
             return "within 1e-6" if np.allclose(back, want, rtol=0, atol=1e-6) else "DIFFERENT"
         return check
 
-    def npy(path: Path, r: Any) -> Path:
+    def npy(path: Path, r: LevelResult) -> Path:
         np.save(path, r.data)
         return path
 
-    def stage_vdb(folder: Path, r: Any) -> Path:
+    def stage_vdb(folder: Path, r: LevelResult) -> Path:
         return folder / f"stage-level{r.level}.vdb"
 
-    def usd_setup(folder: Path, r: Any) -> None:
+    def usd_setup(folder: Path, r: LevelResult) -> None:
         vdb(None, 0.0)(stage_vdb(folder, r), r)
 
-    def usd(path: Path, r: Any) -> Path:
+    def usd(path: Path, r: LevelResult) -> Path:
         from haarvol.io.exports.usd import UsdLevel, write_usd_stage
 
         low, high = level_box(r.data.shape, spacing, r.level, (0.0, 0.0, 0.0), r.lo)
         level = UsdLevel(r.level, sequence_number(levels, r.level), stage_vdb(path.parent, r), tuple(low), tuple(high))
         return write_usd_stage(path, [level], name="v")
 
-    def check_usd(path: Path, r: Any) -> str:
+    def check_usd(path: Path, r: LevelResult) -> str:
         from haarvol.io.exports.usd import validate_stage
 
         errors, _ = validate_stage(path)
         return "valid" if not errors else f"INVALID: {errors[0]}"
 
-    def tiff(path: Path, r: Any) -> Path:
+    def tiff(path: Path, r: LevelResult) -> Path:
         from haarvol.io.sources.tiff import write_tiff_stack
 
         return write_tiff_stack(path, r.data, spacing=level_spacing(r))
 
-    def slices(path: Path, r: Any) -> Path:
+    def slices(path: Path, r: LevelResult) -> Path:
         from haarvol.io.sources.slices import write_slices
 
         return write_slices(path, r.data, axis=0, format="png", name="v", spacing=level_spacing(r)).folder
 
-    def vti(path: Path, r: Any) -> Path:
+    def vti(path: Path, r: LevelResult) -> Path:
         from haarvol.io.exports.pyvista import to_pyvista
 
         to_pyvista(r, spacing).save(str(path))
         return path
 
-    def check_vti(path: Path, r: Any) -> str:
-        back = np.asarray(optional("pyvista").read(str(path)).point_data["density"]).reshape(r.data.shape)
+    def check_vti(path: Path, r: LevelResult) -> str:
+        pyvista = optional("pyvista")
+        assert pyvista is not None  # the .vti writer is listed only where pyvista is installed
+        back = np.asarray(pyvista.read(str(path)).point_data["density"]).reshape(r.data.shape)
         return equal(back, r.data)
 
-    def read_back(path: Path, r: Any) -> str:
+    def read_back(path: Path, r: LevelResult) -> str:
         return equal(open_volume(path)[...], r.data)
     out: list[Writer | tuple[str, str]] = [Writer(RAW, ".npy", npy, lambda path, r: equal(np.load(path), r.data))]
     try:
@@ -147,7 +155,7 @@ def run(ctx: Context) -> Section:
     volume = ctx.volumes[0]   # the Colin27 MRI (its quick crop)
     url = str(ctx.store(volume))
     refine = []
-    results: dict[int, Any] = {}
+    results: dict[int, LevelResult] = {}
     for _ in range(repeat):
         store = haarvol.open(url)
         t0 = time.perf_counter()
@@ -190,7 +198,8 @@ def run(ctx: Context) -> Section:
                 writer.setup(ctx.work, result)
             written: list[Any] = []
 
-            def once(writer: Writer = writer) -> None:
+            def once(writer: Writer = writer, written: list[Any] = written, level: int = level,
+                     result: LevelResult = result) -> None:
                 nonlocal counter
                 counter += 1
                 written.append(writer.write(ctx.work / f"export-L{level}-{counter}{writer.suffix}", result))

@@ -14,6 +14,7 @@ import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -45,14 +46,15 @@ class Row:
     error: str = ""
 
 
-def synthetic_field(n: int = 256, *, sigma: float = 1.0, seed: int = 0) -> NDArray[Any]:
+def synthetic_field(n: int = 256, *, sigma: float = 1.0, seed: int = 0) -> NDArray[np.float32]:
     """A smooth 3-D field (sinusoids and a ramp, amplitude about 100) plus Gaussian noise
     of standard deviation ``sigma``, float32, ``n``**3 voxels."""
     axis = np.linspace(0.0, 1.0, n, dtype=np.float32)
     z, y, x = axis[:, None, None], axis[None, :, None], axis[None, None, :]
     field = 60 * np.sin(7 * x + 2 * z) * np.cos(5 * y) + 40 * z + 20 * np.sin(13 * (x + y))
     noise = np.random.default_rng(seed).normal(0.0, sigma, (n, n, n)).astype(np.float32)
-    return (field + noise).astype(np.float32)
+    total: NDArray[np.float32] = (field + noise).astype(np.float32)
+    return total
 
 
 def cases(ctx: Context) -> list[tuple[str, NDArray[Any], tuple[float, ...]]]:
@@ -102,7 +104,8 @@ def _imagecodecs(name: str, data: NDArray[Any], bound: float) -> Row:
         start = time.perf_counter()
         restored = imagecodecs.sz3_decode(encoded, shape=values.shape, dtype=values.dtype)
     else:
-        encoded = imagecodecs.zfp_encode(values, level=bound, mode="accuracy")
+        # the stub types level as int; in accuracy mode it is the float tolerance
+        encoded = imagecodecs.zfp_encode(values, level=bound, mode="accuracy")  # type: ignore[arg-type]
         coded = time.perf_counter() - start
         start = time.perf_counter()
         restored = imagecodecs.zfp_decode(encoded)
@@ -120,9 +123,9 @@ def measure(found: Sequence[tuple[str, NDArray[Any], Sequence[float]]], work: Pa
     rows = []
     for name, data, bounds in found:
         for bound in bounds:
-            trials = [(f"haarvol, {label}", lambda label=label, codec=codec: _haarvol(data, bound, label, codec, work))
-                      for label, codec in codecs]
-            trials += [(codec, lambda codec=codec: _imagecodecs(codec, data, bound)) for codec in (SZ3, ZFP)]
+            trials: list[tuple[str, Callable[[], Row]]] = [
+                (f"haarvol, {label}", partial(_haarvol, data, bound, label, codec, work)) for label, codec in codecs]
+            trials += [(codec, partial(_imagecodecs, codec, data, bound)) for codec in (SZ3, ZFP)]
             for label, trial in trials:
                 try:
                     row = replace(trial(), volume=name)

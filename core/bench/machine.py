@@ -110,6 +110,7 @@ class Load:
 def machine_lines(command: str) -> list[str]:
     import haarvol
 
+    usable: int | None
     try:
         usable = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):

@@ -57,9 +57,10 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
         from distributed import Client, LocalCluster
 
         t0 = time.perf_counter()
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                               dashboard_address=None, silence_logs=logging.ERROR)
-        client = Client(cluster)
+        # distributed's LocalCluster, Client and Client.close are unannotated
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,  # type: ignore[no-untyped-call]
+                               host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR)
+        client = Client(cluster)  # type: ignore[no-untyped-call]
         out["worker_after_imports_kib"] = max(client.run(_warm_worker).values())
         out["cluster_start"] = time.perf_counter() - t0
     try:
@@ -72,7 +73,8 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
             out["worker_peak_kib"] = max(client.run(peak_kib).values())
     finally:
         if client is not None:
-            client.close()
+            client.close()  # type: ignore[no-untyped-call]  # unannotated in distributed
+        if cluster is not None:
             cluster.close()
     out["peak_kib"] = peak_kib()
     return out
@@ -83,7 +85,8 @@ def run_child(source: Path, store: Path, budget: int, workers: int) -> dict[str,
     result = subprocess.run(command, capture_output=True, text=True, timeout=900)
     if result.returncode != 0:
         raise RuntimeError(f"out-of-core child {command} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
-    return json.loads(result.stdout.strip().splitlines()[-1])
+    figures: dict[str, Any] = json.loads(result.stdout.strip().splitlines()[-1])
+    return figures
 
 
 def run(ctx: Context) -> Section:
@@ -145,7 +148,8 @@ def run(ctx: Context) -> Section:
                 for j, (label, r) in enumerate(figures[name].items()):
                     value = ((r["peak_kib"] - r["before_kib"]) / 1024 if key == "peak"
                              else cases[i][1].stat().st_size / r["seconds"] / 1e6)
-                    ax.bar(i + 0.4 * j, value, 0.4, color=("tab:blue", "tab:orange")[j], label=label if i == 0 else None)
+                    ax.bar(i + 0.4 * j, value, 0.4, color=("tab:blue", "tab:orange")[j],
+                           label=label if i == 0 else None)
                     if key == "peak" and "worker_peak_kib" in r:
                         ax.bar(i + 0.4 * j, (r["worker_peak_kib"] - r["worker_after_imports_kib"]) / 1024, 0.15,
                                color="tab:red", label="a Dask worker" if i == 0 else None)

@@ -95,7 +95,9 @@ def box_pyramid(ctx: Context, volume: Volume, codec: Any, levels: int, chunk: in
         error = level_error_sums(volume.data, level_data, k).stats()
         chunk_bytes = sum(f.stat().st_size for f in (path / str(k)).rglob("*") if f.is_file() and f.name != "zarr.json")
         own.append((chunk_bytes, error))
-    exact = bool(np.array_equal(group["0"][...], volume.data))
+    level0 = group["0"]
+    assert isinstance(level0, zarr.Array)  # written as an array above
+    exact = bool(np.array_equal(level0[...], volume.data))
     return [Point(sum(b for b, _ in own[k:]), own[k][1]) for k in range(levels + 1)], exact
 
 
@@ -174,11 +176,14 @@ def slices_coded(data: NDArray[Any], encode: Callable[[NDArray[Any]], bytes],
 def _blosc2(codecs: Any, data: NDArray[Any]) -> bytes:
     """Blosc2 zstd level 5 with byte shuffle; imagecodecs renamed the keywords in 2026
     (``compressor``/``shuffle`` became ``codec``/``filters``), and CI meets both."""
+    blob: bytes
     if hasattr(codecs.BLOSC2, "CODEC"):
-        return codecs.blosc2_encode(data, 5, codec=codecs.BLOSC2.CODEC.ZSTD, filters=[codecs.BLOSC2.FILTER.SHUFFLE],
+        blob = codecs.blosc2_encode(data, 5, codec=codecs.BLOSC2.CODEC.ZSTD, filters=[codecs.BLOSC2.FILTER.SHUFFLE],
                                     typesize=data.dtype.itemsize)
-    return codecs.blosc2_encode(data, 5, compressor=codecs.BLOSC2.COMPRESSOR.ZSTD,
-                                shuffle=codecs.BLOSC2.FILTER.SHUFFLE, typesize=data.dtype.itemsize)
+    else:
+        blob = codecs.blosc2_encode(data, 5, compressor=codecs.BLOSC2.COMPRESSOR.ZSTD,
+                                    shuffle=codecs.BLOSC2.FILTER.SHUFFLE, typesize=data.dtype.itemsize)
+    return blob
 
 
 def image_errors(ctx: Context, volume: Volume) -> dict[int, tuple[float, float]] | str:
@@ -195,7 +200,11 @@ def image_errors(ctx: Context, volume: Volume) -> dict[int, tuple[float, float]]
             renders = render_levels(str(ctx.store(volume)), renderer, camera=Camera(30, 20), method="planes3d")
     except MissingDependencyError as exc:
         return f"not available ({exc})"
-    return {r.level: (r.error.psnr, r.error.ssim) for r in renders}
+    errors = {}
+    for r in renders:
+        assert r.error is not None  # every level is compared with level 0
+        errors[r.level] = (r.error.psnr, r.error.ssim)
+    return errors
 
 
 def run(ctx: Context) -> Section:
@@ -258,14 +267,14 @@ def run(ctx: Context) -> Section:
                 q = pyramid[level]
                 table.add(f"box pyramid, {label}", q.bytes, _bpv(q.bytes, volume), q.error.max_abs, q.error.rmse,
                           q.error.psnr, None)
-            for name, p in lossy_codecs(volume, base.error.max_abs, _bpv(base.bytes, volume), floats,
-                                        codecs).items():
-                if isinstance(p, str):
-                    table.add(name, p, None, None, None, None, None)
+            for name, point in lossy_codecs(volume, base.error.max_abs, _bpv(base.bytes, volume), floats,
+                                            codecs).items():
+                if isinstance(point, str):
+                    table.add(name, point, None, None, None, None, None)
                     continue
-                table.add(name, p.bytes, _bpv(p.bytes, volume), p.error.max_abs, p.error.rmse, p.error.psnr,
-                          p.seconds)
-                plot.setdefault(name.split(" (")[0], []).append((p.bytes, p.error.psnr))
+                table.add(name, point.bytes, _bpv(point.bytes, volume), point.error.max_abs, point.error.rmse,
+                          point.error.psnr, point.seconds)
+                plot.setdefault(name.split(" (")[0], []).append((point.bytes, point.error.psnr))
             table.ratio("bytes", f"haarvol, {first_label}")
             section.table(f"{volume.name} — level {level} {'×'.join(map(str, shape))}: the same error "
                           f"(max abs {base.error.max_abs:g}) or rate, other ways", table)

@@ -81,6 +81,7 @@ def run(ctx: Context) -> Section:
                         first = first or label
                         table.add(label, int(renderer.last["planes"]), seconds * 1e3, 1 / seconds)
                         speed[volume.name].setdefault((method, size), []).append((count, 1 / seconds))
+            assert first is not None  # sizes and plane counts are never empty
             table.ratio("ms / frame", first)
             section.table(f"{volume.name}: frames per second against planes and image size", table)
 

@@ -152,14 +152,14 @@ def run(ctx: Context) -> Section:
         raw = Path(volume.source)
         raw_bytes = raw.stat().st_size
         np.load(raw)   # warm the page cache, as the store's files are
-        local_raw = median_of(lambda: np.load(raw), repeat)
+        local_raw = median_of(functools.partial(np.load, raw), repeat)
         local = median_run(str(store), repeat)
         with plain_http_server(raw.parent) as base:
             client = open_byte_store(base)
             downloaded = client.get(raw.name)   # warm-up, and a check of the baseline itself
             if downloaded is None or len(downloaded) != raw_bytes:
                 raise AssertionError(f"{base}/{raw.name}: downloaded size differs from {raw_bytes}")
-            http_raw = median_of(lambda: client.get(raw.name), repeat)
+            http_raw = median_of(functools.partial(client.get, raw.name), repeat)
         with store_server(store) as url:
             remote = median_run(url, repeat)
         section.table(f"{volume.name} — local", level_table(volume, local, "raw .npy, numpy.load", local_raw,

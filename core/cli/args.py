@@ -6,12 +6,18 @@ from __future__ import annotations
 import argparse
 import math
 from collections.abc import Callable
-from typing import Any
+from typing import TypeAlias, TypeVar
 
 from haarvol.errors import InvalidInputError
 from haarvol.stream.requests import parse_roi
 
 _UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
+
+# what ``add_subparsers()`` returns, on which each command adds its parser (a string: the
+# class is not subscriptable at run time)
+Commands: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
+
+T = TypeVar("T")
 
 
 def parse_bytes(text: str) -> int:
@@ -27,10 +33,10 @@ def parse_bytes(text: str) -> int:
     return int(number * _UNITS[unit])
 
 
-def argparse_type(parse: Callable[[str], Any]) -> Callable[[str], Any]:
+def argparse_type(parse: Callable[[str], T]) -> Callable[[str], T]:
     """An argparse type from a parser raising InvalidInputError (argparse prints the message)."""
 
-    def convert(text: str) -> Any:
+    def convert(text: str) -> T:
         try:
             return parse(text)
         except InvalidInputError as exc:

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from haarvol.cli.args import Commands
 
 
 def _bench(args: argparse.Namespace) -> int:
@@ -13,7 +16,7 @@ def _bench(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_bench(commands: Any) -> None:
+def add_bench(commands: Commands) -> None:
     """``haarvol bench``."""
     bench = commands.add_parser(
         "bench", help="measure every benchmark figure into one markdown report with PNG plots",

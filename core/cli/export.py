@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import argparse
 import sys
-from typing import Any
 
-from haarvol.cli.args import add_roi, argparse_type, number_list
+from haarvol.cli.args import Commands, add_roi, argparse_type, number_list
 from haarvol.io.exports.levels import export
 
 
-def add_export(subparsers: Any) -> argparse.ArgumentParser:
+def add_export(subparsers: Commands) -> argparse.ArgumentParser:
     """Register ``haarvol export`` on ``subparsers`` (from ``add_subparsers``); the
     parser's ``run`` default is :func:`run_export`."""
     parser = subparsers.add_parser(

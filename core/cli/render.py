@@ -9,9 +9,13 @@ from __future__ import annotations
 import argparse
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from haarvol.errors import InvalidInputError
+
+if TYPE_CHECKING:
+    from haarvol.cli.args import Commands
+    from haarvol.render.transfer import TransferFunction
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -28,7 +32,7 @@ def parse_size(text: str) -> tuple[int, int]:
     return values[0], values[1]
 
 
-def _transfer(args: argparse.Namespace):
+def _transfer(args: argparse.Namespace) -> TransferFunction | None:
     from haarvol.render.transfer import preset
 
     if (args.window is None) != (args.center is None):
@@ -70,6 +74,7 @@ def run_render(args: argparse.Namespace) -> int:
         print("|---|---|---|---|---|---|---|---|")
         for r in renders:
             e = r.error
+            assert e is not None  # every level is compared with level 0
             psnr = "inf" if math.isinf(e.psnr) else f"{e.psnr:.2f}"
             print(f"| {r.level} | {'x'.join(map(str, r.shape[:3]))} | {r.nbytes:,} | {r.seconds:.3f} | "
                   f"{e.max_abs:.4g} | {e.rmse:.4g} | {psnr} | {e.ssim:.4f} |")
@@ -82,7 +87,7 @@ def run_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_render(commands: Any) -> None:
+def add_render(commands: Commands) -> None:
     """``haarvol render STORE_OR_FILE -o PNG``."""
     render = commands.add_parser(
         "render", help="render a store or volume headless to a PNG (one level, or a contact sheet of all)",

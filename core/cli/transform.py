@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from haarvol.cli.args import Commands
 from haarvol.metrics import LevelFigures, error_stats, expand
 from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
 from haarvol.transform.plan import MODES, max_levels
@@ -35,7 +36,8 @@ def level_figures(data: NDArray[Any], decomposition: Decomposition) -> list[Leve
 
 def _format_table(figures: list[LevelFigures], raw_nbytes: int, voxels: int) -> str:
     rows = [
-        "| level | shape | bytes added | cumulative bytes | bits/voxel | % of raw | reconstruct s | max abs err | RMSE | PSNR dB |",
+        "| level | shape | bytes added | cumulative bytes | bits/voxel | % of raw | reconstruct s | max abs err "
+        "| RMSE | PSNR dB |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for f in figures:
@@ -77,7 +79,7 @@ def _transform(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_transform(commands: Any) -> None:
+def add_transform(commands: Commands) -> None:
     """``haarvol transform SOURCE``."""
     transform = commands.add_parser(
         "transform",

@@ -79,6 +79,6 @@ def add_convert(commands: Any) -> None:
     convert = commands.add_parser("convert", help="convert a volume between formats, slab by slab",
                                   description="Convert SOURCE to DESTINATION; formats follow the extensions.")
     convert.add_argument("source", help="a volume: " + READ_FORMATS.as_help())
-    convert.add_argument("destination", help="a path of a format haarvol writes: " + WRITE_FORMATS.as_help())
+    convert.add_argument("destination", help="a format haarvol writes: " + WRITE_FORMATS.as_help())
     add_memory_budget(convert)
     convert.set_defaults(run=_convert)

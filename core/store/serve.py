@@ -7,10 +7,11 @@ import http.server
 import os
 import threading
 from pathlib import Path
+from typing import BinaryIO
 
 from haarvol.errors import InvalidInputError
 
-__all__ = ["StoreRequestHandler", "make_server", "serve_in_thread"]
+__all__ = ["StoreRequestHandler", "StoreServer", "make_server", "serve_in_thread"]
 
 
 class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
@@ -18,11 +19,11 @@ class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
 
     server_version = "haarvol"
 
-    def list_directory(self, path: str | os.PathLike[str]):  # type: ignore[override]
+    def list_directory(self, path: str | os.PathLike[str]) -> None:
         self.send_error(404, "no listings")
         return None
 
-    def send_head(self):  # type: ignore[override]
+    def send_head(self) -> BinaryIO | None:
         root = Path(self.directory).resolve()
         try:
             target = Path(self.translate_path(self.path)).resolve()
@@ -39,7 +40,7 @@ class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
             return None
         return super().send_head()
 
-    def log_message(self, format: str, *args) -> None:  # noqa: A002 - the base class's name
+    def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - the base class's name
         if getattr(self.server, "verbose", False):
             super().log_message(format, *args)
 
@@ -49,23 +50,30 @@ class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
     do_PUT = do_DELETE = do_PATCH = do_POST  # noqa: N815
 
 
+class StoreServer(http.server.ThreadingHTTPServer):
+    """The server of one store; ``verbose`` logs every request to stderr."""
+
+    verbose = False
+
+
 def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, verbose: bool = False
-                ) -> http.server.ThreadingHTTPServer:
+                ) -> StoreServer:
     root = Path(store)
     if not (root / "zarr.json").is_file():
         raise InvalidInputError(f"{root}: not a store folder (no zarr.json)")
     handler = functools.partial(StoreRequestHandler, directory=str(root.resolve()))
-    server = http.server.ThreadingHTTPServer((host, port), handler)
+    server = StoreServer((host, port), handler)
     server.daemon_threads = True
-    server.verbose = verbose  # type: ignore[attr-defined]
+    server.verbose = verbose
     return server
 
 
 def serve_in_thread(store: str | Path, host: str = "127.0.0.1", port: int = 0
-                    ) -> tuple[http.server.ThreadingHTTPServer, str]:
+                    ) -> tuple[StoreServer, str]:
     """Start a server in a daemon thread; returns it and its base URL (call ``shutdown()``)."""
     server = make_server(store, host, port)
     thread = threading.Thread(target=server.serve_forever, name="haarvol-serve", daemon=True)
     thread.start()
     address, bound = server.server_address[:2]
+    assert isinstance(address, str)  # an IPv4 or IPv6 server's host is a str
     return server, f"http://{address}:{bound}"

@@ -102,6 +102,7 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     grid = [range(-(-n // c)) for n, c in zip(info["shape"], info["chunks"])]
     for index in itertools.product(*grid):
         chunk_key = f"{path}/c/" + "/".join(str(i) for i in index)
+        where = f"{reader.store.url}/{chunk_key}"
         counts["chunks_expected"] += 1
         try:
             found = read_chunk(reader.store, chunk_key, info)
@@ -112,8 +113,7 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
         if found is None:
             counts["chunks_missing"] += 1
             if meta.complete:
-                problems.append(Problem(chunk_key, f"{reader.store.url}/{chunk_key}: chunk missing from a complete "
-                                                   "store"))
+                problems.append(Problem(chunk_key, f"{where}: chunk missing from a complete store"))
                 stored = None
             continue
         counts["chunks_checked"] += 1

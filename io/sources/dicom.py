@@ -46,6 +46,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 from haarvol.io.sources.base import Format
@@ -103,10 +104,10 @@ class DicomSeries:
         slices: Sequence[_Slice],
         positions: Sequence[float] | None,
         spacing: tuple[float, float, float],
-        dtype: np.dtype,
+        dtype: np.dtype[Any],
         series_uid: str,
         skipped: Sequence[str],
-        pixel_array: Callable[..., np.ndarray],
+        pixel_array: Callable[..., NDArray[Any]],
     ) -> None:
         self.name = name
         self.slices = tuple(slices)
@@ -124,7 +125,7 @@ class DicomSeries:
         """The slice labels (file names, with the frame for a multi-frame file) in z order."""
         return tuple(s.label for s in self.slices)
 
-    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         """Decode slices ``start[0]..stop[0]-1`` and crop rows and columns to the box."""
         (z0, y0, x0), (z1, y1, x1) = tuple(start)[:3], tuple(stop)[:3]
         if not all(0 <= lo <= hi <= n for lo, hi, n in zip((z0, y0, x0), (z1, y1, x1), self.shape)):
@@ -140,7 +141,7 @@ class DicomSeries:
                 out[k] = crop.astype(np.float64) * item.slope + item.intercept
         return out
 
-    def _decode(self, item: _Slice) -> np.ndarray:
+    def _decode(self, item: _Slice) -> NDArray[Any]:
         try:
             # a path, not a dataset: pydicom then reads only the one frame it decodes
             stored = self._pixel_array(str(item.path), index=item.frame)
@@ -166,7 +167,7 @@ def open_dicom_series(path: str | Path) -> DicomSeries:
     try:
         import pydicom
         from pydicom.errors import InvalidDicomError
-        from pydicom.pixels import get_decoder, pixel_array
+        from pydicom.pixels import get_decoder, pixel_array  # type: ignore[attr-defined]  # not in its __all__
     except ImportError as exc:
         raise MissingDependencyError(
             f"reading DICOM needs pydicom >= 3.0 ({exc}): pip install haarvol[io]"
@@ -193,11 +194,12 @@ def open_dicom_series(path: str | Path) -> DicomSeries:
         except Exception as exc:  # pydicom reports a corrupt header with many exception types
             raise FormatError(f"{path}: {file.name}: unreadable DICOM header: {exc}") from exc
         sop_class = header.file_meta.get("MediaStorageSOPClassUID") or header.get("SOPClassUID") or ""
+        sop_name = str(getattr(sop_class, "name", ""))
         if "Rows" in header and "Columns" in header and sop_class != _DICOMDIR_SOP_CLASS:
             images.append((file, header))
-        elif "Image Storage" in getattr(sop_class, "name", ""):
+        elif "Image Storage" in sop_name:
             raise FormatError(
-                f"{path}: {file.name}: {sop_class.name} without Rows/Columns (truncated header?)"
+                f"{path}: {file.name}: {sop_name} without Rows/Columns (truncated header?)"
             )
         else:
             skipped.append(file.name)
@@ -452,7 +454,7 @@ def _nominal_dz(header: Any, item: _Slice) -> float:
     return 1.0
 
 
-def _output_dtype(slices: Sequence[_Slice]) -> np.dtype:
+def _output_dtype(slices: Sequence[_Slice]) -> np.dtype[Any]:
     first = slices[0]
     bits = first.bits_stored
     low, high = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if first.signed else (0, (1 << bits) - 1)

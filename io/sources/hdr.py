@@ -57,7 +57,7 @@ class MeshHeader:
     skip_bytes: int = 0
 
     @property
-    def dtype(self) -> np.dtype:
+    def dtype(self) -> np.dtype[Any]:
         return np.dtype(FIELD_TYPES[self.field_type]).newbyteorder(">" if self.byte_order == "MSB" else "<")
 
     @property
@@ -199,7 +199,7 @@ def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | No
     return volume
 
 
-def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype, spacing_zyx: tuple[float, float, float],
+def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype[Any], spacing_zyx: tuple[float, float, float],
                *, skip_bytes: int = 0) -> MeshHeader:
     """The header describing a ``(z, y, x[, c])`` volume stored in VOL order."""
     dt = np.dtype(dtype)

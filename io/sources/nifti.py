@@ -18,7 +18,7 @@ import struct
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, NoReturn
 
 import numpy as np
 
@@ -44,7 +44,7 @@ class NiftiHeader:
     """What haarvol uses of a NIfTI-1 header."""
 
     shape_xyz: tuple[int, ...]
-    dtype: np.dtype
+    dtype: np.dtype[Any]
     spacing: tuple[float, float, float]
     offset: int
     scl_slope: float
@@ -55,8 +55,9 @@ class NiftiHeader:
         return math.prod(self.shape_xyz) * self.dtype.itemsize
 
 
-def _endianness(path: Path, header: bytes) -> str:
-    for endian in "<>":
+def _endianness(path: Path, header: bytes) -> Literal["<", ">"]:
+    endians: tuple[Literal["<", ">"], ...] = ("<", ">")
+    for endian in endians:
         if struct.unpack(endian + "i", header[:4])[0] == HEADER_BYTES:
             return endian
     raise FormatError(f"{path}: offset 0: sizeof_hdr is not {HEADER_BYTES} in either byte order")
@@ -128,6 +129,7 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> RawVolume:
     path = Path(path)
     with open(path, "rb") if path.exists() else _missing(path) as probe:
         gzipped = probe.read(2) == b"\x1f\x8b"
+    file: LocalFile | MemoryFile
     if gzipped:
         header, data = _read_gzip(path)
         file = MemoryFile(data, str(path))
@@ -151,7 +153,7 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> RawVolume:
     return volume
 
 
-def _missing(path: Path):
+def _missing(path: Path) -> NoReturn:
     raise FormatError(f"{path}: cannot open: no such file")
 
 

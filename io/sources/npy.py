@@ -58,8 +58,9 @@ def create_npy(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing
                budget: int | None) -> RawVolumeWriter:
     """A writer of a C-ordered ``.npy``; ``spacing`` is dropped (the format has none)."""
     stream = BytesIO()
-    np.lib.format.write_array_header_1_0(
-        stream, {"descr": np.lib.format.dtype_to_descr(dtype), "fortran_order": False, "shape": tuple(shape)}
+    descr = np.lib.format.dtype_to_descr(dtype)  # type: ignore[no-untyped-call]
+    np.lib.format.write_array_header_1_0(  # type: ignore[no-untyped-call]
+        stream, {"descr": descr, "fortran_order": False, "shape": tuple(shape)}
     )
     prefix = stream.getvalue()
     channels = shape[3] if len(shape) == 4 else 1
@@ -68,6 +69,6 @@ def create_npy(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing
 
 
 FORMAT: Format = Format(
-    name="npy", description="NumPy array, memory-mapped", suffixes=(".npy",),
+    name="npy", description="NumPy array", suffixes=(".npy",),
     open=lambda path, budget: open_npy(path), writer=create_npy, writes=(".npy",),
 )

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.atomic import atomic_path, atomic_write_text
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
@@ -41,7 +42,7 @@ MANIFEST = "slices.json"
 _EXTENSIONS = {"png": ".png", "exr": ".exr", "tif": ".tif", "tiff": ".tif"}
 _READ_SUFFIXES = (".png", ".exr", ".tif", ".tiff")
 # what each file format stores exactly (OpenImageIO converts anything else)
-SLICE_FORMATS: dict[str, tuple[np.dtype, ...]] = {
+SLICE_FORMATS: dict[str, tuple[np.dtype[Any], ...]] = {
     "png": (np.dtype("u1"), np.dtype("u2")),
     "exr": (np.dtype("f2"), np.dtype("f4"), np.dtype("u4")),
     "tif": WRITE_DTYPES,
@@ -134,7 +135,7 @@ def write_slices(
     files = []
     for index in range(count):
         target = folder / f"{name}_{index:0{digits}d}{_EXTENSIONS[key]}"
-        selector = [slice(None)] * len(shape)
+        selector: list[slice | int] = [slice(None)] * len(shape)
         selector[axis] = index
         plane = np.ascontiguousarray(data[tuple(selector)], dtype=dtype).reshape(height, width, channels)
         _write_image(oiio, key, target, spec, plane)
@@ -158,7 +159,7 @@ def write_slices(
     return SliceReport(folder, tuple(files), folder / MANIFEST, sum(f.stat().st_size for f in files))
 
 
-def _write_image(oiio: Any, key: str, target: Path, spec: Any, pixels: np.ndarray) -> None:
+def _write_image(oiio: Any, key: str, target: Path, spec: Any, pixels: NDArray[Any]) -> None:
     with atomic_path(target) as temp:
         output = oiio.ImageOutput.create("tiff" if key == "tif" else ("openexr" if key == "exr" else key))
         if output is None:
@@ -184,7 +185,7 @@ class SliceStack:
     format = "slices"
 
     def __init__(self, folder: Path, files: Sequence[Path], axis: int, plane: tuple[int, int], channels: int,
-                 dtype: np.dtype, spacing: tuple[float, float, float]) -> None:
+                 dtype: np.dtype[Any], spacing: tuple[float, float, float]) -> None:
         self.name = str(folder)
         self.files = tuple(files)
         self.axis = axis
@@ -200,7 +201,7 @@ class SliceStack:
         self._lock = threading.Lock()
         self._oiio = _oiio()
 
-    def _read_slice(self, index: int) -> np.ndarray:
+    def _read_slice(self, index: int) -> NDArray[Any]:
         path = self.files[index]
         config = self._oiio.ImageSpec()
         config.attribute("oiio:RawColor", 1)
@@ -225,7 +226,7 @@ class SliceStack:
         self.slices_read += 1
         return np.asarray(pixels).reshape(rows, cols, self.channels)
 
-    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         start, stop = tuple(int(v) for v in start)[:3], tuple(int(v) for v in stop)[:3]
         if not all(0 <= lo <= hi <= n for lo, hi, n in zip(start, stop, self.shape)):
             raise InvalidInputError(f"{self.name}: box {start}..{stop} is outside {self.shape[:3]}")
@@ -235,7 +236,7 @@ class SliceStack:
             with self._lock:
                 for k, index in enumerate(range(start[self.axis], stop[self.axis])):
                     plane = self._read_slice(index)[start[rows_axis]:stop[rows_axis], start[cols_axis]:stop[cols_axis]]
-                    selector = [slice(None)] * 4
+                    selector: list[slice | int] = [slice(None)] * 4
                     selector[self.axis] = k
                     out[tuple(selector)] = plane  # the plane's (rows, cols) are the box's remaining axes in order
         return out if self.channels > 1 else out[..., 0]
@@ -325,7 +326,7 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
     spacing = (1.0, 1.0, 1.0) if spacing is None else tuple(float(s) for s in spacing)
     if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
         raise InvalidInputError(f"{folder}: spacing {spacing} must be three positive numbers")
-    return SliceStack(folder, files, axis, (height, width), channels, np.dtype(_TYPES[fmt]), spacing)  # type: ignore[arg-type]
+    return SliceStack(folder, files, axis, (height, width), channels, np.dtype(_TYPES[fmt]), spacing)
 
 
 FORMAT: Format = Format(

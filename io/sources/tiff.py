@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io.sources.base import Format
@@ -84,7 +85,7 @@ class TiffStack:
         self.spacing = _spacing(path, spec)
         self.pages_read = 0
 
-    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> np.ndarray:
+    def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         """Decode pages ``start[0]..stop[0]-1`` and crop them to the box's rows and columns."""
         (z0, y0, x0), (z1, y1, x1) = tuple(start)[:3], tuple(stop)[:3]
         if not all(0 <= lo <= hi <= n for lo, hi, n in zip((z0, y0, x0), (z1, y1, x1), self.shape)):
@@ -265,14 +266,14 @@ class TiffStackWriter(AtomicWriter):
         """Write the pages ``start[0]..`` of ``data``, a ``(pages, y, x[, c])`` box that spans
         whole pages and starts at the next unwritten one."""
         height, width, channels = self._page_shape
-        if tuple(start)[:3] != (self.pages_written, 0, 0) or tuple(data.shape[1:3]) != (height, width):
+        if tuple(start)[:3] != (self.pages_written, 0, 0) or tuple(data.shape[1:]) != self.shape[1:]:
             raise InvalidInputError(
                 f"{self.path}: a TIFF stack is written in whole pages, in order: expected a box at "
-                f"({self.pages_written}, 0, 0) of pages {height}x{width}, got {tuple(data.shape)} at {tuple(start)}"
+                f"({self.pages_written}, 0, 0) of pages {self.shape[1:]}, got {tuple(data.shape)} at {tuple(start)}"
             )
         if self.pages_written + len(data) > self.shape[0]:
-            raise InvalidInputError(f"{self.path}: page {self.shape[0]} and on are outside a stack of "
-                                    f"{self.shape[0]} pages")
+            raise InvalidInputError(f"{self.path}: pages {self.pages_written}..{self.pages_written + len(data) - 1} "
+                                    f"go past the stack's {self.shape[0]}")
         for k in range(len(data)):
             page = self.pages_written
             if page and not self._output.open(str(self._temp), self._spec, "AppendSubimage"):

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.base import Format
@@ -51,7 +52,7 @@ _MAGICS = {b"VOLS\n": "VOLS", b"VOLB\n": "VOLB", b"VOLC\n": "VOLC", b"#VOLC\n": 
 _HEADER_INTS = 12
 
 
-def decode_volc(words: np.ndarray) -> np.ndarray:
+def decode_volc(words: NDArray[Any]) -> NDArray[Any]:
     """``(..., 2)`` VOLC words -> ``(..., 5)`` uint16 channels r, g, b, alpha, beta."""
     w0 = words[..., 0].astype(np.uint32)
     w1 = words[..., 1].astype(np.uint32)
@@ -64,7 +65,7 @@ def decode_volc(words: np.ndarray) -> np.ndarray:
     return out
 
 
-def encode_volc(channels: np.ndarray) -> np.ndarray:
+def encode_volc(channels: NDArray[Any]) -> NDArray[Any]:
     """``(..., 5)`` channels -> ``(..., 2)`` big-endian VOLC words; out-of-range values are refused."""
     channels = np.asarray(channels)
     if channels.shape[-1] != 5:
@@ -83,7 +84,7 @@ def encode_volc(channels: np.ndarray) -> np.ndarray:
     return words
 
 
-def volc_to_rgb8(channels: np.ndarray) -> np.ndarray:
+def volc_to_rgb8(channels: NDArray[Any]) -> NDArray[Any]:
     """The thesis' reduction of VOLC colour to 8-bit RGB: shift r, g, b right by 2, 4, 2."""
     channels = np.asarray(channels)
     rgb = np.empty(channels.shape[:-1] + (3,), np.uint8)
@@ -113,7 +114,7 @@ def _parse_header(path: Path, head: bytes) -> tuple[str, int, tuple[int, int, in
     dims = struct.unpack(">3i", ints)
     if any(n <= 0 for n in dims):
         raise FormatError(f"{path}: offset {len(magic)}: width, height, depth {dims} must all be positive")
-    return _MAGICS[magic], len(magic) + _HEADER_INTS, dims  # type: ignore[return-value]
+    return _MAGICS[magic], len(magic) + _HEADER_INTS, dims
 
 
 def _sidecar_spacing(path: Path) -> tuple[float, float, float]:

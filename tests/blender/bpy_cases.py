@@ -528,8 +528,8 @@ def case_facing(work: Path, store: str) -> dict:
         headless.frame_camera(scene, root, azimuth=az, elevation=el)
         bpy.context.view_layer.update()
         axis = planes.set_facing(root, m["views"].camera_forward(scene))
-        out[label] = {"axis": axis, "shown": sorted(o["haarvol_axis"] for o in m["targets.objects"].children(root, "planes")
-                                                    if not o.hide_render)}
+        stacks = m["targets.objects"].children(root, "planes")
+        out[label] = {"axis": axis, "shown": sorted(o["haarvol_axis"] for o in stacks if not o.hide_render)}
     # the root turned 90 degrees about z: a camera on world x looks along the volume's y
     root.rotation_euler = (0.0, 0.0, math.radians(90.0))
     bpy.context.view_layer.update()
@@ -718,7 +718,8 @@ def case_watch_views(work: Path, store: str) -> dict:
     bpy.context.view_layer.update()
     interval = m["follow"].watch_views()           # no 3D view here: it falls back to the camera
     return {"interval": interval, "facing": int(root["haarvol_facing"]),
-            "shown": sorted(o["haarvol_axis"] for o in m["targets.objects"].children(root, "planes") if not o.hide_viewport)}
+            "shown": sorted(o["haarvol_axis"] for o in m["targets.objects"].children(root, "planes")
+                            if not o.hide_viewport)}
 
 
 def case_toy_target(work: Path, store: str) -> dict:
@@ -726,9 +727,10 @@ def case_toy_target(work: Path, store: str) -> dict:
     level is one mesh cube spanning the level's box. It streams, the panel lists and
     draws it, and unregistering it leaves the add-on as it was."""
     from bpy.props import BoolProperty
+    from mathutils import Vector
+
     from haarvol.errors import InvalidInputError
     from haarvol.scene.frames import level_box_xyz
-    from mathutils import Vector
 
     m = fresh()
     base, registry, objects, props = m["targets.base"], m["targets.registry"], m["targets.objects"], m["props"]
@@ -832,7 +834,7 @@ def case_toy_target(work: Path, store: str) -> dict:
         out["unknown_after"] = str(exc)
     out["panel_after"] = draw_panel()               # the root of the unregistered target stays, drawn plainly
     try:
-        bpy.ops.haarvol.refine_one(mode="WAIT")
+        bpy.ops.haarvol.refine_to_target(mode="WAIT")
         out["refine_after"] = "no error"
     except RuntimeError as exc:
         out["refine_after"] = str(exc)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import haarvol
-from haarvol.errors import InvalidInputError
+from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.exports.openvdb import level_file_name, sequence_number
 from haarvol.render.transfer import correct_opacity, preset
 from haarvol.scene.cameras import orbit_camera
@@ -47,7 +47,8 @@ SPACING = (2.0, 1.5, 1.0)
 
 
 def test_importing_haarvol_and_its_scene_logic_does_not_load_bpy() -> None:
-    code = ("import sys, haarvol, haarvol.io, haarvol.scene.limits, haarvol.render.transfer, haarvol.io.exports.openvdb\n"
+    code = ("import sys, haarvol, haarvol.io, haarvol.scene.limits, haarvol.scene.levels, haarvol.scene.cache, "
+            "haarvol.render.transfer, haarvol.io.exports.openvdb\n"
             "haarvol.scene.limits.split_bricks((0, 0, 0), (4, 4, 4))\n"
             "bad = [m for m in ('bpy', 'mathutils', 'openvdb', 'zarr') if m in sys.modules]\n"
             "assert not bad, bad\n")
@@ -287,7 +288,7 @@ def test_sources_are_inspected_and_encoded_once(tmp_path: Path) -> None:
     np.save(path, data[::-1].copy())                     # the file changed: another cache entry
     os.utime(path, None)
     assert ensure_store(str(path), cache, levels=1) != url
-    with pytest.raises(Exception):
+    with pytest.raises(FormatError, match="missing.nii: no such file"):
         inspect_source(str(tmp_path / "missing.nii"))
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import nibabel
 import numpy as np
 import pytest
+
 from haarvol.cli import main
 from haarvol.errors import InvalidInputError
 from haarvol.io import open_volume

@@ -4,21 +4,22 @@ from __future__ import annotations
 
 import shutil
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pydicom
 import pytest
+from pydicom.data import get_testdata_file
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.pixels import apply_rescale, get_decoder
+from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
+
 from haarvol.errors import FormatError, MissingDependencyError
 from haarvol.io import open_volume
 from haarvol.io.sources.dicom import DicomSeries, open_dicom_series
 from haarvol.volume.phantom import shepp_logan
 from haarvol.volume.source import VolumeProxy
-from pydicom.data import get_testdata_file
-from pydicom.dataset import Dataset, FileMetaDataset
-from pydicom.pixels import apply_rescale, get_decoder
-from pydicom.uid import CTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 TEST_FILES = Path(pydicom.__file__).parent / "data" / "test_files"
 DICOMDIR_TESTS = TEST_FILES / "dicomdirtests"

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from haarvol.errors import FormatError
 from haarvol.io import open_volume
 from haarvol.io.sources.hdr import MeshHeader, read_hdr

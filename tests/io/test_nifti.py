@@ -9,6 +9,7 @@ from pathlib import Path
 import nibabel
 import numpy as np
 import pytest
+
 from haarvol.errors import FormatError
 from haarvol.io.sources.nifti import open_nifti
 from haarvol.volume.source import VolumeProxy

@@ -26,16 +26,25 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import haarvol
 import nibabel
 import numpy as np
 import pydicom
 import pytest
+from pydicom.data import get_testdata_file
+from pydicom.uid import generate_uid
+
+import haarvol
 from haarvol.cli import main
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.base import Format
-from haarvol.io.sources.formats import READ_FORMATS, find_format, formats, open_source, register_format, \
-    unregister_format
+from haarvol.io.sources.formats import (
+    READ_FORMATS,
+    find_format,
+    formats,
+    open_source,
+    register_format,
+    unregister_format,
+)
 from haarvol.io.sources.slices import write_slices
 from haarvol.io.sources.tiff import write_tiff_stack
 from haarvol.io.sources.vol import VOLC_BITS
@@ -43,8 +52,6 @@ from haarvol.io.sources.writers import WRITE_FORMATS, create_writer
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.phantom import shepp_logan
 from haarvol.volume.source import RawLayout, RawVolume, VolumeSource
-from pydicom.data import get_testdata_file
-from pydicom.uid import generate_uid
 
 SHAPE = (7, 10, 13)           # (z, y, x): three distinct lengths
 SPACING = (2.5, 0.75, 0.5)    # (dz, dy, dx): three distinct sizes
@@ -425,7 +432,13 @@ def test_the_table_refuses_a_taken_name_or_suffix_and_malformed_formats(toy: For
 def test_the_longest_suffix_wins_and_detection_comes_first(tmp_path: Path) -> None:
     assert find_format("phantom:8").name == "phantom"  # not a file, yet a source
     (tmp_path / "a.nii.gz").write_bytes(b"")
-    assert find_format(tmp_path / "a.nii.gz").name == "nifti"
+    (tmp_path / "b.GZ").write_bytes(b"")
+    register_format(Format(name="gzip", description="any gzip file", suffixes=(".gz",), open=open_toy))
+    try:
+        assert find_format(tmp_path / "a.nii.gz").name == "nifti"
+        assert find_format(tmp_path / "b.GZ").name == "gzip"  # suffixes compare case-insensitively
+    finally:
+        unregister_format("gzip")
     (tmp_path / "dir.nii").mkdir()
     assert find_format(tmp_path / "dir.nii").name == "dicom"  # a folder, whatever its name
     with pytest.raises(FormatError, match="missing.nii: no such file or folder"):

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import struct
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io import open_volume
 from haarvol.io.sources.tiff import TiffStack, TiffStackWriter, open_tiff_stack, write_tiff_stack
@@ -39,7 +40,7 @@ def tiff_bytes(pages: Sequence[np.ndarray], *, byteorder: str = "<", description
     head = (b"II" if byteorder == "<" else b"MM") + struct.pack(byteorder + "HI", 42, 8)
     body = bytearray(head)
     ifd_offsets = []
-    for index, page in enumerate(pages):
+    for page in pages:
         page = page if page.ndim == 3 else page[..., None]
         height, width, channels = page.shape
         pixels = page.astype(page.dtype.newbyteorder(byteorder)).tobytes()

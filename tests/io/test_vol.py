@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io import open_volume
 from haarvol.io.sources.vol import VOLC_BITS, create_vol, decode_volc, encode_volc, open_vol, volc_to_rgb8
