@@ -6,16 +6,20 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from haarvol.bench.report import Context, Section, Table, save_plot
 from haarvol.bench.thesis import thesis_tables
 
+if TYPE_CHECKING:
+    from haarvol.render.camera import Camera
+    from haarvol.render.gl import GLVolume, Renderer
+
 __all__ = ["run"]
 
 
-def frame_seconds(renderer: Any, handle: Any, camera: Any, method: str, planes: int, min_seconds: float,
-                  repeat: int) -> float:
+def frame_seconds(renderer: Renderer, handle: GLVolume, camera: Camera, method: str, planes: int,
+                  min_seconds: float, repeat: int) -> float:
     """Best seconds per frame (``draw`` + ``glFinish``) over ``repeat`` timings of at least
     ``min_seconds`` each, after one untimed frame (which builds a 2-D stack on first use)."""
     renderer.draw(handle, camera=camera, method=method, planes=planes)

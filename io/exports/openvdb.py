@@ -220,7 +220,7 @@ class VdbReport:
     value_range: tuple[tuple[float, float], ...]  # per channel, of the values before any window
 
 
-def _set_meta(grid: Any, key: str, value: Any) -> None:
+def _set_meta(grid: Any, key: str, value: object) -> None:
     # numpy scalars are taken for the wrong metadata type (np.float32 becomes an int): cast first
     if isinstance(value, (bool, np.bool_)):
         grid[key] = bool(value)

@@ -8,8 +8,9 @@ import subprocess
 import sys
 from pathlib import Path
 
-import haarvol
 import numpy as np
+
+import haarvol
 from haarvol.cli import main
 
 SAMPLE = Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.nii.gz"

@@ -10,21 +10,23 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import haarvol
-import haarvol.io
 import numpy as np
 import pytest
-from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+
+import haarvol
+import haarvol.io
+from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
 
 INT_DTYPES = [np.int8, np.int16, np.int32, np.int64, np.uint8, np.uint16, np.uint32, np.uint64]
 FLOAT_DTYPES = [np.float16, np.float32, np.float64]
 BACKENDS = ["numpy", "compiled"]
 MAX_AXIS = 70
 
-PROP = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-PROP_SMALL = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+SLOW_DATA = [HealthCheck.too_slow, HealthCheck.data_too_large]
+PROP = settings(max_examples=150, deadline=None, suppress_health_check=SLOW_DATA)
+PROP_SMALL = settings(max_examples=80, deadline=None, suppress_health_check=SLOW_DATA)
 
 
 def uint_of(dtype) -> np.dtype:
@@ -33,7 +35,8 @@ def uint_of(dtype) -> np.dtype:
 
 def bits_equal(a: np.ndarray, b: np.ndarray) -> bool:
     """Same shape and the same bit pattern in every element (NaN payloads included)."""
-    return a.shape == b.shape and a.dtype.itemsize == b.dtype.itemsize and np.array_equal(a.view(uint_of(a.dtype)), b.view(uint_of(b.dtype)))
+    same_layout = a.shape == b.shape and a.dtype.itemsize == b.dtype.itemsize
+    return same_layout and np.array_equal(a.view(uint_of(a.dtype)), b.view(uint_of(b.dtype)))
 
 
 def assert_same_decomposition(d1, d2, same_input_dtype=True):
@@ -100,7 +103,8 @@ def build_int(dtype, shape, kind, seed=0, window=0, bounded64=False) -> np.ndarr
 
 # Axis lengths 1..70, with odd/even neighbours of powers of two drawn more often; the
 # number of axes (1..3) is drawn uniformly.
-axis_lengths = st.one_of(st.integers(1, MAX_AXIS), st.sampled_from([1, 2, 3, 15, 16, 17, 31, 32, 33, 63, 64, 65, 69, 70]))
+axis_lengths = st.one_of(st.integers(1, MAX_AXIS),
+                         st.sampled_from([1, 2, 3, 15, 16, 17, 31, 32, 33, 63, 64, 65, 69, 70]))
 shapes = st.integers(1, 3).flatmap(lambda n: st.tuples(*[axis_lengths] * n))
 
 
@@ -391,7 +395,8 @@ def build_float(dtype, shape, kind, seed=0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     specials = special_bits(dtype)
     if kind == "bits":  # any bit pattern: includes NaNs with random payloads
-        return rng.integers(0, 2 ** (dtype.itemsize * 8) - 1, size=shape, dtype=uint_of(dtype), endpoint=True).view(dtype)
+        top = 2 ** (dtype.itemsize * 8) - 1
+        return rng.integers(0, top, size=shape, dtype=uint_of(dtype), endpoint=True).view(dtype)
     if kind == "specials":
         return rng.choice(specials, size=shape)
     if kind == "const":  # one special value everywhere, filled as bits (no float conversion)
@@ -453,7 +458,8 @@ def test_compiled_float_coefficients_equal_numpy(case):
 def test_every_special_value_round_trips_at_every_level(dtype, backend):
     specials = special_bits(dtype)
     n = specials.size
-    for data in [specials, np.broadcast_to(specials, (4, n)).copy(), np.broadcast_to(specials[:, None, None], (n, 3, 2)).copy()]:
+    for data in [specials, np.broadcast_to(specials, (4, n)).copy(),
+                 np.broadcast_to(specials[:, None, None], (n, 3, 2)).copy()]:
         shape = data.shape
         for levels in range(haarvol.max_levels(shape) + 1):
             out = haarvol.inverse(haarvol.forward(data, levels, backend=backend), backend=backend)
@@ -575,10 +581,12 @@ def test_rgba_channel_axis(spatial, channel_axis, backend):
         for k in range(1, levels + 1):
             assert dec.details[k - 1].keys() == alone.details[k - 1].keys()
             for key, band in dec.details[k - 1].items():
-                np.testing.assert_array_equal(np.take(band, c, axis=ax), alone.details[k - 1][key], err_msg=f"{c} {k} {key}")
+                np.testing.assert_array_equal(np.take(band, c, axis=ax), alone.details[k - 1][key],
+                                              err_msg=f"{c} {k} {key}")
         for k in range(levels + 1):
             np.testing.assert_array_equal(
-                np.take(haarvol.inverse(dec, k, backend=backend), c, axis=ax), haarvol.inverse(alone, k, backend=backend)
+                np.take(haarvol.inverse(dec, k, backend=backend), c, axis=ax),
+                haarvol.inverse(alone, k, backend=backend),
             )
 
 
@@ -670,7 +678,8 @@ def test_byte_order_and_layouts(dtype, backend):
         bits.ravel()[: special.size] = special
     native_bits = bits.astype(uint_of(dtype))  # the intended values' bit patterns, native order
     base = native_bits.view(dtype.newbyteorder("=")).astype(dtype)  # stored in the requested order
-    assert np.array_equal(base.view(uint_of(dtype).newbyteorder(dtype.byteorder)).astype(uint_of(dtype)), native_bits)
+    stored_bits = uint_of(dtype).newbyteorder(dtype.byteorder)
+    assert np.array_equal(base.view(stored_bits).astype(uint_of(dtype)), native_bits)
     for name, a in layouts(base):
         expected = a.view(uint_of(dtype).newbyteorder(dtype.byteorder)).astype(uint_of(dtype))
         for levels in sorted({0, 1, haarvol.max_levels(a.shape)}):
@@ -678,15 +687,17 @@ def test_byte_order_and_layouts(dtype, backend):
             # values and type are preserved; the result is in native byte order
             assert out.dtype.newbyteorder("=") == dtype.newbyteorder("="), (name, out.dtype)
             assert out.shape == a.shape
-            assert np.array_equal(out.view(uint_of(out.dtype).newbyteorder(out.dtype.byteorder)).astype(uint_of(dtype)), expected), (name, levels)
+            out_bits = out.view(uint_of(out.dtype).newbyteorder(out.dtype.byteorder)).astype(uint_of(dtype))
+            assert np.array_equal(out_bits, expected), (name, levels)
 
 
 def test_byte_order_gives_same_coefficients():
     rng = np.random.default_rng(4)
     a = rng.integers(-(2**15), 2**15, size=(6, 7, 8), dtype=np.int16)
     for backend in BACKENDS:
-        assert_same_decomposition(haarvol.forward(a, 2, backend=backend), haarvol.forward(a.astype(">i2"), 2, backend=backend), False)
-        assert_same_decomposition(haarvol.forward(a, 2, backend=backend), haarvol.forward(a.T.copy().T, 2, backend=backend))
+        native = haarvol.forward(a, 2, backend=backend)
+        assert_same_decomposition(native, haarvol.forward(a.astype(">i2"), 2, backend=backend), False)
+        assert_same_decomposition(native, haarvol.forward(a.T.copy().T, 2, backend=backend))
 
 
 @pytest.mark.parametrize("shape", [(1001, 33, 35), (1500, 700), (2**20 + 3,), (803, 41, 3, 4)])
@@ -700,7 +711,8 @@ def test_numpy_slabs_agree_with_kernel(shape):
     dc = haarvol.forward(data, levels, channel_axis=channel_axis, backend="compiled")
     assert_same_decomposition(dn, dc)
     for k in range(levels + 1):
-        np.testing.assert_array_equal(haarvol.inverse(dn, k, backend="numpy"), haarvol.inverse(dc, k, backend="compiled"))
+        np.testing.assert_array_equal(haarvol.inverse(dn, k, backend="numpy"),
+                                      haarvol.inverse(dc, k, backend="compiled"))
     np.testing.assert_array_equal(haarvol.inverse(dn, backend="numpy"), data)
 
 
@@ -713,7 +725,8 @@ def all_buffers(dec):
         yield from bands.values()
 
 
-@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint32, np.int64, np.uint64, np.float16, np.float32, np.float64, ">i2"])
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.uint32, np.int64, np.uint64, np.float16, np.float32,
+                                   np.float64, ">i2"])
 @pytest.mark.parametrize("mode", ["lossless", "average"])
 @pytest.mark.parametrize("channel_axis", [None, -1])
 @pytest.mark.parametrize("backend", ["numpy", "auto"])

@@ -17,9 +17,10 @@ from __future__ import annotations
 import gc
 import tracemalloc
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 
 SHAPE = (256, 256, 256)
 LIMIT = 3  # times the input's bytes (16 MiB)

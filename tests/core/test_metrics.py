@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from haarvol.metrics import ErrorSums, error_stats
 
 

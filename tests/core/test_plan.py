@@ -10,12 +10,13 @@ from __future__ import annotations
 
 import math
 
-import haarvol
 import numpy as np
 import pytest
-from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
+
+import haarvol
+from haarvol.errors import HaarvolError, InvalidInputError, LevelError, UnsupportedDtypeError
 
 ALL_DTYPES = [
     np.int8, np.int16, np.int32, np.int64,
@@ -131,7 +132,8 @@ def test_plan_four_transformed_axes_numpy():
     dec = haarvol.forward(np.zeros(shape, np.uint8), 2, backend="numpy")
     assert len(p.subband_shapes(1)) == 2**4 - 1
     for k in (1, 2):
-        assert {key: b.shape for key, b in dec.details[k - 1].items()} == p.subband_shapes(k) == ref_subband_shapes(shape, k)
+        shapes = {key: b.shape for key, b in dec.details[k - 1].items()}
+        assert shapes == p.subband_shapes(k) == ref_subband_shapes(shape, k)
     with pytest.raises(InvalidInputError):
         haarvol.forward(np.zeros(shape, np.uint8), 1, backend="compiled")
 
@@ -241,7 +243,8 @@ def test_zero_dimensional_and_channel_only_shapes_are_invalid():
             haarvol.plan((4, 4), 0, np.uint8, channel_axis=bad_axis)
 
 
-@pytest.mark.parametrize("dtype", [np.bool_, np.complex64, np.complex128, object, "U3", "S3", "M8[s]", "m8[s]", np.longdouble])
+@pytest.mark.parametrize("dtype", [np.bool_, np.complex64, np.complex128, object, "U3", "S3", "M8[s]", "m8[s]",
+                                   np.longdouble])
 def test_planner_refuses_dtypes(dtype):
     with pytest.raises(UnsupportedDtypeError):
         haarvol.plan((4, 4), 1, dtype)

@@ -9,9 +9,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.io import open_volume
 from haarvol.volume.phantom import shepp_logan
 

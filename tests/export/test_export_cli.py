@@ -10,22 +10,23 @@ import subprocess
 import sys
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.cli import main as haarvol_main
 from haarvol.cli.export import add_export
 from haarvol.errors import FormatError, InvalidInputError, LevelError
 from haarvol.io.exports.levels import export
+from haarvol.io.exports.openvdb import read_vdb
+from haarvol.io.exports.usd import validate_stage
+from haarvol.io.sources.slices import open_slices
 from haarvol.stream.requests import parse_roi
 
 
 def main(argv: list[str]) -> int:
     """``haarvol export ARGV``, in this process."""
     return haarvol_main(["export", *argv])
-from haarvol.io.exports.openvdb import read_vdb
-from haarvol.io.exports.usd import validate_stage
-from haarvol.io.sources.slices import open_slices
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -71,7 +72,8 @@ def test_one_level_of_a_region(tmp_path: Path, colin, capsys) -> None:
 
 def test_progress_reaches_the_total(tmp_path: Path, colin) -> None:
     calls: list[tuple[int, int]] = []
-    export(colin.url, all_levels=True, vdb=tmp_path, usd=tmp_path / "s.usda", progress=lambda d, t: calls.append((d, t)))
+    export(colin.url, all_levels=True, vdb=tmp_path, usd=tmp_path / "s.usda",
+           progress=lambda d, t: calls.append((d, t)))
     done = [d for d, _ in calls]
     assert done == sorted(done) and calls[-1][0] == calls[-1][1] and len(calls) > 10
     assert len({t for _, t in calls[1:]}) == 1   # one total from the first step on

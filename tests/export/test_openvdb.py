@@ -10,9 +10,10 @@ import subprocess
 import textwrap
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 from haarvol.io.exports.levels import export
 from haarvol.io.exports.openvdb import (

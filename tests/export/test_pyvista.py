@@ -13,10 +13,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
 import pyvista
+
+import haarvol
 from haarvol.errors import InvalidInputError
 from haarvol.io.exports.levels import export
 from haarvol.io.exports.openvdb import read_vdb

@@ -7,10 +7,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import OpenImageIO as oiio
 import pytest
+
+import haarvol
 from haarvol.errors import FormatError, InvalidInputError, UnsupportedDtypeError
 from haarvol.io.exports.levels import export
 from haarvol.io.sources.slices import MANIFEST, open_slices, write_slices

@@ -10,11 +10,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pxr import Sdf, Usd, UsdGeom, UsdVol
+
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.exports.levels import export
 from haarvol.io.exports.openvdb import level_box, level_transform
 from haarvol.io.exports.usd import UsdLevel, validate_stage, write_usd_stage
-from pxr import Sdf, Usd, UsdGeom, UsdVol
 
 
 def _stage_file(stage_path: Path, attr) -> str:

@@ -14,9 +14,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.vol import create_vol
 from haarvol.volume.phantom import shepp_logan

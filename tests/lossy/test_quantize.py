@@ -7,11 +7,12 @@ import math
 
 import numpy as np
 import pytest
-from haarvol.codecs.quantize import SPECIAL_CODES, Quantizer
-from haarvol.errors import FormatError, InvalidInputError
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+
+from haarvol.codecs.quantize import SPECIAL_CODES, Quantizer
+from haarvol.errors import FormatError, InvalidInputError
 
 from .conftest import assert_float_within, max_int_error
 

@@ -18,12 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import strategies as st
+
 from haarvol.errors import FormatError, HaarvolError, InvalidInputError
 from haarvol.io.sources.vol import create_vol, open_vol
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import VolumeProxy
-from hypothesis import HealthCheck, assume, given, settings
-from hypothesis import strategies as st
 
 PS = 512  # the smallest page size PagedFile accepts: many pages from small files
 

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.volume.phantom import shepp_logan
 
 

@@ -10,12 +10,14 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.io.sources.formats import open_volume
 from haarvol.store.serve import serve_in_thread
 

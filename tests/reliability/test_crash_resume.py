@@ -24,9 +24,10 @@ import time
 from collections import Counter
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.encoder.journal import JOURNAL
 from haarvol.encoder.layout import brick_boxes, brick_chunk_keys
 from haarvol.errors import FormatError, InvalidInputError

@@ -14,12 +14,14 @@ import socket
 import threading
 import time
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.errors import FormatError, NetworkError
 from haarvol.store.serve import StoreRequestHandler, serve_in_thread
 

@@ -13,9 +13,10 @@ import sys
 import tracemalloc
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.cli import main
 from haarvol.store.serve import serve_in_thread
 from haarvol.store.verify import Problem, VerifyReport

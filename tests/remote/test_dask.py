@@ -11,9 +11,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.encoder.layout import brick_boxes
 from haarvol.io.sources.formats import open_volume
 

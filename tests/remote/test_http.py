@@ -17,9 +17,10 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.bench.speed import plain_http_server
 from haarvol.io.sources.formats import open_volume
 from haarvol.store.serve import StoreRequestHandler, serve_in_thread

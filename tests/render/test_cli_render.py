@@ -6,6 +6,7 @@ import re
 
 import numpy as np
 import pytest
+
 from haarvol.cli import main
 
 from .conftest import SAMPLE_VOLS

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from haarvol.errors import InvalidInputError, UnsupportedDtypeError
 from haarvol.render.camera import Camera
 from haarvol.render.geometry import clip_planes, prepare, stack_axis, stack_slices, view_planes

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from haarvol.errors import InvalidInputError, UnsupportedDtypeError
 from haarvol.render.camera import Camera
 from haarvol.render.reference import composite_along_axis, render_reference

@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 import pytest
+
 from haarvol.render.camera import Camera
 from haarvol.render.sheet import contact_sheet, image_error, render_levels, save_png, ssim
 

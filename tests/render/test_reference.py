@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from haarvol.render.camera import Camera
 from haarvol.render.reference import composite_along_axis, render_reference, trilinear
 from haarvol.render.transfer import TransferFunction, correct_opacity

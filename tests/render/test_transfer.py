@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+
 from haarvol.errors import InvalidInputError
 from haarvol.render.transfer import PRESETS, TransferFunction, correct_opacity, preset
 

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.errors import InvalidInputError
 from haarvol.volume.phantom import AIR_HU, shepp_logan
 

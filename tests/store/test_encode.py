@@ -24,9 +24,10 @@ import math
 import zlib
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.codecs.blosc import unzigzag
 from haarvol.errors import HaarvolError, InvalidInputError, LevelError
 from haarvol.io.sources.vol import create_vol

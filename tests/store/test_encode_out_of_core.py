@@ -33,12 +33,13 @@ import itertools
 import shutil
 import textwrap
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.codecs.blosc import unzigzag
 from haarvol.io.sources.vol import create_vol
 
@@ -152,7 +153,7 @@ def test_encode_a_source_several_times_the_budget(tmp_path: Path, fresh_process:
         data = voxels(*itertools.chain(*box))
         dec = haarvol.forward(data, LEVELS)
 
-        def region(level: int, shape) -> tuple[slice, ...]:
+        def region(level: int, shape, lo=lo) -> tuple[slice, ...]:
             return tuple(slice(a >> level, (a >> level) + n) for a, n in zip(lo, shape))
 
         np.testing.assert_array_equal(group["approx"][region(LEVELS, dec.approx.shape)], dec.approx)

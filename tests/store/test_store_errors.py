@@ -8,15 +8,16 @@ import json
 import shutil
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
-from haarvol.codecs.blosc import StoreCodec, unzigzag, zigzag
-from haarvol.errors import FormatError, HaarvolError, InvalidInputError
-from haarvol.store.meta import LevelInfo, StoreMeta
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
+
+import haarvol
+from haarvol.codecs.blosc import StoreCodec, unzigzag, zigzag
+from haarvol.errors import FormatError, HaarvolError, InvalidInputError
+from haarvol.store.meta import LevelInfo, StoreMeta
 
 pytest.importorskip("zarr")
 

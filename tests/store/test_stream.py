@@ -18,10 +18,11 @@ import itertools
 import math
 from pathlib import Path
 
-import haarvol
-import haarvol.stream.refine
 import numpy as np
 import pytest
+
+import haarvol
+import haarvol.stream.refine
 from haarvol.errors import HaarvolError
 from haarvol.io.sources.vol import create_vol
 from haarvol.volume.phantom import shepp_logan
@@ -284,7 +285,7 @@ def test_voxel_and_memory_budgets_choose_the_finest_level_that_fits(stores, name
         for k in range(fx.levels + 1):
             blo, bhi = level_box(fx, lo, hi, k)
             counts.append(math.prod(b - a for a, b in zip(blo, bhi)))
-        for k, count in enumerate(counts):
+        for count in counts:
             finest = min(j for j in range(fx.levels + 1) if counts[j] <= count)
             assert store.request(roi=roi, voxel_budget=count).level == finest
             if count > 1:
