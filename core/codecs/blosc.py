@@ -35,13 +35,8 @@ def unzigzag(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDArray[Any]:
 @register_codec
 @dataclass(frozen=True)
 class StoreCodec(Codec):
-    """How chunks are compressed: Blosc (zstd, byte shuffle) then a crc32c checksum.
-
-    Chosen by measurement on the Colin27 MRI (now ``docs/BENCHMARKS.md``, section 1): with the
-    zigzag map of detail coefficients, Blosc-zstd with byte shuffle made the whole
-    store 17% smaller than the same codec on the raw volume; plain zstd, bit shuffle
-    and lz4 did worse.
-    """
+    """How chunks are compressed: Blosc (zstd, byte shuffle) then a crc32c checksum (the
+    defaults' measurements: ``docs/FORMAT.md``, "Why these defaults")."""
 
     name: ClassVar[str] = "blosc+crc32c"
     cli_name: ClassVar[str] = "blosc"

@@ -54,14 +54,12 @@ _PREDICTORS = 7
 class CoefCodec(Codec):
     """The ``haarvol-coef`` codec's parameters: the two adaptation rates of every
     probability (each bin's estimate is the mean of one moving ``1/2**rate_fast`` and one
-    ``1/2**rate_slow`` of the way to each coded bit). (5, 8) measured best of
-    (3..6, 6..8) on the Colin27 MRI (``docs/BENCHMARKS.md``, section 7). Detail coefficients
-    are coded signed (``zigzag`` is false: the map would only hide their sign from the
-    sign contexts). ``predict``: the detail arrays of a lossless-mode store hold
-    ``detail - P`` (:func:`prediction`), which the reader adds back; it made the stores of
-    Colin27 and ch2better 7% smaller and the noisy CT phantom's 0.3% larger
-    (``docs/FORMAT.md``, "Cross-level prediction"). Stores written before the field
-    existed read as ``predict=False``."""
+    ``1/2**rate_slow`` of the way to each coded bit; the defaults' measurements:
+    ``docs/FORMAT.md``, "Why these defaults"). Detail coefficients are coded signed
+    (``zigzag`` is false: the map would only hide their sign from the sign contexts).
+    ``predict``: the detail arrays of a lossless-mode store hold ``detail - P``
+    (:mod:`haarvol.transform.prediction`), which the reader adds back. Stores written
+    before the field existed read as ``predict=False``."""
 
     name: ClassVar[str] = CODEC_NAME
     cli_name: ClassVar[str] = "coef"
