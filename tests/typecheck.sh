@@ -4,12 +4,15 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python=${PYTHON:-python}
+# absolute, without resolving the venv's symlink: the mypy run below changes folder
+case $python in */*) python="$(cd "$(dirname "$python")" && pwd)/$(basename "$python")" ;; esac
 rm -rf .typecheck && mkdir -p .typecheck/haarvol
 for entry in core/*; do
     ln -s "../../$entry" ".typecheck/haarvol/$(basename "$entry")"
 done
 ln -s ../../io .typecheck/haarvol/io
-"$python" -m mypy -p haarvol "$@"
+# from inside the link tree: at the repository root the folder io/ would shadow the standard io
+(cd .typecheck && "$python" -m mypy --config-file ../pyproject.toml -p haarvol "$@")
 # the add-on: the default (non-strict) checks, bpy and mathutils untyped, haarvol as it is
-MYPYPATH=.typecheck "$python" -m mypy --config-file /dev/null --python-version 3.11 --ignore-missing-imports \
+MYPYPATH=.typecheck "$python" -m mypy --config-file /dev/null --cache-dir .typecheck/.mypy_cache --python-version 3.11 --ignore-missing-imports \
     --follow-imports=silent blender_addon "$@"
