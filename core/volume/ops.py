@@ -6,11 +6,12 @@ from __future__ import annotations
 import math
 import os
 import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
+
 from haarvol.errors import InvalidInputError
 from haarvol.volume.paged import default_budget
 from haarvol.volume.source import VolumeSource, iter_slabs

@@ -9,9 +9,10 @@ import subprocess
 import sys
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CODEC_NAME, CoefCodec
 from haarvol.errors import FormatError

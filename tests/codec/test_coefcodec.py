@@ -5,15 +5,16 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
 from haarvol.codecs import _coder, _coder_ref
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CODEC_NAME, METHOD_CODED, METHOD_RAW, CoefCodec, decode_chunk, encode_chunk
 from haarvol.codecs.registry import codec_from_dict
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.transform.plan import coefficient_dtypes
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from hypothesis.extra import numpy as hnp
 
 INTEGERS = ("i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8")
 

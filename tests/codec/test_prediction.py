@@ -9,9 +9,10 @@ import itertools
 import json
 from pathlib import Path
 
-import haarvol
 import numpy as np
 import pytest
+
+import haarvol
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CODEC_NAME, CoefCodec
 from haarvol.codecs.registry import codec_from_dict

@@ -21,12 +21,16 @@ import struct
 import threading
 import tracemalloc
 from collections import Counter
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
-import haarvol
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import haarvol
 from haarvol.errors import HaarvolError
 from haarvol.io.sources.formats import open_volume
 from haarvol.io.sources.hdr import open_hdr, read_hdr
@@ -35,8 +39,6 @@ from haarvol.store.bytes import ByteStore
 from haarvol.store.chunks import ChunkReader, decode_stored_chunk, read_group_meta
 from haarvol.store.serve import serve_in_thread
 from haarvol.volume.source import VolumeProxy
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 
 SAMPLES = Path(__file__).resolve().parents[2] / "samples" / "data"
 CORPUS = Path(__file__).resolve().parent / "corpus"
