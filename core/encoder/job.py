@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.metrics import ErrorSums
 from haarvol.store.meta import StoreMeta
@@ -24,7 +26,7 @@ class EncodeJob:
 @dataclass
 class BrickResult:
     lo: tuple[int, ...]
-    coarse: dict[tuple[int, str | None], np.ndarray] = field(default_factory=dict)
+    coarse: dict[tuple[int, str | None], NDArray[Any]] = field(default_factory=dict)
     partials: list[ErrorSums] = field(default_factory=list)  # per level 0..L
     # lossy stores: the brick's exceptions, (flat position in the volume, value bits) per column
-    exceptions: np.ndarray = field(default_factory=lambda: np.empty((2, 0), np.uint64))
+    exceptions: NDArray[np.uint64] = field(default_factory=lambda: np.empty((2, 0), np.uint64))

@@ -55,7 +55,7 @@ def choose_brick(levels: int, voxel_bytes: int, budget: int, chunk: int | None =
 def brick_boxes(spatial: Sequence[int], brick: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """The bricks' ``(lo, hi)`` spatial boxes in C order."""
     ranges = [range(0, n, brick) for n in spatial]
-    boxes = []
+    boxes: list[tuple[tuple[int, ...], tuple[int, ...]]] = []
     for z in ranges[0]:
         for y in ranges[1]:
             for x in ranges[2]:
@@ -69,7 +69,7 @@ def brick_chunk_keys(meta: StoreMeta, fine: Sequence[bool], lo: Sequence[int], h
     box = tuple(b - a for a, b in zip(lo, hi)) + ((meta.channels,) if meta.channels > 1 else ())
     p = plan(box, meta.levels, meta.dtype, mode=meta.mode, channel_axis=-1 if meta.channels > 1 else None,
              allow_excess=True)
-    pieces = [(meta.levels, None, p.approx_shape(meta.levels))]
+    pieces: list[tuple[int, str | None, tuple[int, ...]]] = [(meta.levels, None, p.approx_shape(meta.levels))]
     pieces += [(k, key, shape) for k in range(1, meta.levels + 1) for key, shape in p.subband_shapes(k).items()]
     channels = [(c,) for c in range(meta.channels)] if meta.channels > 1 else [()]
     keys = []

@@ -63,14 +63,14 @@ def perspective(focal_x: float, focal_y: float, near: float, far: float) -> NDAr
 class Frame:
     """A camera resolved for one box and image size: what both renderers draw with."""
 
-    view: NDArray[np.float64]          # 4x4, world xyz -> eye
-    projection: NDArray[np.float64]    # 4x4, eye -> clip
-    eye: NDArray[np.float64]           # world xyz
-    forward: NDArray[np.float64]       # unit view direction, world xyz
+    view: NDArray[np.float64]        # 4x4, world xyz -> eye
+    projection: NDArray[np.float64]  # 4x4, eye -> clip
+    eye: NDArray[np.float64]         # world xyz
+    forward: NDArray[np.float64]     # unit view direction, world xyz
     orthographic: bool
     near: float
     far: float
-    size: tuple[int, int]     # (width, height) in pixels
+    size: tuple[int, int]            # (width, height) in pixels
 
     @property
     def view_projection(self) -> NDArray[np.float64]:

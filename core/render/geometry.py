@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeAlias
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -28,7 +28,7 @@ __all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "s
 
 METHODS = ("planes3d", "stacks2d")
 
-Texels = NDArray[np.uint16 | np.float32]
+Texels: TypeAlias = "NDArray[np.uint16 | np.float32]"  # what a GL texture holds
 
 # the 12 edges of the unit cube, as pairs of corner indices (corner i = bits x, y, z)
 _CORNERS = np.array([[(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1] for i in range(8)], np.float64)

@@ -88,14 +88,14 @@ class ByteStore:
             if attempt:
                 self._pause(attempt)
             try:
-                raw = self._fetch(key)
+                body = self._fetch(key)
             except _Transient as exc:
                 last = exc.__cause__ or exc
                 continue
-            if raw is None:
+            if body is None:
                 return None
             try:
-                return raw, check(raw)
+                return body, check(body)
             except FormatError as exc:
                 last = exc
         if isinstance(last, FormatError):  # the same damage on every fetch: the stored bytes are bad
@@ -114,15 +114,16 @@ class ByteStore:
         if self._http is not None:
             return self._fetch_http(key)
         try:
-            return self.fs.cat_file(f"{self.root}/{key}")
+            data: bytes = self.fs.cat_file(f"{self.root}/{key}")  # fsspec is untyped
         except FileNotFoundError:
             return None
         except Exception as exc:  # aiohttp, botocore, socket errors: retried, then one clear error
             raise _Transient() from exc
+        return data
 
     def _fetch_http(self, key: str) -> bytes | None:
         parts = self._http
-        assert parts is not None
+        assert parts is not None and parts.hostname is not None  # an http(s) store; __init__ checked the host
         path = urllib.parse.quote(f"{parts.path}/{key}")
         connection_type = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
         deadline = time.monotonic() + 4 * self.timeout  # a server trickling bytes must not hold a read forever

@@ -18,7 +18,7 @@ import numpy as np
 from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.registry import codec_from_dict, transform_from_dict
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.transform.plan import Plan, plan
+from haarvol.transform.plan import MODES, Mode, Plan, plan
 
 FORMAT_VERSION = 1
 
@@ -66,13 +66,13 @@ class StoreMeta:
     """Everything the ``haarvol`` attribute of a store's root group says."""
 
     shape: tuple[int, ...]
-    dtype: np.dtype
+    dtype: np.dtype[Any]
     channels: int
     spacing: tuple[float, float, float]
     levels: int
-    mode: str
-    approx_dtype: np.dtype
-    detail_dtype: np.dtype
+    mode: Mode
+    approx_dtype: np.dtype[Any]
+    detail_dtype: np.dtype[Any]
     codec: Codec
     brick: int
     chunks: tuple[tuple[int, ...], ...]  # chunk shape of level k's subbands at [k - 1]; approx last
@@ -85,14 +85,14 @@ class StoreMeta:
     @property
     def plan(self) -> Plan:
         coded = self.dtype if self.quantizer is None else self.quantizer.index_dtype
-        return plan(self.shape, self.levels, coded, mode=self.mode,  # type: ignore[arg-type]
+        return plan(self.shape, self.levels, coded, mode=self.mode,
                     channel_axis=-1 if self.channels > 1 else None)
 
     @property
     def spatial_shape(self) -> tuple[int, int, int]:
-        return tuple(self.shape[:3])  # type: ignore[return-value]
+        return self.shape[0], self.shape[1], self.shape[2]
 
-    def stored_dtype(self, key: str | None) -> np.dtype:
+    def stored_dtype(self, key: str | None) -> np.dtype[Any]:
         if key is None or not self.codec.zigzag or self.mode != "lossless":
             return self.approx_dtype if key is None else self.detail_dtype
         return np.dtype(f"u{self.detail_dtype.itemsize}")
@@ -137,9 +137,9 @@ class StoreMeta:
                 shape=_int_tuple(data["shape"], "shape"),
                 dtype=_dtype(data["dtype"], "dtype"),
                 channels=_int(data["channels"], "channels"),
-                spacing=_float_tuple(data["spacing"], "spacing"),  # type: ignore[arg-type]
+                spacing=_spacing(data["spacing"]),
                 levels=_int(data["levels"], "levels"),
-                mode=str(data["mode"]),
+                mode=_mode(data["mode"]),
                 approx_dtype=_dtype(data["approx_dtype"], "approx_dtype"),
                 detail_dtype=_dtype(data["detail_dtype"], "detail_dtype"),
                 codec=codec_from_dict(data["codec"]),
@@ -165,7 +165,7 @@ class StoreMeta:
             raise FormatError(f"{where}: field shape: expected 3 or 4 positive lengths, found {list(self.shape)}")
         if (self.shape[3] if len(self.shape) == 4 else 1) != self.channels:
             raise FormatError(f"{where}: field channels: {self.channels} does not match shape {list(self.shape)}")
-        if len(self.spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in self.spacing):
+        if not all(math.isfinite(s) and s > 0 for s in self.spacing):
             raise FormatError(f"{where}: field spacing: expected three positive numbers, found {self.spacing}")
         q = self.quantizer
         if q is not None and (q.source_dtype != self.dtype.newbyteorder("=") or self.mode != "lossless"):
@@ -194,10 +194,19 @@ def _bool(value: Any, name: str) -> bool:
     return value
 
 
-def _float_tuple(value: Any, name: str) -> tuple[float, ...]:
+def _spacing(value: Any) -> tuple[float, float, float]:
     if not isinstance(value, list) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise FormatError(f"field {name}: expected a list of numbers, found {value!r}")
-    return tuple(float(v) for v in value)
+        raise FormatError(f"field spacing: expected a list of numbers, found {value!r}")
+    spacing = tuple(float(v) for v in value)
+    if len(spacing) != 3:
+        raise FormatError(f"field spacing: expected three positive numbers, found {spacing}")
+    return spacing
+
+
+def _mode(value: Any) -> Mode:
+    if not isinstance(value, str) or value not in MODES:
+        raise FormatError(f"field mode: expected one of {MODES}, found {value!r}")
+    return value
 
 
 def _level_infos(value: Any) -> tuple[LevelInfo, ...]:
@@ -226,7 +235,7 @@ def _int_tuple(value: Any, name: str) -> tuple[int, ...]:
     return tuple(_int(v, name) for v in value)
 
 
-def _dtype(value: Any, name: str) -> np.dtype:
+def _dtype(value: Any, name: str) -> np.dtype[Any]:
     if not isinstance(value, str):  # np.dtype(None) would be float64
         raise FormatError(f"field {name}: {value!r} is not a dtype string")
     try:

@@ -27,7 +27,7 @@ class LevelResult:
     """One refinement: the region at ``level`` and the figures of getting there."""
 
     level: int
-    data: NDArray[Any]            # (z, y, x[, c]) in the source dtype (float64 in average mode)
+    data: NDArray[Any]          # (z, y, x[, c]) in the source dtype (float64 in average mode)
     lo: tuple[int, int, int]    # the block's position at this level
     bytes_fetched: int          # cumulative, since the refinement started
     chunks_read: int

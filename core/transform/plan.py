@@ -27,7 +27,7 @@ from numpy.typing import DTypeLike
 from haarvol.errors import InvalidInputError, LevelError, UnsupportedDtypeError
 
 Mode = Literal["lossless", "average"]
-MODES: tuple[str, ...] = ("lossless", "average")
+MODES: tuple[Mode, ...] = ("lossless", "average")
 
 __all__ = ["Mode", "MODES", "Plan", "plan", "max_levels", "coefficient_dtypes"]
 
