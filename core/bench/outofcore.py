@@ -57,10 +57,9 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
         from distributed import Client, LocalCluster
 
         t0 = time.perf_counter()
-        # distributed's LocalCluster, Client and Client.close are unannotated
-        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,  # type: ignore[no-untyped-call]
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                host="127.0.0.1", dashboard_address=None, silence_logs=logging.ERROR)
-        client = Client(cluster)  # type: ignore[no-untyped-call]
+        client = Client(cluster)
         out["worker_after_imports_kib"] = max(client.run(_warm_worker).values())
         out["cluster_start"] = time.perf_counter() - t0
     try:
@@ -73,7 +72,7 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
             out["worker_peak_kib"] = max(client.run(peak_kib).values())
     finally:
         if client is not None:
-            client.close()  # type: ignore[no-untyped-call]  # unannotated in distributed
+            client.close()
         if cluster is not None:
             cluster.close()
     out["peak_kib"] = peak_kib()
