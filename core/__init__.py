@@ -1,7 +1,7 @@
 """haarvol: progressive, out-of-core 3-D Haar wavelet volumes.
 
 Axis convention: arrays are C-ordered ``(z, y, x)`` (``(z, y, x, c)`` with channels);
-spacing is ``(dz, dy, dx)``. See :mod:`haarvol.plan` for shapes and subband keys.
+spacing is ``(dz, dy, dx)``. See :mod:`haarvol.transform.plan` for shapes and subband keys.
 Importing haarvol needs only numpy; optional backends are imported when used.
 """
 

@@ -1,10 +1,7 @@
-"""Readers and writers at haarvol's edges; heavy backends are imported lazily.
+"""Readers and writers at haarvol's edges: takes paths, gives lazy ``(z, y, x[, c])`` sources
+(converted from the file's order here and nowhere else) and scene exports."""
 
-Every reader returns arrays in haarvol's ``(z, y, x[, c])`` order with ``(dz, dy, dx)``
-spacing, converting the file's own order here and nowhere else. The formats are one table
-(:mod:`haarvol.io.sources.formats`); :func:`register_format` adds a :class:`Format` to it.
-"""
-
+# the formats are one table (haarvol.io.sources.formats); register_format adds one
 from haarvol.io.sources.base import Format
 from haarvol.io.sources.formats import READ_FORMATS, open_source, open_volume, register_format, unregister_format
 

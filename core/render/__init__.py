@@ -1,20 +1,13 @@
-"""haarvol.render: the headless slice renderer (``pip install 'haarvol[render]'``).
-
-The seed thesis' two texture-mapping methods on moderngl with an offscreen EGL
-context (Mesa llvmpipe without a GPU): ``"planes3d"``, view-aligned planes through a
-3-D texture, and ``"stacks2d"``, the axis-aligned stack of 2-D textures most facing the
-viewer; a numpy reference of the same compositing; the image-space error of every
-level of a progressive stream, and its contact sheet. See ``docs/RENDER.md``.
-
-Names load on first use, so ``import haarvol.render`` (and ``import haarvol``) costs
-nothing and needs neither moderngl nor Pillow until a renderer or a PNG is made.
-"""
+"""The headless slice renderer (``haarvol[render]``): takes levels and a camera, gives images
+by the thesis' two texture-slicing methods (moderngl on EGL) and their numpy reference."""
 
 from __future__ import annotations
 
 import importlib
 from typing import Any
 
+# names load on first use (PEP 562): importing haarvol.render needs neither moderngl nor
+# Pillow until a renderer or a PNG is made; methods and tolerances: docs/RENDER.md
 _EXPORTS = {
     "Renderer": "gl", "GLVolume": "gl", "NoGLContextError": "gl",
     "Camera": "camera", "Frame": "camera",

@@ -11,7 +11,7 @@ order-preserving map (sign-magnitude to two's complement), so NaN payloads, +-In
 :func:`haarvol.transform.plan.coefficient_dtypes`). ``mode="average"`` is the seed thesis'
 transform in float64: ``low = (a + b) / 2``, ``high = (a - b) / 2``.
 
-Shapes, odd lengths and axis order are described in :mod:`haarvol.plan`.
+Shapes, odd lengths and axis order are described in :mod:`haarvol.transform.plan`.
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ class Decomposition:
     """A Haar decomposition: the coarsest approximation and the details per cycle.
 
     ``details[k - 1]`` holds the subbands of cycle ``k`` (1 = finest), keyed as in
-    :mod:`haarvol.plan`. Coefficient arrays keep the input's axis order; in lossless mode
+    :mod:`haarvol.transform.plan`. Coefficient arrays keep the input's axis order; in lossless mode
     they are integers (floats in their order-preserving integer map).
     """
 

@@ -14,7 +14,7 @@ each wanted level as it arrives, so a level is in memory only while it is writte
 With ``all_levels`` a TIFF and a slice folder are written per level:
 ``FILE`` becomes ``stem_level<k>.tif`` and ``DIR`` gets a ``level<k>`` folder each.
 
-:func:`add_export_command` registers ``haarvol export`` on the CLI's subparsers.
+:func:`haarvol.cli.export.add_export` registers ``haarvol export`` on the CLI's subparsers.
 """
 
 

@@ -46,6 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from haarvol._version import __version__
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.scene.frames import level_box, level_transform
 
 __all__ = ["load_openvdb", "openvdb_origin", "grid_names", "level_transform", "level_box", "level_file_name",
            "sequence_number", "write_vdb", "read_vdb", "VdbReport", "VdbGrid"]
@@ -153,40 +154,6 @@ def grid_names(channels: int) -> list[str]:
     if channels == 4:
         return ["r", "g", "b", "density"]
     return ["density"] + [f"channel_{c}" for c in range(1, channels)]
-
-
-def _xyz(values: Sequence[float], what: str) -> NDArray[np.float64]:
-    out = np.asarray([float(v) for v in values], np.float64)
-    if out.shape != (3,) or not np.all(np.isfinite(out)):
-        raise InvalidInputError(f"{what} must be three finite numbers (z, y, x), got {tuple(values)}")
-    return out[::-1]
-
-
-def level_transform(spacing: Sequence[float], level: int = 0, origin: Sequence[float] = (0.0, 0.0, 0.0)
-                    ) -> NDArray[np.float64]:
-    """The 4x4 index-to-world matrix of a level, OpenVDB's row-vector layout
-    (``world = [i, j, k, 1] @ M``); ``spacing`` and ``origin`` are ``(z, y, x)``."""
-    s = _xyz(spacing, "spacing")
-    if np.any(s <= 0):
-        raise InvalidInputError(f"spacing must be positive, got {tuple(spacing)}")
-    if level < 0:
-        raise InvalidInputError(f"level must be >= 0, got {level}")
-    scale = float(1 << level)
-    matrix = np.eye(4)
-    matrix[0, 0], matrix[1, 1], matrix[2, 2] = s * scale
-    matrix[3, :3] = _xyz(origin, "origin") + (scale - 1.0) / 2.0 * s
-    return matrix
-
-
-def level_box(shape: Sequence[int], spacing: Sequence[float], level: int = 0,
-              origin: Sequence[float] = (0.0, 0.0, 0.0), lo: Sequence[int] = (0, 0, 0)
-              ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """World ``(min, max)`` corners, ``(x, y, z)``, of the voxel cells of a level block
-    of ``shape`` ``(z, y, x)`` whose first voxel has level index ``lo`` ``(z, y, x)``."""
-    matrix = level_transform(spacing, level, origin)
-    first = np.asarray(lo[:3], np.float64)[::-1] - 0.5
-    last = first + np.asarray(shape[:3], np.float64)[::-1]
-    return first @ matrix[:3, :3] + matrix[3, :3], last @ matrix[:3, :3] + matrix[3, :3]
 
 
 def sequence_number(levels: int, level: int) -> int:

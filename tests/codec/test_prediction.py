@@ -20,6 +20,7 @@ from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.vol import create_vol
 from haarvol.store.serve import serve_in_thread
 from haarvol.stream import refine as stream
+from haarvol.stream.refine import HaarStore
 from haarvol.transform.haar import to_work_domain
 from haarvol.transform.plan import subband_keys
 from haarvol.transform.prediction import predicts
@@ -47,7 +48,7 @@ def textured(shape: tuple[int, ...], dtype: np.dtype, seed: int) -> np.ndarray:
     return np.clip(base + rng.normal(0, 3, base.shape), 0, 255).astype(dtype)
 
 
-def encode_pair(tmp: Path, data: np.ndarray, name: str, **options) -> tuple[haarvol.HaarStore, haarvol.HaarStore]:
+def encode_pair(tmp: Path, data: np.ndarray, name: str, **options) -> tuple[HaarStore, HaarStore]:
     source = tmp / f"{name}.npy"
     np.save(source, data)
     stores = []
@@ -59,7 +60,7 @@ def encode_pair(tmp: Path, data: np.ndarray, name: str, **options) -> tuple[haar
     return stores[0], stores[1]
 
 
-def assert_same_refinement(a: haarvol.HaarStore, b: haarvol.HaarStore, level: int, **request) -> None:
+def assert_same_refinement(a: HaarStore, b: HaarStore, level: int, **request) -> None:
     """Every LevelResult of the two stores: same level, position, shape and values."""
     got, want = list(a.refine(a.request(level, **request))), list(b.refine(b.request(level, **request)))
     assert [r.level for r in got] == [r.level for r in want] == list(range(a.levels, level - 1, -1))
@@ -69,7 +70,7 @@ def assert_same_refinement(a: haarvol.HaarStore, b: haarvol.HaarStore, level: in
 
 
 @pytest.fixture(scope="module")
-def pair(tmp_path_factory) -> tuple[np.ndarray, haarvol.HaarStore, haarvol.HaarStore]:
+def pair(tmp_path_factory) -> tuple[np.ndarray, HaarStore, HaarStore]:
     tmp = tmp_path_factory.mktemp("predict")
     data = textured(SHAPE, np.uint8, 1)
     predicted, plain = encode_pair(tmp, data, "tex", levels=LEVELS, chunk=CHUNK)

@@ -280,10 +280,7 @@ MRI_PATHS = [
 
 
 def read_volume(path: Path) -> np.ndarray:
-    # haarvol.io's public reader: open_volume (a lazy proxy); older trees had read_nifti.
-    if hasattr(haarvol.io, "open_volume"):
-        return np.asarray(haarvol.io.open_volume(path)[...])
-    return np.asarray(haarvol.io.read_nifti(path).data)
+    return np.asarray(haarvol.io.open_volume(path)[...])
 
 
 @pytest.fixture(scope="module")

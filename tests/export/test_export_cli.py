@@ -1,5 +1,5 @@
 """``haarvol export``: the command registered by add_export, run in-process on a
-fresh parser (as core/cli.py will wire it) and as a subprocess; bad arguments fail
+fresh parser (as haarvol.cli wires it) and as a subprocess; bad arguments fail
 clearly and before anything is written."""
 
 from __future__ import annotations

@@ -118,7 +118,7 @@ def test_export_writes_tiff_stacks_and_slices_of_every_level(tmp_path: Path, col
         k = item.level
         expected = store.read(k)
         tiff = open_tiff_stack(tmp_path / "tiff" / f"colin_level{k}.tif")
-        # dz only: OpenImageIO drops an X/YResolution below 1 pixel per unit, so io/stack.py
+        # dz only: OpenImageIO drops an X/YResolution below 1 pixel per unit, so io/sources/tiff.py
         # cannot record dy, dx > 1 mm (a stack.py limitation, reported; slices.json keeps all three)
         assert tiff.dtype == np.uint8 and tiff.spacing[0] == pytest.approx(2.0 ** k)
         assert np.array_equal(tiff.read_box((0, 0, 0), expected.shape), expected)
