@@ -6,14 +6,13 @@ import argparse
 import math
 import sys
 import time
-from typing import Any
+from collections import deque
 
-from haarvol.cli.args import add_json, add_memory_budget, add_roi
+from haarvol.cli.args import Commands, add_json, add_memory_budget, add_roi
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.registry import codec_classes, codec_for_cli, codec_names
 from haarvol.store.meta import StoreMeta
 from haarvol.transform.plan import MODES
-
 
 DEFAULT_CODEC = StoreCodec.cli_name
 
@@ -112,13 +111,13 @@ def _decode(args: argparse.Namespace) -> int:
 
     store = open_store(args.store)
     request = store.request(args.level, roi=args.roi)
-    result = None
-    for result in store.refine(request):
-        pass
-    assert result is not None
+    last = deque(store.refine(request), maxlen=1)  # the target level; no intermediate results kept
+    assert last, "a refinement yields at least its coarsest level"
+    result = last[0]
     scale = 1 << result.level
-    spacing = tuple(s * scale for s in store.spacing)
-    target = convert(ArraySource(result.data, spacing=spacing, name=args.store), args.output)
+    dz, dy, dx = store.spacing
+    target = convert(ArraySource(result.data, spacing=(dz * scale, dy * scale, dx * scale), name=args.store),
+                     args.output)
     print(f"wrote level {result.level} {result.data.shape} to {target} ({result.bytes_fetched:,} bytes fetched); "
           f"{_values_line(store.meta)}")
     return 0
@@ -129,6 +128,7 @@ def _serve(args: argparse.Namespace) -> int:
 
     server = make_server(args.store, args.host, args.port, verbose=True)
     host, port = server.server_address[:2]
+    assert isinstance(host, str)  # an IPv4 or IPv6 server's host is a str
     print(f"serving {args.store} read-only at http://{host}:{port}/ (Ctrl-C stops)", flush=True)
     try:
         server.serve_forever()
@@ -157,7 +157,7 @@ def _verify(args: argparse.Namespace) -> int:
     return {"ok": 0, "damaged": 1, "incomplete": 3}[report.status]
 
 
-def add_encode(commands: Any) -> None:
+def add_encode(commands: Commands) -> None:
     """``haarvol encode SOURCE STORE``."""
     encode = commands.add_parser("encode", help="encode a volume into a progressive Haar store (Zarr v3)",
                                  description="Encode SOURCE into STORE (a folder or an fsspec URL), brick by brick.")
@@ -178,7 +178,7 @@ def add_encode(commands: Any) -> None:
     encode.set_defaults(run=_encode)
 
 
-def add_stream(commands: Any) -> None:
+def add_stream(commands: Commands) -> None:
     """``haarvol stream STORE``."""
     stream = commands.add_parser("stream", help="stream a store level by level, printing bytes, time and error",
                                  description="Refine STORE coarse to fine and report every level.")
@@ -188,7 +188,7 @@ def add_stream(commands: Any) -> None:
     stream.set_defaults(run=_stream)
 
 
-def add_decode(commands: Any) -> None:
+def add_decode(commands: Commands) -> None:
     """``haarvol decode STORE -o FILE``."""
     decode = commands.add_parser("decode", help="reconstruct a level (or a region of it) into a volume file")
     decode.add_argument("store")
@@ -199,7 +199,7 @@ def add_decode(commands: Any) -> None:
     decode.set_defaults(run=_decode)
 
 
-def add_serve(commands: Any) -> None:
+def add_serve(commands: Commands) -> None:
     """``haarvol serve STORE``."""
     serve = commands.add_parser("serve", help="serve a store read-only over HTTP (loopback by default)")
     serve.add_argument("store")
@@ -208,7 +208,7 @@ def add_serve(commands: Any) -> None:
     serve.set_defaults(run=_serve)
 
 
-def add_verify(commands: Any) -> None:
+def add_verify(commands: Commands) -> None:
     """``haarvol verify STORE``."""
     verify = commands.add_parser("verify", help="check every chunk and the metadata of a store; exit 0 ok, "
                                  "1 damaged, 3 incomplete", description="Verify STORE (a folder or a URL): "

@@ -1,11 +1,13 @@
-"""TODO docstring."""
-
+"""The brick task: transform bricks of the source, write their fine chunks and journal
+entries, return their coarse coefficients and error sums (serially or on a Dask worker)."""
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.codecs.base import ValueTransform
 from haarvol.codecs.blosc import zigzag
@@ -30,9 +32,9 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
     meta = job.meta
     files = open_byte_store(job.store)
     source = open_source(job.source, budget=job.budget // 4)
-    arrays: dict[str, Any] = {}
+    arrays: dict[str, zarr.Array[Any]] = {}
 
-    def array(level: int, key: str | None) -> Any:
+    def array(level: int, key: str | None) -> zarr.Array[Any]:
         path = array_path(level, key)
         if path not in arrays:
             arrays[path] = zarr.open_array(job.store, path=path, mode="r+")
@@ -45,27 +47,26 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
         with zarr.config.set({"array.write_empty_chunks": True}):
             for lo, hi in boxes:
                 data = source.read_box(lo, hi)
-                coded, exceptions = data, (np.empty(0, np.int64), np.empty(0, np.uint64))
+                coded, positions, bits = data, np.empty(0, np.int64), np.empty(0, np.uint64)
                 if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
-                    coded, *exceptions = meta.quantizer.quantize(data)
-                    meta.quantizer.check_exceptions(exceptions[0].size, data.size, f"{job.source} brick at {lo}")
+                    coded, positions, bits = meta.quantizer.quantize(data)
+                    meta.quantizer.check_exceptions(positions.size, data.size, f"{job.source} brick at {lo}")
                 p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis,
                          allow_excess=True)
                 dec = decompose(coded, p)
                 result = BrickResult(lo)
-                result.exceptions = np.stack([volume_positions(exceptions[0], data.shape, lo, meta.shape),
-                                              exceptions[1]])
+                result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
                 # every level's approximation: for the error figures, and what predicts its details
                 approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
                 predict = predicts(meta.codec, meta.mode)
-                pieces: list[tuple[int, str | None, np.ndarray]] = [(meta.levels, None, dec.approx)]
+                pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
                 for level, bands in enumerate(dec.details, start=1):
                     approx = to_work_domain(approximations[level], p) if predict else None
-                    for key, band in bands.items():
+                    for name, band in bands.items():
                         if approx is not None:  # the brick is one share of every level: clamped at its edges
-                            band = band - prediction(approx, (0, 0, 0), key, (0, 0, 0), band.shape[:3],
+                            band = band - prediction(approx, (0, 0, 0), name, (0, 0, 0), band.shape[:3],
                                                      meta.brick >> level, approx.shape[:3], band.dtype)
-                        pieces.append((level, key, band))
+                        pieces.append((level, name, band))
                 for level, key, band in pieces:
                     stored = band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
                     fine = job.fine[-1] if key is None else job.fine[level - 1]
@@ -76,8 +77,9 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                         region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
                         array(level, key)[region] = stored
                 # against the source: a lossy store reports its true error, level 0 included
-                result.partials = [level_error_sums(data, _reconstruct(meta.quantizer, coded_level, level, exceptions),
-                                                    level) for level, coded_level in enumerate(approximations)]
+                result.partials = [level_error_sums(data, _reconstruct(meta.quantizer, coded_level, level, positions,
+                                                                       bits), level)
+                                   for level, coded_level in enumerate(approximations)]
                 # the journal entry only once the brick's chunks are on disk: a brick
                 # missing from the journal is encoded again by a resume, its chunks rewritten
                 files.sync(brick_chunk_keys(meta, job.fine, lo, hi))
@@ -88,10 +90,10 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
     return results
 
 
-def _reconstruct(quantizer: ValueTransform | None, coded: np.ndarray, level: int, exceptions: Sequence[np.ndarray]
-                 ) -> np.ndarray:
+def _reconstruct(quantizer: ValueTransform | None, coded: NDArray[Any], level: int, positions: NDArray[Any],
+                 bits: NDArray[Any]) -> NDArray[Any]:
     """A brick's level ``level`` (``coded``, as the inverse transform returns it) in source
     values (what the reader returns for it)."""
     if quantizer is None:
         return coded
-    return quantizer.reconstruct(coded, *exceptions) if level == 0 else quantizer.dequantize(coded)
+    return quantizer.reconstruct(coded, positions, bits) if level == 0 else quantizer.dequantize(coded)

@@ -1,4 +1,4 @@
-"""TODO docstring."""
+"""What a brick task is given (:class:`EncodeJob`) and gives back (:class:`BrickResult`)."""
 
 from __future__ import annotations
 
@@ -25,6 +25,9 @@ class EncodeJob:
 
 @dataclass
 class BrickResult:
+    """What a brick leaves for the coordinator (and its journal entry): the coefficients of
+    the coarse arrays, the error sums and, in a lossy store, the exceptions."""
+
     lo: tuple[int, ...]
     coarse: dict[tuple[int, str | None], NDArray[Any]] = field(default_factory=dict)
     partials: list[ErrorSums] = field(default_factory=list)  # per level 0..L

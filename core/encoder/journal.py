@@ -1,11 +1,11 @@
-"""TODO docstring."""
-
+"""The encode journal inside an incomplete store: one entry per finished brick, which a
+resume keeps instead of encoding the brick again."""
 
 from __future__ import annotations
 
 import io
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -22,7 +22,7 @@ def journal_key(lo: Sequence[int]) -> str:
     return f"{JOURNAL}/bricks/" + "-".join(map(str, lo)) + ".npz"
 
 
-def pack_brick(result: "BrickResult") -> bytes:
+def pack_brick(result: BrickResult) -> bytes:
     """A brick's journal entry: its coarse coefficients and its error sums, exactly
     (float64 holds every field bit for bit, the integer sums of 8/16-bit data included)."""
     sums = np.array([[s.max_abs, s.squares, s.count, s.low, s.high, s.scale_exp] for s in result.partials],
@@ -33,7 +33,8 @@ def pack_brick(result: "BrickResult") -> bytes:
     return buffer.getvalue()
 
 
-def unpack_brick(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys: set) -> "BrickResult | None":
+def unpack_brick(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys: set[tuple[int, str | None]]
+                 ) -> BrickResult | None:
     """The entry back; None for one that is not readable or not of this store (encode it again)."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as entry:
@@ -58,7 +59,8 @@ _RESUMED_FIELDS = ("format_version", "source", "shape", "dtype", "channels", "sp
                    "approx_dtype", "detail_dtype", "codec", "brick", "chunks", "quantizer")
 
 
-def prepare_resume(files: ByteStore, job: EncodeJob, boxes: list) -> dict[tuple[int, ...], BrickResult]:
+def prepare_resume(files: ByteStore, job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]
+                   ) -> dict[tuple[int, ...], BrickResult]:
     """Check that the store is this encode's, interrupted; clean what a kill left; the
     bricks its journal records."""
     meta, store = job.meta, job.store

@@ -1,9 +1,10 @@
-"""TODO docstring."""
+"""How an encode cuts a volume: its levels, the brick edge, the bricks' boxes and the
+chunks (fine, written by bricks; coarse, written by the coordinator) each level has."""
 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 from haarvol.errors import InvalidInputError
 from haarvol.store.meta import StoreMeta, array_path

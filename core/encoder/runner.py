@@ -19,9 +19,10 @@ temporary name, is the commit point: no reader sees a level before all chunks ar
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -45,8 +46,11 @@ from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
 from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.meta import LevelInfo, StoreMeta, array_path
-from haarvol.transform.plan import MODES, plan
+from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.paged import default_budget
+
+if TYPE_CHECKING:
+    import zarr
 
 
 def encode(
@@ -54,7 +58,7 @@ def encode(
     store: str | Path,
     *,
     levels: int | None = None,
-    mode: str = "lossless",
+    mode: Mode = "lossless",
     chunk: int | None = None,
     budget: int | None = None,
     codec: Codec = StoreCodec(),
@@ -87,7 +91,7 @@ def encode(
     store = str(store)
     src = open_source(source, budget=budget // 4)
     try:
-        shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, tuple(src.spacing)
+        shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, src.spacing
     finally:
         src.close()
     quantizer: ValueTransform | None = None  # the lossy mode's map of values to the indices coded
@@ -140,7 +144,7 @@ def encode(
     return final
 
 
-def _quantizer(source: str, dtype: np.dtype, max_error: float, budget: int) -> Quantizer | None:
+def _quantizer(source: str, dtype: np.dtype[Any], max_error: float, budget: int) -> Quantizer | None:
     """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
     the source's value range, which costs one extra read of the source."""
     from haarvol.io.sources.formats import open_source
@@ -156,8 +160,8 @@ def _quantizer(source: str, dtype: np.dtype, max_error: float, budget: int) -> Q
     return Quantizer.for_source(dtype, max_error, (min(found.minimum), max(found.maximum)))
 
 
-def _run(job: EncodeJob, boxes: list, workers: int | None, scheduler: str | None,
-         progress: Callable[[int, int], None] | None) -> list[BrickResult]:
+def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]], workers: int | None,
+         scheduler: str | None, progress: Callable[[int, int], None] | None) -> list[BrickResult]:
     if not boxes:  # a resume whose journal holds every brick
         return []
     if workers is None and scheduler is None:
@@ -192,9 +196,12 @@ def _run(job: EncodeJob, boxes: list, workers: int | None, scheduler: str | None
             cluster.close()
 
 
-def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: list[BrickResult]) -> None:
+def _write_coarse(group: zarr.Group, meta: StoreMeta, fine: tuple[bool, ...], results: list[BrickResult]) -> None:
+    import zarr
+
     for level, key in coarse_arrays(meta, fine):
         target = group[array_path(level, key)]
+        assert isinstance(target, zarr.Array)  # the skeleton created every coarse array
         whole = np.zeros(target.shape, target.dtype)
         for result in results:
             band = result.coarse[(level, key)]
@@ -203,7 +210,7 @@ def _write_coarse(group: Any, meta: StoreMeta, fine: tuple[bool, ...], results: 
         target[...] = whole
 
 
-def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: ByteStore) -> tuple[LevelInfo, ...]:
+def _level_info(meta: StoreMeta, full: Plan, results: list[BrickResult], files: ByteStore) -> tuple[LevelInfo, ...]:
     info = []
     for level in range(meta.levels, -1, -1):
         sums = ErrorSums()
@@ -216,7 +223,8 @@ def _level_info(meta: StoreMeta, full: Any, results: list[BrickResult], files: B
     return tuple(info)
 
 
-def _write_exceptions(group: Any, files: ByteStore, meta: StoreMeta, results: list[BrickResult]) -> ValueTransform:
+def _write_exceptions(group: zarr.Group, files: ByteStore, meta: StoreMeta, results: list[BrickResult]
+                      ) -> ValueTransform:
     """Write a lossy store's exceptions, sorted by position, as the array ``exceptions``;
     return the quantiser recording their count."""
     table = np.concatenate([result.exceptions for result in results], axis=1)

@@ -1,5 +1,6 @@
-"""TODO docstring."""
-
+"""A store's skeleton (root and array ``zarr.json``, an empty journal), created atomically
+before any brick runs, and its root document; an existing target is replaced only if it
+is a haarvol store."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import shutil
 import tempfile
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 from haarvol.atomic import directory_mode
 from haarvol.encoder.layout import JOURNAL
@@ -16,7 +17,10 @@ from haarvol.errors import FormatError, InvalidInputError
 from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.chunks import read_group_meta
 from haarvol.store.meta import ATTRIBUTE, StoreMeta, array_path
-from haarvol.transform.plan import subband_keys
+from haarvol.transform.plan import Plan, subband_keys
+
+if TYPE_CHECKING:
+    from zarr.core.buffer import Buffer
 
 
 def group_document(meta: StoreMeta) -> bytes:
@@ -24,7 +28,7 @@ def group_document(meta: StoreMeta) -> bytes:
     import zarr
     from zarr.storage import MemoryStore
 
-    written: dict[str, Any] = {}
+    written: dict[str, Buffer] = {}
     zarr.open_group(MemoryStore(written), mode="w", attributes={ATTRIBUTE: meta.to_attrs()})
     return written["zarr.json"].to_bytes()
 
@@ -54,21 +58,19 @@ def _is_empty_folder(files: ByteStore) -> bool:
     return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
 
 
-def create_skeleton(files: ByteStore, meta: StoreMeta, full: Any) -> None:
+def create_skeleton(files: ByteStore, meta: StoreMeta, full: Plan) -> None:
     """Create the store's skeleton (root and array ``zarr.json``, an empty journal) so
     that it appears at once: built in a temporary folder beside the store and renamed
     into place (replacing an old store, which is moved aside first, then deleted). An
     object store has no rename: the array metadata is uploaded first, the root last."""
-    import zarr
-
     if files.fs is not None:
         if files.exists():
             files.remove_tree("")
-        with tempfile.TemporaryDirectory(prefix="haarvol-skeleton-") as temp:
-            _skeleton(zarr, temp, meta, full)
-            local = sorted(str(p.relative_to(temp)) for p in Path(temp).rglob("*") if p.is_file())
+        with tempfile.TemporaryDirectory(prefix="haarvol-skeleton-") as folder:
+            _skeleton(folder, meta, full)
+            local = sorted(str(p.relative_to(folder)) for p in Path(folder).rglob("*") if p.is_file())
             for key in sorted(local, key=lambda k: k == "zarr.json"):  # the root last
-                files.fs.put_file(os.path.join(temp, key), files.path(key))
+                files.fs.put_file(os.path.join(folder, key), files.path(key))
         return
     target = Path(files.root)
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -76,7 +78,7 @@ def create_skeleton(files: ByteStore, meta: StoreMeta, full: Any) -> None:
         shutil.rmtree(stale, ignore_errors=True)
     temp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
     os.chmod(temp, directory_mode())  # mkdtemp's 0700 is for the temporary only
-    _skeleton(zarr, str(temp), meta, full)
+    _skeleton(str(temp), meta, full)
     old = None
     if os.path.lexists(target):
         old = target.parent / f".{target.name}.{uuid.uuid4().hex}.partial"
@@ -89,7 +91,9 @@ def create_skeleton(files: ByteStore, meta: StoreMeta, full: Any) -> None:
             old.unlink()
 
 
-def _skeleton(zarr: Any, url: str, meta: StoreMeta, full: Any) -> None:
+def _skeleton(url: str, meta: StoreMeta, full: Plan) -> None:
+    import zarr
+
     group = zarr.open_group(url, mode="w")
     group.attrs[ATTRIBUTE] = meta.to_attrs()
     for level, key in [(meta.levels, None)] + [(k, key) for k in range(1, meta.levels + 1) for key in subband_keys(3)]:

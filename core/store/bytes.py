@@ -1,4 +1,5 @@
-"""TODO docstring."""
+"""The one byte layer of readers and the encoder: :class:`ByteStore`, key -> bytes over a
+folder, an fsspec URL or ``http(s)://`` (read-only), remote reads retried."""
 
 from __future__ import annotations
 
@@ -10,9 +11,10 @@ import shutil
 import threading
 import time
 import urllib.parse
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Any, Callable, Sequence, TypeVar
+from typing import Any, TypeVar
 
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError

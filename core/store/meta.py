@@ -1,11 +1,6 @@
-"""The multiresolution store: a Zarr v3 group of Haar levels (``docs/FORMAT.md``).
-
-Writing goes through zarr-python; reading goes through :class:`ChunkReader`, which
-fetches each chunk's bytes itself (from a folder or any fsspec URL), verifies the
-chunk's crc32c and decodes it, so that a missing or corrupt chunk is an error naming
-the chunk, never a chunk of fill values, and every chunk fetched is counted.
-"""
-
+"""A store's group metadata, the ``haarvol`` attribute of its root ``zarr.json``
+(``docs/FORMAT.md``): :class:`StoreMeta` with a :class:`LevelInfo` per level, written by
+:meth:`StoreMeta.to_attrs` and read back, every field checked, by :meth:`StoreMeta.from_attrs`."""
 
 from __future__ import annotations
 
