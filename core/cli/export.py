@@ -7,6 +7,7 @@ import sys
 
 from haarvol.cli.args import Commands, add_roi, argparse_type, number_list
 from haarvol.io.exports.levels import export
+from haarvol.volume.ops import stderr_progress
 
 
 def add_export(subparsers: Commands) -> argparse.ArgumentParser:
@@ -50,7 +51,6 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
 
 def run_export(args: argparse.Namespace) -> int:
     """Run a parsed ``haarvol export``; prints one row per level written."""
-    from haarvol.volume.ops import stderr_progress
 
     show = sys.stderr.isatty() if args.progress is None else args.progress
     report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,

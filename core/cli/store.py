@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -11,8 +12,15 @@ from collections import deque
 from haarvol.cli.args import Commands, add_json, add_memory_budget, add_roi
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.registry import codec_classes, codec_for_cli, codec_names
+from haarvol.encoder.runner import encode
+from haarvol.io.sources.writers import WRITE_FORMATS
 from haarvol.store.meta import StoreMeta
+from haarvol.store.serve import make_server
+from haarvol.store.verify import verify
+from haarvol.stream.refine import open_store
 from haarvol.transform.plan import MODES
+from haarvol.volume.ops import convert, stderr_progress
+from haarvol.volume.source import ArraySource
 
 DEFAULT_CODEC = StoreCodec.cli_name
 
@@ -35,10 +43,6 @@ def _values_line(meta: StoreMeta) -> str:
 
 
 def _store_info(args: argparse.Namespace) -> int:
-    import json
-
-    from haarvol.stream.refine import open_store
-
     store = open_store(args.path)
     meta = store.meta
     info = {"path": args.path, "format": "haarvol store", **meta.to_attrs()}
@@ -65,9 +69,6 @@ def _store_info(args: argparse.Namespace) -> int:
 
 
 def _encode(args: argparse.Namespace) -> int:
-    from haarvol.encoder.runner import encode
-    from haarvol.volume.ops import stderr_progress
-
     start = time.perf_counter()
     meta = encode(args.source, args.store, levels=args.levels, mode=args.mode, chunk=args.chunk,
                   budget=args.memory_budget, workers=args.workers, scheduler=args.scheduler,
@@ -85,8 +86,6 @@ def _encode(args: argparse.Namespace) -> int:
 
 
 def _stream(args: argparse.Namespace) -> int:
-    from haarvol.stream.refine import open_store
-
     start = time.perf_counter()
     store = open_store(args.store)
     opened = time.perf_counter() - start
@@ -105,10 +104,6 @@ def _stream(args: argparse.Namespace) -> int:
 
 
 def _decode(args: argparse.Namespace) -> int:
-    from haarvol.stream.refine import open_store
-    from haarvol.volume.ops import convert
-    from haarvol.volume.source import ArraySource
-
     store = open_store(args.store)
     request = store.request(args.level, roi=args.roi)
     last = deque(store.refine(request), maxlen=1)  # the target level; no intermediate results kept
@@ -124,8 +119,6 @@ def _decode(args: argparse.Namespace) -> int:
 
 
 def _serve(args: argparse.Namespace) -> int:
-    from haarvol.store.serve import make_server
-
     server = make_server(args.store, args.host, args.port, verbose=True)
     host, port = server.server_address[:2]
     assert isinstance(host, str)  # an IPv4 or IPv6 server's host is a str
@@ -140,10 +133,6 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
-    import json
-
-    from haarvol.store.verify import verify
-
     report = verify(args.store)
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
@@ -194,7 +183,6 @@ def add_decode(commands: Commands) -> None:
     decode.add_argument("store")
     decode.add_argument("--level", type=int, default=0)
     add_roi(decode)
-    from haarvol.io.sources.writers import WRITE_FORMATS
     decode.add_argument("-o", "--output", required=True, help="a format haarvol writes: " + WRITE_FORMATS.as_help())
     decode.set_defaults(run=_decode)
 

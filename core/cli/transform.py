@@ -12,6 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.cli.args import Commands
+from haarvol.io.sources.formats import open_volume
 from haarvol.metrics import LevelFigures, error_stats, expand
 from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
 from haarvol.transform.plan import MODES, max_levels
@@ -51,8 +52,6 @@ def _format_table(figures: list[LevelFigures], raw_nbytes: int, voxels: int) -> 
 
 
 def _transform(args: argparse.Namespace) -> int:
-    from haarvol.io.sources.formats import open_volume
-
     volume = open_volume(args.source)
     data = volume[...]
     levels = max_levels(data.shape) if args.levels is None else args.levels

@@ -22,12 +22,16 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from haarvol.encoder.layout import default_levels
 from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.io.sources.formats import open_volume
 from haarvol.render.camera import Camera
 from haarvol.render.geometry import default_planes, prepare
 from haarvol.render.reference import resolve_transfer
 from haarvol.render.transfer import TransferFunction
 from haarvol.store.bytes import is_store
+from haarvol.stream.refine import HaarStore, open_store
+from haarvol.transform.haar import forward, inverse
 
 if TYPE_CHECKING:
     from haarvol.render.gl import Renderer
@@ -121,7 +125,6 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
     volume file or array (decomposed in memory with the encoder's default levels, bytes
     the raw coefficients needed).
     """
-    from haarvol.stream.refine import HaarStore, open_store
 
     if isinstance(source, (str, Path)) and is_store(str(source)):
         source = open_store(str(source))
@@ -132,11 +135,8 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
             scale = 1 << result.level
             yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent, result.bytes_fetched)
         return
-    from haarvol.encoder.layout import default_levels
-    from haarvol.transform.haar import forward, inverse
 
     if isinstance(source, (str, Path)):
-        from haarvol.io.sources.formats import open_volume
 
         proxy = open_volume(source)
         data = proxy[...]

@@ -9,7 +9,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+from haarvol.encoder.layout import default_levels
+from haarvol.encoder.runner import encode
+from haarvol.errors import FormatError, HaarvolError
+from haarvol.io.sources.formats import open_source
 from haarvol.store.bytes import is_store
+from haarvol.stream.refine import open_store
+from haarvol.transform.plan import plan
 
 
 @dataclass(frozen=True)
@@ -60,19 +66,15 @@ def _human(n: float) -> str:
 
 def inspect_source(source: str) -> SourceInfo:
     """Read a store's metadata or a volume file's header (no voxels)."""
-    from haarvol.transform.plan import plan
 
     text = str(source)
     if is_store(text):
-        from haarvol.stream.refine import open_store
 
         store = open_store(text)
         per_level = tuple(LevelSummary(i.level, tuple(i.shape), i.stored_bytes, i.psnr, i.rmse)
                           for i in store.meta.level_info)
         return SourceInfo(text, "store", tuple(store.shape), store.spacing, str(store.meta.dtype),
                           store.levels, per_level)
-    from haarvol.encoder.layout import default_levels
-    from haarvol.io.sources.formats import open_source
 
     src = open_source(text)
     try:
@@ -109,9 +111,6 @@ def ensure_store(source: str, cache_dir: str | Path, *, levels: int | None = Non
     into the cache folder (reused while the file is unchanged)."""
     if is_store(str(source)):
         return str(source)
-    from haarvol.encoder.runner import encode
-    from haarvol.errors import FormatError, HaarvolError
-    from haarvol.stream.refine import open_store
 
     target = cached_store_path(source, cache_dir)
     if (target / "zarr.json").is_file():

@@ -30,6 +30,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from haarvol.errors import InvalidInputError
+from haarvol.io.exports.openvdb import grid_names, level_box, level_file_name, load_openvdb, sequence_number, write_vdb
+from haarvol.io.exports.usd import UsdLevel, require_usd, write_usd_stage
+from haarvol.io.sources.slices import check_slice_dtype, write_slices
+from haarvol.io.sources.tiff import WRITE_DTYPES, write_tiff_stack
+from haarvol.stream.refine import HaarStore, open_store
 from haarvol.stream.requests import parse_roi
 
 if TYPE_CHECKING:
@@ -117,7 +122,6 @@ def export(
     before anything is read or written. ``progress(done, total)`` is called after each
     refinement step and each file written.
     """
-    from haarvol.stream.refine import HaarStore, open_store
 
     started = time.perf_counter()
     if (level is None) == (not all_levels):
@@ -147,23 +151,19 @@ def export(
     wanted = set(range(request.level, opened.levels + 1)) if all_levels else {request.level}
     dtype = opened.meta.dtype if opened.meta.mode == "lossless" else np.dtype("f8")  # average mode: float64
     if slices is not None:
-        from haarvol.io.sources.slices import check_slice_dtype
 
         check_slice_dtype(slice_format, dtype, f"--slices {slices} (levels of {opened.url})")
     if tiff_path is not None:
-        from haarvol.io.sources.tiff import WRITE_DTYPES
 
         if dtype not in WRITE_DTYPES:
             raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels")
     vdb_dir = Path(vdb) if vdb is not None else (usd_path.parent if usd_path is not None else None)
     stem = name or (usd_path.stem if usd_path is not None else _store_stem(url))
     if vdb_dir is not None:
-        from haarvol.io.exports.openvdb import level_file_name, load_openvdb
 
         level_file_name(stem, 1)  # refuses a bad name now
         load_openvdb()            # a missing module is an error before any work
     if usd_path is not None:
-        from haarvol.io.exports.usd import require_usd
 
         require_usd()
     for folder in [p for p in (vdb_dir, usd_path.parent if usd_path else None,
@@ -199,27 +199,23 @@ def export(
         dz, dy, dx = opened.spacing
         level_spacing = (dz * scale, dy * scale, dx * scale)
         if vdb_dir is not None:
-            from haarvol.io.exports.openvdb import level_box, level_file_name, sequence_number, write_vdb
 
             number = sequence_number(opened.levels, result.level)
             item.vdb = write_vdb(vdb_dir / level_file_name(stem, number), result.data, spacing=opened.spacing,
                                  level=result.level, lo=result.lo, origin=origin, window=window,
                                  tolerance=tolerance, source=url, levels=opened.levels)
             if usd_path is not None:
-                from haarvol.io.exports.usd import UsdLevel
 
                 low, high = level_box(result.data.shape, opened.spacing, result.level, origin, result.lo)
                 usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))
             done_writes += 1
         if tiff_path is not None:
-            from haarvol.io.sources.tiff import write_tiff_stack
 
             item.tiff = write_tiff_stack(_per_level(tiff_path, result.level, many, folder=False), result.data,
                                          spacing=level_spacing)
             item.tiff_bytes = item.tiff.stat().st_size
             done_writes += 1
         if slices is not None:
-            from haarvol.io.sources.slices import write_slices
 
             item.slices = write_slices(_per_level(Path(slices), result.level, many, folder=True), result.data,
                                        axis=axis, format=slice_format, name=stem, spacing=level_spacing,
@@ -230,8 +226,6 @@ def export(
         if progress is not None:
             progress(step.units_done + done_writes, step.units_total + extra)
     if usd_path is not None:
-        from haarvol.io.exports.openvdb import grid_names
-        from haarvol.io.exports.usd import write_usd_stage
 
         report.usd = write_usd_stage(usd_path, usd_levels, name=stem, grids=grid_names(opened.channels),
                                      meters_per_unit=meters_per_unit)
