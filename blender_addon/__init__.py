@@ -1,14 +1,5 @@
-"""HaarVol for Blender: open a haarvol store (or any volume file haarvol reads), see a
-coarse preview at once and watch it refine level by level, as a volume object or as
-stacks of textured planes. See docs/BLENDER.md in the haarvol repository.
-
-Everything that is not a call into Blender lives in :mod:`haarvol.scene` (tested
-without Blender); this package is the Blender side: settings (:mod:`.props`), the
-panel (:mod:`.panel`), operators (:mod:`.operators`), the timer-driven streaming
-(:mod:`.session`, its units in :mod:`.units`), the add-on's state (:mod:`.state`), the
-view (:mod:`.views`, followed by :mod:`.follow`), the cache folder (:mod:`.cache`) and
-the targets (:mod:`.targets`: an interface, a registry, and the two the add-on ships).
-"""
+"""HaarVol for Blender. Takes a haarvol store, URL or volume file (the panel, operators, scripts);
+gives it in the scene as child objects of a root, a preview at once refined level by level."""
 
 from __future__ import annotations
 

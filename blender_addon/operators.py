@@ -49,6 +49,12 @@ def _source_path(text: str) -> str:
     return os.path.normpath(path)
 
 
+def _error(op: Any, message: str) -> set[str]:
+    """Report ``message`` as the operator's error; what the operator returns then."""
+    op.report({"ERROR"}, message)
+    return {"CANCELLED"}
+
+
 class _Streaming:
     mode: EnumProperty(name="Mode", items=MODES, default=RunMode.AUTO.value,  # type: ignore[valid-type]
                        options={"SKIP_SAVE"})
@@ -62,8 +68,7 @@ class _Streaming:
         if self._wait():
             session.run(run)
             if run.state is session.SessionState.FAILED:
-                self.report({"ERROR"}, run.error)
-                return {"CANCELLED"}
+                return _error(self, run.error)
         if run.warning:
             self.report({"WARNING"}, run.warning)
         return {"FINISHED"}
@@ -138,8 +143,7 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
             roi_object = settings.roi_object.name if settings.roi_object is not None else None
             return self._go(context, root, session.Goal(GoalKind.PREVIEW), roi_object)
         except (HaarvolError, OSError, ValueError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _error(self, str(exc))
 
 
 class HAARVOL_OT_refine_one(_Streaming, bpy.types.Operator):
@@ -177,8 +181,7 @@ class HAARVOL_OT_refine_to_target(_Streaming, bpy.types.Operator):
             else:
                 goal = session.Goal(GoalKind.LEVEL, int(settings.target_level))
         except (HaarvolError, ValueError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _error(self, str(exc))
         return self._go(context, root, goal)
 
 
@@ -203,8 +206,7 @@ class HAARVOL_OT_inspect(bpy.types.Operator):
     def execute(self, context: Any) -> set[str]:
         info = STATE.inspect(context.scene.haarvol.source, refresh=True)
         if isinstance(info, str):
-            self.report({"ERROR"}, info)
-            return {"CANCELLED"}
+            return _error(self, info)
         return {"FINISHED"}
 
 
@@ -220,8 +222,7 @@ class HAARVOL_OT_show_facing(bpy.types.Operator):
         try:
             view = view_params(context, self.use_camera)
         except HaarvolError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _error(self, str(exc))
         for root in props.roots(context.scene):
             face(root, view.forward)
         return {"FINISHED"}
@@ -237,13 +238,11 @@ class HAARVOL_OT_clear_cache(bpy.types.Operator):
 
     def execute(self, context: Any) -> set[str]:
         if session.running():
-            self.report({"ERROR"}, "cancel the streaming first")
-            return {"CANCELLED"}
+            return _error(self, "cancel the streaming first")
         try:
             removed, size = cache.clear(cache.folders(context), self.keep_in_use)
         except OSError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            return _error(self, str(exc))
         self.report({"INFO"}, f"removed {removed} cache entries, {size / 1e6:.1f} MB")
         return {"FINISHED"}
 

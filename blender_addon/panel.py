@@ -67,7 +67,7 @@ class HAARVOL_PT_main(bpy.types.Panel):
 
         layout.prop(settings, "preset")
         root = props.active_root(context)
-        if settings.preset == "CUSTOM" and root is not None and ramp_node(root) is not None:
+        if settings.preset == props.Preset.CUSTOM and root is not None and ramp_node(root) is not None:
             layout.template_color_ramp(ramp_node(root), "color_ramp", expand=True)
 
         col = layout.column(align=True)

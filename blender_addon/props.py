@@ -31,7 +31,7 @@ KEYS = {
     "shape": "haarvol_shape",          # (z, y, x) full resolution
     "spacing": "haarvol_spacing",      # (dz, dy, dx)
     "roi": "haarvol_roi",              # (z0, z1, y0, y1, x0, x1) full-resolution voxels
-    "preset": "haarvol_preset",        # MRI, CT or CUSTOM
+    "preset": "haarvol_preset",        # a Preset: MRI, CT or CUSTOM
     "window": "haarvol_window",        # (low, high) data values the ramp spans
     "target": "haarvol_target",        # the target's kind (VOLUME, PLANES, or a registered one)
     "cache": "haarvol_cache",          # the cache folder the level files went to
@@ -50,9 +50,18 @@ class LevelMode(enum.StrEnum):
     AUTO = "AUTO"
 
 
-PRESETS = [("MRI", "MRI", "Window from the data; background clear, tissue warm"),
-           ("CT", "CT", "Hounsfield window -1000..2000: air clear, bone white"),
-           ("CUSTOM", "Custom ramp", "Edit the colour ramp below (colour, and opacity per voxel in alpha)")]
+class Preset(enum.StrEnum):
+    """The Transfer function list (and a root's ``preset``): a preset of
+    :mod:`haarvol.render.transfer` by its name in capitals, or the user's own ramp."""
+
+    MRI = "MRI"
+    CT = "CT"
+    CUSTOM = "CUSTOM"        # the ramp as the user edited it, over the MRI preset's window
+
+
+PRESETS = [(Preset.MRI.value, "MRI", "Window from the data; background clear, tissue warm"),
+           (Preset.CT.value, "CT", "Hounsfield window -1000..2000: air clear, bone white"),
+           (Preset.CUSTOM.value, "Custom ramp", "Edit the colour ramp below (colour, and opacity per voxel in alpha)")]
 LEVEL_MODES = [(LevelMode.TARGET.value, "Target level", "Refine to the level set here"),
                (LevelMode.AUTO.value, "Automatic", "The level the view resolves: the active 3D view, or the scene "
                                                    "camera for final renders; within the region and the memory budget")]
@@ -101,6 +110,16 @@ def put(root: Any, key: str, value: Any) -> None:
 def drop(root: Any, key: str) -> None:
     if KEYS[key] in root.keys():
         del root[KEYS[key]]
+
+
+def preset_of(root: Any) -> Preset:
+    """The root's transfer function preset (roots from before presets were stored: MRI)."""
+    value = str(get(root, "preset", Preset.MRI))
+    try:
+        return Preset(value)
+    except ValueError:
+        raise InvalidInputError(f"{root.name}: {KEYS['preset']} is {value!r}, expected one of "
+                                f"{[p.value for p in Preset]}") from None
 
 
 def setting(root: Any, name: str, default: Any = None) -> Any:
@@ -177,7 +196,7 @@ class HAARVOL_Settings(bpy.types.PropertyGroup):
         name="Memory budget (MiB)", default=max(16, default_memory_budget() // MIB), min=16,
         description="Largest level loaded into the scene: float32 voxels of the grids, or the plane textures. "
                     "The default (an eighth of the RAM, at most 4 GiB) stays inside Blender's limits")
-    preset: EnumProperty(name="Transfer function", items=PRESETS, default="MRI")  # type: ignore[valid-type]
+    preset: EnumProperty(name="Transfer function", items=PRESETS, default=Preset.MRI.value)  # type: ignore[valid-type]
     size: FloatProperty(  # type: ignore[valid-type]
         name="Size", default=2.0, min=0.0, unit="LENGTH",
         description="Longest side of the volume in the scene; 0: the spacing's units")

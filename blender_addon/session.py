@@ -29,6 +29,7 @@ import math
 import threading
 import time
 import traceback
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -41,6 +42,8 @@ from haarvol.scene.frames import fit_scale, volume_box_xyz
 from haarvol.scene.levels import GoalKind, budget_level, goal_level, region_shapes
 from haarvol.scene.sources import ensure_store, is_store
 from haarvol.scene.views import ViewParams, roi_from_points_xyz
+from haarvol.stream.refine import HaarStore, Refinement
+from haarvol.stream.requests import LevelResult
 
 from . import props
 from .state import STATE
@@ -106,10 +109,9 @@ class Session:
     first_commit: float | None = None                             # seconds from start to the first level in the scene
     _encode_thread: threading.Thread | None = None
     _encode_result: list[Any] = field(default_factory=list)
-    _store: Any = None
-    _refinement: Any = None
-    _results: Any = None
-    _seen: Any = None
+    _refinement: Refinement | None = None
+    _results: Iterator[LevelResult] | None = None
+    _seen: LevelResult | None = None                              # the refinement's level last handed over
     _units: list[Unit] = field(default_factory=list)
     _unit_level: int = -1
     _committing: bool = False
@@ -231,7 +233,6 @@ class Session:
 
     def _open(self, root: Any, url: str) -> None:
         store = STATE.store(url)
-        self._store = store
         self.state = SessionState.REFINING
         fresh = props.get(root, "levels") is None
         props.put(root, "store", url)
@@ -268,7 +269,7 @@ class Session:
         self._refinement = store.refine(request)
         self._results = iter(self._refinement)
 
-    def _goal_level(self, root: Any, store: Any, lo: tuple[int, ...], hi: tuple[int, ...]) -> int:
+    def _goal_level(self, root: Any, store: HaarStore, lo: tuple[int, ...], hi: tuple[int, ...]) -> int:
         """The level this session refines to (the root's region, level and view are set)."""
         levels = int(store.levels)
         target = props.target_of(root)
@@ -282,8 +283,8 @@ class Session:
         return choice.level
 
     def _step(self, root: Any) -> None:
-        refinement = self._refinement
-        if refinement is None:
+        refinement, results = self._refinement, self._results
+        if refinement is None or results is None:
             self.state = SessionState.DONE
             return
         preview = self.goal.kind is GoalKind.PREVIEW
@@ -309,7 +310,7 @@ class Session:
                 timing.reconstruct += spent
         if current is not None and current is not self._seen:
             self._seen = current
-            result = next(self._results)      # hand the level over: the refinement forgets it
+            result = next(results)  # hand the level over: the refinement forgets it
             finer = self.level_shown < 0 or result.level < self.level_shown or preview
             if finer and self.level_goal is not None and result.level >= self.level_goal:
                 level_timing = self.timings.setdefault(result.level, LevelTiming(result.level))

@@ -8,13 +8,14 @@ file or disabling the add-on ends the sessions and closes the stores (:meth:`Add
 
 from __future__ import annotations
 
-from typing import Any, Protocol
+from typing import Protocol
 
 import bpy
 
 import haarvol
 from haarvol.errors import HaarvolError
 from haarvol.scene.sources import SourceInfo, inspect_source
+from haarvol.stream.refine import HaarStore
 
 NOT_INSPECTED = "not inspected yet: press Inspect Source"
 
@@ -33,10 +34,10 @@ class AddonState:
 
     def __init__(self) -> None:
         self.sessions: dict[str, Stream] = {}
-        self.stores: dict[str, Any] = {}
+        self.stores: dict[str, HaarStore] = {}
         self.sources: dict[str, SourceInfo | str] = {}     # the source's info, or why it could not be read
 
-    def store(self, url: str) -> Any:
+    def store(self, url: str) -> HaarStore:
         """The store at ``url``, opened once (its chunk cache serves every session)."""
         store = self.stores.get(url)
         if store is None:

@@ -20,6 +20,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
+from haarvol.stream.refine import HaarStore
+from haarvol.stream.requests import LevelResult
+
 
 class TargetKind(enum.StrEnum):
     """The targets the add-on ships. Other targets register kinds of their own (any
@@ -56,9 +59,9 @@ class Target(abc.ABC):
         the memory budget is measured against."""
 
     @abc.abstractmethod
-    def plan(self, root: Any, store: Any, result: Any) -> LevelPlan:
-        """The work of showing ``result`` (a :class:`haarvol.stream.refine.LevelResult` of
-        ``store``) as the root's children."""
+    def plan(self, root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
+        """The work of showing ``result`` (a level of ``store``, the root's region) as the
+        root's children."""
 
     @abc.abstractmethod
     def files_in_use(self, root: Any) -> set[str]:

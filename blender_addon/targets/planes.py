@@ -21,6 +21,7 @@ to the cache as OpenEXR (float, exact) under names used once (:func:`save_images
 
 from __future__ import annotations
 
+import enum
 import os
 from dataclasses import dataclass, field
 from functools import partial
@@ -34,26 +35,37 @@ from haarvol.scene.limits import MAX_PLANES, planes_bytes, transparent_bounces
 from haarvol.scene.names import region_key
 from haarvol.scene.shading import plane_opacity_exponent
 from haarvol.scene.stacks import AtlasPage, StackLayout, atlas_pages, atlas_pixels, facing_axis, stack_layout
+from haarvol.stream.refine import HaarStore
+from haarvol.stream.requests import LevelResult
 
 from .. import props
 from .base import LevelPlan, Target, TargetKind
 from .objects import attach, children, frame_to_world, level_dir, remove_object
-from .shading import math_node, new_material, opacity_unit, tf_group, transfer_function
+from .shading import math_node, named_node, new_material, opacity_unit, tf_group, tf_node, transfer_function
 
 PART = "planes"
 AXIS_KEY = "haarvol_axis"      # on each stack's object: the axis its planes cross
 AXIS_NAMES = {0: "Z", 1: "Y", 2: "X"}
-AXIS_OF = {"Z": 0, "Y": 1, "X": 2}
-STACKS = [("THREE", "Three stacks", "One stack per axis; the one facing the view is shown"),
-          ("ONE", "One axis", "A single stack along one axis")]
-AXES = [("Z", "Z", "Planes across z (axial for most scans)"), ("Y", "Y", "Planes across y"),
-        ("X", "X", "Planes across x")]
+AXIS_OF = {name: axis for axis, name in AXIS_NAMES.items()}
+
+
+class Stacks(enum.StrEnum):
+    """The Stacks setting: which stacks a root shows."""
+
+    THREE = "THREE"          # one per axis, the one facing the view shown
+    ONE = "ONE"              # one, across the axis setting
+
+
+STACKS = [(Stacks.THREE.value, "Three stacks", "One stack per axis; the one facing the view is shown"),
+          (Stacks.ONE.value, "One axis", "A single stack along one axis")]
+AXES = [(AXIS_NAMES[0], "Z", "Planes across z (axial for most scans)"), (AXIS_NAMES[1], "Y", "Planes across y"),
+        (AXIS_NAMES[2], "X", "Planes across x")]
 
 
 def stack_axes(root: Any) -> tuple[int, ...]:
     """The axes (0 z, 1 y, 2 x) the root's stacks cross."""
-    if props.setting(root, "stacks", "THREE") == "ONE":
-        return (AXIS_OF[str(props.setting(root, "axis", "Z"))],)
+    if props.setting(root, "stacks", Stacks.THREE) == Stacks.ONE:
+        return (AXIS_OF[str(props.setting(root, "axis", AXIS_NAMES[0]))],)
     return (0, 1, 2)
 
 
@@ -80,20 +92,13 @@ def material(root: Any, tf: Any, axis: int, page: int, image: Any, exponent: flo
         nodes, links = mat.node_tree.nodes, mat.node_tree.links
         out = nodes.new("ShaderNodeOutputMaterial")
         out.location = (900, 0)
-        tex = nodes.new("ShaderNodeTexImage")
-        tex.name = tex.label = "Slices"
+        tex = named_node(nodes, "ShaderNodeTexImage", "Slices", (-700, 0))
         tex.interpolation = "Linear"
         tex.extension = "EXTEND"
-        tex.location = (-700, 0)
         split = nodes.new("ShaderNodeSeparateColor")
         split.location = (-450, 0)
-        tf_node = nodes.new("ShaderNodeGroup")
-        tf_node.node_tree = group
-        tf_node.name = tf_node.label = "Transfer function"
-        tf_node.location = (-250, 0)
-        exponent_node = nodes.new("ShaderNodeValue")
-        exponent_node.name = exponent_node.label = "Exponent"
-        exponent_node.location = (-50, -250)
+        transfer = tf_node(nodes, group, (-250, 0))
+        exponent_node = named_node(nodes, "ShaderNodeValue", "Exponent", (-50, -250))
         clear = math_node(nodes, "SUBTRACT", 1.0, location=(0, -50))          # 1 - alpha
         power = math_node(nodes, "POWER", location=(200, -50))                # (1 - alpha) ** (step / unit)
         opacity = math_node(nodes, "SUBTRACT", 1.0, location=(400, -50))      # the plane's opacity
@@ -106,14 +111,14 @@ def material(root: Any, tf: Any, axis: int, page: int, image: Any, exponent: flo
         mix = nodes.new("ShaderNodeMixShader")
         mix.location = (650, 100)
         links.new(tex.outputs["Color"], split.inputs["Color"])
-        links.new(split.outputs["Red"], tf_node.inputs["Value"])
-        links.new(tf_node.outputs["Alpha"], clear.inputs[1])
+        links.new(split.outputs["Red"], transfer.inputs["Value"])
+        links.new(transfer.outputs["Alpha"], clear.inputs[1])
         links.new(clear.outputs[0], power.inputs[0])
         links.new(exponent_node.outputs[0], power.inputs[1])
         links.new(power.outputs[0], opacity.inputs[1])
         links.new(opacity.outputs[0], mix.inputs["Fac"])
         links.new(transparent.outputs[0], mix.inputs[1])
-        links.new(tf_node.outputs["Color"], emission.inputs["Color"])
+        links.new(transfer.outputs["Color"], emission.inputs["Color"])
         links.new(emission.outputs[0], mix.inputs[2])
         links.new(mix.outputs[0], out.inputs["Surface"])
         if hasattr(mat, "surface_render_method"):
@@ -133,7 +138,7 @@ def plane_count(root: Any, n: int) -> int | None:
     return wanted
 
 
-def plan(root: Any, store: Any, result: Any) -> LevelPlan:
+def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     """The atlas pixels of each stack (numpy), then one commit per stack and the level's bookkeeping."""
     tf = transfer_function(root, result.data)
     pending = Pending(result.level)
@@ -336,8 +341,8 @@ class PlanesTarget(Target):
     label = "Plane stack"
     description = "Axis-aligned planes textured with the slices (the thesis' 2-D texture stacks)"
     properties = {
-        "stacks": EnumProperty(name="Stacks", items=STACKS, default="THREE"),
-        "axis": EnumProperty(name="Axis", items=AXES, default="Z"),
+        "stacks": EnumProperty(name="Stacks", items=STACKS, default=Stacks.THREE.value),
+        "axis": EnumProperty(name="Axis", items=AXES, default=AXIS_NAMES[0]),
         "planes": IntProperty(name="Planes", default=0, min=0, soft_max=1024,
                               description=f"Planes per stack; 0: one per slice of the level (at most {MAX_PLANES})"),
     }
@@ -345,7 +350,7 @@ class PlanesTarget(Target):
     def level_bytes(self, root: Any, block_shape: tuple[int, int, int]) -> int:
         return planes_bytes(block_shape, stack_axes(root))
 
-    def plan(self, root: Any, store: Any, result: Any) -> LevelPlan:
+    def plan(self, root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
         return plan(root, store, result)
 
     def files_in_use(self, root: Any) -> set[str]:
@@ -359,7 +364,7 @@ class PlanesTarget(Target):
 
     def draw_settings(self, layout: Any, settings: Any) -> None:
         layout.prop(settings, "stacks")
-        if settings.stacks == "ONE":
+        if settings.stacks == Stacks.ONE:
             layout.prop(settings, "axis", expand=True)
         layout.prop(settings, "planes")
 

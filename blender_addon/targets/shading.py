@@ -20,8 +20,8 @@ from .. import props
 def transfer_function(root: Any, data: np.ndarray | None = None) -> TransferFunction:
     """The root's transfer function, its window fixed once (from the first level loaded)
     so that every level is shown the same way."""
-    name = str(props.get(root, "preset", "MRI")).lower()
-    tf = tf_preset("mri" if name == "custom" else name)
+    preset = props.preset_of(root)
+    tf = tf_preset((props.Preset.MRI if preset is props.Preset.CUSTOM else preset).lower())
     window = props.get(root, "window")
     if window:
         return tf.with_range(float(window[0]), float(window[1]))
@@ -60,12 +60,10 @@ def tf_group(root: Any, tf: TransferFunction) -> Any:
         group.interface.new_socket(name="Alpha", in_out="OUTPUT", socket_type="NodeSocketFloat")
         nodes, links = group.nodes, group.links
         gin, gout = nodes.new("NodeGroupInput"), nodes.new("NodeGroupOutput")
-        window = nodes.new("ShaderNodeMapRange")
-        window.name = window.label = "Window"
+        window = named_node(nodes, "ShaderNodeMapRange", "Window", (-300, 0))
         window.clamp = True
-        ramp = nodes.new("ShaderNodeValToRGB")
-        ramp.name = ramp.label = "Ramp"
-        gin.location, window.location, ramp.location, gout.location = (-500, 0), (-300, 0), (-80, 0), (250, 0)
+        ramp = named_node(nodes, "ShaderNodeValToRGB", "Ramp", (-80, 0))
+        gin.location, gout.location = (-500, 0), (250, 0)
         links.new(gin.outputs["Value"], window.inputs["Value"])
         links.new(window.outputs["Result"], ramp.inputs["Fac"])
         links.new(ramp.outputs["Color"], gout.inputs["Color"])
@@ -74,7 +72,7 @@ def tf_group(root: Any, tf: TransferFunction) -> Any:
     window.inputs["From Min"].default_value, window.inputs["From Max"].default_value = window_of(tf)
     window.inputs["To Min"].default_value = 0.0
     window.inputs["To Max"].default_value = 1.0
-    if fresh or str(props.get(root, "preset", "MRI")) != "CUSTOM":
+    if fresh or props.preset_of(root) is not props.Preset.CUSTOM:
         set_ramp(group.nodes["Ramp"].color_ramp, ramp_points(tf.table))
     return group
 
@@ -108,6 +106,22 @@ def new_material(name: str) -> Any:
         material.use_nodes = True
     material.node_tree.nodes.clear()
     return material
+
+
+def named_node(nodes: Any, kind: str, name: str, location: tuple[float, float]) -> Any:
+    """A node of type ``kind`` named and labelled ``name`` (what updates look it up by)."""
+    node = nodes.new(kind)
+    node.name = node.label = name
+    node.location = location
+    return node
+
+
+def tf_node(nodes: Any, group: Any, location: tuple[float, float]) -> Any:
+    """A group node running the transfer function ``group`` (:func:`tf_group`): inputs
+    ``Value``, outputs ``Color`` and ``Alpha``."""
+    node = named_node(nodes, "ShaderNodeGroup", "Transfer function", location)
+    node.node_tree = group
+    return node
 
 
 def math_node(nodes: Any, operation: str, a: float | None = None, b: float | None = None,

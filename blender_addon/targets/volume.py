@@ -29,11 +29,13 @@ import bpy
 from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
 from haarvol.scene.limits import GRID_VOXEL_BYTES, split_bricks
 from haarvol.scene.names import level_file_stem, region_key
+from haarvol.stream.refine import HaarStore
+from haarvol.stream.requests import LevelResult
 
 from .. import props
 from .base import LevelPlan, Target, TargetKind
 from .objects import attach, blend_path, children, level_dir, remove_object
-from .shading import math_node, new_material, opacity_unit, tf_group, transfer_function
+from .shading import math_node, named_node, new_material, opacity_unit, tf_group, tf_node, transfer_function
 
 PART = "volume"
 
@@ -60,24 +62,19 @@ def material(root: Any, tf: Any) -> Any:
     attribute = nodes.new("ShaderNodeAttribute")
     attribute.attribute_name = "density"
     attribute.location = (-600, 0)
-    tf_node = nodes.new("ShaderNodeGroup")
-    tf_node.node_tree = group
-    tf_node.name = tf_node.label = "Transfer function"
-    tf_node.location = (-400, 0)
-    unit = nodes.new("ShaderNodeValue")
-    unit.name = unit.label = "Unit"
+    transfer = tf_node(nodes, group, (-400, 0))
+    unit = named_node(nodes, "ShaderNodeValue", "Unit", (-200, -250))
     # Cycles integrates a volume object's density along the ray in object space (measured:
     # scaling the object does not change its look), so the unit is in frame units
     unit.outputs[0].default_value = opacity_unit(root)
-    unit.location = (-200, -250)
     clear = math_node(nodes, "SUBTRACT", 1.0, location=(-200, -50))              # 1 - alpha
     floor = math_node(nodes, "MAXIMUM", b=1e-4, location=(0, -50))              # alpha < 1
     log = math_node(nodes, "LOGARITHM", b=2.718281828459045, location=(200, -50))  # ln(1 - alpha) <= 0
     per_unit = math_node(nodes, "DIVIDE", location=(400, -50))
     sigma = math_node(nodes, "MULTIPLY", b=-1.0, location=(600, -50))          # -ln(1 - alpha) / unit
     sigma.name = sigma.label = "Extinction"
-    links.new(attribute.outputs["Fac"], tf_node.inputs["Value"])
-    links.new(tf_node.outputs["Alpha"], clear.inputs[1])
+    links.new(attribute.outputs["Fac"], transfer.inputs["Value"])
+    links.new(transfer.outputs["Alpha"], clear.inputs[1])
     links.new(clear.outputs[0], floor.inputs[0])
     links.new(floor.outputs[0], log.inputs[0])
     links.new(log.outputs[0], per_unit.inputs[0])
@@ -90,18 +87,18 @@ def material(root: Any, tf: Any) -> Any:
     shader.inputs["Density Attribute"].default_value = ""
     links.new(sigma.outputs[0], shader.inputs["Density"])
     links.new(sigma.outputs[0], shader.inputs["Emission Strength"])
-    links.new(tf_node.outputs["Color"], shader.inputs["Emission Color"])
+    links.new(transfer.outputs["Color"], shader.inputs["Emission Color"])
     links.new(shader.outputs["Volume"], out.inputs["Volume"])
     return mat
 
 
-def store_identity(store: Any) -> str:
+def store_identity(store: HaarStore) -> str:
     """What changes when a store at the same place is encoded again (its metadata holds
     every level's stored bytes and errors), so stale level files are never reused."""
     return json.dumps(store.meta.to_attrs(), sort_keys=True, default=str)
 
 
-def plan(root: Any, store: Any, result: Any) -> LevelPlan:
+def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     """One file write per brick, then the commit. Files of this level and region
     written before are reused as they are."""
     tf = transfer_function(root, result.data)
@@ -173,7 +170,7 @@ class VolumeTarget(Target):
         z, y, x = block_shape
         return GRID_VOXEL_BYTES * z * y * x
 
-    def plan(self, root: Any, store: Any, result: Any) -> LevelPlan:
+    def plan(self, root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
         return plan(root, store, result)
 
     def files_in_use(self, root: Any) -> set[str]:

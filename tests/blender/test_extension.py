@@ -3,13 +3,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import re
 import subprocess
 import sys
 import tomllib
 import zipfile
-from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -58,38 +56,14 @@ def test_the_checked_in_manifest_is_the_python_311_one() -> None:
     assert all("cp313" not in w for w in manifest["wheels"])
 
 
-def test_imports_inside_the_extension_are_relative_and_bpy_stays_inside_it() -> None:
+def test_imports_inside_the_extension_are_relative() -> None:
+    # installed, the package is bl_ext.<repo>.haarvol: an absolute import of blender_addon would not resolve.
+    # Its import graph and that only it imports bpy: tests/architecture/test_import_graph.py
     for path in ADDON.rglob("*.py"):
         if path.name == "build.py":
             continue
         text = path.read_text()
         assert not re.search(r"^\s*(from|import)\s+blender_addon\b", text, re.M), path
-    for folder in ("core", "io"):
-        for path in (REPO / folder).rglob("*.py"):
-            assert not re.search(r"^\s*(import bpy|from bpy)", path.read_text(), re.M), path
-
-
-def addon_import_graph() -> tuple[dict[str, set[str]], Callable[[dict[str, set[str]]], list[str] | None]]:
-    """The add-on's own import graph (every import statement, those inside functions too),
-    built by tests/architecture's graph builder."""
-    spec = importlib.util.spec_from_file_location("import_graph", REPO / "tests" / "architecture" /
-                                                  "test_import_graph.py")
-    assert spec is not None and spec.loader is not None
-    graph_module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(graph_module)
-    files = {}
-    for path in ADDON.rglob("*.py"):
-        parts = list(path.relative_to(REPO).with_suffix("").parts)
-        files[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
-    graph = {name: graph_module.imported_modules(name, path, set(files)) for name, path in files.items()}
-    return graph, graph_module.find_cycle
-
-
-def test_the_addon_imports_have_no_cycle() -> None:
-    graph, find_cycle = addon_import_graph()
-    assert "blender_addon.targets.base" in graph["blender_addon.targets.registry"], "the graph builder found no imports"
-    cycle = find_cycle(graph)
-    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
 
 
 def test_the_zip_installs_and_registers_from_the_extension(bpy_case, extension_zip, aniso, tmp_path) -> None:
