@@ -33,7 +33,8 @@ __all__ = ["SECTIONS", "DEFAULT_REPORT", "run"]
 SECTIONS = {"rate": "rate", "speed": "speed", "transform": "transform", "outofcore": "outofcore",
             "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy", "read": "read",
             "export": "export"}
-DEFAULT_REPORT = Path("docs") / "BENCHMARKS.md"
+DEFAULT_REPORT = Path("haarvol-bench.md")  # the working folder: never the repository's shipped report
+REPORT_TITLE = "# haarvol benchmarks"
 READING = re.compile(r"<!-- reading -->\n(.*?)<!-- /reading -->", re.S)
 NO_READING = ("*No reading has been written for this report yet: it is kept from the previous report at the "
               "same path, between the `reading` markers.*\n")
@@ -48,6 +49,7 @@ def run(output: str | Path = DEFAULT_REPORT, *, quick: bool = False, only: Seque
     if unknown:
         raise InvalidInputError(f"bench sections {unknown}: expected some of {list(SECTIONS)}")
     output = Path(output)
+    _refuse_replacing_other_files(output)
     output.parent.mkdir(parents=True, exist_ok=True)
     command = command or shlex.join(["haarvol", "bench", *sys.argv[2:]])
     load = Load()
@@ -67,7 +69,7 @@ def run(output: str | Path = DEFAULT_REPORT, *, quick: bool = False, only: Seque
     old = output.read_text() if output.is_file() else ""
     kept = READING.search(old)
     lines = [
-        "# haarvol benchmarks" + (" (quick run: tiny inputs, for checking the command)" if quick else ""),
+        REPORT_TITLE + (" (quick run: tiny inputs, for checking the command)" if quick else ""),
         "",
         "<!-- reading -->",
         (kept.group(1) if kept else NO_READING).rstrip("\n"),
@@ -90,3 +92,18 @@ def run(output: str | Path = DEFAULT_REPORT, *, quick: bool = False, only: Seque
     atomic_write_text(output, "\n".join(lines).rstrip("\n") + "\n")
     log(f"wrote {output} and {sum(len(s.plots) for s in sections)} plots beside it ({elapsed:.0f} s)")
     return output
+
+
+def _refuse_replacing_other_files(output: Path) -> None:
+    """The report replaces only an earlier report (its first line is the title), never a
+    file of the user's."""
+    if output.exists():
+        try:
+            with output.open("rb") as handle:
+                first = handle.readline(256).decode("utf-8", "replace")
+        except OSError as exc:
+            raise InvalidInputError(f"{output}: cannot read it to check that it is a benchmark report: "
+                                    f"{exc.strerror}") from None
+        if not first.startswith(REPORT_TITLE):
+            raise InvalidInputError(f"{output}: exists and is not a haarvol benchmark report (its first line does "
+                                    f"not start with {REPORT_TITLE!r}); choose another -o")

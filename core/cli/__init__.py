@@ -1,9 +1,11 @@
-"""The ``haarvol`` command: takes a command line, gives an exit status (0 ok, 2 a clear
-error). Each command is one module here, its parser beside the function that runs it."""
+"""The ``haarvol`` command: takes a command line, gives an exit status (see :data:`EXIT`).
+Each command is one module here, its parser beside the function that runs it."""
 
 from __future__ import annotations
 
 import argparse
+import errno
+import os
 import sys
 from collections.abc import Sequence
 
@@ -19,12 +21,23 @@ from haarvol.errors import HaarvolError
 COMMANDS = (add_transform, add_info, add_convert, add_encode, add_stream, add_decode, add_serve, add_verify,
             add_bench, add_render, add_export)
 
+# Exit statuses, the same for every command: 0 done; 1 a store that verify found damaged;
+# 2 a clear error (bad input, a file that cannot be read or written, a missing optional
+# backend, a busy port); 3 an incomplete store (verify); 130 interrupted (Ctrl-C); 141 the
+# reader of stdout went away (``| head``), as for a program killed by SIGPIPE.
+EXIT = {"ok": 0, "damaged": 1, "error": 2, "incomplete": 3, "interrupted": 130, "broken pipe": 141}
+
+# Ctrl-C during these leaves a store that --resume finishes
+_RESUMABLE = {"encode"}
+
 
 def parser() -> argparse.ArgumentParser:
     """The whole command line: one subcommand per entry of :data:`COMMANDS`."""
     command_line = argparse.ArgumentParser(
         prog="haarvol",
         description="Progressive, out-of-core 3-D Haar wavelet volumes: coarse preview first, exact at the end.",
+        epilog="exit status: 0 ok, 1 damaged store (verify), 2 error, 3 incomplete store (verify), "
+               "130 interrupted, 141 broken pipe",
     )
     command_line.add_argument("--version", action="version", version=f"haarvol {__version__}")
     commands = command_line.add_subparsers(dest="command", metavar="COMMAND")
@@ -34,15 +47,46 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one command; every failure a user can cause is one line on stderr and an
+    exit status from :data:`EXIT`, never a traceback."""
     command_line = parser()
     args = command_line.parse_args(argv)
     if args.command is None:
         command_line.print_help()
-        return 0
+        return EXIT["ok"]
     try:
         status: int = args.run(args)
+        sys.stdout.flush()  # a closed pipe shows here, inside the handler below
         return status
     except HaarvolError as exc:
-        print(f"haarvol {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(args.command, str(exc))
+    except KeyboardInterrupt:
+        hint = "; run the same command with --resume to finish it" if args.command in _RESUMABLE else ""
+        _fail(args.command, f"interrupted{hint}")
+        return EXIT["interrupted"]
+    except BrokenPipeError:
+        # stdout's reader is gone: say nothing more on it (Python would complain at exit)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT["broken pipe"]
+    except ImportError as exc:  # an optional backend of a backend (fsspec's s3fs, gcsfs ...)
+        return _fail(args.command, f"a module it needs is not installed: {exc}")
+    except OSError as exc:
+        return _fail(args.command, describe_os_error(exc))
 
+
+def describe_os_error(exc: OSError) -> str:
+    """``path: reason`` (or ``host:port: reason``) from an OSError, in words."""
+    reason = exc.strerror or str(exc)
+    if exc.errno == errno.EADDRINUSE:
+        reason += " (another program serves on it; choose another --port)"
+    if exc.filename is not None:
+        return f"{exc.filename}: {reason}"
+    return reason
+
+
+def _fail(command: str, message: str) -> int:
+    try:
+        print(f"haarvol {command}: error: {message}", file=sys.stderr)
+    except OSError:  # stderr itself is gone
+        pass
+    return EXIT["error"]

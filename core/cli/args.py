@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from collections.abc import Callable
 from typing import TypeAlias, TypeVar
 
@@ -60,9 +61,24 @@ def number_list(count: int, separator: str, what: str) -> Callable[[str], tuple[
     return parse
 
 
+# below this the page cache holds a handful of 512-byte pages and a read takes 100x longer
+MIN_MEMORY_BUDGET = 8 << 20
+
+
+def parse_memory_budget(text: str) -> int:
+    """A ``--memory-budget``: a size, raised to :data:`MIN_MEMORY_BUDGET` with a warning."""
+    budget = parse_bytes(text)
+    if budget < MIN_MEMORY_BUDGET:
+        print(f"haarvol: warning: --memory-budget {text} is below the minimum; using {MIN_MEMORY_BUDGET >> 20}M",
+              file=sys.stderr)
+        return MIN_MEMORY_BUDGET
+    return budget
+
+
 def add_memory_budget(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--memory-budget", type=parse_bytes, default=None, metavar="SIZE",
-                        help="page-cache budget, e.g. 256M (default: 1/8 of RAM)")
+    parser.add_argument("--memory-budget", type=parse_memory_budget, default=None, metavar="SIZE",
+                        help="memory for the page cache and working buffers, e.g. 256M (default: 1/8 of RAM, "
+                             f"64M..4G; at least {MIN_MEMORY_BUDGET >> 20}M)")
 
 
 def add_roi(parser: argparse.ArgumentParser) -> None:

@@ -24,7 +24,9 @@ def add_bench(commands: Commands) -> None:
                     "the coefficient codec, the error-bounded lossy mode, paged access and scene exports, each "
                     "compared side by side in one run; plots are written beside the report.")
     bench.add_argument("--quick", action="store_true", help="every section on tiny inputs (about a minute)")
-    bench.add_argument("-o", "--output", default="docs/BENCHMARKS.md", help="the report (default docs/BENCHMARKS.md)")
+    bench.add_argument("-o", "--output", default="haarvol-bench.md",
+                       help="the report, in the working folder by default (haarvol-bench.md); the repository's "
+                            "shipped report is docs/BENCHMARKS.md")
     bench.add_argument("--only", nargs="+", default=None, metavar="SECTION",
                        help="run only these sections: rate speed transform outofcore render blender codec lossy "
                             "read export")

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 
 from haarvol.cli.args import Commands, add_roi, argparse_type, number_list
+from haarvol.cli.progress import stderr_progress
 from haarvol.io.exports.levels import export
-from haarvol.volume.ops import stderr_progress
 
 
 def add_export(subparsers: Commands) -> argparse.ArgumentParser:
@@ -43,7 +42,7 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
                         help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
     progress = parser.add_mutually_exclusive_group()
     progress.add_argument("--progress", dest="progress", action="store_true", default=None,
-                          help="show a progress bar on stderr (default: when stderr is a terminal)")
+                          help="progress on stderr (the default): a bar on a terminal, else a line every few s")
     progress.add_argument("--no-progress", dest="progress", action="store_false")
     parser.set_defaults(run=run_export)
     return parser
@@ -52,7 +51,7 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
 def run_export(args: argparse.Namespace) -> int:
     """Run a parsed ``haarvol export``; prints one row per level written."""
 
-    show = sys.stderr.isatty() if args.progress is None else args.progress
+    show = True if args.progress is None else args.progress  # a bar on a terminal, else a line every few s
     report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,
                     usd=args.usd, tiff=args.tiff, slices=args.slices, name=args.name, window=args.window,
                     tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,

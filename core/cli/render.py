@@ -32,17 +32,15 @@ def parse_size(text: str) -> tuple[int, int]:
     return values[0], values[1]
 
 
-def _transfer(args: argparse.Namespace) -> TransferFunction | None:
+def _transfer(args: argparse.Namespace) -> tuple[TransferFunction | None, tuple[float, float] | None]:
+    """The preset (None: chosen per volume, CT for data with negative values, else MRI)
+    and the ``--window``/``--center`` that replaces its window."""
     from haarvol.render.transfer import preset
 
     if (args.window is None) != (args.center is None):
         raise InvalidInputError("--window and --center go together (window width and centre, in data values)")
-    if args.preset is None:
-        if args.window is not None:
-            raise InvalidInputError("--window/--center need --preset ct or mri")
-        return None  # chosen per volume: CT for data with negative values, else MRI
-    tf = preset(args.preset)
-    return tf if args.window is None else tf.with_window(args.window, args.center)
+    window = None if args.window is None else (float(args.window), float(args.center))
+    return (None if args.preset is None else preset(args.preset)), window
 
 
 def run_render(args: argparse.Namespace) -> int:
@@ -53,14 +51,14 @@ def run_render(args: argparse.Namespace) -> int:
 
     camera = Camera(azimuth=args.azimuth, elevation=args.elevation,
                     projection="perspective" if args.perspective else "orthographic", zoom=args.zoom)
-    transfer = _transfer(args)
+    transfer, window = _transfer(args)
     output = Path(args.output)
     if output.suffix.lower() != ".png":
         raise InvalidInputError(f"{output}: the output must be a .png file")
     level = 0 if args.all_levels or args.level is None else args.level
     with Renderer(args.size) as renderer:
         renders = render_levels(args.source, renderer, camera=camera, transfer=transfer, method=args.method,
-                                planes=args.planes, level=level, every=args.all_levels)
+                                planes=args.planes, level=level, every=args.all_levels, window=window)
         planes = renderer.last.get("planes")
         device = renderer.device
     if args.all_levels:

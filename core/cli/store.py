@@ -5,21 +5,28 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections import deque
 
 from haarvol.cli.args import Commands, add_json, add_memory_budget, add_roi
+from haarvol.cli.progress import stderr_progress
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.registry import codec_classes, codec_for_cli, codec_names
 from haarvol.encoder.runner import encode
+from haarvol.errors import FormatError, InvalidInputError, NetworkError
 from haarvol.io.sources.writers import WRITE_FORMATS
-from haarvol.store.meta import StoreMeta
-from haarvol.store.serve import make_server
+from haarvol.metrics import ErrorStats, error_stats, expand
+from haarvol.store.bytes import is_store, open_byte_store
+from haarvol.store.chunks import read_group_meta
+from haarvol.store.meta import LevelInfo, StoreMeta
+from haarvol.store.serve import is_loopback, make_server
 from haarvol.store.verify import verify
 from haarvol.stream.refine import open_store
+from haarvol.stream.requests import LevelResult, Request
 from haarvol.transform.plan import MODES
-from haarvol.volume.ops import convert, stderr_progress
+from haarvol.volume.ops import convert
 from haarvol.volume.source import ArraySource
 
 DEFAULT_CODEC = StoreCodec.cli_name
@@ -74,7 +81,7 @@ def _encode(args: argparse.Namespace) -> int:
                   budget=args.memory_budget, workers=args.workers, scheduler=args.scheduler,
                   overwrite=args.overwrite, resume=args.resume, max_error=args.max_error,
                   codec=codec_for_cli(args.codec),
-                  progress=stderr_progress("encode", 0, 1) if sys.stderr.isatty() else None)
+                  progress=stderr_progress("encode", 0, 1))
     seconds = time.perf_counter() - start
     raw = math.prod(meta.shape) * meta.dtype.itemsize
     stored = sum(i.stored_bytes for i in meta.level_info)
@@ -89,23 +96,66 @@ def _stream(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     store = open_store(args.store)
     opened = time.perf_counter() - start
-    request = store.request(args.level, roi=args.roi)
+    request = store.request(args.level, roi=_inside(args.roi, store.meta.spatial_shape))
     print(f"opened {args.store} in {opened:.4f} s: {store.levels} levels, shape {store.shape}; "
           f"streaming to level {request.level}, region {list(zip(request.lo, request.hi))}")
     print(_values_line(store.meta))
+    whole = tuple(request.lo) == (0, 0, 0) and tuple(request.hi) == tuple(store.shape[:3])
+    results = list(store.refine(request)) if not whole else None
+    region = None if results is None else _region_errors(store.meta, request, results)
+    if region is None:
+        scope = "the whole volume's" if whole else "the whole volume's (the region's need an exact level 0)"
+        print(f"error: {scope}, from the store's level figures")
+    else:
+        print("error: the region's, measured against its exact level 0")
     print("| level | shape | bytes fetched | chunks | seconds | max abs err | RMSE | PSNR dB |")
     print("|---|---|---|---|---|---|---|---|")
-    for result in store.refine(request):
-        stored = result.stored
-        psnr = "inf" if math.isinf(stored.psnr) else f"{stored.psnr:.2f}"
+    for index, result in enumerate(results if results is not None else store.refine(request)):
+        error: ErrorStats | LevelInfo = result.stored if region is None else region[index]
         print(f"| {result.level} | {'x'.join(map(str, result.data.shape))} | {result.bytes_fetched:,} | "
-              f"{result.chunks_read} | {result.seconds:.4f} | {stored.max_abs:.6g} | {stored.rmse:.6g} | {psnr} |")
+              f"{result.chunks_read} | {result.seconds:.4f} | {error.max_abs:.6g} | {error.rmse:.6g} | "
+              f"{_psnr(error.psnr)} |")
     return 0
+
+
+def _inside(roi: tuple[tuple[int, int], ...] | None, shape: tuple[int, int, int]
+            ) -> tuple[tuple[int, int], ...] | None:
+    """``--roi`` as given, refused where it reaches past the volume (the API clamps; a
+    user who typed a stop past the axis asked for voxels that do not exist)."""
+    if roi is not None:
+        for axis, ((_, stop), length) in enumerate(zip(roi, shape)):
+            if stop > length:
+                raise InvalidInputError(f"--roi: {'zyx'[axis]} stop {stop} is past the axis, whose length is "
+                                        f"{length} (voxels 0..{length - 1})")
+    return roi
+
+
+def _psnr(value: float) -> str:
+    return ("inf" if value > 0 else "-inf") if math.isinf(value) else f"{value:.2f}"
+
+
+def _region_errors(meta: StoreMeta, request: Request, results: list[LevelResult]) -> list[ErrorStats] | None:
+    """Each level's error over the requested region, against the region at level 0 when
+    that is the source's exact voxels (a lossless store streamed to level 0); else None."""
+    final = results[-1]
+    if final.level != 0 or meta.quantizer is not None or meta.mode != "lossless":
+        return None
+    size = tuple(b - a for a, b in zip(request.lo, request.hi))
+    reference = final.data[tuple(slice(a - o, a - o + n) for a, o, n in zip(request.lo, final.lo, size))]
+    errors = []
+    for result in results:
+        scale = 1 << result.level
+        offset = tuple(a - o * scale for a, o in zip(request.lo, result.lo))
+        factors = (scale,) * 3 + (1,) * (result.data.ndim - 3)
+        shape = tuple(o + n for o, n in zip(offset, size)) + result.data.shape[3:]
+        grown = expand(result.data, shape, factors)
+        errors.append(error_stats(reference, grown[tuple(slice(o, None) for o in offset)]))
+    return errors
 
 
 def _decode(args: argparse.Namespace) -> int:
     store = open_store(args.store)
-    request = store.request(args.level, roi=args.roi)
+    request = store.request(args.level, roi=_inside(args.roi, store.meta.spatial_shape))
     last = deque(store.refine(request), maxlen=1)  # the target level; no intermediate results kept
     assert last, "a refinement yields at least its coarsest level"
     result = last[0]
@@ -113,8 +163,14 @@ def _decode(args: argparse.Namespace) -> int:
     dz, dy, dx = store.spacing
     target = convert(ArraySource(result.data, spacing=(dz * scale, dy * scale, dx * scale), name=args.store),
                      args.output)
+    if result.level == 0:
+        values = _values_line(store.meta)
+    else:
+        stored = result.stored
+        values = (f"values: a level-{result.level} preview, not the exact data (whole volume: max abs error "
+                  f"{stored.max_abs:.6g}, RMSE {stored.rmse:.6g}, PSNR {_psnr(stored.psnr)} dB)")
     print(f"wrote level {result.level} {result.data.shape} to {target} ({result.bytes_fetched:,} bytes fetched); "
-          f"{_values_line(store.meta)}")
+          f"{values}")
     return 0
 
 
@@ -122,7 +178,14 @@ def _serve(args: argparse.Namespace) -> int:
     server = make_server(args.store, args.host, args.port, verbose=True)
     host, port = server.server_address[:2]
     assert isinstance(host, str)  # an IPv4 or IPv6 server's host is a str
-    print(f"serving {args.store} read-only at http://{host}:{port}/ (Ctrl-C stops)", flush=True)
+    if not is_loopback(host):
+        print(f"haarvol serve: warning: {host} is reachable from other machines; the store is readable by "
+              "anyone who can reach it", file=sys.stderr)
+    if not read_group_meta(open_byte_store(args.store)).complete:
+        print(f"haarvol serve: warning: {args.store} is incomplete (its encode did not finish); readers will "
+              "refuse it until `haarvol encode --resume` completes it", file=sys.stderr)
+    url_host = f"[{host}]" if ":" in host else host
+    print(f"serving {args.store} read-only at http://{url_host}:{port}/ (Ctrl-C stops)", flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:
@@ -133,6 +196,7 @@ def _serve(args: argparse.Namespace) -> int:
 
 
 def _verify(args: argparse.Namespace) -> int:
+    _refuse_absent(args.store)
     report = verify(args.store)
     if args.json:
         print(json.dumps(report.to_dict(), indent=2))
@@ -144,6 +208,20 @@ def _verify(args: argparse.Namespace) -> int:
         for problem in report.problems:
             print(f"  {problem.key}: {problem.what}")
     return {"ok": 0, "damaged": 1, "incomplete": 3}[report.status]
+
+
+def _refuse_absent(url: str) -> None:
+    """Nothing there (no such folder, no answer from the host) is an error, not a damaged
+    store: verify reports damage only of a store it could reach."""
+    if not is_store(url) and not os.path.lexists(url.removeprefix("file://")):
+        raise InvalidInputError(f"{url}: no such store (nothing at that path)")
+    store = open_byte_store(url)
+    try:
+        store.get("zarr.json")
+    except NetworkError as exc:
+        raise InvalidInputError(f"{url}: cannot reach the store: {exc}") from None
+    except FormatError:  # an unreadable root document: verify reports it as damage
+        pass
 
 
 def add_encode(commands: Commands) -> None:

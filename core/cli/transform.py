@@ -12,7 +12,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.cli.args import Commands
-from haarvol.io.sources.formats import open_volume
+from haarvol.io.sources.formats import READ_FORMATS, open_volume
 from haarvol.metrics import LevelFigures, error_stats, expand
 from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
 from haarvol.transform.plan import MODES, max_levels
@@ -83,7 +83,8 @@ def add_transform(commands: Commands) -> None:
     transform = commands.add_parser(
         "transform",
         help="transform a volume, print bytes and error per level, verify the exact round trip",
-        description="Transform SOURCE (.nii, .nii.gz, .npy or phantom:N) and report every level.",
+        description="Transform SOURCE (any volume haarvol reads: " + READ_FORMATS.as_help() + ") in memory "
+                    "and report every level.",
     )
     transform.add_argument("source", help="volume file, or phantom:N / phantom:ZxYxX for the synthetic CT phantom")
     transform.add_argument("--levels", type=int, default=None, help="number of cycles (default: the maximum)")

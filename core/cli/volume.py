@@ -6,7 +6,7 @@ import argparse
 import time
 from typing import Any
 
-from haarvol.cli.args import add_json, add_memory_budget
+from haarvol.cli.args import Commands, add_json, add_memory_budget
 from haarvol.cli.store import _store_info
 from haarvol.io.sources.formats import READ_FORMATS, open_volume
 from haarvol.io.sources.writers import WRITE_FORMATS
@@ -34,7 +34,8 @@ def _info(args: argparse.Namespace) -> int:
 
     if is_store(args.path):
         return _store_info(args)
-    from haarvol.volume.ops import stderr_progress, value_range
+    from haarvol.cli.progress import stderr_progress
+    from haarvol.volume.ops import value_range
 
     proxy = open_volume(args.path, budget=args.memory_budget)
     info = _describe(proxy)
@@ -52,7 +53,8 @@ def _info(args: argparse.Namespace) -> int:
 
 
 def _convert(args: argparse.Namespace) -> int:
-    from haarvol.volume.ops import convert, stderr_progress
+    from haarvol.cli.progress import stderr_progress
+    from haarvol.volume.ops import convert
 
     proxy = open_volume(args.source, budget=args.memory_budget)
     progress = stderr_progress("convert", 256 << 20, proxy.nbytes)
@@ -64,7 +66,7 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_info(commands: Any) -> None:
+def add_info(commands: Commands) -> None:
     """``haarvol info PATH``."""
     info = commands.add_parser("info", help="describe a volume file: format, shape, dtype, spacing, value range",
                                description="Describe PATH; the value range is computed out-of-core.")
@@ -74,7 +76,7 @@ def add_info(commands: Any) -> None:
     info.set_defaults(run=_info)
 
 
-def add_convert(commands: Any) -> None:
+def add_convert(commands: Commands) -> None:
     """``haarvol convert SOURCE DESTINATION``."""
     convert = commands.add_parser("convert", help="convert a volume between formats, slab by slab",
                                   description="Convert SOURCE to DESTINATION; formats follow the extensions.")

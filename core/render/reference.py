@@ -26,17 +26,21 @@ from haarvol.render.transfer import TransferFunction, correct_opacity, preset
 __all__ = ["render_reference", "composite_along_axis", "resolve_transfer", "classify"]
 
 
-def resolve_transfer(transfer: TransferFunction | str | None, prepared: Prepared) -> TransferFunction:
+def resolve_transfer(transfer: TransferFunction | str | None, prepared: Prepared,
+                     window: tuple[float, float] | None = None) -> TransferFunction:
     """A transfer function with a concrete window and opacity unit for this volume.
 
     ``None`` picks the CT preset for data with negative values (Hounsfield units), else
-    the MRI one. A window left open is taken from the texels' values, so GL and the
-    reference, given the same volume, always resolve to the same function.
+    the MRI one; ``window`` (width, centre) then replaces its window. A window left open
+    is taken from the texels' values, so GL and the reference, given the same volume,
+    always resolve to the same function.
     """
     if transfer is None:
         transfer = preset("ct" if prepared.value_range[0] < 0 else "mri")
     elif isinstance(transfer, str):
         transfer = preset(transfer)
+    if window is not None:
+        transfer = transfer.with_window(*window)
     if not prepared.rgba and not transfer.resolved_window:
         transfer = transfer.resolved(value_range=prepared.auto_window())
     if transfer.unit is None:

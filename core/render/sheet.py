@@ -122,8 +122,8 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
     """The levels of ``source`` from the coarsest down to ``level``.
 
     ``source``: a store (opened, or a path or URL to one: bytes are those fetched), or a
-    volume file or array (decomposed in memory with the encoder's default levels, bytes
-    the raw coefficients needed).
+    volume file or array (decomposed in memory with the encoder's default levels; no
+    stream, so bytes are those of the level's own voxels: the file's voxel bytes at 0).
     """
 
     if isinstance(source, (str, Path)) and is_store(str(source)):
@@ -149,13 +149,11 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
     if not 0 <= level <= levels:
         raise InvalidInputError(f"level {level} is outside 0..{levels} for a volume of shape {data.shape}")
     dec = forward(data, levels, channel_axis=channel_axis)
-    p = dec.plan
     extent = tuple(n * s for n, s in zip(data.shape[:3], full))
-    cumulative = 0
     for k in range(levels, level - 1, -1):
-        cumulative += p.approx_nbytes(levels) if k == levels else p.detail_nbytes(k + 1)
         scaled = tuple(s * (1 << k) for s in full)
-        yield LevelData(k, data if k == 0 else inverse(dec, k), scaled, extent, cumulative)
+        voxels = data if k == 0 else inverse(dec, k)
+        yield LevelData(k, voxels, scaled, extent, int(voxels.nbytes))
 
 
 @dataclass(frozen=True, eq=False)
@@ -173,10 +171,11 @@ class LevelRender:
 def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer, *, camera: Camera | None = None,
                   transfer: TransferFunction | str | None = None, method: str = "planes3d",
                   planes: int | None = None, spacing: Sequence[float] | None = None,
-                  level: int = 0, every: bool = True) -> list[LevelRender]:
+                  level: int = 0, every: bool = True, window: tuple[float, float] | None = None
+                  ) -> list[LevelRender]:
     """Render the levels of ``source`` (see :func:`iter_levels`) down to ``level``,
     coarsest first, each compared with the finest (``every=False``: only the finest,
-    with no error figures).
+    with no error figures); ``window`` (width, centre) replaces the transfer function's.
 
     Every level is drawn at the full volume's world size with the same camera, the same
     plane count (``planes3d``: one per full-resolution spacing of depth unless given;
@@ -192,7 +191,7 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
     finest = items[-1]
     full_spacing = min(finest.spacing) / (1 << finest.level)
     finest_prepared = prepare(finest.data, finest.spacing, extent=finest.extent)
-    tf = resolve_transfer(transfer, finest_prepared)
+    tf = resolve_transfer(transfer, finest_prepared, window)
     if not (isinstance(transfer, TransferFunction) and transfer.unit):
         tf = tf.with_unit(full_spacing)
     count = planes

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 import http.server
+import ipaddress
 import os
+import socket
 import threading
 from pathlib import Path
 from typing import BinaryIO
 
 from haarvol.errors import InvalidInputError
 
-__all__ = ["StoreRequestHandler", "StoreServer", "make_server", "serve_in_thread"]
+__all__ = ["StoreRequestHandler", "StoreServer", "StoreServer6", "make_server", "serve_in_thread", "is_loopback"]
 
 
 class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
@@ -56,13 +59,25 @@ class StoreServer(http.server.ThreadingHTTPServer):
     verbose = False
 
 
+class StoreServer6(StoreServer):
+    """The same on an IPv6 address (``::1``)."""
+
+    address_family = socket.AF_INET6
+
+
 def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, verbose: bool = False
                 ) -> StoreServer:
     root = Path(store)
     if not (root / "zarr.json").is_file():
         raise InvalidInputError(f"{root}: not a store folder (no zarr.json)")
     handler = functools.partial(StoreRequestHandler, directory=str(root.resolve()))
-    server = StoreServer((host, port), handler)
+    server_class = StoreServer6 if ":" in host else StoreServer
+    try:
+        server = server_class((host, port), handler)
+    except OSError as exc:  # a busy port, an address this machine does not have, a privileged port
+        where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        busy = " (another program serves on it: choose another --port)" if exc.errno == errno.EADDRINUSE else ""
+        raise InvalidInputError(f"{where}: cannot serve there: {exc.strerror or exc}{busy}") from None
     server.daemon_threads = True
     server.verbose = verbose
     return server
@@ -76,4 +91,18 @@ def serve_in_thread(store: str | Path, host: str = "127.0.0.1", port: int = 0
     thread.start()
     address, bound = server.server_address[:2]
     assert isinstance(address, str)  # an IPv4 or IPv6 server's host is a str
-    return server, f"http://{address}:{bound}"
+    return server, f"http://{_url_host(address)}:{bound}"
+
+
+def _url_host(address: str) -> str:
+    return f"[{address}]" if ":" in address else address
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` is reachable from this machine only (127.0.0.0/8, ``::1``, localhost)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False

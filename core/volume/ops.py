@@ -3,9 +3,7 @@ conversion between formats."""
 
 from __future__ import annotations
 
-import math
 import os
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -91,19 +89,3 @@ def _refuse_writing_over_source(source_paths: Sequence[str | Path], destination:
             if os.path.exists(path) and os.path.exists(source_path) and os.path.samefile(path, source_path):
                 raise InvalidInputError(f"{destination}: would overwrite the source file {source_path}; "
                                         "write the conversion to another path")
-
-
-def stderr_progress(label: str, min_total_bytes: int, total_bytes: int) -> Progress | None:
-    """A one-line progress bar on stderr for jobs big enough to need one."""
-    if total_bytes < min_total_bytes:
-        return None
-
-    def show(done: int, total: int) -> None:
-        width = 30
-        filled = math.floor(width * done / total)
-        sys.stderr.write(f"\r{label}: [{'#' * filled}{'.' * (width - filled)}] {done}/{total}")
-        if done == total:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
-
-    return show

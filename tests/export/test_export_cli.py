@@ -79,13 +79,14 @@ def test_progress_reaches_the_total(tmp_path: Path, colin) -> None:
     assert len({t for _, t in calls[1:]}) == 1   # one total from the first step on
 
 
-def test_command_line_with_progress_bar(tmp_path: Path, phantom) -> None:
+def test_command_line_progress_into_a_log(tmp_path: Path, phantom) -> None:
+    """stderr is a pipe here: progress is a line (percent, time), not a redrawn bar."""
     exe = shutil.which("haarvol", path=str(Path(sys.executable).parent))
     assert exe, "the console script 'haarvol' is not installed beside this Python"
     result = subprocess.run([exe, "export", phantom.url, "--level", "0", "--vdb",
                              str(tmp_path), "--progress"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
-    assert "export: [" in result.stderr and "##############################]" in result.stderr
+    assert "export: 100% (" in result.stderr and "\r" not in result.stderr
     assert (tmp_path / "phantom_0003.vdb").is_file()
 
 

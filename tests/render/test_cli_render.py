@@ -50,7 +50,6 @@ def test_render_the_ct_phantom_with_a_window(gl, tmp_path) -> None:
 
 @pytest.mark.parametrize("args, message", [
     (["--window", "400"], "--window and --center go together"),
-    (["--window", "400", "--center", "40"], "need --preset"),
     (["-o", "out.jpg"], "must be a .png"),
     (["--level", "9"], "outside"),
 ])
@@ -60,6 +59,18 @@ def test_argument_errors(gl, tmp_path, capsys, args, message) -> None:
         argv += ["-o", str(tmp_path / "x.png")]
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_window_without_a_preset_applies_to_the_automatic_one(gl, tmp_path) -> None:
+    """The help says the preset defaults to one chosen per volume: --window/--center
+    replace that preset's window (CT for the phantom's negative values)."""
+    auto, ct, default = tmp_path / "auto.png", tmp_path / "ct.png", tmp_path / "default.png"
+    common = ["phantom:16", "--size", "16x16"]
+    assert main(["render", *common, "--window", "400", "--center", "40", "-o", str(auto)]) == 0
+    assert main(["render", *common, "--preset", "ct", "--window", "400", "--center", "40", "-o", str(ct)]) == 0
+    assert main(["render", *common, "-o", str(default)]) == 0
+    assert np.array_equal(_png(auto), _png(ct))
+    assert not np.array_equal(_png(auto), _png(default))  # the window did change the picture
 
 
 def test_level_and_all_levels_exclude_each_other(capsys) -> None:
