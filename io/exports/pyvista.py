@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.stream.requests import LevelResult
 
 __all__ = ["level_geometry", "to_pyvista", "render_volume", "coverage", "silhouette", "iou"]
 
@@ -60,8 +61,9 @@ def level_geometry(spacing: Sequence[float], level: int = 0, origin: Sequence[fl
             tuple(oo + ((scale - 1.0) / 2.0 + int(l) * scale) * v for oo, l, v in zip(o, lo, s)))
 
 
-def to_pyvista(data: Any, spacing: Sequence[float] = (1.0, 1.0, 1.0), origin: Sequence[float] = (0.0, 0.0, 0.0),
-               *, level: int | None = None, lo: Sequence[int] | None = None, name: str = "density") -> Any:
+def to_pyvista(data: ArrayLike | LevelResult, spacing: Sequence[float] = (1.0, 1.0, 1.0),
+               origin: Sequence[float] = (0.0, 0.0, 0.0), *, level: int | None = None,
+               lo: Sequence[int] | None = None, name: str = "density") -> Any:
     """A ``pyvista.ImageData`` of a level block.
 
     ``data``: a ``(z, y, x[, c])`` array, or a :class:`haarvol.stream.refine.LevelResult` (its

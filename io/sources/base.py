@@ -1,9 +1,12 @@
 """What a volume file format declares: the :class:`Format` record that each format module
-fills in and :mod:`haarvol.io.sources.formats` keeps in its table, and the
-:class:`VolumeWriter` protocol that its writer (if any) follows."""
+fills in and :mod:`haarvol.io.sources.formats` keeps in its table, the
+:class:`VolumeWriter` protocol that its writer (if any) follows, and
+:func:`checked_spacing`, the one test of a spacing read from a file."""
 
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,10 +15,24 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.errors import InvalidInputError
+from haarvol.errors import FormatError, HaarvolError, InvalidInputError
 from haarvol.volume.source import VolumeSource
 
-__all__ = ["Format", "VolumeWriter", "Opener", "WriterFactory"]
+__all__ = ["Format", "VolumeWriter", "Opener", "WriterFactory", "checked_spacing"]
+
+
+def checked_spacing(values: object, where: str, error: type[HaarvolError] = FormatError
+                    ) -> tuple[float, float, float]:
+    """``values`` (a list or tuple) as three floats, if they are three finite real numbers > 0;
+    else ``error`` (a FormatError for a file's field, an InvalidInputError for an argument)
+    naming ``where`` and what was found. The order is the caller's: a reader checks its
+    field in the order the file stores it."""
+    items = values if isinstance(values, (list, tuple)) else ()
+    spacing = [float(v) for v in items if isinstance(v, numbers.Real) and not isinstance(v, bool)]
+    if len(items) != 3 or len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
+        raise error(f"{where}: expected three finite numbers > 0, found {values!r}")
+    first, second, third = spacing
+    return first, second, third
 
 
 class VolumeWriter(Protocol):

@@ -20,9 +20,10 @@ ImagePositionPatient), lowest first; ``z = 0`` is that slice. A row of a slice i
 and a column ``x``, so ``spacing = (dz, PixelSpacing[0], PixelSpacing[1])`` (PixelSpacing
 is row spacing, then column spacing). ``dz`` is the mean gap of the sorted positions,
 which must be even (see :data:`SPACING_TOLERANCE`); a gap that is a multiple of the others
-is reported as missing slices. Without PixelSpacing ``dy = dx = 1``. A lone slice, or a
-multi-frame file without per-frame positions (frames then stay in file order), takes
-``dz`` from SpacingBetweenSlices, else SliceThickness, else 1. Gantry tilt (positions
+is reported as missing slices. Without PixelSpacing ``dy = dx = 1``; a PixelSpacing of 0
+or less is refused. A lone slice, or a multi-frame file without per-frame positions
+(frames then stay in file order), takes ``dz`` from SpacingBetweenSlices, else
+SliceThickness (each skipped when 0, refused when negative), else 1. Gantry tilt (positions
 that also move within the slice plane) is not corrected. MONOCHROME1 is not inverted:
 values are modality values, not display values.
 
@@ -43,13 +44,13 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, overload
 
 import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
-from haarvol.io.sources.base import Format
+from haarvol.io.sources.base import Format, checked_spacing
 
 __all__ = ["DicomSeries", "open_dicom_series", "SPACING_TOLERANCE", "SPACING_TOLERANCE_MM", "FORMAT"]
 
@@ -229,11 +230,13 @@ def open_dicom_series(path: str | Path) -> DicomSeries:
     ordered, positions, dz = _order(path, slices, images[0][1])
     first = ordered[0]
     dy, dx = first.pixel_spacing if first.pixel_spacing is not None else (1.0, 1.0)
+    # each part is checked where it is read; the slice gap may still overflow to inf
+    spacing = checked_spacing((dz, dy, dx), f"{path}: spacing (slice gap, PixelSpacing)")
     return DicomSeries(
         str(path),
         ordered,
         positions,
-        (dz, dy, dx),
+        spacing,
         _output_dtype(ordered),
         next(iter(series)),
         skipped,
@@ -267,7 +270,20 @@ def _int(ds: Any, keyword: str, default: int | None, label: str) -> int:
         raise FormatError(f"{label}: {keyword} {value!r} is not an integer") from None
 
 
+@overload
+def _floats(ds: Any, keyword: str, count: Literal[1], label: str) -> tuple[float] | None: ...
+
+
+@overload
+def _floats(ds: Any, keyword: str, count: Literal[2], label: str) -> tuple[float, float] | None: ...
+
+
+@overload
+def _floats(ds: Any, keyword: str, count: int, label: str) -> tuple[float, ...] | None: ...
+
+
 def _floats(ds: Any, keyword: str, count: int, label: str) -> tuple[float, ...] | None:
+    """The ``count`` finite numbers of ``keyword`` in ``ds``, or None where it is absent or empty."""
     if ds is None or keyword not in ds or ds[keyword].value in (None, ""):
         return None
     value = ds[keyword].value
@@ -303,7 +319,7 @@ def _pixel_format(header: Any, label: str) -> dict[str, Any]:
 
 def _frames(folder: Path, file: Path, header: Any) -> list[_Slice]:
     """The slices of one file: one per frame, or a single one (``frame=None``)."""
-    label = f"{folder}: {file.name}" if folder != file else str(file)
+    label = _where(folder, file)
     count = _int(header, "NumberOfFrames", 1, label)
     single = count == 1
     shared = _first_item(header, "SharedFunctionalGroupsSequence")
@@ -329,13 +345,15 @@ def _frames(folder: Path, file: Path, header: Any) -> list[_Slice]:
         orientation = item("PlaneOrientationSequence")
         plane = item("PlanePositionSequence")
         slope, intercept = _rescale(transform if transform is not None else header, where)
+        pixel_spacing = _floats(measures, "PixelSpacing", 2, where) or _floats(header, "PixelSpacing", 2, where)
+        if pixel_spacing is not None and min(pixel_spacing) <= 0:
+            raise FormatError(f"{where}: PixelSpacing {list(pixel_spacing)}: expected two numbers > 0")
         slices.append(
             _Slice(
                 label=file.name if single else f"{file.name} frame {frame + 1}",
                 path=file,
                 frame=None if single else frame,
-                pixel_spacing=_floats(measures, "PixelSpacing", 2, where)  # type: ignore[arg-type]
-                or _floats(header, "PixelSpacing", 2, where),
+                pixel_spacing=pixel_spacing,
                 orientation=_floats(orientation, "ImageOrientationPatient", 6, where)
                 or _floats(header, "ImageOrientationPatient", 6, where),
                 # a top-level position is only the first frame's, so it serves single frames only
@@ -403,7 +421,7 @@ def _show(value: Any) -> str:
 def _order(folder: Path, slices: list[_Slice], header: Any) -> tuple[list[_Slice], list[float] | None, float]:
     """Sort by position along the normal; return slices, positions and dz."""
     if len(slices) == 1 or (slices[0].frame is not None and all(s.position is None for s in slices)):
-        return slices, None, _nominal_dz(header, slices[0])
+        return slices, None, _nominal_dz(header, _where(folder, slices[0].path))
     for item in slices:
         for attribute, keyword in (("position", "ImagePositionPatient"), ("orientation", "ImageOrientationPatient")):
             if getattr(item, attribute) is None:
@@ -444,11 +462,18 @@ def _order(folder: Path, slices: list[_Slice], header: Any) -> tuple[list[_Slice
     return ordered, positions, (positions[-1] - positions[0]) / (len(positions) - 1)
 
 
-def _nominal_dz(header: Any, item: _Slice) -> float:
+def _where(folder: Path, file: Path) -> str:
+    """How errors name ``file`` of the series opened as ``folder`` (which may be that file)."""
+    return f"{folder}: {file.name}" if folder != file else str(file)
+
+
+def _nominal_dz(header: Any, where: str) -> float:
     shared = _first_item(_first_item(header, "SharedFunctionalGroupsSequence"), "PixelMeasuresSequence")
     for source in (shared, header):
         for keyword in ("SpacingBetweenSlices", "SliceThickness"):
-            value = _floats(source, keyword, 1, item.label)
+            value = _floats(source, keyword, 1, where)
+            if value is not None and value[0] < 0:
+                raise FormatError(f"{where}: {keyword} {value[0]:g}: expected a number > 0 (or 0 for none)")
             if value is not None and value[0] > 0:
                 return value[0]
     return 1.0

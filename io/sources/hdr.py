@@ -15,9 +15,10 @@ own example (``SkipBytes: 18`` over a ``#VOLC`` file) implies.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -28,7 +29,8 @@ from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
-__all__ = ["MeshHeader", "read_hdr", "write_hdr", "open_hdr", "create_raw_with_header", "VOL_AXES", "FORMAT"]
+__all__ = ["MeshHeader", "HdrVolume", "read_hdr", "write_hdr", "open_hdr", "create_raw_with_header", "VOL_AXES",
+           "FORMAT"]
 
 # haarvol axis (z, y, x) -> file axis, for files stored X slowest and Z fastest.
 VOL_AXES = (2, 1, 0)
@@ -38,6 +40,7 @@ VOXEL_TYPES = {"SCALAR": 1, "RGB": 3, "RGBA": 4}
 _KEYS = ("Datafile", "Resolution", "Spacing", "VoxelType", "FieldType", "MinVal", "MaxVal",
          "ByteOrder", "CoordSystem", "SkipBytes")
 MAX_HDR_BYTES = 1 << 16
+_T = TypeVar("_T")
 
 
 @dataclass(frozen=True)
@@ -84,7 +87,7 @@ class MeshHeader:
 
     @classmethod
     def parse(cls, text: str, name: str = "<hdr>") -> MeshHeader:
-        values: dict[str, tuple[int, str]] = {}
+        values: dict[str, tuple[int, str]] = {}  # key: (line number, value)
         for number, raw in enumerate(text.splitlines(), start=1):
             line = raw.strip()
             if not line or line.startswith("#"):
@@ -101,62 +104,87 @@ class MeshHeader:
         for required in ("Datafile", "Resolution"):
             if required not in values:
                 raise FormatError(f"{name}: the required key {required} is missing")
-        parsed: dict[str, object] = {}
-        for key, (number, value) in values.items():
-            where = f"{name}: line {number}: {key}"
-            parsed.update(_parse_value(key, value, where))
-        return cls(**parsed)  # type: ignore[arg-type]
+
+        def parsed(key: str, parse: Callable[[str], _T]) -> _T:
+            number, value = values[key]
+            try:
+                return parse(value)
+            except ValueError as exc:
+                raise FormatError(f"{name}: line {number}: {key}: bad value {value!r}: {exc}") from None
+
+        def optional(key: str, parse: Callable[[str], _T], default: _T) -> _T:
+            return parsed(key, parse) if key in values else default
+
+        voxel_type, channels = optional("VoxelType", _voxel_type, (cls.voxel_type, cls.channels))
+        return cls(
+            datafile=parsed("Datafile", _datafile),
+            resolution=parsed("Resolution", _resolution),
+            spacing=optional("Spacing", _spacing, cls.spacing),
+            channels=channels,
+            voxel_type=voxel_type,
+            field_type=optional("FieldType", _one_of(*FIELD_TYPES), cls.field_type),
+            min_val=optional("MinVal", _finite, cls.min_val),
+            max_val=optional("MaxVal", _finite, cls.max_val),
+            byte_order=optional("ByteOrder", _one_of("MSB", "LSB"), cls.byte_order),
+            coord_system=optional("CoordSystem", _one_of("RIGHT_HANDED", "LEFT_HANDED"), cls.coord_system),
+            skip_bytes=optional("SkipBytes", _skip_bytes, cls.skip_bytes),
+        )
 
 
-def _parse_value(key: str, value: str, where: str) -> dict[str, object]:
-    words = value.split()
-    try:
-        if key == "Datafile":
-            if not value:
-                raise ValueError("empty file name")
-            return {"datafile": value}
-        if key == "Resolution":
-            sizes = tuple(int(w) for w in words)
-            if len(sizes) != 3 or any(n <= 0 for n in sizes):
-                raise ValueError("three positive integers expected")
-            return {"resolution": sizes}
-        if key == "Spacing":
-            spacing = tuple(float(w) for w in words)
-            if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
-                raise ValueError("three positive numbers expected")
-            return {"spacing": spacing}
-        if key == "VoxelType":
-            upper = [w.upper() for w in words]
-            if len(upper) == 1 and upper[0] in VOXEL_TYPES:
-                return {"voxel_type": upper[0], "channels": VOXEL_TYPES[upper[0]]}
-            if len(upper) == 2 and upper[0] == "MULTI" and int(upper[1]) >= 1:
-                return {"voxel_type": "MULTI", "channels": int(upper[1])}
-            raise ValueError("SCALAR, RGB, RGBA or MULTI N expected")
-        if key == "FieldType":
-            if value.upper() not in FIELD_TYPES:
-                raise ValueError(f"one of {', '.join(FIELD_TYPES)} expected")
-            return {"field_type": value.upper()}
-        if key in ("MinVal", "MaxVal"):
-            number = float(value)
-            if not math.isfinite(number):
-                raise ValueError("a finite number expected")
-            return {"min_val" if key == "MinVal" else "max_val": number}
-        if key == "ByteOrder":
-            if value.upper() not in ("MSB", "LSB"):
-                raise ValueError("MSB or LSB expected")
-            return {"byte_order": value.upper()}
-        if key == "CoordSystem":
-            if value.upper() not in ("RIGHT_HANDED", "LEFT_HANDED"):
-                raise ValueError("RIGHT_HANDED or LEFT_HANDED expected")
-            return {"coord_system": value.upper()}
-        if key == "SkipBytes":
-            skip = int(value)
-            if skip < 0:
-                raise ValueError("a non-negative integer expected")
-            return {"skip_bytes": skip}
-    except ValueError as exc:
-        raise FormatError(f"{where}: bad value {value!r}: {exc}") from None
-    raise AssertionError(key)  # every key of _KEYS is handled above
+# One parser per key: the value's text to its field, or a ValueError saying what was expected.
+
+def _datafile(value: str) -> str:
+    if not value:
+        raise ValueError("empty file name")
+    return value
+
+
+def _resolution(value: str) -> tuple[int, int, int]:
+    sizes = [int(w) for w in value.split()]
+    if len(sizes) != 3 or any(n <= 0 for n in sizes):
+        raise ValueError("three positive integers expected")
+    x, y, z = sizes
+    return x, y, z
+
+
+def _spacing(value: str) -> tuple[float, float, float]:
+    spacing = [float(w) for w in value.split()]
+    if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
+        raise ValueError("three finite numbers > 0 expected")
+    x, y, z = spacing
+    return x, y, z
+
+
+def _voxel_type(value: str) -> tuple[str, int]:
+    """The voxel type and its channel count."""
+    upper = value.upper().split()
+    if len(upper) == 1 and upper[0] in VOXEL_TYPES:
+        return upper[0], VOXEL_TYPES[upper[0]]
+    if len(upper) == 2 and upper[0] == "MULTI" and int(upper[1]) >= 1:
+        return "MULTI", int(upper[1])
+    raise ValueError("SCALAR, RGB, RGBA or MULTI N expected")
+
+
+def _one_of(*choices: str) -> Callable[[str], str]:
+    def parse(value: str) -> str:
+        if value.upper() not in choices:
+            raise ValueError(f"{', '.join(choices[:-1])} or {choices[-1]} expected")
+        return value.upper()
+    return parse
+
+
+def _finite(value: str) -> float:
+    number = float(value)
+    if not math.isfinite(number):
+        raise ValueError("a finite number expected")
+    return number
+
+
+def _skip_bytes(value: str) -> int:
+    skip = int(value)
+    if skip < 0:
+        raise ValueError("a non-negative integer expected")
+    return skip
 
 
 def read_hdr(path: str | Path) -> MeshHeader:
@@ -179,7 +207,17 @@ def write_hdr(path: str | Path, header: MeshHeader) -> None:
     atomic_write_text(path, header.to_text())
 
 
-def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> RawVolume:
+class HdrVolume(RawVolume):
+    """The raw data a ``.hdr`` describes; ``header`` is that header, as parsed."""
+
+    def __init__(self, path: Path, paged: PagedFile, layout: RawLayout, header: MeshHeader) -> None:
+        super().__init__(paged, layout, dtype=header.dtype.newbyteorder("="), channels=header.channels,
+                         spacing=header.zyx_spacing, format="hdr")
+        self.name = str(path)  # the header, not the data file it names
+        self.header = header
+
+
+def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> HdrVolume:
     """Open the raw data a ``.hdr`` describes, lazily."""
     path = Path(path)
     header = read_hdr(path)
@@ -191,12 +229,7 @@ def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | No
     except FormatError:
         file.close()
         raise
-    paged = PagedFile(file, budget=budget, page_size=page_size)
-    volume = RawVolume(paged, layout, dtype=header.dtype.newbyteorder("="), channels=header.channels,
-                       spacing=header.zyx_spacing, format="hdr")
-    volume.name = str(path)
-    volume.header = header  # type: ignore[attr-defined]
-    return volume
+    return HdrVolume(path, PagedFile(file, budget=budget, page_size=page_size), layout, header)
 
 
 def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype[Any], spacing_zyx: tuple[float, float, float],

@@ -2,7 +2,8 @@
 numpy and the standard library only.
 
 NIfTI stores x fastest, so the voxel bytes in C order are already haarvol's
-``(z, y, x)``; ``pixdim[3], pixdim[2], pixdim[1]`` give ``(dz, dy, dx)``. A ``.nii`` is
+``(z, y, x)``; ``pixdim[3], pixdim[2], pixdim[1]`` give ``(dz, dy, dx)`` (a 0 reads as 1;
+a negative, NaN or infinite one is refused). A ``.nii`` is
 read through the page cache (out-of-core); gzip has no random access, so a ``.nii.gz``
 is decompressed into memory, in bounded chunks and never past the size its header
 declares. Stored values are returned as they are (the lossless transform is about
@@ -23,12 +24,12 @@ from typing import Any, Literal, NoReturn
 import numpy as np
 
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.io.sources.base import Format
+from haarvol.io.sources.base import Format, checked_spacing
 from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
-__all__ = ["NiftiHeader", "open_nifti", "create_nifti", "HEADER_BYTES", "FORMAT"]
+__all__ = ["NiftiHeader", "NiftiVolume", "open_nifti", "create_nifti", "HEADER_BYTES", "FORMAT"]
 
 HEADER_BYTES = 348
 _DATATYPES = {
@@ -43,7 +44,7 @@ _CHUNK = 16 << 20
 class NiftiHeader:
     """What haarvol uses of a NIfTI-1 header."""
 
-    shape_xyz: tuple[int, ...]
+    shape_xyz: tuple[int, int, int]
     dtype: np.dtype[Any]
     spacing: tuple[float, float, float]
     offset: int
@@ -91,9 +92,11 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
     shape = tuple(dim[1 : ndim + 1])
     if len(shape) > 3 and math.prod(shape[3:]) != 1:
         raise FormatError(f"{path}: offset 40: {ndim}-D data {shape}; only 3-D volumes are supported")
-    shape = (shape + (1, 1))[:3]
-    spacing = tuple(float(pixdim[i]) if pixdim[i] > 0 else 1.0 for i in (3, 2, 1))
-    return NiftiHeader(shape, dtype, spacing, offset, _finite_or(slope, 1.0), _finite_or(inter, 0.0))  # type: ignore[arg-type]
+    x, y, z = (shape + (1, 1))[:3]
+    # 0 (unset, as some writers leave it) reads as 1; a negative, NaN or infinite size is refused
+    dx, dy, dz = checked_spacing([p if p != 0 else 1.0 for p in pixdim[1:4]],
+                                 f"{path}: offset 80: pixdim[1:4] (dx, dy, dz; 0 reads as 1)")
+    return NiftiHeader((x, y, z), dtype, (dz, dy, dx), offset, _finite_or(slope, 1.0), _finite_or(inter, 0.0))
 
 
 def _finite_or(value: float, default: float) -> float:
@@ -124,7 +127,18 @@ def _read_gzip(path: Path) -> tuple[NiftiHeader, bytes]:
     return header, bytes(HEADER_BYTES) + body
 
 
-def open_nifti(path: str | Path, *, budget: int | None = None) -> RawVolume:
+class NiftiVolume(RawVolume):
+    """A NIfTI-1 volume; ``scl_slope`` and ``scl_inter`` are the header's scaling, not applied
+    (1 and 0 where the header's are 0 or not finite)."""
+
+    def __init__(self, paged: PagedFile, layout: RawLayout, header: NiftiHeader) -> None:
+        super().__init__(paged, layout, dtype=header.dtype.newbyteorder("="), channels=1, spacing=header.spacing,
+                         format="nifti")
+        self.scl_slope = header.scl_slope
+        self.scl_inter = header.scl_inter
+
+
+def open_nifti(path: str | Path, *, budget: int | None = None) -> NiftiVolume:
     """Open a 3-D NIfTI-1 file as a ``(z, y, x)`` source."""
     path = Path(path)
     with open(path, "rb") if path.exists() else _missing(path) as probe:
@@ -147,10 +161,7 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> RawVolume:
     except FormatError:
         file.close()
         raise
-    volume = RawVolume(PagedFile(file, budget=budget), layout, dtype=header.dtype.newbyteorder("="), channels=1,
-                       spacing=header.spacing, format="nifti")
-    volume.scl_slope, volume.scl_inter = header.scl_slope, header.scl_inter  # type: ignore[attr-defined]
-    return volume
+    return NiftiVolume(PagedFile(file, budget=budget), layout, header)
 
 
 def _missing(path: Path) -> NoReturn:

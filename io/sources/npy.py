@@ -58,6 +58,7 @@ def create_npy(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing
                budget: int | None) -> RawVolumeWriter:
     """A writer of a C-ordered ``.npy``; ``spacing`` is dropped (the format has none)."""
     stream = BytesIO()
+    # numpy.lib.format has no annotations
     descr = np.lib.format.dtype_to_descr(dtype)  # type: ignore[no-untyped-call]
     np.lib.format.write_array_header_1_0(  # type: ignore[no-untyped-call]
         stream, {"descr": descr, "fortran_order": False, "shape": tuple(shape)}

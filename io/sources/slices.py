@@ -19,7 +19,6 @@ the slices a box needs, one at a time.
 from __future__ import annotations
 
 import json
-import math
 import re
 import threading
 from collections.abc import Callable, Sequence
@@ -28,11 +27,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, DTypeLike, NDArray
 
 from haarvol.atomic import atomic_path, atomic_write_text
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
-from haarvol.io.sources.base import Format
+from haarvol.io.sources.base import Format, checked_spacing
 from haarvol.io.sources.tiff import _OIIO_NAMES, _TYPES, WRITE_DTYPES, _oiio
 
 __all__ = ["SLICE_FORMATS", "MANIFEST", "SliceStack", "SliceReport", "write_slices", "open_slices",
@@ -59,13 +58,13 @@ def _format_key(fmt: str) -> str:
     return key
 
 
-def check_slice_dtype(fmt: str, dtype: Any, where: str) -> str:
+def check_slice_dtype(fmt: str, dtype: DTypeLike, where: str) -> str:
     """The normalised format name, if ``fmt`` holds ``dtype`` exactly; else UnsupportedDtypeError."""
     key = _format_key(fmt)
-    dtype = np.dtype(dtype).newbyteorder("=")
-    if dtype not in SLICE_FORMATS[key]:
+    found = np.dtype(dtype).newbyteorder("=")
+    if found not in SLICE_FORMATS[key]:
         raise UnsupportedDtypeError(
-            f"{where}: {key.upper()} slices cannot hold {dtype} exactly; {key} takes "
+            f"{where}: {key.upper()} slices cannot hold {found} exactly; {key} takes "
             + ", ".join(str(t) for t in SLICE_FORMATS[key])
             + " (window the level to uint8/uint16 for PNG, or choose tif)")
     return key
@@ -73,7 +72,15 @@ def check_slice_dtype(fmt: str, dtype: Any, where: str) -> str:
 
 def _plane_axes(axis: int) -> tuple[int, int]:
     """The (row, column) volume axes of a slice along ``axis``."""
-    return tuple(a for a in range(3) if a != axis)  # type: ignore[return-value]
+    rows, cols = (a for a in range(3) if a != axis)
+    return rows, cols
+
+
+def _spacing_argument(folder: Path, spacing: Sequence[float] | None) -> tuple[float, float, float] | None:
+    """A caller's ``spacing`` (dz, dy, dx), checked; None stays None."""
+    if spacing is None:
+        return None
+    return checked_spacing(tuple(spacing), f"{folder}: spacing", InvalidInputError)
 
 
 @dataclass(frozen=True)
@@ -86,7 +93,7 @@ class SliceReport:
 
 def write_slices(
     folder: str | Path,
-    array: Any,
+    array: ArrayLike,
     *,
     axis: int = 0,
     format: str = "png",
@@ -104,7 +111,7 @@ def write_slices(
     oiio = _oiio()
     key = _format_key(format)
     folder = Path(folder)
-    data = array if hasattr(array, "shape") and hasattr(array, "dtype") else np.asarray(array)
+    data: Any = array if hasattr(array, "shape") and hasattr(array, "dtype") else np.asarray(array)
     shape = tuple(int(n) for n in data.shape)
     if len(shape) not in (3, 4) or 0 in shape:
         raise InvalidInputError(f"{folder}: expected a non-empty (z, y, x) or (z, y, x, c) array, got shape {shape}")
@@ -117,10 +124,7 @@ def write_slices(
         raise InvalidInputError(f"{folder}: PNG holds 1 to 4 channels, the volume has {channels}")
     if not name or any(c in name for c in "/\\\0"):
         raise InvalidInputError(f"{folder}: slice name {name!r} must be non-empty with no path separator")
-    if spacing is not None:
-        spacing = tuple(float(s) for s in spacing)
-        if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
-            raise InvalidInputError(f"{folder}: spacing {spacing} must be three positive numbers")
+    given_spacing = _spacing_argument(folder, spacing)
     folder.mkdir(parents=True, exist_ok=True)
     rows_axis, cols_axis = _plane_axes(axis)
     height, width = shape[rows_axis], shape[cols_axis]
@@ -150,7 +154,7 @@ def write_slices(
         "shape": list(shape),
         "dtype": dtype.str,
         "channels": channels,
-        "spacing": list(spacing) if spacing is not None else [1.0, 1.0, 1.0],
+        "spacing": list(given_spacing or (1.0, 1.0, 1.0)),
         "image_format": key,
         "files": [f.name for f in files],
         **({"metadata": metadata} if metadata else {}),
@@ -278,7 +282,7 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
             stored_axis = manifest["axis"]
             names = manifest["files"]
             shape = [int(n) for n in manifest["shape"]]
-            stored_spacing = tuple(float(s) for s in manifest["spacing"])
+            raw_spacing = manifest["spacing"]
             channels = int(manifest["channels"])
             dtype = np.dtype(manifest["dtype"])
         except KeyError as exc:
@@ -288,6 +292,7 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
         if stored_axis not in (0, 1, 2) or not isinstance(names, list) or len(names) != shape[stored_axis]:
             raise FormatError(f"{manifest_path}: fields axis/files/shape disagree ({stored_axis}, "
                               f"{len(names) if isinstance(names, list) else names!r} files, shape {shape})")
+        stored_spacing = checked_spacing(raw_spacing, f"{manifest_path}: field spacing")
         if axis is not None and axis != stored_axis:
             raise InvalidInputError(f"{folder}: the slices are along axis {stored_axis} (slices.json), not {axis}")
         files = [folder / str(n) for n in names]
@@ -297,7 +302,7 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
                               f"first {missing[0]}")
         rows_axis, cols_axis = _plane_axes(stored_axis)
         stack = SliceStack(folder, files, stored_axis, (shape[rows_axis], shape[cols_axis]), channels, dtype,
-                           tuple(spacing) if spacing is not None else stored_spacing)  # type: ignore[arg-type]
+                           _spacing_argument(folder, spacing) or stored_spacing)
         stack._read_slice(0)  # fail now, naming the file, if it does not match the manifest
         stack.slices_read = 0
         return stack
@@ -323,10 +328,8 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
     width, height, channels, fmt = headers[0]
     if fmt not in _TYPES:
         raise FormatError(f"{files[0]}: sample format {fmt} is not supported")
-    spacing = (1.0, 1.0, 1.0) if spacing is None else tuple(float(s) for s in spacing)
-    if len(spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in spacing):
-        raise InvalidInputError(f"{folder}: spacing {spacing} must be three positive numbers")
-    return SliceStack(folder, files, axis, (height, width), channels, np.dtype(_TYPES[fmt]), spacing)
+    return SliceStack(folder, files, axis, (height, width), channels, np.dtype(_TYPES[fmt]),
+                      _spacing_argument(folder, spacing) or (1.0, 1.0, 1.0))
 
 
 FORMAT: Format = Format(

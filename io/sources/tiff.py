@@ -26,10 +26,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, DTypeLike, NDArray
 
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
-from haarvol.io.sources.base import Format
+from haarvol.io.sources.base import Format, checked_spacing
 from haarvol.io.sources.raw import AtomicWriter
 
 __all__ = ["TiffStack", "TiffStackWriter", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS",
@@ -197,11 +197,12 @@ def _spacing(path: Path, spec: Any) -> tuple[float, float, float]:
             raise FormatError(f"{path}: {name} {value!r} must be positive")
         return (1.0 / number if invert else number) * factor
 
-    return (
-        size(fields.get("spacing"), False, "ImageJ spacing"),
-        size(spec.getattribute("YResolution"), True, "YResolution"),
-        size(spec.getattribute("XResolution"), True, "XResolution"),
-    )
+    # each field is positive; its voxel size in mm may still overflow to inf or underflow to 0
+    return checked_spacing(
+        (size(fields.get("spacing"), False, "ImageJ spacing"),
+         size(spec.getattribute("YResolution"), True, "YResolution"),
+         size(spec.getattribute("XResolution"), True, "XResolution")),
+        f"{path}: voxel size in mm (ImageJ spacing, 1/YResolution, 1/XResolution)")
 
 
 class TiffStackWriter(AtomicWriter):
@@ -214,7 +215,7 @@ class TiffStackWriter(AtomicWriter):
 
     slab_axis = 0  # one page is one z slice
 
-    def __init__(self, path: str | Path, shape: Sequence[int], dtype: Any, *, compression: str = "zip",
+    def __init__(self, path: str | Path, shape: Sequence[int], dtype: DTypeLike, *, compression: str = "zip",
                  spacing: Sequence[float] | None = None) -> None:
         oiio = _oiio()
         path = Path(path)
@@ -235,9 +236,7 @@ class TiffStackWriter(AtomicWriter):
         spec = oiio.ImageSpec(width, height, self._page_shape[2], _OIIO_NAMES[self.dtype])
         spec.attribute("compression", compression)
         if spacing is not None:
-            dz, dy, dx = (float(s) for s in spacing)
-            if not all(math.isfinite(s) and s > 0 for s in (dz, dy, dx)):
-                raise InvalidInputError(f"{path}: spacing {spacing} must be three positive numbers")
+            dz, dy, dx = checked_spacing(tuple(spacing), f"{path}: spacing", InvalidInputError)
             spec.attribute("ImageDescription",
                            f"ImageJ=1.11a\nimages={depth}\nslices={depth}\nunit=mm\nspacing={dz!r}\n")
             spec.attribute("XResolution", 1.0 / dx)
@@ -262,7 +261,7 @@ class TiffStackWriter(AtomicWriter):
             self.abort(exc)
             raise
 
-    def write_box(self, start: Sequence[int], data: Any) -> None:
+    def write_box(self, start: Sequence[int], data: NDArray[Any]) -> None:
         """Write the pages ``start[0]..`` of ``data``, a ``(pages, y, x[, c])`` box that spans
         whole pages and starts at the next unwritten one."""
         height, width, channels = self._page_shape
@@ -296,7 +295,7 @@ class TiffStackWriter(AtomicWriter):
 
 def write_tiff_stack(
     path: str | Path,
-    array: Any,
+    array: ArrayLike,
     *,
     compression: str = "zip",
     spacing: tuple[float, float, float] | None = None,
@@ -308,7 +307,7 @@ def write_tiff_stack(
     ``array`` is a numpy array or anything with ``shape``, ``dtype`` and basic slicing
     (a :class:`haarvol.volume.source.VolumeProxy` streams: one slice is read per page).
     """
-    data = array if hasattr(array, "shape") and hasattr(array, "dtype") else np.asarray(array)
+    data: Any = array if hasattr(array, "shape") and hasattr(array, "dtype") else np.asarray(array)
     with TiffStackWriter(path, data.shape, data.dtype, compression=compression, spacing=spacing) as writer:
         for z in range(data.shape[0]):
             writer.write_box((z, 0, 0), data[z : z + 1])

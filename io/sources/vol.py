@@ -26,7 +26,7 @@ from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
-__all__ = ["VolFlavour", "FLAVOURS", "VOLC_BITS", "open_vol", "create_vol", "decode_volc", "encode_volc",
+__all__ = ["VolFlavour", "FLAVOURS", "VOLC_BITS", "VolVolume", "open_vol", "create_vol", "decode_volc", "encode_volc",
            "volc_to_rgb8", "flavour_for_path", "FORMAT"]
 
 VOLC_BITS = (10, 12, 10, 16, 16)
@@ -127,7 +127,19 @@ def _sidecar_spacing(path: Path) -> tuple[float, float, float]:
     return header.zyx_spacing
 
 
-def open_vol(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> RawVolume:
+class VolVolume(RawVolume):
+    """A VOL v1 file; ``bit_depths`` are the bits each channel holds (VOLC's :data:`VOLC_BITS`,
+    else empty: every bit of the dtype)."""
+
+    def __init__(self, paged: PagedFile, layout: RawLayout, flavour: VolFlavour,
+                 spacing: tuple[float, float, float]) -> None:
+        volc = flavour.name == "VOLC"
+        super().__init__(paged, layout, dtype=np.dtype(flavour.dtype), channels=flavour.channels, spacing=spacing,
+                         format=flavour.name.lower(), decode=decode_volc if volc else None)
+        self.bit_depths: tuple[int, ...] = VOLC_BITS if volc else ()
+
+
+def open_vol(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> VolVolume:
     """Open a VOL v1 file lazily as a ``(z, y, x[, c])`` source."""
     path = Path(path)
     file = LocalFile(path)
@@ -141,14 +153,7 @@ def open_vol(path: str | Path, *, budget: int | None = None, page_size: int | No
     except BaseException:
         file.close()
         raise
-    paged = PagedFile(file, budget=budget, page_size=page_size)
-    volume = RawVolume(
-        paged, layout, dtype=np.dtype(flavour.dtype), channels=flavour.channels, spacing=spacing,
-        format=name.lower(), decode=decode_volc if name == "VOLC" else None,
-    )
-    if name == "VOLC":
-        volume.bit_depths = VOLC_BITS  # type: ignore[attr-defined]
-    return volume
+    return VolVolume(PagedFile(file, budget=budget, page_size=page_size), layout, flavour, spacing)
 
 
 def flavour_for_path(path: str | Path) -> VolFlavour | None:

@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import DTypeLike
 
 from haarvol.errors import InvalidInputError
-from haarvol.io.sources.base import VolumeWriter
+from haarvol.io.sources.base import VolumeWriter, checked_spacing
 from haarvol.io.sources.formats import FormatLabels, by_suffix
 
 __all__ = ["create_writer", "WRITE_FORMATS"]
@@ -37,11 +37,9 @@ def create_writer(
     path = Path(path)
     if len(shape) not in (3, 4) or any(n <= 0 for n in shape):
         raise InvalidInputError(f"{path}: expected a (z, y, x[, c]) shape of positive lengths, got {shape}")
-    if len(spacing) != 3:
-        raise InvalidInputError(f"{path}: expected a (dz, dy, dx) spacing, got {tuple(spacing)}")
+    dz, dy, dx = checked_spacing(tuple(spacing), f"{path}: spacing (dz, dy, dx)", InvalidInputError)
     fmt = by_suffix(path, writable=True)
     if fmt is None or fmt.writer is None:
         raise InvalidInputError(f"{path}: cannot write this format; haarvol writes: " + "; ".join(WRITE_FORMATS))
     found: np.dtype[Any] = np.dtype(dtype)
-    dz, dy, dx = (float(s) for s in spacing)
     return fmt.writer(path, tuple(shape), found, (dz, dy, dx), budget)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 import sys
 from collections.abc import Sequence
@@ -387,6 +388,47 @@ def test_missing_position_is_refused(tmp_path: Path) -> None:
     write_slice(tmp_path / "b", np.zeros((2, 2), np.uint16), position=None)
     with pytest.raises(FormatError, match=rf"{tmp_path}: b: ImagePositionPatient is missing; cannot order the slices"):
         open_dicom_series(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("pixel_spacing", "message"),
+    [
+        ((-0.75, 0.5), r"PixelSpacing \[-0.75, 0.5\]: expected two numbers > 0"),
+        ((0.75, 0.0), r"PixelSpacing \[0.75, 0.0\]: expected two numbers > 0"),
+        ((0.75, math.inf), r"PixelSpacing \[0.75, inf\] must be 2 finite numbers"),
+    ],
+)
+@pytest.mark.filterwarnings("ignore:Invalid value for VR DS")  # pydicom's, on writing the inf
+def test_a_pixel_spacing_that_is_not_finite_and_positive_is_refused(tmp_path: Path, pixel_spacing: tuple[float, float],
+                                                                    message: str) -> None:
+    write_series(tmp_path / "s", np.zeros((3, 2, 2), np.uint16), pixel_spacing=pixel_spacing)
+    with pytest.raises(FormatError, match=rf"^{tmp_path / 's'}: IM\d{{4}}: {message}$"):
+        open_dicom_series(tmp_path / "s")
+
+
+def test_a_negative_slice_gap_in_the_header_is_refused_and_a_zero_one_skipped(tmp_path: Path) -> None:
+    folder = tmp_path / "one"
+    folder.mkdir()
+    write_slice(folder / "only", np.ones((3, 4), np.uint16), position=None, orientation=None)
+    ds = pydicom.dcmread(folder / "only")
+    ds.SpacingBetweenSlices, ds.SliceThickness = "-2.5", "3"
+    ds.save_as(folder / "only")
+    with pytest.raises(FormatError, match=rf"^{folder}: only: SpacingBetweenSlices -2.5: expected a number > 0"):
+        open_dicom_series(folder)
+    ds.SpacingBetweenSlices = "0"  # none: SliceThickness gives dz
+    ds.save_as(folder / "only")
+    assert open_dicom_series(folder).spacing == (3.0, 0.75, 0.5)
+
+
+def test_a_slice_gap_that_overflows_is_refused(tmp_path: Path) -> None:
+    paths = write_series(tmp_path / "far", np.zeros((3, 2, 2), np.uint16))
+    for path, z in zip(paths, ("-1e308", "0", "1e308")):  # even gaps of 1e308 mm, 2e308 mm in all: inf
+        ds = pydicom.dcmread(path)
+        ds.ImagePositionPatient = ["0", "0", z]
+        ds.save_as(path)
+    with pytest.raises(FormatError, match=r"far: spacing \(slice gap, PixelSpacing\): expected three finite "
+                                          r"numbers > 0, found \(inf, 0.75, 0.5\)"):
+        open_dicom_series(tmp_path / "far")
 
 
 def test_a_truncated_slice_is_refused_not_skipped(tmp_path: Path) -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from haarvol.errors import FormatError
 from haarvol.io import open_volume
-from haarvol.io.sources.hdr import MeshHeader, read_hdr
+from haarvol.io.sources.hdr import MeshHeader, open_hdr, read_hdr
 from haarvol.io.sources.vol import VOLC_BITS, create_vol
 
 FULL = """# Comment Line
@@ -48,6 +48,7 @@ def test_raw_signed_16_bit_ct_little_endian(tmp_path: Path) -> None:
     (tmp_path / "ct.hdr").write_text(FULL)
     volume = open_volume(tmp_path / "ct.hdr")
     assert volume.shape == (5, 6, 7) and volume.dtype == np.int16
+    assert open_hdr(tmp_path / "ct.hdr").header == MeshHeader.parse(FULL)  # CoordSystem etc. kept, not applied
     assert volume.spacing == (2.0, 0.75, 0.5)
     np.testing.assert_array_equal(volume[...], ct)
     np.testing.assert_array_equal(volume[2:4, ::-1, 6], ct[2:4, ::-1, 6])

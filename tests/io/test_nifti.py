@@ -34,6 +34,8 @@ def test_matches_nibabel_in_zyx_order(path: Path) -> None:
     np.testing.assert_array_equal(ours[3:9, ::-3, 5], theirs.transpose()[3:9, ::-3, 5])
     zooms = image.header.get_zooms()
     assert ours.spacing == tuple(float(z) for z in reversed(zooms[:3]))
+    slope, inter = image.header.get_slope_inter()
+    assert (ours.source.scl_slope, ours.source.scl_inter) == (slope or 1.0, inter or 0.0)
 
 
 def test_three_distinct_axis_lengths_keep_their_places(tmp_path: Path) -> None:

@@ -6,8 +6,9 @@ as the file holds them, spacing in ``(dz, dy, dx)`` order, ``read_box`` equal bi
 to the same box of the whole volume (random boxes, boxes on each face, single voxels), and
 ``close()`` releasing every file it opened; :class:`FileConformance` adds that a truncated
 file is a :class:`FormatError` naming that file. One small class per reader builds its file
-with haarvol's writers or the format's reference library (nibabel, pydicom, numpy). The
-three axis lengths differ, and so do the three spacings, so that any swap of axes shows.
+with haarvol's writers or the format's reference library (nibabel, pydicom, numpy), and
+every format of the table has at least one. The three axis lengths differ, and so do the
+three spacings, so that any swap of axes shows.
 
 The last part registers a toy format from outside haarvol, through the table only, and
 drives ``haarvol info``, ``encode`` and ``convert`` on it in-process.
@@ -31,7 +32,8 @@ import numpy as np
 import pydicom
 import pytest
 from pydicom.data import get_testdata_file
-from pydicom.uid import generate_uid
+from pydicom.dataset import Dataset, FileMetaDataset
+from pydicom.uid import EnhancedCTImageStorage, ExplicitVRLittleEndian, generate_uid
 
 import haarvol
 from haarvol.cli import main
@@ -300,6 +302,48 @@ class TestDicomFolder(FileConformance):
         return truncate(path / "slice_004.dcm")
 
 
+def dicom_item(**elements: Any) -> Dataset:
+    """A dataset (a sequence item) of ``elements`` by keyword."""
+    item = Dataset()
+    for keyword, value in elements.items():
+        setattr(item, keyword, value)
+    return item
+
+
+class TestDicomMultiFrame(TestDicomFolder):
+    """One Enhanced CT file, built with pydicom: spacing, orientation and rescale in the shared
+    functional groups, and a position per frame, the frames stored in the reverse of z order
+    so that only the positions can order them."""
+
+    def build(self, folder: Path, data: np.ndarray) -> Path:
+        dz, dy, dx = SPACING
+        meta = FileMetaDataset()
+        meta.TransferSyntaxUID = ExplicitVRLittleEndian
+        meta.MediaStorageSOPClassUID = EnhancedCTImageStorage
+        meta.MediaStorageSOPInstanceUID = generate_uid()
+        ds = dicom_item(SOPClassUID=EnhancedCTImageStorage, SOPInstanceUID=meta.MediaStorageSOPInstanceUID,
+                        Modality="CT", SeriesInstanceUID=generate_uid(), NumberOfFrames=len(data),
+                        Rows=data.shape[1], Columns=data.shape[2], SamplesPerPixel=1,
+                        PhotometricInterpretation="MONOCHROME2", BitsAllocated=16, BitsStored=12, HighBit=11,
+                        PixelRepresentation=0)
+        ds.file_meta = meta
+        ds.SharedFunctionalGroupsSequence = [dicom_item(
+            PixelMeasuresSequence=[dicom_item(PixelSpacing=[dy, dx], SliceThickness=dz)],
+            PlaneOrientationSequence=[dicom_item(ImageOrientationPatient=[1, 0, 0, 0, 1, 0])],
+            PixelValueTransformationSequence=[dicom_item(RescaleSlope=1, RescaleIntercept=-1024, RescaleType="HU")],
+        )]
+        frames = range(len(data) - 1, -1, -1)  # the z of each stored frame
+        ds.PerFrameFunctionalGroupsSequence = [
+            dicom_item(PlanePositionSequence=[dicom_item(ImagePositionPatient=[0, 0, z * dz])]) for z in frames
+        ]
+        ds.PixelData = (data[list(frames)].astype(np.int32) + 1024).astype("<u2").tobytes()
+        ds.save_as(folder / "enhanced.dcm", enforce_file_format=True)
+        return folder / "enhanced.dcm"
+
+    def damage(self, path: Path) -> Path:
+        return truncate(path)
+
+
 class TestTiffStack(FileConformance):
     format_name, source_format, dtype = "tiff", "tiff", "u2"
 
@@ -326,6 +370,25 @@ class TestPhantom(SourceConformance):
 
     def build(self, folder: Path, data: np.ndarray) -> Path:
         return Path("phantom:{}x{}x{}".format(*SHAPE))
+
+
+def conformance_classes() -> list[type[SourceConformance]]:
+    """Every test class of the contract in this module (those pytest collects)."""
+    found: list[type[SourceConformance]] = []
+    pending = [SourceConformance]
+    while pending:
+        for subclass in pending.pop().__subclasses__():
+            pending.append(subclass)
+            if subclass.__name__.startswith("Test") and subclass.__module__ == __name__:
+                found.append(subclass)
+    return found
+
+
+def test_every_format_of_the_table_has_a_conformance_class() -> None:
+    covered = {cls.format_name for cls in conformance_classes()}
+    table = {fmt.name for fmt in formats()}
+    assert table - covered == set(), "formats without a conformance class"
+    assert covered - table == {TOY.name}, "conformance classes of formats the table lacks"
 
 
 # --- a format registered from outside haarvol ------------------------------------------

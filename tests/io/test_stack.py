@@ -221,6 +221,28 @@ def test_imagej_units_are_converted_to_mm(tmp_path: Path) -> None:
     assert open_tiff_stack(path).spacing == pytest.approx((0.004, 0.002, 0.0005))
 
 
+@pytest.mark.parametrize(
+    ("fields", "message"),
+    [
+        ("unit=mm\nspacing=-4.0", "ImageJ spacing '-4.0' must be positive"),
+        ("unit=mm\nspacing=nan", "ImageJ spacing 'nan' must be positive"),
+        ("unit=mm\nspacing=inf", "ImageJ spacing 'inf' must be positive"),
+        ("unit=mm\nspacing=four", "ImageJ spacing 'four' is not a number"),
+        ("unit=m\nspacing=1e308", r"voxel size in mm \(ImageJ spacing, 1/YResolution, 1/XResolution\): expected "
+                                  r"three finite numbers > 0, found \(inf, 2000.0, 500.0\)"),
+        ("unit=nm\nspacing=1e-320", r"voxel size in mm .*: expected three finite numbers > 0, found \(0.0, 2e-06, "
+                                    r"5e-07\)"),
+    ],
+)
+def test_an_imagej_spacing_that_is_no_finite_positive_size_is_refused(tmp_path: Path, fields: str,
+                                                                      message: str) -> None:
+    path = tmp_path / "ij.tif"
+    description = f"ImageJ=1.54f\nimages=2\nslices=2\n{fields}\nloop=false\n"
+    path.write_bytes(tiff_bytes(list(np.zeros((2, 3, 4), np.uint8)), description=description, resolution=(2.0, 0.5, 1)))
+    with pytest.raises(FormatError, match=rf"^{path}: {message}"):
+        open_tiff_stack(path)
+
+
 def test_plain_resolution_tags_do_not_set_the_spacing(tmp_path: Path) -> None:
     path = tmp_path / "dpi.tif"
     path.write_bytes(tiff_bytes(list(np.zeros((2, 3, 4), np.uint8)), resolution=(72.0, 72.0, 2)))

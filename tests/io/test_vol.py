@@ -55,6 +55,7 @@ def test_written_files_match_an_independent_writer_byte_for_byte(tmp_path: Path,
     assert path.read_bytes() == _spec_bytes(magic, data, pack)
     volume = open_volume(path)
     assert volume.shape == data.shape and volume.dtype == data.dtype
+    assert open_vol(path).bit_depths == (VOLC_BITS if flavour.endswith("volc") else ())
     np.testing.assert_array_equal(volume[...], data)
     np.testing.assert_array_equal(volume[4, 1:5, ::2], data[4, 1:5, ::2])
 
