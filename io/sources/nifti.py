@@ -2,8 +2,9 @@
 numpy and the standard library only.
 
 NIfTI stores x fastest, so the voxel bytes in C order are already haarvol's
-``(z, y, x)``; ``pixdim[3], pixdim[2], pixdim[1]`` give ``(dz, dy, dx)`` (a 0 reads as 1;
-a negative, NaN or infinite one is refused). A ``.nii`` is
+``(z, y, x)``; ``pixdim[3], pixdim[2], pixdim[1]`` give ``(dz, dy, dx)`` (a 0 reads as 1; a
+negative one by its size, as nibabel reads it: a flip lives in the affine, not in pixdim;
+a NaN or infinite one is refused). A ``.nii`` is
 read through the page cache (out-of-core); gzip has no random access, so a ``.nii.gz``
 is decompressed into memory, in bounded chunks and never past the size its header
 declares. Stored values are returned as they are (the lossless transform is about
@@ -94,7 +95,7 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
         raise FormatError(f"{path}: offset 40: {ndim}-D data {shape}; only 3-D volumes are supported")
     x, y, z = (shape + (1, 1))[:3]
     # 0 (unset, as some writers leave it) reads as 1; a negative, NaN or infinite size is refused
-    dx, dy, dz = checked_spacing([p if p != 0 else 1.0 for p in pixdim[1:4]],
+    dx, dy, dz = checked_spacing([abs(p) if p != 0 else 1.0 for p in pixdim[1:4]],
                                  f"{path}: offset 80: pixdim[1:4] (dx, dy, dz; 0 reads as 1)")
     return NiftiHeader((x, y, z), dtype, (dz, dy, dx), offset, _finite_or(slope, 1.0), _finite_or(inter, 0.0))
 
