@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import replace
 from functools import partial
@@ -27,7 +28,9 @@ from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume,
 from haarvol.bench.speed import timed_refinement
 from haarvol.codecs.base import Codec
 from haarvol.codecs.coef import CoefCodec
-from haarvol.store.chunks import check_array_meta, decode_stored_chunk
+from haarvol.store.bytes import ByteStore
+from haarvol.store.chunks import read_chunk
+from haarvol.store.meta import ArrayMeta
 
 __all__ = ["run", "speed_rows", "DEVELOPMENT"]
 
@@ -152,20 +155,36 @@ def size_table(ctx: Context, volume: Volume, codecs: Any) -> tuple[Table, dict[s
     return table, bits, levels
 
 
-def _chunks(store: Path) -> list[tuple[bytes, dict[str, Any], str]]:
-    """Every chunk file of the store, read into memory, with its array's metadata."""
-    out = []
+Chunks = list[tuple[str, ArrayMeta, int]]  # every chunk of a store: its key, its array's metadata, its bytes
+
+
+def _in_memory(store: Path) -> tuple[ByteStore, Chunks]:
+    """A copy of the store's chunks in an fsspec ``memory://`` store (reading it times no
+    disk), and the chunks."""
+    memory = ByteStore(f"memory://haarvol-bench-{uuid.uuid4().hex}")
+    chunks: Chunks = []
     for meta in sorted(store.rglob("zarr.json")):
         document = json.loads(meta.read_text())
         if document.get("node_type") != "array":
             continue
-        info = check_array_meta(document, str(meta))
-        out += [(f.read_bytes(), info, str(f)) for f in sorted((meta.parent / "c").rglob("*")) if f.is_file()]
-    return out
+        info = ArrayMeta.from_document(document, str(meta))
+        for file in sorted((meta.parent / "c").rglob("*")):
+            if file.is_file():
+                key = file.relative_to(store).as_posix()
+                raw = file.read_bytes()
+                memory.put(key, raw)
+                chunks.append((key, info, len(raw)))
+    return memory, chunks
 
 
-def _decode_all(chunks: list[tuple[bytes, dict[str, Any], str]]) -> list[NDArray[Any]]:
-    return [decode_stored_chunk(raw, info, where) for raw, info, where in chunks]
+def _decode_all(memory: ByteStore, chunks: Chunks) -> list[NDArray[Any]]:
+    """Every chunk read back as every reader reads it (fetched, checksummed, decoded)."""
+    decoded = []
+    for key, info, _ in chunks:
+        found = read_chunk(memory, key, info)
+        assert found is not None, f"{memory.url}/{key} was just written"
+        decoded.append(found[1])
+    return decoded
 
 
 def _encode_all(codec: Codec, arrays: list[NDArray[Any]]) -> list[bytes]:
@@ -185,17 +204,21 @@ def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
 
 def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
     """Decode and encode speed of each store codec on every chunk of the volume's store
-    (read into memory first: no I/O timed), in MB/s of coefficients, CPU time."""
+    (copied into memory first: no disk I/O timed; decoded through :func:`read_chunk`, the
+    reader's own path), in MB/s of coefficients, CPU time."""
     table = Table(["codec", "chunks", "bits/voxel", "decode MB/s", "decode MB/s (wall)", "encode MB/s",
                    "decoded Mvoxel/s", "network it keeps up with, Mbit/s"])
     for label, codec in STORE_CODECS:
-        chunks = _chunks(ctx.store(volume, codec))
-        decoded = _decode_all(chunks)
+        memory, chunks = _in_memory(ctx.store(volume, codec))
+        try:
+            decoded = _decode_all(memory, chunks)
+            dec_cpu, dec_wall = _best(partial(_decode_all, memory, chunks), repeats)
+        finally:
+            memory.remove_tree("")
         # the arrays' coefficients (edge chunks are decoded whole, padding included, by both codecs)
-        coefficient_bytes = sum(int(np.prod(info["shape"])) * info["dtype"].itemsize
+        coefficient_bytes = sum(int(np.prod(info.shape)) * info.dtype.itemsize
                                 for info in {id(info): info for _, info, _ in chunks}.values())
-        compressed = sum(len(raw) for raw, _, _ in chunks)
-        dec_cpu, dec_wall = _best(partial(_decode_all, chunks), repeats)
+        compressed = sum(size for _, _, size in chunks)
         enc_cpu, _ = _best(partial(_encode_all, codec, decoded), repeats)
         table.add(label, len(chunks), compressed * 8 / volume.data.size, coefficient_bytes / dec_cpu / 1e6,
                   coefficient_bytes / dec_wall / 1e6, coefficient_bytes / enc_cpu / 1e6,
@@ -294,8 +317,8 @@ def run(ctx: Context) -> Section:
                  *findings(sizes, speeds[0][1], speeds[0][0]), "")
     section.text(DEVELOPMENT)
     section.text(
-        "Speed on the same chunks: every chunk of the store decoded from memory (checksum included) and re-encoded; "
-        "MB/s of coefficients in CPU time, best of "
+        "Speed on the same chunks: every chunk of the store read back from an in-memory copy the way the reader "
+        "reads it (`read_chunk`: fetch, checksum, decode) and re-encoded; MB/s of coefficients in CPU time, best of "
         f"{1 if ctx.quick else 3} (the wall-clock column shows the machine's load); the last column is the "
         "compressed bitrate one core consumes, i.e. the network speed below which fetching, not decoding, bounds "
         "reading. The cross-level prediction the reader adds back after decoding (`predict`) is not timed here.",

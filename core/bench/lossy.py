@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from haarvol.bench.rate import STORE_CODECS
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, save_plot
+from haarvol.codecs.base import Codec
 from haarvol.errors import MissingDependencyError
 from haarvol.volume.phantom import shepp_logan
 
@@ -74,7 +75,7 @@ def _max_error(reference: NDArray[Any], estimate: NDArray[Any]) -> float:
     return float(np.max(np.abs(reference.astype(np.float64) - estimate.astype(np.float64))))
 
 
-def _haarvol(data: NDArray[Any], bound: float, label: str, codec: Any, work: Path) -> Row:
+def _haarvol(data: NDArray[Any], bound: float, label: str, codec: Codec, work: Path) -> Row:
     import haarvol
 
     source, store = work / "lossy-source.npy", work / "lossy-store.zarr"
@@ -115,7 +116,7 @@ def _imagecodecs(name: str, data: NDArray[Any], bound: float) -> Row:
 
 
 def measure(found: Sequence[tuple[str, NDArray[Any], Sequence[float]]], work: Path, *,
-            codecs: Sequence[tuple[str, Any]] = STORE_CODECS,
+            codecs: Sequence[tuple[str, Codec]] = STORE_CODECS,
             progress: Callable[[str], None] | None = None) -> list[Row]:
     """haarvol with each ``(label, store codec)``, SZ3 and ZFP on every ``(name, data,
     bounds)`` case; ratios against ``data.nbytes`` (the source dtype's bytes, also for

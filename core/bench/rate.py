@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+from haarvol.codecs.base import Codec
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CoefCodec
 from haarvol.metrics import ErrorStats, error_stats, level_error_sums
@@ -36,7 +37,7 @@ def coef_label(codec: CoefCodec) -> str:
 # store (haarvol.encode(..., codec=codec)) and its own box-filtered pyramid (the codec's
 # zarr_serializer and zarr_compressors), so adding a codec to the comparison is adding
 # one entry here.
-STORE_CODECS: list[tuple[str, Any]] = [
+STORE_CODECS: list[tuple[str, Codec]] = [
     ("Blosc zstd 5 + shuffle", StoreCodec()),   # the default: the baseline of every comparison
     (coef_label(CoefCodec()), CoefCodec()),
 ]
@@ -55,7 +56,7 @@ def _bpv(nbytes: int, volume: Volume) -> float:
     return nbytes * 8 / volume.data.size
 
 
-def haar_levels(ctx: Context, volume: Volume, codec: Any) -> tuple[list[tuple[int, tuple[int, ...], Point]], bool]:
+def haar_levels(ctx: Context, volume: Volume, codec: Codec) -> tuple[list[tuple[int, tuple[int, ...], Point]], bool]:
     """Every level of the store, coarsest first (cumulative bytes fetched and the store's
     own error figures, which the encoder computes against the source), and whether
     level 0 equals the source bit for bit."""
@@ -70,7 +71,7 @@ def haar_levels(ctx: Context, volume: Volume, codec: Any) -> tuple[list[tuple[in
     return levels, exact
 
 
-def box_pyramid(ctx: Context, volume: Volume, codec: Any, levels: int, chunk: int) -> tuple[list[Point], bool]:
+def box_pyramid(ctx: Context, volume: Volume, codec: Codec, levels: int, chunk: int) -> tuple[list[Point], bool]:
     """Levels ``0..levels`` of a pyramid of 2x2x2 means (integers, rounded half up; odd
     edges repeat their last voxel), each stored whole in ``codec``; point ``k`` holds the
     bytes of streaming levels ``levels..k`` and level ``k``'s error (repeated voxels).

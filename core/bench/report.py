@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.atomic import atomic_path
+from haarvol.codecs.base import Codec
 
 __all__ = ["RATIO", "NOT_INSTALLED", "Table", "Section", "Context", "Volume", "fmt", "median_of", "save_plot",
            "optional"]
@@ -129,7 +130,7 @@ class Context:
     stores: dict[tuple[str, str], Path] = field(default_factory=dict)
     encode_seconds: dict[Path, float] = field(default_factory=dict)
 
-    def store(self, volume: Volume, codec: Any = None) -> Path:
+    def store(self, volume: Volume, codec: Codec | None = None) -> Path:
         """The store of ``volume`` with ``codec`` (the default one if None), encoded once."""
         import haarvol
         from haarvol.codecs.blosc import StoreCodec

@@ -16,13 +16,29 @@ from numpy.typing import NDArray
 from haarvol.errors import FormatError, InvalidInputError
 
 
-def refuse_unknown_parameters(data: dict[str, Any], known: Sequence[str]) -> None:
-    """A codec parameter this haarvol does not know may change the bit stream (as
-    ``predict`` did): refuse the store rather than read it wrong."""
+def refuse_unknown_parameters(data: dict[str, Any], known: Sequence[str], field: str = "codec") -> None:
+    """A parameter of the metadata field ``field`` this haarvol does not know may change
+    the bit stream or the values (as the codec's ``predict`` did): refuse the store rather
+    than read it wrong."""
     unknown = sorted(set(data) - {"name", *known})
     if unknown:
-        raise FormatError(f"codec {data!r}: field(s) {', '.join(unknown)} unknown to this haarvol (it knows "
+        raise FormatError(f"{field} {data!r}: field(s) {', '.join(unknown)} unknown to this haarvol (it knows "
                           f"{', '.join(known)}); the store was written by a newer version: upgrade haarvol")
+
+
+def zigzag(detail: NDArray[Any]) -> NDArray[Any]:
+    """Signed detail coefficients -> unsigned of the same width (0, -1, 1, -2 -> 0, 1, 2, 3):
+    the map of the detail arrays of a codec whose :attr:`Codec.zigzag` is true."""
+    bits = detail.dtype.itemsize * 8
+    mapped: NDArray[Any] = ((detail << 1) ^ (detail >> (bits - 1))).view(f"u{detail.dtype.itemsize}")
+    return mapped
+
+
+def unzigzag(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDArray[Any]:
+    """The inverse of :func:`zigzag`."""
+    signed = stored.view(detail_dtype)
+    detail: NDArray[Any] = ((stored >> 1).view(detail_dtype)) ^ -(signed & 1)
+    return detail
 
 
 def little_endian_bytes(chunk: NDArray[Any]) -> bytes:
@@ -73,7 +89,9 @@ class Codec(ABC):
 
     def to_dict(self) -> dict[str, Any]:
         """The group metadata's ``codec`` field."""
-        return {"name": self.name, **dataclasses.asdict(self)}  # type: ignore[call-overload]
+        if not dataclasses.is_dataclass(self):
+            raise TypeError(f"{type(self).__qualname__} is not a dataclass: it must define to_dict itself")
+        return {"name": self.name, **dataclasses.asdict(self)}
 
     @classmethod
     def from_dict(cls, data: Any) -> Self:
@@ -81,7 +99,9 @@ class Codec(ABC):
         unknown ones are refused (:func:`refuse_unknown_parameters`)."""
         if not isinstance(data, dict) or data.get("name") != cls.name:
             raise FormatError(f"codec {data!r}: expected name {cls.name!r}")
-        known = tuple(f.name for f in dataclasses.fields(cls))  # type: ignore[arg-type]
+        if not dataclasses.is_dataclass(cls):
+            raise TypeError(f"{cls.__qualname__} is not a dataclass: it must define from_dict itself")
+        known = tuple(f.name for f in dataclasses.fields(cls))
         refuse_unknown_parameters(data, known)
         try:
             return cls(**{k: data[k] for k in known if k in data})
@@ -128,6 +148,14 @@ class ValueTransform(ABC):
     max_error: float  # the bound every voxel read back keeps
     exceptions: int  # voxels stored exactly
 
+    @classmethod
+    @abstractmethod
+    def for_source(cls, dtype: np.dtype[Any] | str, max_error: float,
+                   value_range: tuple[float, float] | None = None) -> Self | None:
+        """The transform of values of ``dtype`` (whose finite minimum and maximum are
+        ``value_range``, if known) within ``max_error``; ``None`` when only the exact
+        reconstruction is within it (the store is then lossless)."""
+
     @abstractmethod
     def to_dict(self) -> dict[str, Any]:
         """The group metadata's ``quantizer`` field."""
@@ -135,7 +163,8 @@ class ValueTransform(ABC):
     @classmethod
     @abstractmethod
     def from_dict(cls, data: Any) -> Self:
-        """The transform a ``quantizer`` field describes; a :class:`FormatError` for anything else."""
+        """The transform a ``quantizer`` field describes; a :class:`FormatError` for anything
+        else, a parameter it does not know included (:func:`refuse_unknown_parameters`)."""
 
     @abstractmethod
     def with_exceptions(self, count: int) -> Self:

@@ -1,5 +1,5 @@
 """The default chunk codec: Blosc (zstd, byte shuffle) of the zigzag-mapped coefficients,
-then a crc32c checksum; and the zigzag map itself."""
+then a crc32c checksum."""
 
 from __future__ import annotations
 
@@ -16,20 +16,6 @@ from haarvol.errors import FormatError, InvalidInputError
 BloscName = Literal["zstd", "lz4", "lz4hc", "blosclz", "zlib"]
 Shuffle = Literal["noshuffle", "shuffle", "bitshuffle"]
 _SHUFFLES: tuple[Shuffle, ...] = ("noshuffle", "shuffle", "bitshuffle")  # in numcodecs' numbering
-
-
-def zigzag(detail: NDArray[Any]) -> NDArray[Any]:
-    """Signed detail coefficients -> unsigned of the same width (0, -1, 1, -2 -> 0, 1, 2, 3)."""
-    bits = detail.dtype.itemsize * 8
-    mapped: NDArray[Any] = ((detail << 1) ^ (detail >> (bits - 1))).view(f"u{detail.dtype.itemsize}")
-    return mapped
-
-
-def unzigzag(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDArray[Any]:
-    """The inverse of :func:`zigzag`."""
-    signed = stored.view(detail_dtype)
-    detail: NDArray[Any] = ((stored >> 1).view(detail_dtype)) ^ -(signed & 1)
-    return detail
 
 
 @register_codec

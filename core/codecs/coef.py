@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from haarvol.codecs import _coder_ref
 from haarvol.codecs.base import Codec, array_from_bytes, little_endian_bytes
+from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.registry import register_codec
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
 
@@ -47,6 +48,11 @@ METHOD_CODED, METHOD_RAW, METHOD_BLOSC = 0, 1, 2
 
 
 _PREDICTORS = 7
+
+
+# method 2: Blosc of the values' bytes as one-byte items (docs/FORMAT.md; the shuffle of
+# one-byte items moves nothing), its parameters the format's, not the Blosc codec's defaults
+_FLOAT_FALLBACK = StoreCodec(cname="zstd", clevel=5, shuffle="shuffle")
 
 
 @register_codec
@@ -86,10 +92,50 @@ class CoefCodec(Codec):
         return codec if "predict" in data else replace(codec, predict=False)
 
     def encode_chunk(self, chunk: NDArray[Any]) -> bytes:
-        return encode_chunk(chunk, self)
+        """The coded bytes of a whole chunk (without the crc32c the store appends)."""
+        data = np.ascontiguousarray(chunk, dtype=chunk.dtype.newbyteorder("="))
+        if data.size == 0:
+            raise InvalidInputError("an empty chunk cannot be coded")
+        raw = little_endian_bytes(data)
+        if data.dtype.kind == "f":
+            return bytes([CHUNK_VERSION, METHOD_BLOSC]) + _FLOAT_FALLBACK.encode_chunk(np.frombuffer(raw, np.uint8))
+        if data.dtype.kind not in "iu":
+            raise InvalidInputError(f"{CODEC_NAME} codes integer or float chunks, not {data.dtype}")
+        coded: bytes
+        predictor, coded = _require_coder().encode(data, _as_3d(data.shape), data.dtype.itemsize,
+                                                   data.dtype.kind == "i", self.rate_fast, self.rate_slow)
+        if len(coded) + 1 >= len(raw):  # incompressible (e.g. full-range noise): stored as it is
+            return bytes([CHUNK_VERSION, METHOD_RAW]) + raw
+        return bytes([CHUNK_VERSION, METHOD_CODED, predictor]) + coded
 
     def decode_chunk(self, body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str) -> NDArray[Any]:
-        return decode_chunk(body, shape, dtype, where, self)
+        """The chunk of ``shape`` and ``dtype`` coded in ``body``; a :class:`FormatError`
+        naming ``where`` for any malformed byte string, never a crash or a wrong size."""
+        dtype = np.dtype(dtype).newbyteorder("=")
+        if len(body) < 2 or body[0] != CHUNK_VERSION:
+            found = body[0] if body else "nothing"
+            raise FormatError(f"{where}: {CODEC_NAME} chunk header: expected version {CHUNK_VERSION}, found {found}")
+        method = body[1]
+        if method == METHOD_BLOSC:
+            return _FLOAT_FALLBACK.decode_chunk(body[2:], shape, dtype.newbyteorder("<"), where)
+        if method == METHOD_RAW:
+            return array_from_bytes(body[2:], shape, dtype.newbyteorder("<"), where, "chunk payload")
+        if method != METHOD_CODED:
+            raise FormatError(f"{where}: {CODEC_NAME} chunk header: unknown method {method} (expected 0, 1 or 2)")
+        if dtype.kind not in "iu":
+            raise FormatError(f"{where}: a range-coded chunk cannot hold {dtype}")
+        if len(body) < 3 or body[2] >= _PREDICTORS:
+            found = body[2] if len(body) > 2 else "nothing"
+            raise FormatError(f"{where}: {CODEC_NAME} chunk header: predictor expected in 0..{_PREDICTORS - 1}, "
+                              f"found {found}")
+        out = np.empty(shape, dtype)
+        try:
+            (_coder_ref if _coder is None else _coder).decode(memoryview(body)[3:], out, _as_3d(tuple(shape)),
+                                                              dtype.itemsize, dtype.kind == "i", body[2],
+                                                              self.rate_fast, self.rate_slow)
+        except ValueError as exc:
+            raise FormatError(f"{where}: corrupt {CODEC_NAME} chunk: {exc}") from None
+        return out
 
     def zarr_serializer(self) -> Any:
         return _zarr_codec_class()(rate_fast=self.rate_fast, rate_slow=self.rate_slow)
@@ -123,65 +169,6 @@ def _as_3d(shape: tuple[int, ...]) -> tuple[int, int, int]:
     return dims[0], dims[1], math.prod(dims[2:])
 
 
-def _blosc() -> Any:
-    import numcodecs
-
-    return numcodecs.Blosc(cname="zstd", clevel=5, shuffle=numcodecs.Blosc.SHUFFLE)
-
-
-def encode_chunk(chunk: NDArray[Any], codec: CoefCodec = CoefCodec()) -> bytes:
-    """The coded bytes of a whole chunk (without the crc32c the store appends)."""
-    data = np.ascontiguousarray(chunk, dtype=chunk.dtype.newbyteorder("="))
-    if data.size == 0:
-        raise InvalidInputError("an empty chunk cannot be coded")
-    raw = little_endian_bytes(data)
-    if data.dtype.kind == "f":
-        return bytes([CHUNK_VERSION, METHOD_BLOSC]) + bytes(_blosc().encode(raw))
-    if data.dtype.kind not in "iu":
-        raise InvalidInputError(f"{CODEC_NAME} codes integer or float chunks, not {data.dtype}")
-    coded: bytes
-    predictor, coded = _require_coder().encode(data, _as_3d(data.shape), data.dtype.itemsize,
-                                               data.dtype.kind == "i", codec.rate_fast, codec.rate_slow)
-    if len(coded) + 1 >= len(raw):  # incompressible (e.g. full-range noise): stored as it is
-        return bytes([CHUNK_VERSION, METHOD_RAW]) + raw
-    return bytes([CHUNK_VERSION, METHOD_CODED, predictor]) + coded
-
-
-def decode_chunk(body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str,
-                 codec: CoefCodec = CoefCodec()) -> NDArray[Any]:
-    """The chunk of ``shape`` and ``dtype`` coded in ``body``; a :class:`FormatError`
-    naming ``where`` for any malformed byte string, never a crash or a wrong size."""
-    dtype = np.dtype(dtype).newbyteorder("=")
-    if len(body) < 2 or body[0] != CHUNK_VERSION:
-        found = body[0] if body else "nothing"
-        raise FormatError(f"{where}: {CODEC_NAME} chunk header: expected version {CHUNK_VERSION}, found {found}")
-    method = body[1]
-    if method == METHOD_RAW or method == METHOD_BLOSC:
-        payload = body[2:]
-        if method == METHOD_BLOSC:
-            try:
-                payload = _blosc().decode(payload)
-            except Exception as exc:  # blosc raises RuntimeError/ValueError variants
-                raise FormatError(f"{where}: cannot decompress the chunk's Blosc payload: {exc}") from None
-        return array_from_bytes(payload, shape, dtype.newbyteorder("<"), where, "chunk payload")
-    if method != METHOD_CODED:
-        raise FormatError(f"{where}: {CODEC_NAME} chunk header: unknown method {method} (expected 0, 1 or 2)")
-    if dtype.kind not in "iu":
-        raise FormatError(f"{where}: a range-coded chunk cannot hold {dtype}")
-    if len(body) < 3 or body[2] >= _PREDICTORS:
-        found = body[2] if len(body) > 2 else "nothing"
-        raise FormatError(f"{where}: {CODEC_NAME} chunk header: predictor expected in 0..{_PREDICTORS - 1}, "
-                          f"found {found}")
-    out = np.empty(shape, dtype)
-    try:
-        (_coder_ref if _coder is None else _coder).decode(memoryview(body)[3:], out, _as_3d(tuple(shape)),
-                                                          dtype.itemsize, dtype.kind == "i", body[2],
-                                                          codec.rate_fast, codec.rate_slow)
-    except ValueError as exc:
-        raise FormatError(f"{where}: corrupt {CODEC_NAME} chunk: {exc}") from None
-    return out
-
-
 @functools.cache
 def _zarr_codec_class() -> type:
     """The zarr v3 array -> bytes codec, registered with zarr-python under
@@ -194,7 +181,7 @@ def _zarr_codec_class() -> type:
 
     @dataclass(frozen=True)
     class CoefZarrCodec(ArrayBytesCodec):
-        """``haarvol-coef`` inside zarr-python: chunk arrays <-> :func:`encode_chunk` bytes."""
+        """``haarvol-coef`` inside zarr-python: chunk arrays <-> :meth:`CoefCodec.encode_chunk` bytes."""
 
         is_fixed_size = False
         rate_fast: int = 5
@@ -211,12 +198,12 @@ def _zarr_codec_class() -> type:
 
         async def _decode_single(self, chunk_bytes: Any, chunk_spec: Any) -> Any:
             dtype = chunk_spec.dtype.to_native_dtype()
-            data = decode_chunk(chunk_bytes.to_bytes(), tuple(chunk_spec.shape), dtype, "zarr chunk",
-                                CoefCodec(self.rate_fast, self.rate_slow))
+            data = CoefCodec(self.rate_fast, self.rate_slow).decode_chunk(chunk_bytes.to_bytes(),
+                                                                          tuple(chunk_spec.shape), dtype, "zarr chunk")
             return chunk_spec.prototype.nd_buffer.from_ndarray_like(data)
 
         async def _encode_single(self, chunk_array: Any, chunk_spec: Any) -> Any:
-            coded = encode_chunk(np.asarray(chunk_array.as_ndarray_like()), CoefCodec(self.rate_fast, self.rate_slow))
+            coded = CoefCodec(self.rate_fast, self.rate_slow).encode_chunk(np.asarray(chunk_array.as_ndarray_like()))
             return chunk_spec.prototype.buffer.from_bytes(coded)
 
         def compute_encoded_size(self, input_byte_length: int, chunk_spec: Any) -> int:

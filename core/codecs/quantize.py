@@ -18,7 +18,7 @@ Float sources, ``s = 2 * min(max_error, finfo.max / 2) * (1 - 2**-10)``::
 ``|v - v'| <= s/2 + 2**-52 |v| + 2**-p |v'|`` (``p`` the source's significand bits), so the
 slightly smaller step keeps every voxel with ``|v| <= 2**(p-10) * E`` within ``E`` by
 construction; every other voxel is checked while encoding and stored exactly as an
-*exception* if it is not within ``E``. NaN and +-Inf pass through exactly: the four
+*exception* if it is not within ``E`` (:mod:`haarvol.store.exceptions`). NaN and +-Inf pass through exactly: the four
 common patterns (+Inf, -Inf, the quiet NaN with either sign) have reserved indices
 (the four lowest of the index dtype), any other NaN payload is an exception. The index
 dtype is the narrowest for the source's value range; a value whose index does not fit
@@ -29,25 +29,17 @@ it (of a source that changed after its range was read) is an exception as well.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from dataclasses import dataclass, replace
-from typing import Any, ClassVar
+from dataclasses import dataclass, fields, replace
+from typing import Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import ValueTransform
+from haarvol.codecs.base import ValueTransform, refuse_unknown_parameters
 from haarvol.codecs.registry import register_transform
 from haarvol.errors import FormatError, InvalidInputError
 
-__all__ = ["Quantizer", "EXCEPTIONS_PATH", "EXCEPTION_CHUNK", "MAX_EXCEPTION_FRACTION", "apply_exceptions",
-           "volume_positions"]
-
-
-EXCEPTIONS_PATH = "exceptions"
-
-
-EXCEPTION_CHUNK = 1 << 16  # exceptions per chunk of the exceptions array
+__all__ = ["Quantizer", "MAX_EXCEPTION_FRACTION"]
 
 
 BLOCK = 1 << 18  # voxels quantised at a time: a few MB of temporaries
@@ -131,8 +123,8 @@ class Quantizer(ValueTransform):
     # --- construction ------------------------------------------------------------------
 
     @classmethod
-    def for_source(cls, dtype: np.dtype[Any] | str, max_error: Any,
-                   value_range: tuple[float, float] | None = None) -> Quantizer | None:
+    def for_source(cls, dtype: np.dtype[Any] | str, max_error: float,
+                   value_range: tuple[float, float] | None = None) -> Self | None:
         """The quantiser for ``dtype`` and the bound ``max_error``; ``None`` when the only
         reconstruction within the bound is the exact one (then the lossless path is used).
 
@@ -178,9 +170,10 @@ class Quantizer(ValueTransform):
                 "max_error": self.max_error, "step": self.step, "exceptions": self.exceptions}
 
     @classmethod
-    def from_dict(cls, data: Any) -> Quantizer:
+    def from_dict(cls, data: Any) -> Self:
         if not isinstance(data, dict) or data.get("name") != cls.name:
             raise FormatError(f"field quantizer: expected {{'name': {cls.name!r}, ...}}, found {data!r}")
+        refuse_unknown_parameters(data, tuple(f.name for f in fields(cls)), "field quantizer")
         try:
             step = data["step"]
             return cls(np.dtype(data["source_dtype"]), np.dtype(data["index_dtype"]), float(data["max_error"]),
@@ -191,7 +184,7 @@ class Quantizer(ValueTransform):
         except (TypeError, ValueError) as exc:  # InvalidInputError is a ValueError
             raise FormatError(f"field quantizer {data!r}: {exc}") from None
 
-    def with_exceptions(self, count: int) -> Quantizer:
+    def with_exceptions(self, count: int) -> Self:
         return replace(self, exceptions=count)
 
     def describe(self) -> str:
@@ -292,32 +285,3 @@ class Quantizer(ValueTransform):
                 f"{where}: max_error {self.max_error:g} is too small for {count} of {voxels} voxels (their "
                 f"{self.source_dtype} values exceed the {self.index_dtype} indices or the float precision; they "
                 "would be stored exactly, 16 bytes each): use a larger --max-error or the lossless mode")
-
-
-def apply_exceptions(block: NDArray[Any], flat: NDArray[Any], bits: NDArray[Any], shape: Sequence[int],
-                     lo: Sequence[int], channels: Sequence[int] | None) -> None:
-    """Write the exceptions that fall in ``block`` (full-resolution voxels from ``lo``, the
-    volume ``shape``; ``channels`` the volume channels of the block's last axis)."""
-    if not flat.size:
-        return
-    coords = np.unravel_index(flat.astype(np.int64), tuple(shape))
-    inside = np.ones(flat.shape, bool)
-    for axis in range(3):
-        inside &= (coords[axis] >= lo[axis]) & (coords[axis] < lo[axis] + block.shape[axis])
-    target = [coords[axis][inside] - lo[axis] for axis in range(3)]
-    values = bits[inside].astype(f"u{block.dtype.itemsize}").view(block.dtype)
-    if len(shape) == 4:
-        lookup = np.full(shape[3], -1, np.int64)
-        lookup[list(channels if channels is not None else range(shape[3]))] = np.arange(block.shape[3])
-        column = lookup[coords[3][inside]]
-        keep = column >= 0
-        target, values = [t[keep] for t in target] + [column[keep]], values[keep]
-    block[tuple(target)] = values
-
-
-def volume_positions(positions: NDArray[Any], brick_shape: Sequence[int], lo: Sequence[int],
-                     shape: Sequence[int]) -> NDArray[Any]:
-    """Flat positions in a brick at ``lo`` -> flat C-order positions in the volume ``shape``."""
-    coords = np.unravel_index(positions, tuple(brick_shape))
-    offsets = tuple(lo) + (0,) * (len(shape) - 3)
-    return np.ravel_multi_index(tuple(c + o for c, o in zip(coords, offsets)), tuple(shape)).astype(np.uint64)

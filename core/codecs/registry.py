@@ -12,7 +12,8 @@ from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.errors import FormatError, InvalidInputError
 
 __all__ = ["codec_classes", "codec_for_chain", "codec_for_cli", "codec_from_dict", "codec_names", "register_codec",
-           "register_transform", "transform_from_dict", "unregister_codec", "unregister_transform"]
+           "register_transform", "transform_classes", "transform_from_dict", "unregister_codec",
+           "unregister_transform"]
 
 T = TypeVar("T", Codec, ValueTransform)
 
@@ -117,6 +118,11 @@ def register_transform(transform_class: type[ValueTransform]) -> type[ValueTrans
 def unregister_transform(transform_class: type[ValueTransform]) -> None:
     """Forget ``transform_class``."""
     _TRANSFORMS.unregister(transform_class)
+
+
+def transform_classes() -> list[type[ValueTransform]]:
+    """Every registered value transform, in the order they registered."""
+    return list(_TRANSFORMS.classes.values())
 
 
 def transform_from_dict(data: Any) -> ValueTransform:

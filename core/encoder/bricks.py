@@ -9,14 +9,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import ValueTransform
-from haarvol.codecs.blosc import zigzag
-from haarvol.codecs.quantize import volume_positions
+from haarvol.codecs.base import ValueTransform, zigzag
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import journal_key, pack_brick
 from haarvol.encoder.layout import brick_chunk_keys
 from haarvol.metrics import level_error_sums
 from haarvol.store.bytes import open_byte_store
+from haarvol.store.exceptions import volume_positions
 from haarvol.store.meta import array_path
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
@@ -58,7 +57,7 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                 result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
                 # every level's approximation: for the error figures, and what predicts its details
                 approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
-                predict = predicts(meta.codec, meta.mode)
+                predict = predicts(meta.codec.predict, meta.mode)
                 pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
                 for level, bands in enumerate(dec.details, start=1):
                     approx = to_work_domain(approximations[level], p) if predict else None

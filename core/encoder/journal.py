@@ -4,7 +4,6 @@ resume keeps instead of encoding the brick again."""
 from __future__ import annotations
 
 import io
-import os
 from collections.abc import Sequence
 
 import numpy as np
@@ -86,6 +85,5 @@ def prepare_resume(files: ByteStore, job: EncodeJob, boxes: Sequence[tuple[tuple
             done[lo] = result
     for level, key in coarse:  # written whole by the coordinator, again
         files.remove_tree(f"{array_path(level, key)}/c")
-    if files.fs is None:
-        os.makedirs(files.path(f"{JOURNAL}/bricks"), exist_ok=True)  # gone if the kill hit the commit
+    files.make_dirs(f"{JOURNAL}/bricks")  # gone if the kill hit the commit
     return done

@@ -28,7 +28,7 @@ import numpy as np
 
 from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.blosc import StoreCodec
-from haarvol.codecs.quantize import EXCEPTION_CHUNK, EXCEPTIONS_PATH, Quantizer
+from haarvol.codecs.quantize import Quantizer
 from haarvol.encoder.bricks import encode_bricks
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import prepare_resume
@@ -41,10 +41,11 @@ from haarvol.encoder.layout import (
     coarse_arrays,
     default_levels,
 )
-from haarvol.encoder.skeleton import chunk_files, create_skeleton, group_document, refuse_replacing
+from haarvol.encoder.skeleton import create_skeleton, group_document, refuse_replacing
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
 from haarvol.store.bytes import ByteStore, open_byte_store
+from haarvol.store.exceptions import EXCEPTION_CHUNK, EXCEPTIONS_PATH
 from haarvol.store.meta import LevelInfo, StoreMeta, array_path
 from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.paged import default_budget
@@ -113,8 +114,11 @@ def encode(
         edge = brick >> k
         chunks.append(tuple(edge if edge >= MIN_FINE_CHUNK else max(1, min(COARSE_CHUNK, n)) for n in level_shape)
                       + channel_chunk)
-    meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
-                     brick, tuple(chunks), source=str(source), quantizer=quantizer)
+    try:
+        meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
+                         brick, tuple(chunks), source=str(source), quantizer=quantizer)
+    except InvalidInputError as exc:  # what the source says breaks a rule of the format (a spacing <= 0...)
+        raise InvalidInputError(f"{source}: {exc}") from None
 
     files = open_byte_store(store)
     boxes = brick_boxes(spatial, brick)
@@ -135,7 +139,7 @@ def encode(
         if quantizer is not None:
             quantizer = _write_exceptions(group, files, meta, results)
     final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True)
-    files.sync([name for level, key in coarse_arrays(meta, fine) for name in chunk_files(files, level, key)])
+    files.sync_under([f"{array_path(level, key)}/c" for level, key in coarse_arrays(meta, fine)])
     # the journal goes first: a kill from here to the commit leaves an incomplete store
     # whose resume encodes every brick again (still right, only slower), never a
     # complete store with a journal in it
@@ -236,8 +240,6 @@ def _write_exceptions(group: zarr.Group, files: ByteStore, meta: StoreMeta, resu
                                     serializer=meta.codec.zarr_serializer(), compressors=meta.codec.zarr_compressors(8),
                                     attributes={"zigzag": False})
         target[...] = table
-        if files.fs is None:
-            root = Path(files.path(EXCEPTIONS_PATH))
-            files.sync([str(p.relative_to(files.root)) for p in root.rglob("*") if p.is_file()])
+        files.sync_under([EXCEPTIONS_PATH])
     assert meta.quantizer is not None
     return meta.quantizer.with_exceptions(count)

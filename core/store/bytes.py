@@ -8,15 +8,18 @@ import math
 import os
 import random
 import shutil
+import tempfile
 import threading
 import time
 import urllib.parse
-from collections.abc import Callable, Sequence
+import uuid
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
-from haarvol.atomic import atomic_path
+from haarvol.atomic import atomic_path, directory_mode
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
 
 T = TypeVar("T")
@@ -24,8 +27,9 @@ T = TypeVar("T")
 
 class ByteStore:
     """Key -> bytes over a folder or a URL (``None`` for a missing key); the one byte layer
-    of readers and the encoder. Writes (atomic ``put``, ``sync``, removals) work on folders
-    and fsspec URLs; an ``http(s)://`` store is read-only.
+    of readers and the encoder, the only code that tells a folder from an object store.
+    Writes (atomic ``put``, ``sync``, folders, removals, :meth:`replace_tree`) work on
+    folders and fsspec URLs; an ``http(s)://`` store is read-only.
 
     ``http(s)://`` is fetched with :mod:`http.client` (a connect and read ``timeout`` in
     seconds, a whole-body deadline of ``4 * timeout``, the body checked against its
@@ -49,7 +53,7 @@ class ByteStore:
         self.retried = 0  # fetches repeated after a transient failure (figures for the tests and docs)
         self._count_lock = threading.Lock()
         self._rng = random.Random()
-        self.fs: Any = None  # an fsspec filesystem for other URLs
+        self._fs: Any = None  # an fsspec filesystem for other URLs (fsspec is untyped)
         self.root = self.url  # the store's path on that filesystem, or its local folder
         self._local: Path | None = None
         self._http: urllib.parse.SplitResult | None = None
@@ -62,7 +66,7 @@ class ByteStore:
                 import fsspec
             except ImportError:
                 raise MissingDependencyError(f"{url}: remote stores need fsspec; pip install haarvol[io]") from None
-            self.fs, self.root = fsspec.core.url_to_fs(self.url)
+            self._fs, self.root = fsspec.core.url_to_fs(self.url)
         else:
             self.root = self.url.removeprefix("file://")
             self._local = Path(self.root)
@@ -116,7 +120,7 @@ class ByteStore:
         if self._http is not None:
             return self._fetch_http(key)
         try:
-            data: bytes = self.fs.cat_file(f"{self.root}/{key}")  # fsspec is untyped
+            data: bytes = self._fs.cat_file(f"{self.root}/{key}")  # fsspec is untyped
         except FileNotFoundError:
             return None
         except Exception as exc:  # aiohttp, botocore, socket errors: retried, then one clear error
@@ -166,14 +170,65 @@ class ByteStore:
 
     def exists(self, key: str = "") -> bool:
         self._refuse_http("list")
-        return self.fs.exists(self.path(key)) if self.fs is not None else os.path.exists(self.path(key))
+        return self._fs.exists(self.path(key)) if self._fs is not None else os.path.exists(self.path(key))
+
+    def is_empty(self) -> bool:
+        """Whether the store's location is a folder with nothing in it (a link to one is not)."""
+        self._refuse_http("list")
+        if self._fs is not None:
+            return bool(self._fs.isdir(self.root) and not self._fs.ls(self.root))
+        path = Path(self.root)
+        return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
+
+    def make_dirs(self, key: str) -> None:
+        """Make the folder ``key`` (and those above it) exist; an object store's folders
+        exist with their first key, so there it does nothing."""
+        self._refuse_http("write")
+        if self._fs is None:
+            os.makedirs(self.path(key), exist_ok=True)
+
+    @contextmanager
+    def replace_tree(self) -> Iterator[str]:
+        """A new local folder to build a store in; when the block ends, its files replace
+        whatever the location held, so that the new store appears at once. On a
+        filesystem the folder is made beside the target and renamed into place (an old
+        target is moved aside first, then deleted; temporaries a killed run left beside
+        it are deleted first). An object store has no rename: the old keys are deleted,
+        then the folder's files uploaded, the root ``zarr.json`` last."""
+        self._refuse_http("write")
+        if self._fs is not None:
+            if self.exists():
+                self.remove_tree("")
+            with tempfile.TemporaryDirectory(prefix="haarvol-store-") as folder:
+                yield folder
+                local = sorted(p.relative_to(folder).as_posix() for p in Path(folder).rglob("*") if p.is_file())
+                for key in sorted(local, key=lambda k: k == "zarr.json"):  # the root last
+                    self._fs.put_file(os.path.join(folder, key), self.path(key))
+            return
+        target = Path(self.root)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        for stale in target.parent.glob(f".{target.name}.*.partial"):  # left by a killed creation
+            shutil.rmtree(stale, ignore_errors=True)
+        temp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", suffix=".partial", dir=target.parent))
+        os.chmod(temp, directory_mode())  # mkdtemp's 0700 is for the temporary only
+        yield str(temp)
+        old = None
+        if os.path.lexists(target):
+            old = target.parent / f".{target.name}.{uuid.uuid4().hex}.partial"
+            os.rename(target, old)
+        os.rename(temp, target)
+        if old is not None:
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old)
+            else:
+                old.unlink()
 
     def put(self, key: str, data: bytes) -> None:
         """Write ``key`` atomically: a temporary name renamed over it on a filesystem, one
         whole-object PUT on an object store."""
         self._refuse_http("write")
-        if self.fs is not None:
-            self.fs.pipe_file(self.path(key), data)
+        if self._fs is not None:
+            self._fs.pipe_file(self.path(key), data)
             return
         target = Path(self.path(key))
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -183,18 +238,25 @@ class ByteStore:
     def sync(self, keys: Sequence[str]) -> None:
         """Flush written files to the disk (a filesystem's page cache would lose them
         in a power cut after the journal said they were there); object stores need not."""
-        if self.fs is None and keys:
+        if self._fs is None and keys:
             # in parallel: the filesystem's journal commits concurrent fsyncs together
             # (7 files: 4 ms instead of 30 ms on ext4 here)
             with ThreadPoolExecutor(min(16, len(keys))) as pool:
                 list(pool.map(_fsync, [self.path(key) for key in keys]))
 
+    def sync_under(self, prefixes: Sequence[str]) -> None:
+        """:meth:`sync` every file under each of ``prefixes``."""
+        if self._fs is None:
+            folders = [Path(self.path(prefix)) for prefix in prefixes]
+            self.sync([str(p.relative_to(self.root)) for folder in folders if folder.is_dir()
+                       for p in folder.rglob("*") if p.is_file()])
+
     def remove(self, keys: Sequence[str]) -> None:
         self._refuse_http("delete from")
         for key in keys:
             try:
-                if self.fs is not None:
-                    self.fs.rm_file(self.path(key))
+                if self._fs is not None:
+                    self._fs.rm_file(self.path(key))
                 else:
                     os.unlink(self.path(key))
             except FileNotFoundError:
@@ -202,15 +264,15 @@ class ByteStore:
 
     def remove_tree(self, key: str) -> None:
         self._refuse_http("delete from")
-        if self.fs is not None:
-            if self.fs.exists(self.path(key)):
-                self.fs.rm(self.path(key), recursive=True)
+        if self._fs is not None:
+            if self._fs.exists(self.path(key)):
+                self._fs.rm(self.path(key), recursive=True)
         else:
             shutil.rmtree(self.path(key), ignore_errors=True)
 
     def remove_partials(self) -> int:
         """Delete the temporaries a killed write left (zarr's and ours: ``*.partial``)."""
-        if self.fs is not None:
+        if self._fs is not None:
             return 0
         stale = [p for p in Path(self.root).rglob("*.partial") if p.is_file()]
         for p in stale:
@@ -219,10 +281,10 @@ class ByteStore:
 
     def stored_bytes(self, prefix: str) -> int:
         """Bytes of the chunk files under ``prefix`` (array metadata left out)."""
-        if self.fs is not None:
-            if not self.fs.exists(self.path(prefix)):
+        if self._fs is not None:
+            if not self._fs.exists(self.path(prefix)):
                 return 0
-            sizes = self.fs.du(self.path(prefix), total=False)
+            sizes = self._fs.du(self.path(prefix), total=False)
             return sum(int(n) for name, n in sizes.items() if not name.endswith("/zarr.json"))
         root = Path(self.path(prefix))
         return sum(f.stat().st_size for f in root.rglob("*") if f.is_file() and f.name != "zarr.json")

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import threading
 from collections import OrderedDict
 from collections.abc import Generator, Sequence
@@ -17,14 +16,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import Codec
-from haarvol.codecs.blosc import unzigzag
-from haarvol.codecs.quantize import EXCEPTIONS_PATH
-from haarvol.codecs.registry import codec_for_chain
+from haarvol.codecs.base import unzigzag
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.store.bytes import ByteStore
 from haarvol.store.checksum import crc32c
-from haarvol.store.meta import StoreMeta, array_path
+from haarvol.store.meta import ArrayMeta, StoreMeta, array_path
 
 MAX_METADATA_BYTES = 1 << 20  # a store's zarr.json documents are a few kB
 
@@ -43,20 +39,14 @@ def parse_json(raw: bytes, where: str) -> Any:
         raise FormatError(f"{where}: not valid JSON: {type(exc).__name__}: {exc}") from None
 
 
-def read_array_meta(store: ByteStore, path: str) -> dict[str, Any]:
-    """The parts of the array ``path``'s zarr.json the reader relies on, fetched, parsed
-    and checked; a FormatError naming the file for anything else."""
+def read_array_meta(store: ByteStore, path: str) -> ArrayMeta:
+    """The array ``path``'s metadata, fetched, parsed and checked; a FormatError naming
+    the file for anything else."""
     where = f"{store.url}/{path}/zarr.json"
     found = store.get_checked(f"{path}/zarr.json", lambda raw: parse_json(raw, where))
     if found is None:
         raise FormatError(f"{where}: missing (the array {path} is not in the store)")
-    try:
-        return check_array_meta(found[1], where)
-    except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
-        if isinstance(exc, FormatError):
-            raise
-        # a field of the wrong JSON type (null, a number for an object, Infinity for a length)
-        raise FormatError(f"{where}: malformed array metadata: {type(exc).__name__}: {exc}") from None
+    return ArrayMeta.from_document(found[1], where)
 
 
 def read_group_meta(store: ByteStore) -> StoreMeta:
@@ -93,15 +83,16 @@ class ChunkReader:
         self._cached = 0
         self.peak_cached = 0  # the most bytes held after an insertion: <= max(cache_bytes, one chunk)
         self._lock = threading.Lock()
-        self._arrays: dict[str, dict[str, Any]] = {}
+        self._arrays: dict[str, ArrayMeta] = {}
 
-    def array_meta(self, path: str) -> dict[str, Any]:
+    def array_meta(self, path: str) -> ArrayMeta:
+        """The metadata of the array ``path``, checked against the group's; fetched once."""
         if path not in self._arrays:
             where = f"{self.store.url}/{path}/zarr.json"
             info = read_array_meta(self.store, path)
             level, key = _level_key(path)
-            if tuple(info["chunks"]) != tuple(self.meta.chunk_shape(level, key)):
-                raise FormatError(f"{where}: field chunk_shape {info['chunks']} differs from the group's "
+            if info.chunks != tuple(self.meta.chunk_shape(level, key)):
+                raise FormatError(f"{where}: field chunk_shape {list(info.chunks)} differs from the group's "
                                   f"chunks {list(self.meta.chunk_shape(level, key))}")
             _check_array_against_group(self.meta, level, key, info, where)
             self._arrays[path] = info
@@ -118,14 +109,14 @@ class ChunkReader:
                 self.stats.cache_hits += 1
                 return hit
         info = self.array_meta(path)
-        chunk_shape, shape = info["chunks"], info["shape"]
+        chunk_shape, shape = info.chunks, info.shape
         if len(index) != len(shape) or any(not 0 <= i < -(-n // c) for i, n, c in zip(index, shape, chunk_shape)):
             raise InvalidInputError(f"{path}: chunk {index} is outside the chunk grid")
         key_name = f"{path}/c/" + "/".join(str(i) for i in index)
-        raw, decoded = _required(self.store, key_name, info)
+        raw, decoded = require_chunk(self.store, key_name, info)
         crop = tuple(slice(0, min(c, n - i * c)) for i, n, c in zip(index, shape, chunk_shape))
         data = decoded[crop]
-        data = unzigzag(data, self.meta.detail_dtype) if info["zigzag"] else data
+        data = unzigzag(data, self.meta.detail_dtype) if info.zigzag else data
         with self._lock:
             self.stats.chunks_read += 1
             self.stats.bytes_fetched += len(raw)
@@ -151,8 +142,7 @@ class ChunkReader:
                        ) -> Generator[None, None, NDArray[Any]]:
         """Assemble the box ``[lo, hi)`` of an array chunk by chunk, yielding after each
         chunk; the generator's return value is the box (all axes, channels included)."""
-        info = self.array_meta(array_path(level, key))
-        chunk_shape = info["chunks"]
+        chunk_shape = self.array_meta(array_path(level, key)).chunks
         dtype = self.meta.approx_dtype if key is None else self.meta.detail_dtype
         out = np.empty(tuple(h - l for l, h in zip(lo, hi)), dtype)
         for index in self.chunk_indices(level, key, lo, hi):
@@ -183,100 +173,46 @@ def _level_key(path: str) -> tuple[int, str | None]:
     return int(level), key
 
 
-def _check_array_against_group(meta: StoreMeta, level: int, key: str | None, info: dict[str, Any], where: str
-                               ) -> None:
+def _check_array_against_group(meta: StoreMeta, level: int, key: str | None, info: ArrayMeta, where: str) -> None:
     """An array's shape, data type and zigzag flag are those the group's metadata implies:
     a wrong one would decode to wrong voxels, or to a cropped volume, without any error."""
     shape = meta.plan.approx_shape(meta.levels) if key is None else meta.plan.subband_shapes(level)[key]
-    if tuple(info["shape"]) != tuple(shape):
-        raise FormatError(f"{where}: field shape {info['shape']} differs from the group's {list(shape)}")
+    if info.shape != tuple(shape):
+        raise FormatError(f"{where}: field shape {list(info.shape)} differs from the group's {list(shape)}")
     stored = meta.stored_dtype(key)
-    if info["dtype"].newbyteorder("=") != stored.newbyteorder("="):
-        raise FormatError(f"{where}: field data_type {info['dtype']} differs from the group's {stored}")
-    if info["dtype"].byteorder == ">":  # haarvol writes little-endian (docs/FORMAT.md); also catches endian: null
+    if info.dtype.newbyteorder("=") != stored.newbyteorder("="):
+        raise FormatError(f"{where}: field data_type {info.dtype} differs from the group's {stored}")
+    if info.dtype.byteorder == ">":  # haarvol writes little-endian (docs/FORMAT.md); also catches endian: null
         raise FormatError(f"{where}: field codecs: the bytes codec must be little-endian")
     zigzag = stored != (meta.approx_dtype if key is None else meta.detail_dtype)
-    if info["zigzag"] != zigzag:
-        raise FormatError(f"{where}: field attributes.zigzag {info['zigzag']} differs from the group's {zigzag}")
+    if info.zigzag != zigzag:
+        raise FormatError(f"{where}: field attributes.zigzag {info.zigzag} differs from the group's {zigzag}")
 
 
-def check_array_meta(document: Any, where: str) -> dict[str, Any]:
-    """The parts of an array's zarr.json the reader relies on, checked."""
-    try:
-        if document["zarr_format"] != 3 or document["node_type"] != "array":
-            raise FormatError(f"{where}: expected a zarr v3 array")
-        shape = [int(n) for n in document["shape"]]
-        dtype = np.dtype(document["data_type"])
-        grid = document["chunk_grid"]
-        chunks = [int(n) for n in grid["configuration"]["chunk_shape"]]
-        encoding = document.get("chunk_key_encoding", {"name": "default"})
-        codecs = document["codecs"]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise FormatError(f"{where}: malformed array metadata: {exc!r}") from None
-    if grid.get("name") != "regular" or len(chunks) != len(shape) or min(chunks, default=1) < 1:
-        raise FormatError(f"{where}: field chunk_grid: expected a regular grid of {len(shape)} positive lengths")
-    separator = encoding.get("configuration", {}).get("separator", "/")
-    if encoding.get("name") != "default" or separator != "/":
-        raise FormatError(f"{where}: field chunk_key_encoding: expected default with '/' separator")
-    codec = codec_for_chain(codecs, where)
-    # zarr's bytes codec says the byte order; a codec serializing the array itself writes little-endian
-    serializer = (codecs[0].get("configuration") or {}) if codecs[0].get("name") == "bytes" else {}
-    endian = serializer.get("endian", "little")
-    return {"shape": shape, "chunks": chunks, "dtype": dtype.newbyteorder("<" if endian == "little" else ">"),
-            "zigzag": bool((document.get("attributes") or {}).get("zigzag", False)), "codec": codec,
-            "codecs": codecs}
-
-
-def decode_stored_chunk(raw: bytes, info: dict[str, Any], where: str) -> NDArray[Any]:
-    """The whole chunk (padding included) that the stored bytes ``raw`` of an array
-    (``info``: :func:`read_array_meta`'s) hold, its crc32c verified; a :class:`FormatError`
-    naming ``where`` for a corrupt chunk. :func:`read_chunk` passes it to the byte store,
-    which fetches again when it fails."""
+def decode_stored_chunk(raw: bytes, info: ArrayMeta, where: str) -> NDArray[Any]:
+    """The whole chunk (padding included) that the stored bytes ``raw`` of the array of
+    ``info`` hold, its crc32c verified; a :class:`FormatError` naming ``where`` for a
+    corrupt chunk. The check :func:`read_chunk` gives the byte store, which fetches
+    again when it fails."""
     if len(raw) < 4:
         raise FormatError(f"{where}: chunk of {len(raw)} bytes is too short to hold its checksum")
     body, stored = raw[:-4], int.from_bytes(raw[-4:], "little")
     computed = crc32c(body)
     if computed != stored:
         raise FormatError(f"{where}: corrupt chunk: stored crc32c {stored:#010x}, computed {computed:#010x}")
-    codec: Codec = info["codec"]
-    return codec.decode_chunk(body, tuple(info["chunks"]), info["dtype"], where)
+    return info.codec.decode_chunk(body, info.chunks, info.dtype, where)
 
 
-def read_chunk(store: ByteStore, key: str, info: dict[str, Any]) -> tuple[bytes, NDArray[Any]] | None:
+def read_chunk(store: ByteStore, key: str, info: ArrayMeta) -> tuple[bytes, NDArray[Any]] | None:
     """The stored bytes and the decoded values (:func:`decode_stored_chunk`) of the chunk
     ``key`` of an array, fetched again while they fail to verify; None if the store has no
     such chunk."""
     return store.get_checked(key, lambda raw: decode_stored_chunk(raw, info, f"{store.url}/{key}"))
 
 
-def _required(store: ByteStore, key: str, info: dict[str, Any]) -> tuple[bytes, NDArray[Any]]:
+def require_chunk(store: ByteStore, key: str, info: ArrayMeta) -> tuple[bytes, NDArray[Any]]:
     """:func:`read_chunk` where a missing chunk is damage (in a reader; ``verify`` counts them)."""
     found = read_chunk(store, key, info)
     if found is None:
         raise FormatError(f"{store.url}/{key}: chunk missing (the store is damaged or incomplete)")
     return found
-
-
-def read_exceptions(reader: ChunkReader, count: int) -> tuple[NDArray[Any], NDArray[Any]]:
-    """``(flat positions, bits)`` of a store's ``count`` exceptions, through a
-    :class:`ChunkReader`'s byte store (verified, counted in its stats)."""
-    if count == 0:
-        return np.empty(0, np.uint64), np.empty(0, np.uint64)
-    store = reader.store
-    where = f"{store.url}/{EXCEPTIONS_PATH}/zarr.json"
-    info = read_array_meta(store, EXCEPTIONS_PATH)
-    if info["shape"] != [2, count] or info["dtype"] != np.dtype("<u8") or info["chunks"][0] != 2:
-        raise FormatError(f"{where}: expected a uint64 array of shape [2, {count}] in chunks of two rows, found "
-                          f"{info['dtype']} {info['shape']} chunks {info['chunks']}")
-    out = np.empty((2, count), np.uint64)
-    width = info["chunks"][1]
-    for i in range(-(-count // width)):
-        body, decoded = _required(store, f"{EXCEPTIONS_PATH}/c/0/{i}", info)
-        out[:, i * width : (i + 1) * width] = decoded[:, : min(width, count - i * width)]
-        reader.stats.chunks_read += 1
-        reader.stats.bytes_fetched += len(body)
-    voxels = math.prod(reader.meta.shape)
-    if count and (int(out[0].max()) >= voxels or np.any(np.diff(out[0].astype(np.int64)) <= 0)):
-        raise FormatError(f"{store.url}/{EXCEPTIONS_PATH}: positions must rise strictly within the volume's "
-                          f"{voxels} voxels")
-    return out[0], out[1]

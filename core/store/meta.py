@@ -1,6 +1,8 @@
-"""A store's group metadata, the ``haarvol`` attribute of its root ``zarr.json``
-(``docs/FORMAT.md``): :class:`StoreMeta` with a :class:`LevelInfo` per level, written by
-:meth:`StoreMeta.to_attrs` and read back, every field checked, by :meth:`StoreMeta.from_attrs`."""
+"""A store's metadata (``docs/FORMAT.md``): the group's, the ``haarvol`` attribute of its
+root ``zarr.json`` (:class:`StoreMeta` with a :class:`LevelInfo` per level, written by
+:meth:`StoreMeta.to_attrs` and read back by :meth:`StoreMeta.from_attrs`), and what the
+reader relies on in each array's ``zarr.json`` (:class:`ArrayMeta`). Each checks its own
+fields wherever it is built, so an encoder cannot write what a reader refuses."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from haarvol.codecs.base import Codec, ValueTransform
-from haarvol.codecs.registry import codec_from_dict, transform_from_dict
+from haarvol.codecs.registry import codec_for_chain, codec_from_dict, transform_from_dict
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.transform.plan import MODES, Mode, Plan, plan
 
@@ -128,7 +130,7 @@ class StoreMeta:
             raise FormatError(f"{where}: field format_version: store format {version} is newer than this "
                               f"haarvol reads ({FORMAT_VERSION}); upgrade haarvol")
         try:
-            meta = cls(
+            return cls(
                 shape=_int_tuple(data["shape"], "shape"),
                 dtype=_dtype(data["dtype"], "dtype"),
                 channels=_int(data["channels"], "channels"),
@@ -149,38 +151,88 @@ class StoreMeta:
         except KeyError as exc:
             raise FormatError(f"{where}: field {exc.args[0]} is missing") from None
         except (TypeError, ValueError) as exc:
-            if isinstance(exc, FormatError):
+            if isinstance(exc, (FormatError, InvalidInputError)):  # a field's own check, or __post_init__'s
                 raise FormatError(f"{where}: {exc}") from None
             raise FormatError(f"{where}: malformed haarvol attributes: {exc}") from None
-        meta._validate(where)
-        return meta
 
-    def _validate(self, where: str) -> None:
+    def __post_init__(self) -> None:
+        """The rules between the fields (a store that breaks one is refused by every
+        reader): an :class:`InvalidInputError` naming the field."""
         if len(self.shape) not in (3, 4) or any(n <= 0 for n in self.shape):
-            raise FormatError(f"{where}: field shape: expected 3 or 4 positive lengths, found {list(self.shape)}")
+            raise InvalidInputError(f"field shape: expected 3 or 4 positive lengths, found {list(self.shape)}")
         if (self.shape[3] if len(self.shape) == 4 else 1) != self.channels:
-            raise FormatError(f"{where}: field channels: {self.channels} does not match shape {list(self.shape)}")
-        if not all(math.isfinite(s) and s > 0 for s in self.spacing):
-            raise FormatError(f"{where}: field spacing: expected three positive numbers, found {self.spacing}")
+            raise InvalidInputError(f"field channels: {self.channels} does not match shape {list(self.shape)}")
+        if len(self.spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in self.spacing):
+            raise InvalidInputError(f"field spacing: expected three positive numbers, found {self.spacing}")
         q = self.quantizer
         if q is not None and (q.source_dtype != self.dtype.newbyteorder("=") or self.mode != "lossless"):
-            raise FormatError(f"{where}: field quantizer: source dtype {q.source_dtype} in {self.mode} mode; "
-                              f"expected the store's dtype {self.dtype} in lossless mode")
+            raise InvalidInputError(f"field quantizer: source dtype {q.source_dtype} in {self.mode} mode; "
+                                    f"expected the store's dtype {self.dtype} in lossless mode")
         try:
             p = self.plan
         except (InvalidInputError, ValueError) as exc:
-            raise FormatError(f"{where}: fields shape/dtype/levels/mode are inconsistent: {exc}") from None
+            raise InvalidInputError(f"fields shape/dtype/levels/mode are inconsistent: {exc}") from None
         if (p.approx_dtype, p.detail_dtype) != (self.approx_dtype, self.detail_dtype):
-            raise FormatError(
-                f"{where}: fields approx_dtype/detail_dtype: expected {p.approx_dtype}/{p.detail_dtype} for "
+            raise InvalidInputError(
+                f"fields approx_dtype/detail_dtype: expected {p.approx_dtype}/{p.detail_dtype} for "
                 f"{self.dtype} in {self.mode} mode, found {self.approx_dtype}/{self.detail_dtype}"
             )
         if len(self.chunks) != self.levels + 1 or any(len(c) != len(self.shape) or min(c) < 1 for c in self.chunks):
-            raise FormatError(f"{where}: field chunks: expected {self.levels + 1} chunk shapes of "
-                              f"{len(self.shape)} positive lengths, found {[list(c) for c in self.chunks]}")
+            raise InvalidInputError(f"field chunks: expected {self.levels + 1} chunk shapes of "
+                                    f"{len(self.shape)} positive lengths, found {[list(c) for c in self.chunks]}")
         if self.complete and [i.level for i in self.level_info] != list(range(self.levels, -1, -1)):
-            raise FormatError(f"{where}: field level_info: expected levels {self.levels}..0, "
-                              f"found {[i.level for i in self.level_info]}")
+            raise InvalidInputError(f"field level_info: expected levels {self.levels}..0, "
+                                    f"found {[i.level for i in self.level_info]}")
+
+
+@dataclass(frozen=True)
+class ArrayMeta:
+    """What the reader relies on in an array's ``zarr.json``, checked (:meth:`from_document`)."""
+
+    shape: tuple[int, ...]
+    chunks: tuple[int, ...]  # the regular grid's chunk shape
+    dtype: np.dtype[Any]  # in the byte order of the stored values
+    zigzag: bool  # attribute zigzag: the values are zigzag-mapped details
+    codec: Codec  # what decodes the chunks
+    codecs: tuple[dict[str, Any], ...]  # the codec chain as the document lists it
+
+    def __post_init__(self) -> None:
+        if any(n < 0 for n in self.shape):
+            raise InvalidInputError(f"field shape: expected non-negative lengths, found {list(self.shape)}")
+        if len(self.chunks) != len(self.shape) or min(self.chunks, default=1) < 1:
+            raise InvalidInputError(f"field chunk_grid: expected a regular grid of {len(self.shape)} positive "
+                                    f"lengths, found {list(self.chunks)}")
+
+    @classmethod
+    def from_document(cls, document: Any, where: str) -> ArrayMeta:
+        """The array metadata of the parsed ``zarr.json`` ``document``; a
+        :class:`FormatError` naming ``where`` for anything else."""
+        try:
+            if document["zarr_format"] != 3 or document["node_type"] != "array":
+                raise FormatError(f"{where}: expected a zarr v3 array")
+            grid = document["chunk_grid"]
+            if grid.get("name") != "regular":
+                raise FormatError(f"{where}: field chunk_grid: expected a regular grid, found {grid.get('name')!r}")
+            encoding = document.get("chunk_key_encoding", {"name": "default"})
+            separator = encoding.get("configuration", {}).get("separator", "/")
+            if encoding.get("name") != "default" or separator != "/":
+                raise FormatError(f"{where}: field chunk_key_encoding: expected default with '/' separator")
+            codecs = tuple(document["codecs"])
+            codec = codec_for_chain(list(codecs), where)
+            # zarr's bytes codec says the byte order; a codec serializing the array itself writes little-endian
+            serializer = (codecs[0].get("configuration") or {}) if codecs[0].get("name") == "bytes" else {}
+            endian = serializer.get("endian", "little")
+            return cls(tuple(int(n) for n in document["shape"]),
+                       tuple(int(n) for n in grid["configuration"]["chunk_shape"]),
+                       np.dtype(document["data_type"]).newbyteorder("<" if endian == "little" else ">"),
+                       bool((document.get("attributes") or {}).get("zigzag", False)), codec, codecs)
+        except FormatError:
+            raise
+        except InvalidInputError as exc:  # __post_init__
+            raise FormatError(f"{where}: {exc}") from None
+        except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
+            # a field missing or of the wrong JSON type (null, a number for an object, Infinity for a length)
+            raise FormatError(f"{where}: malformed array metadata: {type(exc).__name__}: {exc}") from None
 
 
 def _bool(value: Any, name: str) -> bool:

@@ -9,13 +9,14 @@ checked against the plan and against the bytes actually stored per level.
 from __future__ import annotations
 
 import itertools
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from haarvol.codecs.quantize import EXCEPTIONS_PATH
 from haarvol.errors import FormatError, HaarvolError
 from haarvol.store.bytes import open_byte_store
-from haarvol.store.chunks import ChunkReader, read_chunk, read_exceptions, read_group_meta
+from haarvol.store.chunks import ChunkReader, read_chunk, read_group_meta
+from haarvol.store.exceptions import EXCEPTIONS_PATH, read_exceptions
 from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
 
@@ -93,13 +94,13 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     path = array_path(level, key)
     try:
         info = reader.array_meta(path)  # parsed, checked, compared with the group's chunks, shape, dtype
-        _check_codecs(reader, meta, key, path, info["codecs"])
+        _check_codecs(reader, meta, key, path, info.codecs)
     except HaarvolError as exc:
         problems.append(Problem(f"{path}/zarr.json", str(exc)))
         return None
     counts["arrays_checked"] += 1
     stored: int | None = 0
-    grid = [range(-(-n // c)) for n, c in zip(info["shape"], info["chunks"])]
+    grid = [range(-(-n // c)) for n, c in zip(info.shape, info.chunks)]
     for index in itertools.product(*grid):
         chunk_key = f"{path}/c/" + "/".join(str(i) for i in index)
         where = f"{reader.store.url}/{chunk_key}"
@@ -122,16 +123,17 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     return stored
 
 
-def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: str, codecs: list[Any]) -> None:
+def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: str,
+                  codecs: Sequence[dict[str, Any]]) -> None:
     """The array's codecs (as its zarr.json lists them) are those the group's codec writes
     (shape, data type and zigzag flag are checked by the reader itself). The ``bytes``
     serializer is left to the reader ("auto"; zarr writes it without ``endian`` for
     one-byte types)."""
     serializer = meta.codec.zarr_serializer()
     expected = [c.to_dict() for c in meta.codec.zarr_compressors(meta.stored_dtype(key).itemsize)]
-    found = codecs[1:]
+    found = list(codecs[1:])
     if serializer != "auto":
-        expected, found = [serializer.to_dict()] + expected, codecs
+        expected, found = [serializer.to_dict()] + expected, list(codecs)
     if found != expected:
         raise FormatError(f"{reader.store.url}/{path}/zarr.json: field codecs: the group's codec writes "
                           f"{expected!r}, found {found!r}")
@@ -139,7 +141,7 @@ def _check_codecs(reader: ChunkReader, meta: StoreMeta, key: str | None, path: s
 
 def _check_exceptions(reader: ChunkReader, meta: StoreMeta, problems: list[Problem], counts: dict[str, int]) -> None:
     """A lossy store's exactly stored voxels: present, checksummed, decodable, in order
-    (the reader's own checks, :func:`haarvol.store.chunks.read_exceptions`)."""
+    (the reader's own checks, :func:`haarvol.store.exceptions.read_exceptions`)."""
     count = 0 if meta.quantizer is None else meta.quantizer.exceptions
     if not count:
         return

@@ -20,10 +20,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.quantize import apply_exceptions
 from haarvol.errors import FormatError, InvalidInputError, LevelError
 from haarvol.store.bytes import open_byte_store
-from haarvol.store.chunks import ChunkReader, read_exceptions, read_group_meta
+from haarvol.store.chunks import ChunkReader, read_group_meta
+from haarvol.store.exceptions import apply_exceptions, read_exceptions
 from haarvol.store.meta import LevelInfo, StoreMeta
 from haarvol.stream.lod import CameraView, box_at_level, level_for_budget, level_for_camera
 from haarvol.stream.requests import LevelResult, Request, StepReport
@@ -129,10 +129,22 @@ class HaarStore:
     def refine(self, request: Request | None = None) -> Refinement:
         return Refinement(self, request or self.request())
 
-    def read(self, level: int = 0, **kwargs: Any) -> NDArray[Any]:
-        """The region at ``level``, refined all the way (no intermediate results kept);
-        ``kwargs`` are :meth:`request`'s."""
-        last = deque(self.refine(self.request(level, **kwargs)), maxlen=1)
+    def read(
+        self,
+        level: int | None = 0,
+        *,
+        roi: Sequence[Sequence[int]] | None = None,
+        world_roi: Sequence[Sequence[float]] | None = None,
+        channels: Sequence[int] | None = None,
+        camera: CameraView | None = None,
+        voxel_budget: int | None = None,
+        memory_budget: int | None = None,
+    ) -> NDArray[Any]:
+        """The region at ``level``, refined all the way (no intermediate results kept); the
+        arguments are :meth:`request`'s."""
+        request = self.request(level, roi=roi, world_roi=world_roi, channels=channels, camera=camera,
+                               voxel_budget=voxel_budget, memory_budget=memory_budget)
+        last = deque(self.refine(request), maxlen=1)
         assert last, "a refinement yields at least its coarsest level"
         return last[0].data
 
@@ -157,7 +169,7 @@ class Refinement:
         lo, hi = request.lo, request.hi
         for level in range(meta.levels + 1):
             self._boxes.append(box_at_level(lo, hi, level, store.level_shape(level)[:3]))
-        self._predict = predicts(meta.codec, meta.mode)
+        self._predict = predicts(meta.codec.predict, meta.mode)
         # the approximation held at each level, and the details needed (more when predicting)
         self._held: Sequence[Box]
         self._needed: Sequence[Box]

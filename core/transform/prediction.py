@@ -9,11 +9,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 
-def predicts(codec: object, mode: str) -> bool:
-    """Whether a store of ``codec`` in ``mode`` holds prediction residuals: only integer
-    details are predicted (the ``average`` mode's float64 details never are, whatever
-    ``predict`` says: a float sum would not undo exactly)."""
-    return bool(getattr(codec, "predict", False)) and mode == "lossless"
+def predicts(predict: bool, mode: str) -> bool:
+    """Whether a store whose codec says ``predict`` (:attr:`haarvol.codecs.base.Codec.predict`)
+    holds prediction residuals in ``mode``: only integer details are predicted (the
+    ``average`` mode's float64 details never are, whatever ``predict`` says: a float sum
+    would not undo exactly)."""
+    return predict and mode == "lossless"
 
 
 def prediction(approx: NDArray[np.integer[Any]], approx_lo: Sequence[int], key: str, lo: Sequence[int],

@@ -33,7 +33,8 @@ from haarvol.codecs.registry import (
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.store.bytes import ByteStore
 from haarvol.store.checksum import crc32c
-from haarvol.store.chunks import check_array_meta, read_chunk
+from haarvol.store.chunks import read_chunk
+from haarvol.store.meta import ArrayMeta
 from haarvol.volume.phantom import shepp_logan
 
 DTYPES = ["u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8", "f4", "f8"]
@@ -184,7 +185,7 @@ class TestConformance:
         assert type(codec_for_chain(array["codecs"], "x")) is type(codec)
         # encode_chunk writes what the zarr chain reads: zarr-python decodes it as its own chunk
         key = "levels/1/ddd/c/0/0/0"
-        _, whole = read_chunk(ByteStore(str(store)), key, check_array_meta(array, key))  # padding included
+        _, whole = read_chunk(ByteStore(str(store)), key, ArrayMeta.from_document(array, key))  # padding included
         before = zarr.open_array(store, path="levels/1/ddd", mode="r")[...]
         body = codec.encode_chunk(whole)
         (store / key).write_bytes(body + crc32c(body).to_bytes(4, "little"))

@@ -11,17 +11,18 @@ from hypothesis.extra import numpy as hnp
 
 from haarvol.codecs import _coder, _coder_ref
 from haarvol.codecs.blosc import StoreCodec
-from haarvol.codecs.coef import CODEC_NAME, METHOD_CODED, METHOD_RAW, CoefCodec, decode_chunk, encode_chunk
+from haarvol.codecs.coef import CODEC_NAME, METHOD_CODED, METHOD_RAW, CoefCodec
 from haarvol.codecs.registry import codec_from_dict
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.transform.plan import coefficient_dtypes
 
 INTEGERS = ("i1", "u1", "i2", "u2", "i4", "u4", "i8", "u8")
+CODEC = CoefCodec()  # the default parameters
 
 
 def round_trip(chunk: np.ndarray, codec: CoefCodec = CoefCodec()) -> bytes:
-    body = encode_chunk(chunk, codec)
-    back = decode_chunk(body, chunk.shape, chunk.dtype, "test chunk", codec)
+    body = codec.encode_chunk(chunk)
+    back = codec.decode_chunk(body, chunk.shape, chunk.dtype, "test chunk")
     assert back.dtype == chunk.dtype.newbyteorder("=") and back.shape == chunk.shape
     # bit for bit, NaN payloads included
     assert back.tobytes() == np.ascontiguousarray(chunk, chunk.dtype.newbyteorder("=")).tobytes()
@@ -87,8 +88,8 @@ def test_float_chunks_of_the_average_mode_round_trip_bit_exactly() -> None:
 
 def test_big_endian_input_codes_the_same_values() -> None:
     chunk = np.arange(-30, 30, dtype=">i4").reshape(3, 4, 5)
-    assert encode_chunk(chunk) == encode_chunk(chunk.astype("<i4"))
-    assert np.array_equal(decode_chunk(encode_chunk(chunk), chunk.shape, chunk.dtype, "x"), chunk)
+    assert CODEC.encode_chunk(chunk) == CODEC.encode_chunk(chunk.astype("<i4"))
+    assert np.array_equal(CODEC.decode_chunk(CODEC.encode_chunk(chunk), chunk.shape, chunk.dtype, "x"), chunk)
 
 
 @settings(max_examples=60, deadline=None)
@@ -107,7 +108,7 @@ def test_random_chunks_round_trip(data: st.DataObject) -> None:
 def coded_chunk() -> tuple[np.ndarray, bytes]:
     rng = np.random.default_rng(4)
     chunk = np.cumsum(rng.laplace(0, 3, (6, 10, 12)), axis=1).astype(np.int16)
-    body = encode_chunk(chunk)
+    body = CODEC.encode_chunk(chunk)
     assert body[1] == METHOD_CODED
     return chunk, body
 
@@ -116,7 +117,7 @@ def test_every_truncation_is_a_format_error_naming_the_chunk() -> None:
     chunk, body = coded_chunk()
     for length in range(len(body)):
         with pytest.raises(FormatError, match="levels/1/aad/c/0/0/0"):
-            decode_chunk(body[:length], chunk.shape, chunk.dtype, "levels/1/aad/c/0/0/0")
+            CODEC.decode_chunk(body[:length], chunk.shape, chunk.dtype, "levels/1/aad/c/0/0/0")
 
 
 def test_trailing_bytes_and_bad_headers_are_format_errors() -> None:
@@ -132,7 +133,7 @@ def test_trailing_bytes_and_bad_headers_are_format_errors() -> None:
     }
     for damaged, message in cases.items():
         with pytest.raises(FormatError, match=message):
-            decode_chunk(damaged, chunk.shape, chunk.dtype, "c/0/0/0")
+            CODEC.decode_chunk(damaged, chunk.shape, chunk.dtype, "c/0/0/0")
 
 
 def test_garbage_never_crashes_the_decoder() -> None:
@@ -151,7 +152,7 @@ def test_garbage_never_crashes_the_decoder() -> None:
             payload = bytes([1, 0, trial % 7, 0]) + rng.bytes(int(rng.integers(4, 400)))
         for dtype in ("i2", "u1", "i8"):
             try:
-                out = decode_chunk(payload, chunk.shape, np.dtype(dtype), "c/1/2/3")
+                out = CODEC.decode_chunk(payload, chunk.shape, np.dtype(dtype), "c/1/2/3")
                 assert out.shape == chunk.shape
                 outcomes.add("decoded")
             except FormatError as exc:
@@ -174,7 +175,7 @@ def test_codec_parameters_are_validated_and_round_trip_through_the_metadata() ->
         codec_from_dict({"name": "gzip"})
     # the parameters are part of the bit stream: decoding with others is detected or differs
     chunk, body = coded_chunk()
-    assert encode_chunk(chunk, CoefCodec(4, 9)) != body
+    assert CoefCodec(4, 9).encode_chunk(chunk) != body
 
 
 # --- the bit stream as docs/FORMAT.md specifies it -------------------------------------------
@@ -204,8 +205,8 @@ def test_the_reference_decoder_written_from_the_format_note_agrees_with_the_comp
 def test_the_encoder_picks_the_predictor_that_fits_the_data() -> None:
     rng = np.random.default_rng(7)
     ramp_x = np.cumsum(rng.integers(-3, 4, (8, 8, 32)), axis=2).astype(np.int32)  # random walks along x only
-    assert encode_chunk(ramp_x)[2] == 4  # the previous voxel along x (W)
-    assert encode_chunk(rng.integers(-3, 4, (8, 8, 8)).astype(np.int16))[2] == 0  # noise: no predictor
+    assert CODEC.encode_chunk(ramp_x)[2] == 4  # the previous voxel along x (W)
+    assert CODEC.encode_chunk(rng.integers(-3, 4, (8, 8, 8)).astype(np.int16))[2] == 0  # noise: no predictor
     with pytest.raises(ValueError, match="predictor 7"):
         _coder.encode(ramp_x, ramp_x.shape, 4, 1, 5, 8, 7)
 
@@ -216,11 +217,11 @@ def test_without_the_compiled_coder_chunks_still_decode_and_encoding_says_why(mo
 
     chunk, body = coded_chunk()
     monkeypatch.setattr(coefcodec, "_coder", None)  # as on a machine where the extension did not build
-    np.testing.assert_array_equal(decode_chunk(body, chunk.shape, chunk.dtype, "c/0/0/0"), chunk)
+    np.testing.assert_array_equal(CODEC.decode_chunk(body, chunk.shape, chunk.dtype, "c/0/0/0"), chunk)
     with pytest.raises(FormatError, match="c/0/0/0: corrupt haarvol-coef chunk: the coded stream"):
-        decode_chunk(body[:-2], chunk.shape, chunk.dtype, "c/0/0/0")
+        CODEC.decode_chunk(body[:-2], chunk.shape, chunk.dtype, "c/0/0/0")
     with pytest.raises(MissingDependencyError, match="haarvol.codecs._coder"):
-        encode_chunk(chunk)
+        CODEC.encode_chunk(chunk)
 
 
 def test_a_codec_parameter_from_a_newer_haarvol_is_refused_not_ignored() -> None:

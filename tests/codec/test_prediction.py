@@ -280,8 +280,8 @@ def test_codec_field_and_stores_without_it(tmp_path: Path) -> None:
 def test_average_mode_and_blosc_stores_never_predict(tmp_path: Path) -> None:
     """Float64 details would not undo exactly: an average-mode store keeps its details
     whatever predict says (its chunks are those of predict=False); Blosc has no predict."""
-    assert not predicts(PREDICT, "average") and not predicts(StoreCodec(), "lossless")
-    assert predicts(PREDICT, "lossless") and not predicts(PLAIN, "lossless")
+    assert not predicts(PREDICT.predict, "average") and not predicts(StoreCodec().predict, "lossless")
+    assert predicts(PREDICT.predict, "lossless") and not predicts(PLAIN.predict, "lossless")
     data = shepp_logan((24, 20, 22), noise_hu=5.0)
     predicted, plain = encode_pair(tmp_path, data, "avg", levels=2, mode="average")
     for key in subband_keys(3):

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 import haarvol
-from haarvol.codecs.blosc import unzigzag
+from haarvol.codecs.base import unzigzag
 from haarvol.errors import HaarvolError, InvalidInputError, LevelError
 from haarvol.io.sources.vol import create_vol
 from haarvol.metrics import error_stats, expand

@@ -40,7 +40,7 @@ import numpy as np
 import pytest
 
 import haarvol
-from haarvol.codecs.blosc import unzigzag
+from haarvol.codecs.base import unzigzag
 from haarvol.io.sources.vol import create_vol
 
 zarr = pytest.importorskip("zarr")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import copy
 import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,9 +16,10 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import haarvol
-from haarvol.codecs.blosc import StoreCodec, unzigzag, zigzag
+from haarvol.codecs.base import unzigzag, zigzag
+from haarvol.codecs.blosc import StoreCodec
 from haarvol.errors import FormatError, HaarvolError, InvalidInputError
-from haarvol.store.meta import LevelInfo, StoreMeta
+from haarvol.store.meta import ArrayMeta, LevelInfo, StoreMeta
 
 pytest.importorskip("zarr")
 
@@ -362,6 +364,58 @@ def test_store_meta_round_trip(template) -> None:
     assert StoreMeta.from_attrs({"haarvol": attrs}, "x") == meta
     assert meta.level_info[-1].psnr == float("inf")
     assert json.loads((path / "zarr.json").read_text())["attributes"]["haarvol"]["level_info"][-1]["psnr"] == "inf"
+
+
+BAD_FIELDS = [
+    # (field, the value StoreMeta is built with, the text the message must hold): what from_attrs refuses
+    ("spacing", (1.0, -2.0, 1.0), r"field spacing: .*-2\.0"),
+    ("shape", (21, 0, 13), "field shape"),
+    ("channels", 4, "field channels"),
+    ("levels", 9, "fields shape/dtype/levels/mode"),
+    ("approx_dtype", np.dtype("<i2"), "fields approx_dtype/detail_dtype"),
+    ("chunks", ((8, 8, 8),), "field chunks"),
+    ("level_info", (), "field level_info"),
+]
+
+
+@pytest.mark.parametrize("field, value, message", BAD_FIELDS, ids=[b[0] for b in BAD_FIELDS])
+def test_store_meta_checks_itself_wherever_it_is_built(template, field: str, value, message: str) -> None:
+    meta = haarvol.open(str(template[0])).meta
+    with pytest.raises(InvalidInputError, match=message):
+        replace(meta, **{field: value})
+
+
+def test_encode_refuses_a_source_whose_metadata_a_reader_would_refuse(tmp_path: Path) -> None:
+    """A source (of a format registered from outside haarvol) whose spacing is (1, -2, 1):
+    the encoder refuses it, naming the source and the field, before writing anything."""
+    from haarvol.io.sources.base import Format
+    from haarvol.io.sources.formats import register_format, unregister_format
+    from haarvol.volume.source import ArraySource
+
+    source = tmp_path / "v.skewed"
+    with source.open("wb") as file:
+        np.save(file, np.zeros((8, 8, 8), np.uint8))
+    register_format(Format(name="skewed", description="a .npy whose spacing is (1, -2, 1)", suffixes=(".skewed",),
+                           open=lambda path, budget: ArraySource(np.load(path), spacing=(1.0, -2.0, 1.0))))
+    try:
+        with pytest.raises(InvalidInputError, match=r"v\.skewed: field spacing: expected three positive numbers, "
+                                                    r"found \(1\.0, -2\.0, 1\.0\)"):
+            haarvol.encode(source, tmp_path / "v.zarr")
+    finally:
+        unregister_format("skewed")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.skewed"]  # no store, no temporary
+
+
+def test_array_meta_checks_itself() -> None:
+    codec = StoreCodec()
+    chain = tuple({"name": name} for name in codec.zarr_chain)
+    assert ArrayMeta((5, 4), (2, 4), np.dtype("<u2"), True, codec, chain).chunks == (2, 4)
+    with pytest.raises(InvalidInputError, match=r"field chunk_grid: .* 2 positive lengths, found \[2\]"):
+        ArrayMeta((5, 4), (2,), np.dtype("<u2"), True, codec, chain)
+    with pytest.raises(InvalidInputError, match="field chunk_grid"):
+        ArrayMeta((5, 4), (2, 0), np.dtype("<u2"), True, codec, chain)
+    with pytest.raises(InvalidInputError, match="field shape"):
+        ArrayMeta((5, -4), (2, 4), np.dtype("<u2"), True, codec, chain)
 
 
 @pytest.mark.parametrize("psnr", [float("inf"), 41.5, 0.0, -3.25])
