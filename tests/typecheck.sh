@@ -14,5 +14,5 @@ ln -s ../../io .typecheck/haarvol/io
 # from inside the link tree: at the repository root the folder io/ would shadow the standard io
 (cd .typecheck && "$python" -m mypy --config-file ../pyproject.toml -p haarvol "$@")
 # the add-on: the default (non-strict) checks, bpy and mathutils untyped, haarvol as it is
-MYPYPATH=.typecheck "$python" -m mypy --config-file /dev/null --cache-dir .typecheck/.mypy_cache --python-version 3.11 --ignore-missing-imports \
+MYPYPATH=.typecheck "$python" -m mypy --config-file "" --cache-dir .typecheck/.mypy_cache --python-version 3.11 --ignore-missing-imports \
     --follow-imports=silent blender_addon "$@"
