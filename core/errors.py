@@ -14,6 +14,7 @@ __all__ = [
     "FormatError",
     "MissingDependencyError",
     "NetworkError",
+    "HaarvolWarning",
 ]
 
 
@@ -43,3 +44,8 @@ class MissingDependencyError(HaarvolError, ImportError):
 
 class NetworkError(HaarvolError, OSError):
     """A remote store could not be reached or answered with an error."""
+
+
+class HaarvolWarning(UserWarning):
+    """Something haarvol did on its own that the user should know of (files it skipped...);
+    the command line prints it as one line."""

@@ -7,7 +7,9 @@ import argparse
 import errno
 import os
 import sys
+import warnings
 from collections.abc import Sequence
+from typing import TextIO
 
 from haarvol._version import __version__
 from haarvol.cli.bench import add_bench
@@ -16,7 +18,7 @@ from haarvol.cli.render import add_render
 from haarvol.cli.store import add_decode, add_encode, add_serve, add_stream, add_verify
 from haarvol.cli.transform import add_transform
 from haarvol.cli.volume import add_convert, add_info
-from haarvol.errors import HaarvolError
+from haarvol.errors import HaarvolError, HaarvolWarning
 
 COMMANDS = (add_transform, add_info, add_convert, add_encode, add_stream, add_decode, add_serve, add_verify,
             add_bench, add_render, add_export)
@@ -55,7 +57,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         command_line.print_help()
         return EXIT["ok"]
     try:
-        status: int = args.run(args)
+        with warnings.catch_warnings():
+            _warn_in_one_line(args.command)
+            status: int = args.run(args)
         sys.stdout.flush()  # a closed pipe shows here, inside the handler below
         return status
     except HaarvolError as exc:
@@ -72,6 +76,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _fail(args.command, f"a module it needs is not installed: {exc}")
     except OSError as exc:
         return _fail(args.command, describe_os_error(exc))
+
+
+def _warn_in_one_line(command: str) -> None:
+    """Print every :class:`HaarvolWarning` as one line (``haarvol COMMAND: warning: ...``);
+    other warnings as Python prints them. Call inside ``warnings.catch_warnings()``."""
+    python_prints = warnings.showwarning
+
+    def show(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+             file: TextIO | None = None, line: str | None = None) -> None:
+        if issubclass(category, HaarvolWarning):
+            print(f"haarvol {command}: warning: {message}", file=sys.stderr)
+        else:
+            python_prints(message, category, filename, lineno, file, line)
+
+    warnings.simplefilter("always", HaarvolWarning)
+    warnings.showwarning = show
 
 
 def describe_os_error(exc: OSError) -> str:

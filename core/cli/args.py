@@ -1,5 +1,5 @@
 """Argument helpers every command shares: sizes (``--memory-budget``), regions (``--roi``),
-number lists, and argparse types from haarvol's own parsers."""
+reader options (``--series``), number lists, and argparse types from haarvol's own parsers."""
 
 from __future__ import annotations
 
@@ -84,6 +84,25 @@ def add_memory_budget(parser: argparse.ArgumentParser) -> None:
 def add_roi(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
                         help="a region in full-resolution voxels")
+
+
+# the reader options (haarvol.io.sources.base.Format.options) as flags, with their help; a
+# format that does not take one refuses it
+READER_OPTIONS = {
+    "series": "the series to read from a folder of several (DICOM): its SeriesNumber, SeriesInstanceUID or "
+              "SeriesDescription (the error for a folder of several lists them)",
+}
+
+
+def add_reader_options(parser: argparse.ArgumentParser) -> None:
+    """The flags of :data:`READER_OPTIONS` (``--series``), for a command that reads a source."""
+    for name, what in READER_OPTIONS.items():
+        parser.add_argument(f"--{name}", default=None, metavar=name.upper(), help=what)
+
+
+def reader_options(args: argparse.Namespace) -> dict[str, str]:
+    """The reader options given on the command line, as ``open_source`` takes them."""
+    return {name: value for name in READER_OPTIONS if (value := getattr(args, name, None)) is not None}
 
 
 def add_json(parser: argparse.ArgumentParser, what: str = "print JSON for machines") -> None:

@@ -36,8 +36,9 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
                              "(negative LOW: --window=-1000:3000)")
     parser.add_argument("--tolerance", type=float, default=0.0,
                         help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
-    parser.add_argument("--origin", type=argparse_type(number_list(3, ",", "origin")), default=(0.0, 0.0, 0.0),
-                        metavar="Z,Y,X", help="world position of voxel 0's centre (default 0,0,0)")
+    parser.add_argument("--origin", type=argparse_type(number_list(3, ",", "origin")), default=None,
+                        metavar="Z,Y,X", help="world position of voxel 0's centre, replacing the store's (default: "
+                                              "the store's world frame; 0,0,0 for a store with none)")
     parser.add_argument("--meters-per-unit", type=float, default=0.001,
                         help="USD metersPerUnit of the spacing's unit (default 0.001: mm)")
     progress = parser.add_mutually_exclusive_group()

@@ -11,6 +11,7 @@ import math
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from haarvol.cli.args import add_reader_options, reader_options
 from haarvol.errors import InvalidInputError
 
 if TYPE_CHECKING:
@@ -58,7 +59,8 @@ def run_render(args: argparse.Namespace) -> int:
     level = 0 if args.all_levels or args.level is None else args.level
     with Renderer(args.size) as renderer:
         renders = render_levels(args.source, renderer, camera=camera, transfer=transfer, method=args.method,
-                                planes=args.planes, level=level, every=args.all_levels, window=window)
+                                planes=args.planes, level=level, every=args.all_levels, window=window,
+                                options=reader_options(args))
         planes = renderer.last.get("planes")
         device = renderer.device
     if args.all_levels:
@@ -109,4 +111,5 @@ def add_render(commands: Commands) -> None:
                         help="planes (planes3d; default one per voxel of depth) or slices (stacks2d; default all)")
     render.add_argument("--size", type=parse_size, default=(256, 256), metavar="WxH", help="image size (256x256)")
     render.add_argument("-o", "--output", required=True, help="the .png to write")
+    add_reader_options(render)
     render.set_defaults(run=run_render)

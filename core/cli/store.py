@@ -10,7 +10,7 @@ import sys
 import time
 from collections import deque
 
-from haarvol.cli.args import Commands, add_json, add_memory_budget, add_roi
+from haarvol.cli.args import Commands, add_json, add_memory_budget, add_reader_options, add_roi, reader_options
 from haarvol.cli.progress import stderr_progress
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.registry import codec_classes, codec_for_cli, codec_names
@@ -26,6 +26,7 @@ from haarvol.store.verify import verify
 from haarvol.stream.refine import open_store
 from haarvol.stream.requests import LevelResult, Request
 from haarvol.transform.plan import MODES
+from haarvol.volume.geometry import shortest
 from haarvol.volume.ops import convert
 from haarvol.volume.source import ArraySource
 
@@ -52,13 +53,16 @@ def _values_line(meta: StoreMeta) -> str:
 def _store_info(args: argparse.Namespace) -> int:
     store = open_store(args.path)
     meta = store.meta
-    info = {"path": args.path, "format": "haarvol store", **meta.to_attrs()}
+    info = {"path": args.path, "format": "haarvol store", **meta.to_attrs(), "geometry": meta.geometry.summary()}
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
     print(f"store: {args.path} (format {meta.format_version}, source {meta.source})")
+    spacing = ", ".join(shortest(s) for s in meta.spacing)
     print(f"shape (z, y, x{', c' if meta.channels > 1 else ''}): {meta.shape}  dtype: {meta.dtype}  "
-          f"spacing: {meta.spacing}  mode: {meta.mode}")
+          f"spacing (dz, dy, dx): ({spacing}) mm  mode: {meta.mode}")
+    for label, text in meta.geometry.describe():
+        print(f"{label}: {text}")
     print(f"levels: {meta.levels}  brick: {meta.brick}  codec: {meta.codec.to_dict()}")
     print(_values_line(meta))
     raw = math.prod(meta.shape) * meta.dtype.itemsize
@@ -80,6 +84,7 @@ def _encode(args: argparse.Namespace) -> int:
     meta = encode(args.source, args.store, levels=args.levels, mode=args.mode, chunk=args.chunk,
                   budget=args.memory_budget, workers=args.workers, scheduler=args.scheduler,
                   overwrite=args.overwrite, resume=args.resume, max_error=args.max_error,
+                  reader_options=reader_options(args),
                   codec=codec_for_cli(args.codec),
                   progress=stderr_progress("encode", 0, 1))
     seconds = time.perf_counter() - start
@@ -161,8 +166,10 @@ def _decode(args: argparse.Namespace) -> int:
     result = last[0]
     scale = 1 << result.level
     dz, dy, dx = store.spacing
+    # the level's world frame, shifted to the region's first voxel: the output lies where the store's voxels do
+    geometry = store.geometry.level(result.level).translated(result.lo)
     target = convert(ArraySource(result.data, spacing=(dz * scale, dy * scale, dx * scale), name=args.store),
-                     args.output)
+                     args.output, geometry=geometry)
     if result.level == 0:
         values = _values_line(store.meta)
     else:
@@ -242,6 +249,7 @@ def add_encode(commands: Commands) -> None:
                         help="lossy: every voxel of the reconstruction within E of the source (default: exact)")
     encode.add_argument("--resume", action="store_true",
                         help="finish an interrupted encode of STORE (same source and options); byte-identical result")
+    add_reader_options(encode)
     encode.set_defaults(run=_encode)
 
 

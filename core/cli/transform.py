@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.cli.args import Commands
+from haarvol.cli.args import Commands, add_reader_options, reader_options
 from haarvol.io.sources.formats import READ_FORMATS, open_volume
 from haarvol.metrics import LevelFigures, error_stats, expand
 from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
@@ -52,7 +52,7 @@ def _format_table(figures: list[LevelFigures], raw_nbytes: int, voxels: int) -> 
 
 
 def _transform(args: argparse.Namespace) -> int:
-    volume = open_volume(args.source)
+    volume = open_volume(args.source, budget=None, **reader_options(args))
     data = volume[...]
     levels = max_levels(data.shape) if args.levels is None else args.levels
     print(f"source: {args.source} ({volume.source.format})")
@@ -89,4 +89,5 @@ def add_transform(commands: Commands) -> None:
     transform.add_argument("source", help="volume file, or phantom:N / phantom:ZxYxX for the synthetic CT phantom")
     transform.add_argument("--levels", type=int, default=None, help="number of cycles (default: the maximum)")
     transform.add_argument("--mode", choices=MODES, default="lossless")
+    add_reader_options(transform)
     transform.set_defaults(run=_transform)

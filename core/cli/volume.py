@@ -6,11 +6,12 @@ import argparse
 import time
 from typing import Any
 
-from haarvol.cli.args import Commands, add_json, add_memory_budget
+from haarvol.cli.args import Commands, add_json, add_memory_budget, add_reader_options, reader_options
 from haarvol.cli.store import _store_info
 from haarvol.io.sources.formats import READ_FORMATS, open_volume
 from haarvol.io.sources.writers import WRITE_FORMATS
 from haarvol.store.bytes import is_store
+from haarvol.volume.geometry import geometry_of, shortest
 from haarvol.volume.source import VolumeProxy
 
 
@@ -26,6 +27,7 @@ def _describe(proxy: VolumeProxy) -> dict[str, Any]:
         "bit_depths": list(getattr(source, "bit_depths", ())) or None,
         "spacing": list(source.spacing),
         "nbytes": int(proxy.nbytes),
+        "geometry": geometry_of(source).summary(),
     }
 
 
@@ -37,7 +39,7 @@ def _info(args: argparse.Namespace) -> int:
     from haarvol.cli.progress import stderr_progress
     from haarvol.volume.ops import value_range
 
-    proxy = open_volume(args.path, budget=args.memory_budget)
+    proxy = open_volume(args.path, budget=args.memory_budget, **reader_options(args))
     info = _describe(proxy)
     progress = stderr_progress("info: value range", 256 << 20, info["nbytes"])
     found = value_range(proxy.source, budget=args.memory_budget, progress=progress)
@@ -45,10 +47,13 @@ def _info(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
+    info["spacing"] = "(" + ", ".join(shortest(s) for s in info["spacing"]) + ") mm (dz, dy, dx)"
     for key in ("path", "format", "shape", "axes", "dtype", "channels", "bit_depths", "spacing", "nbytes",
                 "min", "max", "non_finite"):
         if info[key] is not None:
             print(f"{key:>10}: {info[key]}")
+    for label, text in geometry_of(proxy.source).describe():
+        print(f"{label:>10}: {text}")
     return 0
 
 
@@ -56,7 +61,7 @@ def _convert(args: argparse.Namespace) -> int:
     from haarvol.cli.progress import stderr_progress
     from haarvol.volume.ops import convert
 
-    proxy = open_volume(args.source, budget=args.memory_budget)
+    proxy = open_volume(args.source, budget=args.memory_budget, **reader_options(args))
     progress = stderr_progress("convert", 256 << 20, proxy.nbytes)
     start = time.perf_counter()
     target = convert(proxy.source, args.destination, budget=args.memory_budget, progress=progress,
@@ -73,6 +78,7 @@ def add_info(commands: Commands) -> None:
     info.add_argument("path", help="a haarvol store, or a volume: " + READ_FORMATS.as_help())
     add_json(info, "print JSON for machines")
     add_memory_budget(info)
+    add_reader_options(info)
     info.set_defaults(run=_info)
 
 
@@ -83,4 +89,5 @@ def add_convert(commands: Commands) -> None:
     convert.add_argument("source", help="a volume: " + READ_FORMATS.as_help())
     convert.add_argument("destination", help="a format haarvol writes: " + WRITE_FORMATS.as_help())
     add_memory_budget(convert)
+    add_reader_options(convert)
     convert.set_defaults(run=_convert)

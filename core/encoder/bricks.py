@@ -30,7 +30,7 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
 
     meta = job.meta
     files = open_byte_store(job.store)
-    source = open_source(job.source, budget=job.budget // 4)
+    source = open_source(job.source, budget=job.budget // 4, **dict(job.reader_options))
     arrays: dict[str, zarr.Array[Any]] = {}
 
     def array(level: int, key: str | None) -> zarr.Array[Any]:

@@ -21,6 +21,7 @@ class EncodeJob:
     meta: StoreMeta
     fine: tuple[bool, ...]  # per level 1..L, then the approximation: written by bricks?
     budget: int
+    reader_options: tuple[tuple[str, str | int], ...] = ()  # (name, value) for open_source, by name
 
 
 @dataclass

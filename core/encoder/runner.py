@@ -19,7 +19,7 @@ temporary name, is the commit point: no reader sees a level before all chunks ar
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -48,6 +48,7 @@ from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.exceptions import EXCEPTION_CHUNK, EXCEPTIONS_PATH
 from haarvol.store.meta import LevelInfo, StoreMeta, array_path
 from haarvol.transform.plan import MODES, Mode, Plan, plan
+from haarvol.volume.geometry import geometry_of
 from haarvol.volume.paged import default_budget
 
 if TYPE_CHECKING:
@@ -68,6 +69,7 @@ def encode(
     overwrite: bool = False,
     resume: bool = False,
     max_error: float | None = None,
+    reader_options: Mapping[str, str | int] | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> StoreMeta:
     """Encode ``source`` (any path :func:`haarvol.io.open_volume` reads) into a store.
@@ -81,6 +83,8 @@ def encode(
     ``max_error=E`` (> 0) stores values quantised so that every voxel of the
     reconstruction is within ``E`` of the source (:mod:`haarvol.codecs.quantize`); levels still
     stream coarse to fine. ``E`` below the source's resolution (< 1 for integers) is lossless.
+    ``reader_options`` (``{"series": "3"}``) go to the source's reader, as
+    :func:`haarvol.io.open_source` takes them, and are recorded with the source.
     """
     import zarr
 
@@ -90,14 +94,16 @@ def encode(
         raise InvalidInputError(f"mode must be one of {MODES}, got {mode!r}")
     budget = budget or default_budget()
     store = str(store)
-    src = open_source(source, budget=budget // 4)
+    options = tuple(sorted((reader_options or {}).items()))
+    src = open_source(source, budget=budget // 4, **dict(options))
     try:
         shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, src.spacing
+        geometry = geometry_of(src)
     finally:
         src.close()
     quantizer: ValueTransform | None = None  # the lossy mode's map of values to the indices coded
     if max_error is not None:
-        quantizer = _quantizer(str(source), dtype, max_error, budget)
+        quantizer = _quantizer(str(source), options, dtype, max_error, budget)
     if quantizer is not None and mode != "lossless":
         raise InvalidInputError(f"max_error needs mode 'lossless' (the transform of the indices), not {mode!r}")
     spatial = shape[:3]
@@ -116,13 +122,14 @@ def encode(
                       + channel_chunk)
     try:
         meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
-                         brick, tuple(chunks), source=str(source), quantizer=quantizer)
+                         brick, tuple(chunks), quantizer=quantizer, geometry=geometry,
+                         source=str(source) + "".join(f" ({name}={value})" for name, value in options))
     except InvalidInputError as exc:  # what the source says breaks a rule of the format (a spacing <= 0...)
         raise InvalidInputError(f"{source}: {exc}") from None
 
     files = open_byte_store(store)
     boxes = brick_boxes(spatial, brick)
-    job = EncodeJob(str(source), store, meta, fine, budget)
+    job = EncodeJob(str(source), store, meta, fine, budget, options)
     if resume and files.exists():
         done = prepare_resume(files, job, boxes)
     else:
@@ -148,7 +155,8 @@ def encode(
     return final
 
 
-def _quantizer(source: str, dtype: np.dtype[Any], max_error: float, budget: int) -> Quantizer | None:
+def _quantizer(source: str, options: tuple[tuple[str, str | int], ...], dtype: np.dtype[Any], max_error: float,
+               budget: int) -> Quantizer | None:
     """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
     the source's value range, which costs one extra read of the source."""
     from haarvol.io.sources.formats import open_source
@@ -156,7 +164,7 @@ def _quantizer(source: str, dtype: np.dtype[Any], max_error: float, budget: int)
 
     if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
         return None
-    src = open_source(source, budget=budget // 4)
+    src = open_source(source, budget=budget // 4, **dict(options))
     try:
         found = value_range(src, budget=budget // 4)
     finally:

@@ -9,6 +9,15 @@ with its corner at the origin. Matrices use the column-vector convention
 
 An orbit camera circles the box centre: the azimuth turns in the x-y plane from +x
 towards +y, the elevation rises towards +z (array axis 0), which is the image's up.
+
+Anatomical views (:data:`VIEWS`, :func:`anatomical_orientation`) look from one side of the
+patient towards the centre, in the RAS+ world of a volume's geometry: from the ``left``
+the eye is at -X looking towards +X, superior up (so anterior is on the image's left);
+``superior`` and ``inferior`` have anterior up. The camera holds the view as an
+``orientation`` of the box frame (towards the eye, image up), replacing the orbit's angles;
+:mod:`haarvol.render.sheet` turns the volume so that the box frame's axes are the world's
+(:func:`haarvol.scene.frames.to_canonical`), so a volume stored flipped or transposed gives
+the same image bit for bit.
 """
 
 from __future__ import annotations
@@ -22,9 +31,35 @@ from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError
 
-__all__ = ["Camera", "Frame", "look_at", "orthographic", "perspective"]
+__all__ = ["Camera", "Frame", "VIEWS", "anatomical_orientation", "look_at", "orthographic", "perspective"]
 
 Projection = Literal["orthographic", "perspective"]
+Vector = tuple[float, float, float]
+
+# view -> (the RAS+ direction from the centre towards the eye, the image's up)
+VIEWS: dict[str, tuple[Vector, Vector]] = {
+    "anterior": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+    "posterior": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
+    "left": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "right": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "superior": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+    "inferior": ((0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),
+}
+
+
+def anatomical_orientation(view: str, directions: ArrayLike) -> tuple[Vector, Vector]:
+    """The ``orientation`` (towards the eye, image up; box frame xyz) of an anatomical view
+    (:data:`VIEWS`) of a box whose axes x, y, z run along the columns of ``directions`` (3x3,
+    world RAS+ unit vectors; orthogonalised first, so a sheared affine is shown by its
+    nearest rotation)."""
+    if view not in VIEWS:
+        raise InvalidInputError(f"view {view!r}: expected one of {', '.join(VIEWS)}")
+    u, _, vt = np.linalg.svd(np.asarray(directions, np.float64))
+    rotation = u @ vt                       # box -> world, orthonormal
+    toward, up = (rotation.T @ np.asarray(v, np.float64) for v in VIEWS[view])
+    tx, ty, tz = (float(v) for v in toward)
+    ux, uy, uz = (float(v) for v in up)
+    return (tx, ty, tz), (ux, uy, uz)
 
 
 def look_at(eye: ArrayLike, forward: ArrayLike, up: ArrayLike) -> NDArray[np.float64]:
@@ -105,6 +140,10 @@ class Camera:
     """An orbit camera (``azimuth``/``elevation`` in degrees, ``distance`` from
     ``target``), or a fixed ``view`` matrix; see the module docstring.
 
+    ``orientation`` ``(toward, up)``: unit vectors of the box frame (xyz) from the target
+    towards the eye and up the image, replacing ``azimuth``/``elevation`` (as
+    :func:`anatomical_orientation` gives them); distance and target as for the orbit.
+
     ``distance`` ``None``: far enough that the box's bounding sphere fits the image.
     ``target`` ``None``: the box centre; else a world point in ``(z, y, x)`` order.
     ``zoom`` > 1 magnifies. ``ortho_height`` fixes the orthographic view height in world
@@ -120,6 +159,7 @@ class Camera:
     zoom: float = 1.0
     ortho_height: float | None = None
     view: NDArray[np.float64] | None = None
+    orientation: tuple[Vector, Vector] | None = None
 
     def __post_init__(self) -> None:
         if self.projection not in ("orthographic", "perspective"):
@@ -135,6 +175,12 @@ class Camera:
             if view.shape != (4, 4) or not np.all(np.isfinite(view)):
                 raise InvalidInputError("a view matrix must be a finite 4x4 array")
             object.__setattr__(self, "view", view)
+        if self.orientation is not None:
+            toward, up = (np.asarray(v, np.float64) for v in self.orientation)
+            if toward.shape != (3,) or up.shape != (3,) or abs(float(toward @ up)) > 1e-9 or not (
+                    np.allclose([toward @ toward, up @ up], 1.0, atol=1e-9)):
+                raise InvalidInputError(f"orientation must be two perpendicular unit vectors (toward, up), "
+                                        f"got {self.orientation}")
 
     @classmethod
     def orbit(cls, azimuth: float = 30.0, elevation: float = 20.0, distance: float | None = None,
@@ -164,8 +210,13 @@ class Camera:
             eye, forward = inv[:3, 3].copy(), -inv[:3, 2]
             forward /= np.linalg.norm(forward)
         else:
-            az, el = math.radians(self.azimuth), math.radians(self.elevation)
-            toward_eye = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+            if self.orientation is not None:
+                toward_eye, up = (np.asarray(v, np.float64) for v in self.orientation)
+            else:
+                az, el = math.radians(self.azimuth), math.radians(self.elevation)
+                toward_eye = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+                # the azimuthal tangent is never parallel to the view, even straight above
+                up = np.cross(np.array([-math.sin(az), math.cos(az), 0.0]), -toward_eye)
             if self.distance is not None:
                 distance = self.distance
             elif perspective_camera:
@@ -176,9 +227,7 @@ class Camera:
                 distance = 2.0 * radius
             eye = target + distance * toward_eye
             forward = -toward_eye
-            # the azimuthal tangent is never parallel to the view, even straight above
-            right = np.array([-math.sin(az), math.cos(az), 0.0])
-            view = look_at(eye, forward, np.cross(right, forward))
+            view = look_at(eye, forward, up)
         depths = (corners - eye) @ forward
         if perspective_camera:
             if depths.max() <= 0:

@@ -8,14 +8,20 @@ against error" is also reported where a viewer sees it. Errors are on the displa
 with peak 1, and SSIM (Wang et al. 2004: Gaussian window sigma 1.5, K1 0.01, K2 0.03, as
 scikit-image's ``structural_similarity(gaussian_weights=True,
 use_sample_covariance=False, data_range=1)``, averaged over the channels).
+
+An anatomical ``view`` (``"left"``, ...: :data:`haarvol.render.camera.VIEWS`) needs a source
+with a world frame: every level is turned to its closest canonical (RAS+) axes
+(:func:`haarvol.scene.frames.to_canonical`, a view of the array) and the camera looks from
+that side of the patient, so the same head stored flipped or transposed renders the same
+image, bit for bit; a source with the unknown frame is refused.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -25,13 +31,15 @@ from numpy.typing import ArrayLike, NDArray
 from haarvol.encoder.layout import default_levels
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.io.sources.formats import open_volume
-from haarvol.render.camera import Camera
+from haarvol.render.camera import Camera, anatomical_orientation
 from haarvol.render.geometry import default_planes, prepare
 from haarvol.render.reference import resolve_transfer
 from haarvol.render.transfer import TransferFunction
+from haarvol.scene.frames import canonical_axes, canonical_directions, to_canonical
 from haarvol.store.bytes import is_store
 from haarvol.stream.refine import HaarStore, open_store
 from haarvol.transform.haar import forward, inverse
+from haarvol.volume.geometry import Geometry, geometry_of
 
 if TYPE_CHECKING:
     from haarvol.render.gl import Renderer
@@ -115,15 +123,25 @@ class LevelData:
     spacing: tuple[float, ...]   # (dz, dy, dx) of this level: the full spacing times 2**level
     extent: tuple[float, ...]    # (z, y, x) world size of the full-resolution volume
     nbytes: int                  # bytes needed to reach this level (cumulative)
+    geometry: Geometry           # this level's world frame
+
+    def canonical(self) -> LevelData:
+        """This level turned to its closest canonical axes (see the module docstring): the
+        data a view of it, spacing and extent permuted with it."""
+        order, _ = canonical_axes(self.geometry)
+        return LevelData(self.level, to_canonical(self.data, self.geometry), tuple(self.spacing[a] for a in order),
+                         tuple(self.extent[a] for a in order), self.nbytes, self.geometry)
 
 
-def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, spacing: Sequence[float] | None = None
-                ) -> Iterator[LevelData]:
+def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, spacing: Sequence[float] | None = None,
+                options: Mapping[str, str | int] | None = None) -> Iterator[LevelData]:
     """The levels of ``source`` from the coarsest down to ``level``.
 
     ``source``: a store (opened, or a path or URL to one: bytes are those fetched), or a
     volume file or array (decomposed in memory with the encoder's default levels; no
-    stream, so bytes are those of the level's own voxels: the file's voxel bytes at 0).
+    stream, so bytes are those of the level's own voxels: the file's voxel bytes at 0);
+    ``options`` are the reader options of a volume file (``{"series": "3"}``). A
+    ``spacing`` given replaces the source's world frame by the unknown frame of it.
     """
 
     if isinstance(source, (str, Path)) and is_store(str(source)):
@@ -133,17 +151,20 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
         extent = tuple(n * s for n, s in zip(source.shape[:3], full))
         for result in source.refine(source.request(level)):
             scale = 1 << result.level
-            yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent, result.bytes_fetched)
+            yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent, result.bytes_fetched,
+                            source.geometry.level(result.level))
         return
 
     if isinstance(source, (str, Path)):
 
-        proxy = open_volume(source)
+        proxy = open_volume(source, budget=None, **(options or {}))
         data = proxy[...]
         full = tuple(float(s) for s in (spacing or proxy.spacing))
+        geometry = Geometry.from_spacing(full) if spacing else geometry_of(proxy)
     else:
         data = np.asarray(source)
         full = tuple(float(s) for s in (spacing or (1.0, 1.0, 1.0)))
+        geometry = Geometry.from_spacing(full)
     channel_axis = -1 if data.ndim == 4 else None
     levels = default_levels(data.shape[:3])
     if not 0 <= level <= levels:
@@ -153,7 +174,7 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
     for k in range(levels, level - 1, -1):
         scaled = tuple(s * (1 << k) for s in full)
         voxels = data if k == 0 else inverse(dec, k)
-        yield LevelData(k, voxels, scaled, extent, int(voxels.nbytes))
+        yield LevelData(k, voxels, scaled, extent, int(voxels.nbytes), geometry.level(k))
 
 
 @dataclass(frozen=True, eq=False)
@@ -171,11 +192,13 @@ class LevelRender:
 def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer, *, camera: Camera | None = None,
                   transfer: TransferFunction | str | None = None, method: str = "planes3d",
                   planes: int | None = None, spacing: Sequence[float] | None = None,
-                  level: int = 0, every: bool = True, window: tuple[float, float] | None = None
-                  ) -> list[LevelRender]:
+                  level: int = 0, every: bool = True, window: tuple[float, float] | None = None,
+                  options: Mapping[str, str | int] | None = None, view: str | None = None) -> list[LevelRender]:
     """Render the levels of ``source`` (see :func:`iter_levels`) down to ``level``,
     coarsest first, each compared with the finest (``every=False``: only the finest,
     with no error figures); ``window`` (width, centre) replaces the transfer function's.
+    ``view``: an anatomical view (see the module docstring), replacing the camera's
+    azimuth and elevation (its projection, zoom and distance kept).
 
     Every level is drawn at the full volume's world size with the same camera, the same
     plane count (``planes3d``: one per full-resolution spacing of depth unless given;
@@ -185,10 +208,22 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
     :meth:`Renderer.render` draws of that level's data alone.
     """
     camera = camera or Camera()
-    items = [item for item in iter_levels(source, level=level, spacing=spacing) if every or item.level == level]
+    items = []
+    for item in iter_levels(source, level=level, spacing=spacing, options=options):
+        if view is not None:
+            if item.geometry.frame == "unknown":   # checked on the coarsest level, before the rest is read
+                where = f"{source}" if isinstance(source, (str, Path)) else "the volume"
+                raise InvalidInputError(f"--view {view}: {where} has no anatomical orientation (its world frame is "
+                                        f"unknown, source: {item.geometry.source_frame}); use --azimuth and "
+                                        "--elevation")
+            item = item.canonical()
+        if every or item.level == level:
+            items.append(item)
     if not items:
         raise InvalidInputError("the source has no levels to render")
     finest = items[-1]
+    if view is not None:
+        camera = replace(camera, orientation=anatomical_orientation(view, canonical_directions(finest.geometry)))
     full_spacing = min(finest.spacing) / (1 << finest.level)
     finest_prepared = prepare(finest.data, finest.spacing, extent=finest.extent)
     tf = resolve_transfer(transfer, finest_prepared, window)

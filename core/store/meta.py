@@ -2,7 +2,12 @@
 root ``zarr.json`` (:class:`StoreMeta` with a :class:`LevelInfo` per level, written by
 :meth:`StoreMeta.to_attrs` and read back by :meth:`StoreMeta.from_attrs`), and what the
 reader relies on in each array's ``zarr.json`` (:class:`ArrayMeta`). Each checks its own
-fields wherever it is built, so an encoder cannot write what a reader refuses."""
+fields wherever it is built, so an encoder cannot write what a reader refuses.
+
+The world frame is the ``geometry`` field (:class:`~haarvol.volume.geometry.Geometry`); a
+store written before it existed reads as the unknown frame of its spacing. Derived from it,
+for tools that read OME-NGFF-style metadata, ``coordinateTransformations`` lists each
+level's scale, translation (axis-aligned frames) and full affine; a reader ignores them."""
 
 from __future__ import annotations
 
@@ -16,11 +21,14 @@ from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.registry import codec_for_chain, codec_from_dict, transform_from_dict
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.transform.plan import MODES, Mode, Plan, plan
+from haarvol.volume.geometry import Geometry
 
 FORMAT_VERSION = 1
 
 
 ATTRIBUTE = "haarvol"
+# the default of StoreMeta.geometry, replaced by the unknown frame of the store's spacing
+_NO_GEOMETRY = Geometry.from_spacing((1.0, 1.0, 1.0), source_frame="(not given)")
 
 
 def array_path(level: int, key: str | None) -> str:
@@ -78,6 +86,7 @@ class StoreMeta:
     source: str = ""
     format_version: int = FORMAT_VERSION
     quantizer: ValueTransform | None = None  # error-bounded lossy store: the coefficients code its indices
+    geometry: Geometry = _NO_GEOMETRY  # the world frame; not given: the unknown frame of ``spacing``
 
     @property
     def plan(self) -> Plan:
@@ -115,8 +124,28 @@ class StoreMeta:
             "chunks": [list(c) for c in self.chunks],
             "level_info": [i.to_dict() for i in self.level_info],
             "complete": self.complete,
+            "geometry": self.geometry.to_dict(),
+            "coordinateTransformations": [self._level_transforms(k) for k in range(self.levels + 1)],
             **lossy,
         }
+
+    def _level_transforms(self, level: int) -> dict[str, Any]:
+        """Level ``level``'s OME-NGFF-style transforms of its array axes (z, y, x[, c]):
+        ``scale`` its spacing; ``translation``, for an axis-aligned frame, where its voxel 0
+        lies along the world axis each index axis runs along, signed in the index's
+        direction (for +X/+Y/+Z index directions, the world coordinates of its origin);
+        ``affine`` the level's full affine, for every frame."""
+        geometry = self.geometry.level(level)
+        channel = [1.0] if self.channels > 1 else []
+        transforms: list[dict[str, Any]] = [{"type": "scale", "scale": [*geometry.spacing, *channel]}]
+        if not geometry.oblique:
+            matrix = geometry.matrix
+            translation = []
+            for column in matrix[:3, :3].T:  # index axis z, y, x: the world axis it runs along, and which way
+                world = int(np.argmax(np.abs(column)))
+                translation.append(float(np.sign(column[world]) * matrix[world, 3]))
+            transforms.append({"type": "translation", "translation": translation + [0.0] * len(channel)})
+        return {"level": level, "coordinateTransformations": transforms, "affine": geometry.to_dict()["affine"]}
 
     @classmethod
     def from_attrs(cls, attrs: Any, where: str) -> StoreMeta:
@@ -147,6 +176,7 @@ class StoreMeta:
                 source=str(data.get("source", "")),
                 format_version=version,
                 quantizer=transform_from_dict(data["quantizer"]) if "quantizer" in data else None,
+                geometry=Geometry.from_dict(data["geometry"], "field geometry") if "geometry" in data else _NO_GEOMETRY,
             )
         except KeyError as exc:
             raise FormatError(f"{where}: field {exc.args[0]} is missing") from None
@@ -164,6 +194,10 @@ class StoreMeta:
             raise InvalidInputError(f"field channels: {self.channels} does not match shape {list(self.shape)}")
         if len(self.spacing) != 3 or not all(math.isfinite(s) and s > 0 for s in self.spacing):
             raise InvalidInputError(f"field spacing: expected three positive numbers, found {self.spacing}")
+        if self.geometry is _NO_GEOMETRY:
+            object.__setattr__(self, "geometry", Geometry.from_spacing(self.spacing))
+        elif not isinstance(self.geometry, Geometry):
+            raise InvalidInputError(f"field geometry: expected a Geometry, found {type(self.geometry).__name__}")
         q = self.quantizer
         if q is not None and (q.source_dtype != self.dtype.newbyteorder("=") or self.mode != "lossless"):
             raise InvalidInputError(f"field quantizer: source dtype {q.source_dtype} in {self.mode} mode; "

@@ -30,6 +30,7 @@ from haarvol.stream.requests import LevelResult, Request, StepReport
 from haarvol.transform.haar import from_work_domain, inverse_cycle_block
 from haarvol.transform.plan import subband_keys
 from haarvol.transform.prediction import prediction, predicts
+from haarvol.volume.geometry import Geometry
 
 _SLAB_VOXELS = 1 << 21  # voxels of output per inverse step: a few MB, tens of milliseconds
 
@@ -61,6 +62,11 @@ class HaarStore:
     @property
     def spacing(self) -> tuple[float, float, float]:
         return self.meta.spacing
+
+    @property
+    def geometry(self) -> Geometry:
+        """The store's world frame; ``geometry.level(k)`` is level k's."""
+        return self.meta.geometry
 
     @property
     def channels(self) -> int:

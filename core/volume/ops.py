@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from haarvol.errors import InvalidInputError
+from haarvol.volume.geometry import Geometry, geometry_of
 from haarvol.volume.paged import default_budget
 from haarvol.volume.source import VolumeSource, iter_slabs
 
@@ -63,13 +64,15 @@ def value_range(source: VolumeSource, *, budget: int | None = None, progress: Pr
 
 
 def convert(source: VolumeSource, destination: str | Path, *, budget: int | None = None,
-            progress: Progress | None = None, source_paths: Sequence[str | Path] = ()) -> Path:
-    """Copy ``source`` to ``destination`` (format by extension), slab by slab; refuses a
-    destination that is one of the source's files (``source.name`` and ``source_paths``)."""
+            progress: Progress | None = None, source_paths: Sequence[str | Path] = (),
+            geometry: Geometry | None = None) -> Path:
+    """Copy ``source`` to ``destination`` (format by extension), slab by slab, with the world
+    frame ``geometry`` (default: the source's, :func:`~haarvol.volume.geometry.geometry_of`);
+    refuses a destination that is one of the source's files (``source.name`` and ``source_paths``)."""
     from haarvol.io.sources.writers import create_writer
 
     writer = create_writer(destination, tuple(source.shape), source.dtype, spacing=tuple(source.spacing),
-                           budget=budget)
+                           budget=budget, geometry=geometry or geometry_of(source))
     with writer:
         _refuse_writing_over_source([source.name, *source_paths], destination, writer.paths)
         boxes = list(iter_slabs(source.shape, writer.slab_axis, _slab_bytes(budget), _voxel_bytes(source)))

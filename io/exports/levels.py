@@ -107,7 +107,7 @@ def export(
     name: str | None = None,
     window: Sequence[float] | None = None,
     tolerance: float = 0.0,
-    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    origin: Sequence[float] | None = None,
     slice_axis: int | str = 0,
     slice_format: str = "png",
     meters_per_unit: float = 0.001,
@@ -117,8 +117,10 @@ def export(
     an opened :class:`haarvol.stream.refine.HaarStore`), optionally a ``roi`` of
     full-resolution voxels, to any combination of outputs (see the module docstring).
 
-    ``window``/``tolerance`` shape the VDB values (:func:`haarvol.io.exports.openvdb.write_vdb`);
-    ``origin`` ``(z, y, x)`` is the world centre of voxel 0. Arguments are all checked
+    ``window``/``tolerance`` shape the VDB values (:func:`haarvol.io.exports.openvdb.write_vdb`).
+    The VDB grids and the stage's extent are in the store's world frame (``store.geometry``,
+    each level's full affine); ``origin`` (world ``(Z, Y, X)``) replaces its centre of voxel 0
+    (default: the store's; the unknown frame's is 0). Arguments are all checked
     before anything is read or written. ``progress(done, total)`` is called after each
     refinement step and each file written.
     """
@@ -201,12 +203,12 @@ def export(
         if vdb_dir is not None:
 
             number = sequence_number(opened.levels, result.level)
-            item.vdb = write_vdb(vdb_dir / level_file_name(stem, number), result.data, spacing=opened.spacing,
+            item.vdb = write_vdb(vdb_dir / level_file_name(stem, number), result.data, geometry=opened.geometry,
                                  level=result.level, lo=result.lo, origin=origin, window=window,
                                  tolerance=tolerance, source=url, levels=opened.levels)
             if usd_path is not None:
 
-                low, high = level_box(result.data.shape, opened.spacing, result.level, origin, result.lo)
+                low, high = level_box(result.data.shape, opened.geometry, result.level, origin, result.lo)
                 usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))
             done_writes += 1
         if tiff_path is not None:
@@ -228,7 +230,7 @@ def export(
     if usd_path is not None:
 
         report.usd = write_usd_stage(usd_path, usd_levels, name=stem, grids=grid_names(opened.channels),
-                                     meters_per_unit=meters_per_unit)
+                                     meters_per_unit=meters_per_unit, geometry=opened.geometry)
         done_writes += 1
         if progress is not None:
             progress(total, total)

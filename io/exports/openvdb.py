@@ -10,15 +10,20 @@ Axes: haarvol arrays are ``(z, y, x)``; OpenVDB's ``copyFromArray`` maps ``a[i, 
 to voxel ``(i, j, k)`` and Blender/USD put x right and z up, so each channel is passed
 transposed to ``(x, y, z)``: voxel ``(x, y, z)`` of the grid holds ``data[z, y, x]``.
 
-World position (the convention of NIfTI and DICOM, and of
-:meth:`haarvol.stream.refine.HaarStore.request`): the centre of full-resolution voxel
-``(z, y, x)`` is at ``origin + (x dx, y dy, z dz)``. A level-``k`` voxel is the average
-of a ``2**k`` block, so its size is ``spacing * 2**k`` and its centre the block's
-centre; the grid index of level-``k`` voxel ``j`` is ``j`` itself (a region keeps its
-place), and index-to-world is ``world = origin + ((2**k - 1) / 2 + j * 2**k) * spacing``.
-Every level's lower box corner is therefore ``origin - spacing / 2``; on an axis whose
-length is not a multiple of ``2**k`` the level's last voxel holds fewer samples and
-the level box ends up to ``2**k - 1`` full voxels past the full-resolution box.
+World position: the grid's index-to-world transform is the level's full affine
+(:meth:`haarvol.volume.geometry.Geometry.level`, through
+:func:`haarvol.scene.frames.level_transform`): the centre of level-``k`` voxel ``(x, y, z)``
+(grid index, level indices, so a region keeps its place) is at ``affine_k @ (z, y, x, 1)``,
+a level-``k`` voxel being the average of a ``2**k`` block and centred on it; OpenVDB's
+``(x, y, z)`` index order and row vectors make the grid's matrix the transpose of the
+affine with its first three columns reversed. A geometry with a frame (RAS+ millimetres)
+turns and flips the grid as the patient lies; the unknown frame (a spacing alone) puts
+full-resolution voxel ``(z, y, x)`` at ``origin + (x dx, y dy, z dz)``, as every file
+written before world frames did, bit for bit. Every level's lower box corner is therefore
+the cell corner of voxel 0; on an axis whose length is not a multiple of ``2**k`` the
+level's last voxel holds fewer samples and the level box ends up to ``2**k - 1`` full
+voxels past the full-resolution box. A grid of an oriented geometry also carries it as
+JSON (metadata ``haarvol_geometry``, :meth:`Geometry.to_dict` of full resolution).
 
 The openvdb module is found, in order: an importable ``openvdb`` (or the older
 ``pyopenvdb``); inside Blender (``bpy`` imported), Blender's bundled one through
@@ -31,6 +36,7 @@ from __future__ import annotations
 import glob
 import importlib
 import importlib.util
+import json
 import math
 import os
 import sys
@@ -46,7 +52,8 @@ from numpy.typing import ArrayLike, NDArray
 from haarvol._version import __version__
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
-from haarvol.scene.frames import level_box, level_transform
+from haarvol.scene.frames import as_geometry, level_box, level_transform
+from haarvol.volume.geometry import Geometry
 
 __all__ = ["load_openvdb", "openvdb_origin", "grid_names", "level_transform", "level_box", "level_file_name",
            "sequence_number", "write_vdb", "read_vdb", "VdbReport", "VdbGrid"]
@@ -205,10 +212,11 @@ def write_vdb(
     path: str | Path,
     data: ArrayLike,
     *,
-    spacing: Sequence[float] = (1.0, 1.0, 1.0),
+    spacing: Sequence[float] | None = None,
+    geometry: Geometry | None = None,
     level: int = 0,
     lo: Sequence[int] = (0, 0, 0),
-    origin: Sequence[float] = (0.0, 0.0, 0.0),
+    origin: Sequence[float] | None = None,
     window: tuple[float, float] | None = None,
     tolerance: float = 0.0,
     source: str = "",
@@ -216,9 +224,11 @@ def write_vdb(
 ) -> VdbReport:
     """Write a ``(z, y, x[, c])`` level block as a ``.vdb`` (see the module docstring).
 
-    ``spacing`` is the full-resolution ``(dz, dy, dx)`` (the level's voxels are ``2**level``
-    times larger); ``lo`` the block's first voxel in level indices ``(z, y, x)`` (for a
-    region). ``window=(low, high)`` maps values to ``(v - low) / (high - low)`` clipped to
+    ``geometry`` is the full-resolution world frame, or ``spacing`` the full-resolution
+    ``(dz, dy, dx)`` of an unknown frame (default 1, 1, 1; not both): the level's voxels are
+    ``2**level`` times larger. ``origin`` (world ``(Z, Y, X)``) replaces the world centre of
+    full-resolution voxel 0 (default: the geometry's). ``lo`` is the block's first voxel in
+    level indices ``(z, y, x)`` (for a region). ``window=(low, high)`` maps values to ``(v - low) / (high - low)`` clipped to
     ``[0, 1]``. Voxels within ``tolerance`` of the background 0 (after the window) are
     left inactive, so they cost nothing; ``tolerance=0`` keeps every nonzero value
     exactly. Written to a temporary name and renamed over ``path``.
@@ -238,7 +248,11 @@ def write_vdb(
             raise InvalidInputError(f"{path}: window must be (low, high) with low < high, got {window}")
     if len(lo) != 3 or any(int(v) != v or v < 0 for v in lo):
         raise InvalidInputError(f"{path}: lo must be three level indices >= 0 (z, y, x), got {tuple(lo)}")
-    matrix = level_transform(spacing, level, origin)
+    if spacing is not None and geometry is not None:
+        raise InvalidInputError(f"{path}: give the spacing or the geometry, not both")
+    frame = as_geometry(geometry if geometry is not None else spacing if spacing is not None else (1.0, 1.0, 1.0))
+    matrix = level_transform(frame, level, origin)
+    placed = tuple(float(o) for o in (origin if origin is not None else frame.origin[::-1]))
     openvdb = load_openvdb()
     channels = array.shape[3] if array.ndim == 4 else 1
     names = grid_names(channels)
@@ -275,8 +289,8 @@ def write_vdb(
             "haarvol_channel": c,
             "haarvol_channels": channels,
             "haarvol_dtype": str(array.dtype),
-            "haarvol_spacing_zyx": tuple(float(s) for s in spacing),
-            "haarvol_origin_zyx": tuple(float(o) for o in origin),
+            "haarvol_spacing_zyx": frame.spacing,
+            "haarvol_origin_zyx": placed,
             "haarvol_lo_zyx": tuple(int(v) for v in lo),
             "haarvol_shape_zyx": tuple(array.shape[:3]),
             "value_min": v_min,
@@ -288,6 +302,8 @@ def write_vdb(
             _set_meta(grid, "haarvol_levels", int(levels))
         if window is not None:
             _set_meta(grid, "haarvol_window", (low, high))
+        if frame.frame != "unknown":  # the unknown frame writes what it always did
+            _set_meta(grid, "haarvol_geometry", json.dumps(frame.to_dict()))
         grids.append(grid)
     with atomic_path(path) as temp:
         try:

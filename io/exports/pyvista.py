@@ -3,9 +3,13 @@
 :func:`to_pyvista` puts a ``(z, y, x[, c])`` level block on an ``ImageData`` whose
 points are the voxel centres: point ``(x, y, z)`` holds ``data[z, y, x]`` (VTK's point
 order has x fastest, which is the C order of a ``(z, y, x)`` array, so no copy is made
-for a C-contiguous block). Spacing and origin follow :mod:`haarvol.io.exports.openvdb`: a level
+for a C-contiguous block). Placement follows :mod:`haarvol.io.exports.openvdb`: a level
 ``k`` voxel is ``spacing * 2**k`` and sits at the centre of the ``2**k`` block it averages,
-so every level of a store lands in the same world place.
+so every level of a store lands in the same world place; the ``ImageData``'s origin is the
+world centre of its first voxel and its ``direction_matrix`` (columns: the world directions
+of index x, y, z) the geometry's orientation, the identity for the unknown frame of a
+spacing. VTK keeps the spacing and direction apart, so a sheared affine (directions not
+orthogonal) is kept too.
 
 :func:`render_volume` draws such a volume with VTK's own ray caster, off-screen through
 EGL (no display; ``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow``), as a second renderer,
@@ -27,6 +31,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.scene.frames import GeometryLike, as_geometry, index_directions, level_position
 from haarvol.stream.requests import LevelResult
 
 __all__ = ["level_geometry", "to_pyvista", "render_volume", "coverage", "silhouette", "iou"]
@@ -44,32 +49,26 @@ def _pyvista() -> Any:
     return pyvista
 
 
-def level_geometry(spacing: Sequence[float], level: int = 0, origin: Sequence[float] = (0.0, 0.0, 0.0),
+def level_geometry(frame: GeometryLike, level: int = 0, origin: Sequence[float] | None = None,
                    lo: Sequence[int] = (0, 0, 0)) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """``(spacing, origin)`` of a level block in ``(z, y, x)``: its voxel size, and the
-    world centre of its first voxel (level index ``lo``); inputs are full resolution."""
-    if level < 0:
-        raise InvalidInputError(f"level must be >= 0, got {level}")
-    s = [float(v) for v in spacing]
-    if len(s) != 3 or not all(math.isfinite(v) and v > 0 for v in s):
-        raise InvalidInputError(f"spacing must be three positive numbers (dz, dy, dx), got {tuple(spacing)}")
-    o = [float(v) for v in origin]
-    if len(o) != 3 or not all(math.isfinite(v) for v in o):
-        raise InvalidInputError(f"origin must be three finite numbers (z, y, x), got {tuple(origin)}")
-    scale = float(1 << level)
-    return (tuple(v * scale for v in s),
-            tuple(oo + ((scale - 1.0) / 2.0 + int(l) * scale) * v for oo, l, v in zip(o, lo, s)))
+    """``(spacing, origin)`` of a level block in ``(z, y, x)`` order: its voxel size, and the
+    world centre (``Z, Y, X``) of its first voxel (level index ``lo``). ``frame`` is the
+    full-resolution geometry or spacing ``(dz, dy, dx)``; ``origin`` replaces the world
+    centre of full-resolution voxel 0 (default: the geometry's)."""
+    first = level_position(frame, level, origin, lo)   # checks the level, the frame and the origin
+    return as_geometry(frame).level(level).spacing, tuple(float(v) for v in first[::-1])
 
 
-def to_pyvista(data: ArrayLike | LevelResult, spacing: Sequence[float] = (1.0, 1.0, 1.0),
-               origin: Sequence[float] = (0.0, 0.0, 0.0), *, level: int | None = None,
+def to_pyvista(data: ArrayLike | LevelResult, frame: GeometryLike = (1.0, 1.0, 1.0),
+               origin: Sequence[float] | None = None, *, level: int | None = None,
                lo: Sequence[int] | None = None, name: str = "density") -> Any:
     """A ``pyvista.ImageData`` of a level block.
 
     ``data``: a ``(z, y, x[, c])`` array, or a :class:`haarvol.stream.refine.LevelResult` (its
-    level and position are taken from it). ``spacing`` ``(dz, dy, dx)`` and ``origin``
-    (the world centre of full-resolution voxel 0, ``(z, y, x)``) are full resolution;
-    ``level`` and ``lo`` default to 0, i.e. ``spacing`` and ``origin`` are the block's own.
+    level and position are taken from it). ``frame``: the full-resolution geometry (a
+    store's ``geometry``) or spacing ``(dz, dy, dx)`` (the unknown frame); ``origin`` (world
+    ``(Z, Y, X)``) replaces the world centre of full-resolution voxel 0 (default: the
+    frame's). ``level`` and ``lo`` default to 0, i.e. the frame is the block's own.
     Channels become one multi-component array ``name``.
     """
     pyvista = _pyvista()
@@ -82,9 +81,10 @@ def to_pyvista(data: ArrayLike | LevelResult, spacing: Sequence[float] = (1.0, 1
         raise InvalidInputError(f"to_pyvista needs a non-empty (z, y, x) or (z, y, x, c) array, got {array.shape}")
     if array.dtype.kind not in "uifb":
         raise InvalidInputError(f"to_pyvista cannot hold {array.dtype} voxels")
-    level_spacing, level_origin = level_geometry(spacing, level or 0, origin, lo or (0, 0, 0))
+    level_spacing, level_origin = level_geometry(frame, level or 0, origin, lo or (0, 0, 0))
     nz, ny, nx = array.shape[:3]
     grid = pyvista.ImageData(dimensions=(nx, ny, nz), spacing=level_spacing[::-1], origin=level_origin[::-1])
+    grid.direction_matrix = index_directions(as_geometry(frame))
     values = np.ascontiguousarray(array)
     grid.point_data[name] = values.reshape(nz * ny * nx, -1) if array.ndim == 4 else values.reshape(-1)
     grid.field_data["haarvol_level"] = np.array([level or 0])

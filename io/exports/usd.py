@@ -15,11 +15,17 @@ into a volume sequence (its files are numbered ``name_0001.vdb`` ... for that). 
 samples cannot live outside the variant set: a stronger local opinion would hide the
 variants' values.
 
-Transform: the voxel size and placement of every level are in its ``.vdb`` grid
-transform (see :mod:`haarvol.io.exports.openvdb`), which every USD renderer and Blender apply
-inside the prim's space, so the prim itself carries no xformOp (one would apply the
-spacing twice). The stage is Z-up and ``metersPerUnit`` says what the spacing's unit
-is (0.001: millimetres, as in DICOM and NIfTI). Asset paths are relative to the stage.
+Transform: the world frame of every level, its full affine (voxel size, orientation and
+position; see :mod:`haarvol.io.exports.openvdb`), is its ``.vdb`` grid transform, which every
+USD renderer and Blender apply inside the prim's space, so the prim's own transform is the
+identity: it carries no xformOp (one would apply the affine twice), and a marker's world
+position is the prim's local-to-world (identity) after the grid's index-to-world. The
+``extent`` is the axis-aligned box around every level's voxel cells in that world. The stage
+is Z-up, which is superior for a RAS+ frame, and ``metersPerUnit`` says what the affine's
+unit is (0.001: millimetres, as in DICOM and NIfTI). A stage of an oriented store says so in
+the prim's ``customData``: ``haarvol:frame`` (``RAS``) and ``haarvol:sourceFrame`` (what
+the source said); a store without a frame writes exactly what it did before world frames.
+Asset paths are relative to the stage.
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ import numpy as np
 
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError
+from haarvol.volume.geometry import Geometry
 
 __all__ = ["UsdLevel", "write_usd_stage", "validate_stage", "variant_name", "require_usd", "DEFAULT_VARIANT"]
 
@@ -93,10 +100,12 @@ def write_usd_stage(
     grids: Sequence[str] = ("density",),
     meters_per_unit: float = 0.001,
     frames_per_second: float = 24.0,
+    geometry: Geometry | None = None,
 ) -> Path:
     """Write the stage described in the module docstring to ``path`` (``.usda`` text,
     ``.usd``/``.usdc`` binary), atomically. ``levels`` in any order; every ``.vdb`` must
-    exist (the validators check that the assets resolve)."""
+    exist (the validators check that the assets resolve). ``geometry``: the store's world
+    frame, named in the prim's ``customData`` unless it is the unknown one."""
     pxr = require_usd()
     Sdf, Usd, UsdGeom, UsdVol, Gf = pxr.Sdf, pxr.Usd, pxr.UsdGeom, pxr.UsdVol, pxr.Gf
     path = Path(path)
@@ -127,6 +136,9 @@ def write_usd_stage(
     root = f"/{_identifier(name)}"
     volume = UsdVol.Volume.Define(stage, root)
     stage.SetDefaultPrim(volume.GetPrim())
+    if geometry is not None and geometry.frame != "unknown":
+        volume.GetPrim().SetCustomDataByKey("haarvol:frame", geometry.frame)
+        volume.GetPrim().SetCustomDataByKey("haarvol:sourceFrame", geometry.source_frame)
     low = np.min([lv.box_min for lv in ordered], axis=0)
     high = np.max([lv.box_max for lv in ordered], axis=0)
     volume.CreateExtentAttr([Gf.Vec3f(*map(float, low)), Gf.Vec3f(*map(float, high))])

@@ -16,9 +16,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, HaarvolError, InvalidInputError
+from haarvol.volume.geometry import Geometry
 from haarvol.volume.source import VolumeSource
 
-__all__ = ["Format", "VolumeWriter", "Opener", "WriterFactory", "checked_spacing"]
+__all__ = ["Format", "VolumeWriter", "Opener", "WriterFactory", "checked_spacing", "integer_dtype_for"]
+
+_INTEGER_DTYPES = tuple(np.dtype(t) for t in ("u1", "i1", "u2", "i2", "u4", "i4", "u8", "i8"))
 
 
 def checked_spacing(values: object, where: str, error: type[HaarvolError] = FormatError
@@ -35,6 +38,12 @@ def checked_spacing(values: object, where: str, error: type[HaarvolError] = Form
     return first, second, third
 
 
+def integer_dtype_for(low: int, high: int) -> np.dtype[Any] | None:
+    """The narrowest integer dtype that holds every integer in ``low..high`` (unsigned at
+    equal size where ``low >= 0``), or None past 64 bits."""
+    return next((t for t in _INTEGER_DTYPES if np.iinfo(t).min <= low and high <= np.iinfo(t).max), None)
+
+
 class VolumeWriter(Protocol):
     """A volume being written: ``write_box`` voxels, committed on a clean exit of the
     ``with`` block, abandoned (nothing left at the target) on an error."""
@@ -49,10 +58,15 @@ class VolumeWriter(Protocol):
     def __exit__(self, exc_type: Any, exc: BaseException | None, tb: Any) -> None: ...
 
 
-# open(path, budget): the lazy source; ``budget`` bounds the page cache of readers that have one
-Opener = Callable[[Path, int | None], VolumeSource]
-# writer(path, shape (z, y, x[, c]), dtype, spacing (dz, dy, dx), budget)
-WriterFactory = Callable[[Path, tuple[int, ...], np.dtype[Any], tuple[float, float, float], int | None], VolumeWriter]
+# open(path, budget, **options): the lazy source; ``budget`` bounds the page cache of readers
+# that have one; ``options`` are reader options, only ever some of those in ``Format.options``
+Opener = Callable[..., VolumeSource]
+# the value of a reader option (``series=3``, ``series="T1 axial"``)
+ReaderOption = str | int
+# writer(path, shape (z, y, x[, c]), dtype, spacing (dz, dy, dx), budget, geometry): ``geometry`` is the
+# world frame to record, which a format without one (VOL, .npy, TIFF) drops
+WriterFactory = Callable[[Path, tuple[int, ...], np.dtype[Any], tuple[float, float, float], int | None, Geometry],
+                         VolumeWriter]
 
 
 @dataclass(frozen=True)
@@ -63,7 +77,9 @@ class Format:
     that are not files such as ``phantom:N``; it must be cheap and say False for a missing
     path), or else when its name ends with one of ``suffixes`` (lower case, compared
     case-insensitively). ``writer`` writes the suffixes in ``writes``; ``extra`` is the
-    ``haarvol[...]`` pip extra whose backend the format needs.
+    ``haarvol[...]`` pip extra whose backend the format needs; ``options`` names the reader
+    options (keywords of :func:`~haarvol.io.sources.formats.open_source`, such as ``series``)
+    that ``open`` takes as keywords after the path and budget.
     """
 
     name: str
@@ -74,6 +90,7 @@ class Format:
     writer: WriterFactory | None = None
     writes: tuple[str, ...] = ()
     extra: str | None = None
+    options: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         where = f"format {self.name!r}"

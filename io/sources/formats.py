@@ -22,7 +22,7 @@ from typing import overload
 
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources import dicom, hdr, nifti, npy, phantom, slices, tiff, vol
-from haarvol.io.sources.base import Format
+from haarvol.io.sources.base import Format, ReaderOption
 from haarvol.volume.source import VolumeProxy, VolumeSource
 
 __all__ = ["READ_FORMATS", "FormatLabels", "register_format", "unregister_format", "formats", "find_format",
@@ -116,14 +116,25 @@ def find_format(source: str | Path) -> Format:
     return found
 
 
-def open_source(source: str | Path, *, budget: int | None = None) -> VolumeSource:
-    """The :class:`VolumeSource` for a path (or ``phantom:N``), opened by its format."""
-    return find_format(source).open(Path(source), budget)
+def open_source(source: str | Path, *, budget: int | None = None, **options: ReaderOption | None) -> VolumeSource:
+    """The :class:`VolumeSource` for a path (or ``phantom:N``), opened by its format.
+
+    ``options`` are reader options (``series=`` for DICOM), passed to formats that list them
+    in :attr:`Format.options` and refused by the others; an option given as None is not given.
+    """
+    fmt = find_format(source)
+    given = {name: value for name, value in options.items() if value is not None}
+    refused = sorted(set(given) - set(fmt.options))
+    if refused:
+        takes = f"; it takes {', '.join(fmt.options)}" if fmt.options else ""
+        raise InvalidInputError(f"{source}: the {fmt.name} reader takes no option {', '.join(refused)}{takes}")
+    return fmt.open(Path(source), budget, **given)
 
 
-def open_volume(source: str | Path, *, budget: int | None = None) -> VolumeProxy:
-    """Open any supported source lazily; slicing the proxy reads only what it needs."""
-    return VolumeProxy(open_source(source, budget=budget))
+def open_volume(source: str | Path, *, budget: int | None = None, **options: ReaderOption | None) -> VolumeProxy:
+    """Open any supported source lazily; slicing the proxy reads only what it needs
+    (``options``: reader options, as :func:`open_source` takes them)."""
+    return VolumeProxy(open_source(source, budget=budget, **options))
 
 
 # phantom:N before any folder; DICOM, which claims every folder, last

@@ -5,8 +5,13 @@ One ``Key: value`` per line, ``#`` starts a comment line. Keys: ``Datafile``,
 ``RGBA``, ``MULTI N``), ``FieldType`` (``BYTE`` = uint8, ``SHORT`` = int16, ``INT`` =
 int32, ``FLOAT`` = float32), ``MinVal``, ``MaxVal``, ``ByteOrder`` (``MSB``, the
 default, or ``LSB``), ``CoordSystem`` (``RIGHT_HANDED``, the default, or
-``LEFT_HANDED``; recorded, not applied), ``SkipBytes``. Unknown keys, repeated keys and
-malformed values are errors naming the line.
+``LEFT_HANDED``), ``SkipBytes``. Unknown keys, repeated keys and malformed values are
+errors naming the line.
+
+World frame: a ``.hdr`` names no anatomy, so its geometry is the unknown frame of the
+spacing (:meth:`MeshHeader.geometry`); ``LEFT_HANDED`` index axes are the mirror image of
+that frame, the Z axis (fastest in the file) pointing the other way. The writer records the
+handedness of the geometry it is given the same way.
 
 The data file is read in the VOL family's order (X slowest, Z fastest), as the toolkit's
 own example (``SkipBytes: 18`` over a ``#VOLC`` file) implies.
@@ -26,6 +31,7 @@ from haarvol.atomic import atomic_write_text
 from haarvol.errors import FormatError
 from haarvol.io.sources.base import Format
 from haarvol.io.sources.raw import RawVolumeWriter
+from haarvol.volume.geometry import Geometry
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
@@ -67,6 +73,15 @@ class MeshHeader:
     def zyx_spacing(self) -> tuple[float, float, float]:
         sx, sy, sz = self.spacing
         return (sz, sy, sx)
+
+    @property
+    def geometry(self) -> Geometry:
+        """The unknown frame of the spacing, its Z axis mirrored where ``CoordSystem`` is ``LEFT_HANDED``."""
+        words = f"hdr (CoordSystem {self.coord_system})"
+        if self.coord_system == "RIGHT_HANDED":
+            return Geometry.from_spacing(self.zyx_spacing, source_frame=words)
+        sx, sy, sz = self.spacing
+        return Geometry.from_nifti_affine(np.diag([sx, sy, -sz, 1.0]), "unknown", words)
 
     def to_text(self) -> str:
         voxel = f"MULTI {self.channels}" if self.voxel_type == "MULTI" else self.voxel_type
@@ -216,6 +231,10 @@ class HdrVolume(RawVolume):
         self.name = str(path)  # the header, not the data file it names
         self.header = header
 
+    @property
+    def geometry(self) -> Geometry:
+        return self.header.geometry
+
 
 def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> HdrVolume:
     """Open the raw data a ``.hdr`` describes, lazily."""
@@ -233,8 +252,9 @@ def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | No
 
 
 def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype[Any], spacing_zyx: tuple[float, float, float],
-               *, skip_bytes: int = 0) -> MeshHeader:
-    """The header describing a ``(z, y, x[, c])`` volume stored in VOL order."""
+               *, skip_bytes: int = 0, geometry: Geometry | None = None) -> MeshHeader:
+    """The header describing a ``(z, y, x[, c])`` volume stored in VOL order, with the
+    handedness of ``geometry`` (right-handed if None)."""
     dt = np.dtype(dtype)
     field = next((k for k, v in FIELD_TYPES.items() if np.dtype(v) == dt.newbyteorder("=")), None)
     if field is None:
@@ -245,15 +265,17 @@ def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype[Any], 
     dz, dy, dx = spacing_zyx
     order = "LSB" if dt.byteorder == "<" or (dt.byteorder in "=|" and np.little_endian and dt.itemsize > 1) else "MSB"
     return replace(MeshHeader(datafile, (x, y, z)), spacing=(dx, dy, dz), channels=channels, voxel_type=voxel,
-                   field_type=field, byte_order=order, skip_bytes=skip_bytes)
+                   field_type=field, byte_order=order, skip_bytes=skip_bytes,
+                   coord_system="RIGHT_HANDED" if geometry is None or geometry.right_handed else "LEFT_HANDED")
 
 
 def create_raw_with_header(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any],
-                           spacing: tuple[float, float, float], budget: int | None) -> RawVolumeWriter:
+                           spacing: tuple[float, float, float], budget: int | None,
+                           geometry: Geometry) -> RawVolumeWriter:
     """A writer of raw data in VOL order to ``path`` with suffix ``.raw``, described by the
-    header ``path`` that is written after the data."""
+    header ``path`` that is written after the data (with ``geometry``'s handedness)."""
     data_path = path.with_suffix(".raw")
-    header = header_for(data_path.name, shape, dtype, spacing)  # validates the dtype
+    header = header_for(data_path.name, shape, dtype, spacing, geometry=geometry)  # validates the dtype
     layout = RawLayout(0, header.resolution, VOL_AXES, header.dtype, header.channels)
     return RawVolumeWriter(data_path, layout, b"", dtype=dtype, channels=header.channels, budget=budget, format="hdr",
                            sidecar=(path, header.to_text()))

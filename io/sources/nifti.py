@@ -7,9 +7,22 @@ negative one by its size, as nibabel reads it: a flip lives in the affine, not i
 a NaN or infinite one is refused). A ``.nii`` is
 read through the page cache (out-of-core); gzip has no random access, so a ``.nii.gz``
 is decompressed into memory, in bounded chunks and never past the size its header
-declares. Stored values are returned as they are (the lossless transform is about
-stored values); ``scl_slope``/``scl_inter`` are reported as attributes, not applied.
-Volumes with a fourth dimension longer than 1 are refused.
+declares. Volumes with a fourth dimension longer than 1 are refused.
+
+World frame: the source's ``geometry`` comes from the sform if ``sform_code > 0``, else
+from the qform (quaternion, qfac, pixdim and offsets) if ``qform_code > 0``, else it is the
+unknown frame of the spacing, in the precedence nibabel applies
+(:class:`~haarvol.volume.geometry.NiftiFrame`); the header's orientation fields travel with
+it, so that :func:`create_nifti` writes a geometry read from a NIfTI back bit for bit.
+
+Values: ``scl_slope``/``scl_inter`` are applied, ``stored * slope + inter``; a slope of 0
+or a non-finite one means no scaling (the intercept is then ignored), as NIfTI says, and
+slope 1 with intercept 0 leaves the stored dtype. When the stored dtype is an integer and
+slope and intercept are integers, the values stay exact integers: the file is read once
+when opened, for its stored range, and the dtype is the narrowest integer dtype that holds
+the scaled range (unsigned where it has no negative value), e.g. int16 stored 0..4095 with
+intercept -1024 reads as int16 Hounsfield units. Otherwise the values are float32
+(float64 for stored float64, which float32 would round).
 """
 
 from __future__ import annotations
@@ -18,19 +31,22 @@ import gzip
 import math
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, NoReturn
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.io.sources.base import Format, checked_spacing
+from haarvol.io.sources.base import Format, checked_spacing, integer_dtype_for
 from haarvol.io.sources.raw import RawVolumeWriter
-from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile
-from haarvol.volume.source import RawLayout, RawVolume
+from haarvol.volume.geometry import Geometry, NiftiFrame, affine_qform
+from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile, default_budget
+from haarvol.volume.source import RawLayout, RawVolume, iter_slabs
 
-__all__ = ["NiftiHeader", "NiftiVolume", "open_nifti", "create_nifti", "HEADER_BYTES", "FORMAT"]
+__all__ = ["NiftiHeader", "NiftiVolume", "open_nifti", "create_nifti", "orientation_fields", "HEADER_BYTES", "FORMAT"]
 
 HEADER_BYTES = 348
 _DATATYPES = {
@@ -51,6 +67,7 @@ class NiftiHeader:
     offset: int
     scl_slope: float
     scl_inter: float
+    frame: NiftiFrame
 
     @property
     def payload_bytes(self) -> int:
@@ -74,6 +91,11 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
     pixdim = struct.unpack(endian + "8f", header[76:108])
     (vox_offset,) = struct.unpack(endian + "f", header[108:112])
     slope, inter = struct.unpack(endian + "2f", header[112:120])
+    qform_code, sform_code = struct.unpack(endian + "2h", header[252:256])
+    quatern = struct.unpack(endian + "3f", header[256:268])
+    qoffset = struct.unpack(endian + "3f", header[268:280])
+    srow = (struct.unpack(endian + "4f", header[280:296]), struct.unpack(endian + "4f", header[296:312]),
+            struct.unpack(endian + "4f", header[312:328]))
     magic = header[344:348]
     if magic not in (b"n+1\x00", b"ni1\x00"):
         raise FormatError(f"{path}: offset 344: magic {magic!r}, expected b'n+1\\x00'")
@@ -94,14 +116,14 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
     if len(shape) > 3 and math.prod(shape[3:]) != 1:
         raise FormatError(f"{path}: offset 40: {ndim}-D data {shape}; only 3-D volumes are supported")
     x, y, z = (shape + (1, 1))[:3]
-    # 0 (unset, as some writers leave it) reads as 1; a negative, NaN or infinite size is refused
-    dx, dy, dz = checked_spacing([abs(p) if p != 0 else 1.0 for p in pixdim[1:4]],
-                                 f"{path}: offset 80: pixdim[1:4] (dx, dy, dz; 0 reads as 1)")
-    return NiftiHeader((x, y, z), dtype, (dz, dy, dx), offset, _finite_or(slope, 1.0), _finite_or(inter, 0.0))
-
-
-def _finite_or(value: float, default: float) -> float:
-    return value if math.isfinite(value) and value != 0 else default
+    frame = NiftiFrame(sform_code, qform_code, srow, quatern, qoffset, pixdim[:4])
+    # 0 (unset, as some writers leave it) reads as 1; a NaN or infinite size is refused
+    dx, dy, dz = checked_spacing(list(frame.zooms), f"{path}: offset 80: pixdim[1:4] (dx, dy, dz; 0 reads as 1)")
+    if not (math.isfinite(slope) and slope != 0):
+        slope, inter = 1.0, 0.0  # NIfTI: no scaling
+    elif not math.isfinite(inter):
+        raise FormatError(f"{path}: offset 116: scl_inter {inter} with scl_slope {slope}, expected a finite number")
+    return NiftiHeader((x, y, z), dtype, (dz, dy, dx), offset, slope, inter, frame)
 
 
 def _read_gzip(path: Path) -> tuple[NiftiHeader, bytes]:
@@ -129,14 +151,33 @@ def _read_gzip(path: Path) -> tuple[NiftiHeader, bytes]:
 
 
 class NiftiVolume(RawVolume):
-    """A NIfTI-1 volume; ``scl_slope`` and ``scl_inter`` are the header's scaling, not applied
-    (1 and 0 where the header's are 0 or not finite)."""
+    """A NIfTI-1 volume of scaled values (the module docs say how); ``scl_slope`` and
+    ``scl_inter`` are the scaling applied (1 and 0 where the header's slope is 0 or not
+    finite), ``stored_dtype`` the file's dtype, ``geometry`` the world frame of the header."""
 
-    def __init__(self, paged: PagedFile, layout: RawLayout, header: NiftiHeader) -> None:
-        super().__init__(paged, layout, dtype=header.dtype.newbyteorder("="), channels=1, spacing=header.spacing,
-                         format="nifti")
-        self.scl_slope = header.scl_slope
-        self.scl_inter = header.scl_inter
+    def __init__(self, paged: PagedFile, layout: RawLayout, header: NiftiHeader, dtype: np.dtype[Any]) -> None:
+        slope, inter = header.scl_slope, header.scl_inter
+        scale: Callable[[NDArray[Any]], NDArray[Any]] | None = None
+        if dtype.kind in "iu" and (slope, inter) != (1.0, 0.0):
+            modulus = 2**64
+            factor, offset = np.uint64(int(slope) % modulus), np.uint64(int(inter) % modulus)
+
+            def scale(raw: NDArray[Any]) -> NDArray[Any]:
+                # exact: uint64 arithmetic is exact modulo 2**64, and the true result fits the dtype
+                wrapped = raw.astype(np.uint64) * factor + offset
+                return wrapped.astype(dtype) if dtype.kind == "u" else wrapped.view(np.int64).astype(dtype)
+        elif dtype.kind == "f" and (slope, inter) != (1.0, 0.0):
+            def scale(raw: NDArray[Any]) -> NDArray[Any]:
+                return (raw.astype(np.float64) * slope + inter).astype(dtype)
+        super().__init__(paged, layout, dtype=dtype, channels=1, spacing=header.spacing, format="nifti", decode=scale)
+        self.scl_slope = slope
+        self.scl_inter = inter
+        self.stored_dtype = header.dtype.newbyteorder("=")
+        self._geometry = header.frame.geometry()
+
+    @property
+    def geometry(self) -> Geometry:
+        return self._geometry
 
 
 def open_nifti(path: str | Path, *, budget: int | None = None) -> NiftiVolume:
@@ -162,7 +203,28 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> NiftiVolume:
     except FormatError:
         file.close()
         raise
-    return NiftiVolume(PagedFile(file, budget=budget), layout, header)
+    paged = PagedFile(file, budget=budget)
+    return NiftiVolume(paged, layout, header, _scaled_dtype(header, paged, layout, budget))
+
+
+def _scaled_dtype(header: NiftiHeader, paged: PagedFile, layout: RawLayout, budget: int | None) -> np.dtype[Any]:
+    """The dtype of the scaled values (the module docs give the rule)."""
+    stored = header.dtype.newbyteorder("=")
+    slope, inter = header.scl_slope, header.scl_inter
+    if (slope, inter) == (1.0, 0.0):
+        return stored
+    if stored.kind not in "iu" or not (slope.is_integer() and inter.is_integer()):
+        return np.dtype(np.float64 if stored == np.float64 else np.float32)
+    raw = RawVolume(paged, layout, dtype=stored, channels=1)
+    low, high = None, None
+    for start, stop in iter_slabs(raw.shape, 0, max(1 << 20, (budget or default_budget()) // 4), stored.itemsize):
+        box = raw.read_box(start, stop)
+        low = int(box.min()) if low is None else min(low, int(box.min()))
+        high = int(box.max()) if high is None else max(high, int(box.max()))
+    assert low is not None and high is not None  # a volume has at least one voxel
+    ends = (int(slope) * low + int(inter), int(slope) * high + int(inter))
+    found = integer_dtype_for(min(ends), max(ends))
+    return np.dtype(np.float64) if found is None else found  # beyond 64-bit integers: only a float holds it
 
 
 def _missing(path: Path) -> NoReturn:
@@ -170,30 +232,61 @@ def _missing(path: Path) -> NoReturn:
 
 
 def create_nifti(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
-                 budget: int | None) -> RawVolumeWriter:
-    """A writer of a scalar, uncompressed single-file NIfTI-1 with an sform of the spacing."""
+                 budget: int | None, geometry: Geometry) -> RawVolumeWriter:
+    """A writer of a scalar, uncompressed single-file NIfTI-1 (scaling slope 1, intercept
+    0) whose orientation fields are ``geometry``'s (:func:`orientation_fields`)."""
     if len(shape) == 4:
         raise InvalidInputError(f"{path}: haarvol writes scalar NIfTI only; the volume has {shape[3]} channels")
     code = _DATATYPE_CODES.get(dtype.str[1:])
     if code is None:
         raise InvalidInputError(f"{path}: NIfTI-1 has no datatype for {dtype}")
     z, y, x = shape
-    dz, dy, dx = spacing
+    frame = orientation_fields(geometry, spacing)
     header = bytearray(HEADER_BYTES + 4)
     struct.pack_into("<i", header, 0, HEADER_BYTES)
     struct.pack_into("<8h", header, 40, 3, x, y, z, 1, 1, 1, 1)
     struct.pack_into("<2h", header, 70, code, dtype.itemsize * 8)
-    struct.pack_into("<8f", header, 76, 1.0, dx, dy, dz, 1.0, 1.0, 1.0, 1.0)
+    struct.pack_into("<8f", header, 76, *frame.pixdim, 1.0, 1.0, 1.0, 1.0)
     struct.pack_into("<f", header, 108, float(HEADER_BYTES + 4))
     struct.pack_into("<2f", header, 112, 1.0, 0.0)
     struct.pack_into("<B", header, 123, 2)  # xyzt_units: mm
-    struct.pack_into("<2h", header, 252, 0, 1)  # qform_code 0, sform_code 1 (scanner)
-    struct.pack_into("<4f", header, 280, dx, 0.0, 0.0, 0.0)
-    struct.pack_into("<4f", header, 296, 0.0, dy, 0.0, 0.0)
-    struct.pack_into("<4f", header, 312, 0.0, 0.0, dz, 0.0)
+    struct.pack_into("<2h", header, 252, frame.qform_code, frame.sform_code)
+    struct.pack_into("<3f", header, 256, *frame.quatern)
+    struct.pack_into("<3f", header, 268, *frame.qoffset)
+    for row, offset in zip(frame.srow, (280, 296, 312)):
+        struct.pack_into("<4f", header, offset, *row)
     header[344:348] = b"n+1\x00"
     layout = RawLayout(len(header), (z, y, x), (0, 1, 2), dtype.newbyteorder("<"))
     return RawVolumeWriter(path, layout, bytes(header), dtype=dtype, channels=1, budget=budget, format="nifti")
+
+
+def orientation_fields(geometry: Geometry, spacing: tuple[float, float, float]) -> NiftiFrame:
+    """The NIfTI orientation fields that record ``geometry``:
+
+    - read from a NIfTI and unchanged (not a level or a region of it): that header's fields;
+    - frame RAS: the sform, and the qform where the axes are orthogonal (a qform holds no
+      shear), both with the code of the NIfTI field the geometry came from, else 1
+      (scanner); pixdim is the affine's column norms;
+    - the unknown frame: the sform of the affine with code 1, no qform, pixdim the
+      ``spacing`` ``(dz, dy, dx)`` (for :meth:`Geometry.from_spacing`, haarvol's plain
+      ``diag(spacing)`` header as it always wrote it).
+    """
+    original = geometry.nifti
+    if original is not None and original.geometry().affine == geometry.affine:
+        return original
+    affine = geometry.nifti_affine()
+    srow = tuple((float(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in affine[:3].tolist())
+    rows = (srow[0], srow[1], srow[2])
+    dz, dy, dx = spacing
+    if geometry.frame == "unknown":
+        return NiftiFrame(1, 0, rows, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, dx, dy, dz))
+    code = original.code if original is not None and original.code > 0 else 1
+    try:
+        quatern, qoffset, qfac, zooms = affine_qform(affine)
+    except InvalidInputError:  # sheared: the sform alone holds it
+        zx, zy, zz = reversed(geometry.spacing)
+        return NiftiFrame(code, 0, rows, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (1.0, zx, zy, zz))
+    return NiftiFrame(code, code, rows, quatern, qoffset, (qfac, *zooms))
 
 
 FORMAT: Format = Format(

@@ -14,6 +14,7 @@ from numpy.typing import NDArray
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.base import Format
 from haarvol.io.sources.raw import RawVolumeWriter
+from haarvol.volume.geometry import Geometry
 from haarvol.volume.source import RawLayout
 
 __all__ = ["NpySource", "open_npy", "create_npy", "FORMAT"]
@@ -55,8 +56,8 @@ def open_npy(path: str | Path) -> NpySource:
 
 
 def create_npy(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
-               budget: int | None) -> RawVolumeWriter:
-    """A writer of a C-ordered ``.npy``; ``spacing`` is dropped (the format has none)."""
+               budget: int | None, geometry: Geometry) -> RawVolumeWriter:
+    """A writer of a C-ordered ``.npy``; ``spacing`` and ``geometry`` are dropped (the format has neither)."""
     stream = BytesIO()
     # numpy.lib.format has no annotations
     descr = np.lib.format.dtype_to_descr(dtype)  # type: ignore[no-untyped-call]

@@ -31,6 +31,7 @@ from numpy.typing import ArrayLike, DTypeLike, NDArray
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io.sources.base import Format, checked_spacing
 from haarvol.io.sources.raw import AtomicWriter
+from haarvol.volume.geometry import Geometry
 
 __all__ = ["TiffStack", "TiffStackWriter", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS",
            "FORMAT"]
@@ -315,8 +316,9 @@ def write_tiff_stack(
 
 
 def _create_writer(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
-                   budget: int | None) -> TiffStackWriter:
-    return TiffStackWriter(path, shape, dtype, spacing=spacing)  # one page at a time: no budget to share
+                   budget: int | None, geometry: Geometry) -> TiffStackWriter:
+    # one page at a time: no budget to share; TIFF has no world frame to keep
+    return TiffStackWriter(path, shape, dtype, spacing=spacing)
 
 
 FORMAT: Format = Format(

@@ -21,8 +21,9 @@ from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.base import Format
-from haarvol.io.sources.hdr import VOL_AXES, header_for, read_hdr
+from haarvol.io.sources.hdr import VOL_AXES, MeshHeader, header_for, read_hdr
 from haarvol.io.sources.raw import RawVolumeWriter
+from haarvol.volume.geometry import Geometry
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.source import RawLayout, RawVolume
 
@@ -117,26 +118,27 @@ def _parse_header(path: Path, head: bytes) -> tuple[str, int, tuple[int, int, in
     return _MAGICS[magic], len(magic) + _HEADER_INTS, dims
 
 
-def _sidecar_spacing(path: Path) -> tuple[float, float, float]:
+def _sidecar(path: Path) -> MeshHeader | None:
+    """The ``.hdr`` beside ``path`` that names it as its ``Datafile``, if there is one."""
     sidecar = path.with_suffix(".hdr")
     if not sidecar.exists():
-        return (1.0, 1.0, 1.0)
+        return None
     header = read_hdr(sidecar)
-    if Path(header.datafile).name != path.name:
-        return (1.0, 1.0, 1.0)
-    return header.zyx_spacing
+    return header if Path(header.datafile).name == path.name else None
 
 
 class VolVolume(RawVolume):
     """A VOL v1 file; ``bit_depths`` are the bits each channel holds (VOLC's :data:`VOLC_BITS`,
-    else empty: every bit of the dtype)."""
+    else empty: every bit of the dtype); spacing and ``geometry`` are its ``.hdr`` sidecar's
+    (:meth:`MeshHeader.geometry`), else (1, 1, 1) and the unknown frame."""
 
-    def __init__(self, paged: PagedFile, layout: RawLayout, flavour: VolFlavour,
-                 spacing: tuple[float, float, float]) -> None:
+    def __init__(self, paged: PagedFile, layout: RawLayout, flavour: VolFlavour, sidecar: MeshHeader | None) -> None:
         volc = flavour.name == "VOLC"
+        spacing = (1.0, 1.0, 1.0) if sidecar is None else sidecar.zyx_spacing
         super().__init__(paged, layout, dtype=np.dtype(flavour.dtype), channels=flavour.channels, spacing=spacing,
                          format=flavour.name.lower(), decode=decode_volc if volc else None)
         self.bit_depths: tuple[int, ...] = VOLC_BITS if volc else ()
+        self.geometry = Geometry.from_spacing(spacing) if sidecar is None else sidecar.geometry
 
 
 def open_vol(path: str | Path, *, budget: int | None = None, page_size: int | None = None) -> VolVolume:
@@ -149,11 +151,11 @@ def open_vol(path: str | Path, *, budget: int | None = None, page_size: int | No
         flavour = FLAVOURS[name]
         layout = RawLayout(offset, dims, VOL_AXES, np.dtype(flavour.sample), flavour.samples)
         layout.check_fits(str(path), file.size(), exact=True)
-        spacing = _sidecar_spacing(path)
+        sidecar = _sidecar(path)
     except BaseException:
         file.close()
         raise
-    return VolVolume(PagedFile(file, budget=budget, page_size=page_size), layout, flavour, spacing)
+    return VolVolume(PagedFile(file, budget=budget, page_size=page_size), layout, flavour, sidecar)
 
 
 def flavour_for_path(path: str | Path) -> VolFlavour | None:
@@ -169,11 +171,13 @@ def create_vol(
     spacing: tuple[float, float, float] | None = None,
     hash_magic: bool = False,
     budget: int | None = None,
+    geometry: Geometry | None = None,
 ) -> RawVolumeWriter:
     """A writer for a VOL v1 file of haarvol ``shape`` ``(z, y, x[, c])``.
 
     The flavour follows the suffix unless given. ``spacing`` (dz, dy, dx) writes a
-    ``.hdr`` sidecar as well; ``hash_magic`` writes ``#VOLC\\n`` instead of ``VOLC\\n``.
+    ``.hdr`` sidecar as well, with the handedness of ``geometry``; ``hash_magic`` writes
+    ``#VOLC\\n`` instead of ``VOLC\\n``.
     """
     path = Path(path)
     chosen = FLAVOURS.get((flavour or "").upper()) or flavour_for_path(path)
@@ -196,7 +200,7 @@ def create_vol(
         # the sidecar describes the stored samples: VOLC words as two big-endian INTs
         stored = (z, y, x) + ((chosen.samples,) if chosen.samples > 1 else ())
         sample = np.dtype(">i4") if chosen.name == "VOLC" else np.dtype(chosen.sample)
-        header = header_for(path.name, stored, sample, spacing, skip_bytes=len(prefix))
+        header = header_for(path.name, stored, sample, spacing, skip_bytes=len(prefix), geometry=geometry)
         sidecar = (path.with_suffix(".hdr"), header.to_text())
     return RawVolumeWriter(
         path, layout, prefix, dtype=np.dtype(chosen.dtype), channels=chosen.channels,
@@ -206,7 +210,7 @@ def create_vol(
 
 
 def _writer(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: tuple[float, float, float],
-            budget: int | None) -> RawVolumeWriter:
+            budget: int | None, geometry: Geometry) -> RawVolumeWriter:
     """The table's VOL writer: refuses a volume the suffix's flavour cannot hold."""
     flavour = flavour_for_path(path)
     assert flavour is not None, path  # the table gives this writer VOL suffixes only
@@ -216,8 +220,9 @@ def _writer(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing: t
             f"{path}: {flavour.name} holds {flavour.channels} channel(s) of {np.dtype(flavour.dtype)}; "
             f"the volume has {channels} of {dtype} (write .hdr, .npy or .nii instead)"
         )
-    # V1 cannot store spacing; a .hdr sidecar carries it when there is any to keep
-    return create_vol(path, shape, spacing=None if spacing == (1.0, 1.0, 1.0) else spacing, budget=budget)
+    # V1 cannot store spacing or handedness; a .hdr sidecar carries them when there are any to keep
+    plain = spacing == (1.0, 1.0, 1.0) and geometry.right_handed
+    return create_vol(path, shape, spacing=None if plain else spacing, budget=budget, geometry=geometry)
 
 
 FORMAT: Format = Format(

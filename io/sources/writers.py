@@ -3,7 +3,9 @@
 Each writer follows :class:`~haarvol.io.sources.base.VolumeWriter`: ``write_box(start,
 data)``, a ``slab_axis`` (the haarvol axis along which slabs are contiguous in its file,
 the cheap order to stream in), the ``paths`` it writes, and a ``with`` block that commits
-atomically. The formats with a writer are listed in :data:`WRITE_FORMATS`.
+atomically. The formats with a writer are listed in :data:`WRITE_FORMATS`. A writer records
+the world frame it is given as far as its format can: NIfTI all of it, a ``.hdr`` (and the
+sidecar of a VOL file) the handedness of the index axes, ``.npy`` and TIFF nothing.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from numpy.typing import DTypeLike
 from haarvol.errors import InvalidInputError
 from haarvol.io.sources.base import VolumeWriter, checked_spacing
 from haarvol.io.sources.formats import FormatLabels, by_suffix
+from haarvol.volume.geometry import Geometry
 
 __all__ = ["create_writer", "WRITE_FORMATS"]
 
@@ -31,9 +34,11 @@ def create_writer(
     *,
     spacing: Sequence[float] = (1.0, 1.0, 1.0),
     budget: int | None = None,
+    geometry: Geometry | None = None,
 ) -> VolumeWriter:
     """A writer for a ``(z, y, x[, c])`` volume of ``dtype`` with ``spacing`` ``(dz, dy, dx)``
-    at ``path``, in the format its suffix names."""
+    and world frame ``geometry`` (None: the unknown frame of ``spacing``) at ``path``, in
+    the format its suffix names."""
     path = Path(path)
     if len(shape) not in (3, 4) or any(n <= 0 for n in shape):
         raise InvalidInputError(f"{path}: expected a (z, y, x[, c]) shape of positive lengths, got {shape}")
@@ -42,4 +47,4 @@ def create_writer(
     if fmt is None or fmt.writer is None:
         raise InvalidInputError(f"{path}: cannot write this format; haarvol writes: " + "; ".join(WRITE_FORMATS))
     found: np.dtype[Any] = np.dtype(dtype)
-    return fmt.writer(path, tuple(shape), found, (dz, dy, dx), budget)
+    return fmt.writer(path, tuple(shape), found, (dz, dy, dx), budget, geometry or Geometry.from_spacing((dz, dy, dx)))

@@ -40,8 +40,10 @@ def write_slice(
     slope: float | None = 1.0,
     intercept: float | None = -1024.0,
     instance: int = 1,
+    **elements: object,
 ) -> None:
-    """One single-frame CT slice: ``stored`` is (rows, columns), 16 bits allocated."""
+    """One single-frame CT slice: ``stored`` is (rows, columns), 16 bits allocated; ``elements``
+    are more attributes by keyword (SeriesNumber, ImageType...)."""
     meta = FileMetaDataset()
     meta.TransferSyntaxUID = ExplicitVRLittleEndian
     meta.MediaStorageSOPClassUID = CTImageStorage
@@ -72,6 +74,8 @@ def write_slice(
     if intercept is not None:
         ds.RescaleIntercept = f"{intercept:g}"
     ds.PixelData = np.ascontiguousarray(stored, dtype=np.int16 if signed else np.uint16).tobytes()
+    for keyword, value in elements.items():
+        setattr(ds, keyword, value)
     ds.save_as(path, enforce_file_format=True)
 
 
