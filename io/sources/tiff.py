@@ -20,6 +20,7 @@ tags are kept in :attr:`TiffStack.resolution`. A stack with an ImageJ descriptio
 from __future__ import annotations
 
 import math
+import struct
 import threading
 from collections.abc import Sequence
 from pathlib import Path
@@ -132,6 +133,7 @@ def open_tiff_stack(path: str | Path) -> TiffStack:
     try:
         if image_input.format_name() != "tiff":
             raise FormatError(f"{path}: not a TIFF (OpenImageIO reads it as {image_input.format_name()})")
+        check_directory_chain(path)
         first = image_input.spec()
         _check_page(path, 0, first, first)
         pages = 1
@@ -159,6 +161,43 @@ def _check_page(path: Path, page: int, spec: Any, first: Any) -> None:
         )
     if spec.deep or spec.depth != 1:
         raise FormatError(f"{path}: page {page}: deep or volumetric TIFF pages are not supported")
+
+
+def check_directory_chain(path: Path) -> int:
+    """Walk the TIFF's chain of page directories (classic and BigTIFF) and return the page
+    count; a :class:`FormatError` for a directory that lies past the end of the file (a
+    truncated stack), whatever libtiff version would otherwise just stop early."""
+    size = path.stat().st_size
+    with path.open("rb") as handle:
+        header = handle.read(16)
+        order = {b"II": "<", b"MM": ">"}.get(header[:2])
+        if order is None or len(header) < 8:
+            raise FormatError(f"{path}: offset 0: not a TIFF header (expected II or MM)")
+        (version,) = struct.unpack(order + "H", header[2:4])
+        big = version == 43
+        if version not in (42, 43):
+            raise FormatError(f"{path}: offset 2: TIFF version {version}, expected 42 or 43 (BigTIFF)")
+        count_format, entry_bytes, pointer_format = ("Q", 20, "Q") if big else ("H", 12, "I")
+        offset = struct.unpack(order + pointer_format, header[8:16] if big else header[4:8])[0]
+        pages, seen = 0, set()
+        while offset:
+            if offset in seen:
+                raise FormatError(f"{path}: page {pages}: its directory at offset {offset} loops back")
+            seen.add(offset)
+            count_bytes = struct.calcsize(count_format)
+            if offset + count_bytes > size:
+                raise FormatError(f"{path}: page {pages}: its directory at offset {offset} is past the end of the "
+                                  f"{size}-byte file (is the file truncated?)")
+            handle.seek(offset)
+            (entries,) = struct.unpack(order + count_format, handle.read(count_bytes))
+            end = offset + count_bytes + entries * entry_bytes + struct.calcsize(pointer_format)
+            if end > size:
+                raise FormatError(f"{path}: page {pages}: its directory ends at offset {end}, past the end of the "
+                                  f"{size}-byte file (is the file truncated?)")
+            handle.seek(end - struct.calcsize(pointer_format))
+            (offset,) = struct.unpack(order + pointer_format, handle.read(struct.calcsize(pointer_format)))
+            pages += 1
+    return pages
 
 
 def _check_page_count(path: Path, pages: int, first: Any, seek_error: str) -> None:

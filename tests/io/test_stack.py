@@ -18,7 +18,7 @@ import pytest
 
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io import open_volume
-from haarvol.io.sources.tiff import TiffStack, TiffStackWriter, open_tiff_stack, write_tiff_stack
+from haarvol.io.sources.tiff import TiffStack, TiffStackWriter, check_directory_chain, open_tiff_stack, write_tiff_stack
 from haarvol.volume.phantom import shepp_logan
 from haarvol.volume.source import VolumeProxy
 
@@ -251,10 +251,23 @@ def test_plain_resolution_tags_do_not_set_the_spacing(tmp_path: Path) -> None:
     assert source.resolution == (pytest.approx(72.0), pytest.approx(72.0), "in")
 
 
+def test_the_directory_chain_counts_the_pages_and_refuses_a_loop(tmp_path: Path) -> None:
+    path = write_tiff_stack(tmp_path / "whole.tif", random_volume((7, 10, 13), np.uint16, seed=4))
+    assert check_directory_chain(path) == 7
+    looped = bytearray(tiff_bytes(list(np.zeros((2, 3, 4), np.uint8))))
+    first = int.from_bytes(looped[4:8], "little")
+    entries = int.from_bytes(looped[first:first + 2], "little")
+    looped[first + 2 + 12 * entries:first + 6 + 12 * entries] = first.to_bytes(4, "little")  # next -> itself
+    (tmp_path / "loop.tif").write_bytes(bytes(looped))
+    with pytest.raises(FormatError, match="loop.tif: page 1: its directory at offset .* loops back"):
+        check_directory_chain(tmp_path / "loop.tif")
+
+
 def test_a_stack_that_lost_pages_is_refused_not_shortened(tmp_path: Path) -> None:
     path = write_tiff_stack(tmp_path / "cut.tif", random_volume((7, 10, 13), np.uint16, seed=4))  # no ImageJ text
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])  # the later pages' directories are gone
-    with pytest.raises(FormatError, match=r"cut.tif: page \d: Failed to read directory .* truncated"):
+    # found by haarvol's own walk of the directory chain, whatever libtiff version is installed
+    with pytest.raises(FormatError, match=r"cut.tif: page \d: its directory .* past the end of the \d+-byte file"):
         open_tiff_stack(path)
     counted = tmp_path / "counted.tif"
     description = "ImageJ=1.54f\nimages=3\nslices=3\n"
