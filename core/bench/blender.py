@@ -6,14 +6,13 @@ fetch, reconstruct, export and Blender load. Each run is a fresh child process r
 from __future__ import annotations
 
 import importlib.util
-import json
 import os
-import subprocess
 import sys
 import tempfile
 from pathlib import Path
 from typing import Any
 
+from haarvol.bench.machine import child_figures
 from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, save_plot
 
 __all__ = ["run"]
@@ -25,12 +24,7 @@ def run_child(store: Path, target: str) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="haarvol-bench-blender-") as cache:
         path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
         env = dict(os.environ, BLENDER_USER_RESOURCES=os.path.join(cache, "user"), PYTHONPATH=path)
-        command = [sys.executable, "-m", "blender_addon.bench", str(store), target, cache]
-        result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
-        if result.returncode != 0:
-            raise RuntimeError(f"Blender child {command} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
-        figures: dict[str, Any] = json.loads(result.stdout.strip().splitlines()[-1])
-        return figures
+        return child_figures([sys.executable, "-m", "blender_addon.bench", str(store), target, cache], "Blender", env)
 
 
 def run(ctx: Context) -> Section:

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import datetime as _dt
 import importlib.metadata
+import json
 import os
 import platform
 import resource
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -129,3 +131,13 @@ def machine_lines(command: str) -> list[str]:
         f"{'yes' if haarvol.compiled_kernel_available() else 'no'}); {libs}",
         f"- haarvol source: {source_revision()}",
     ]
+
+
+def child_figures(command: list[str], what: str, env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run a measuring child process (a fresh interpreter: its peak memory and imports are
+    its own) and return the JSON object its last output line holds."""
+    result = subprocess.run(command, capture_output=True, text=True, env=env, timeout=900)
+    if result.returncode != 0:
+        raise RuntimeError(f"{what} child {command} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
+    figures: dict[str, Any] = json.loads(result.stdout.strip().splitlines()[-1])
+    return figures

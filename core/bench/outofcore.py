@@ -7,13 +7,13 @@ from __future__ import annotations
 import json
 import os
 import resource
-import subprocess
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 from haarvol.bench.data import SAMPLE_VOLS, write_ct_vols
+from haarvol.bench.machine import child_figures
 from haarvol.bench.report import Context, Section, Table, optional, save_plot
 
 __all__ = ["run", "peak_kib"]
@@ -80,12 +80,8 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
 
 
 def run_child(source: Path, store: Path, budget: int, workers: int) -> dict[str, Any]:
-    command = [sys.executable, "-m", __name__, "--child", str(source), str(store), str(budget), str(workers)]
-    result = subprocess.run(command, capture_output=True, text=True, timeout=900)
-    if result.returncode != 0:
-        raise RuntimeError(f"out-of-core child {command} failed:\n{result.stdout[-2000:]}\n{result.stderr[-3000:]}")
-    figures: dict[str, Any] = json.loads(result.stdout.strip().splitlines()[-1])
-    return figures
+    return child_figures([sys.executable, "-m", __name__, "--child", str(source), str(store), str(budget),
+                          str(workers)], "out-of-core")
 
 
 def run(ctx: Context) -> Section:

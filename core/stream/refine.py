@@ -135,21 +135,12 @@ class HaarStore:
     def refine(self, request: Request | None = None) -> Refinement:
         return Refinement(self, request or self.request())
 
-    def read(
-        self,
-        level: int | None = 0,
-        *,
-        roi: Sequence[Sequence[int]] | None = None,
-        world_roi: Sequence[Sequence[float]] | None = None,
-        channels: Sequence[int] | None = None,
-        camera: CameraView | None = None,
-        voxel_budget: int | None = None,
-        memory_budget: int | None = None,
-    ) -> NDArray[Any]:
-        """The region at ``level``, refined all the way (no intermediate results kept); the
-        arguments are :meth:`request`'s."""
-        request = self.request(level, roi=roi, world_roi=world_roi, channels=channels, camera=camera,
-                               voxel_budget=voxel_budget, memory_budget=memory_budget)
+    def read(self, level: int | None = 0, *, roi: Sequence[Sequence[int]] | None = None,
+             channels: Sequence[int] | None = None, request: Request | None = None) -> NDArray[Any]:
+        """The region at ``level`` (``roi``, ``channels`` as for :meth:`request`; or any
+        ``request`` it built), refined all the way, with no intermediate results kept."""
+        if request is None:
+            request = self.request(level, roi=roi, channels=channels)
         last = deque(self.refine(request), maxlen=1)
         assert last, "a refinement yields at least its coarsest level"
         return last[0].data

@@ -229,7 +229,8 @@ def test_world_roi_maps_through_the_spacing(stores) -> None:
         for (a, b), s, l, h, n in zip(world, store.spacing, request.lo, request.hi, fx.data.shape):
             inside = [i for i in range(n) if a <= i * s <= b]
             assert not inside or (l <= inside[0] and inside[-1] < h)
-        got = fx.open().read(0, world_roi=world)
+        opened = fx.open()
+        got = opened.read(request=opened.request(0, world_roi=world))
         assert_same(got, fx.data[tuple(slice(a, b) for a, b in zip(lo, hi))], f"world {world}")
     assert (store.request(0, world_roi=cases[1]).lo, store.request(0, world_roi=cases[1]).hi) == \
         ((0, 0, 0), fx.data.shape)
