@@ -199,7 +199,8 @@ class HAARVOL_Settings(bpy.types.PropertyGroup):
     preset: EnumProperty(name="Transfer function", items=PRESETS, default=Preset.MRI.value)  # type: ignore[valid-type]
     size: FloatProperty(  # type: ignore[valid-type]
         name="Size", default=2.0, min=0.0, unit="LENGTH",
-        description="Longest side of the volume in the scene; 0: the spacing's units")
+        description="Longest side of the volume in the scene, turned as the patient lies (superior up); "
+                    "0: at its world position, 1 mm = 0.001 m")
     max_grid_axis: IntProperty(  # type: ignore[valid-type]
         name="Max grid axis", default=MAX_GRID_AXIS, min=8, max=1 << 16,
         description="Longer level axes are split into bricks that line up exactly")

@@ -35,10 +35,10 @@ from typing import Any
 
 import bpy
 import numpy as np
-from mathutils import Vector
+from mathutils import Matrix, Vector
 
 from haarvol.errors import HaarvolError
-from haarvol.scene.frames import fit_scale, volume_box_xyz
+from haarvol.scene.frames import root_matrix, volume_box_xyz
 from haarvol.scene.levels import GoalKind, budget_level, goal_level, region_shapes
 from haarvol.scene.sources import ensure_store, is_store
 from haarvol.scene.views import ViewParams, roi_from_points_xyz
@@ -243,8 +243,9 @@ class Session:
         if fresh:
             low, high = volume_box_xyz(store.shape, store.spacing)
             props.put(root, "centre", [float(v) for v in (low + high) / 2.0])
-            scale = fit_scale(store.shape, store.spacing, float(props.get(root, "size", 0.0)))
-            root.scale = (scale, scale, scale)
+            placement = root_matrix(store.geometry, store.shape, float(props.get(root, "size", 0.0)),
+                                    bpy.context.scene.unit_settings.scale_length)
+            root.matrix_world = Matrix.Translation(root.location) @ Matrix(placement.tolist())
             bpy.context.view_layer.update()
         if self.roi_object:
             obj = bpy.data.objects.get(self.roi_object)

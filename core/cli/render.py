@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 from haarvol.cli.args import add_reader_options, reader_options
 from haarvol.errors import InvalidInputError
+from haarvol.scene.frames import VIEWS
 
 if TYPE_CHECKING:
     from haarvol.cli.args import Commands
@@ -50,7 +51,12 @@ def run_render(args: argparse.Namespace) -> int:
     from haarvol.render.gl import Renderer
     from haarvol.render.sheet import contact_sheet, render_levels, save_png
 
-    camera = Camera(azimuth=args.azimuth, elevation=args.elevation,
+    if args.view is not None and (args.azimuth is not None or args.elevation is not None):
+        raise InvalidInputError(f"--view {args.view} sets the camera's direction: give it or --azimuth/--elevation, "
+                                "not both")
+    azimuth = 30.0 if args.azimuth is None else args.azimuth
+    elevation = 20.0 if args.elevation is None else args.elevation
+    camera = Camera(azimuth=azimuth, elevation=elevation,
                     projection="perspective" if args.perspective else "orthographic", zoom=args.zoom)
     transfer, window = _transfer(args)
     output = Path(args.output)
@@ -60,13 +66,13 @@ def run_render(args: argparse.Namespace) -> int:
     with Renderer(args.size) as renderer:
         renders = render_levels(args.source, renderer, camera=camera, transfer=transfer, method=args.method,
                                 planes=args.planes, level=level, every=args.all_levels, window=window,
-                                options=reader_options(args))
+                                options=reader_options(args), view=args.view)
         planes = renderer.last.get("planes")
         device = renderer.device
     if args.all_levels:
         name = Path(str(args.source).rstrip("/")).name or str(args.source)
-        title = (f"{name}: {args.method}, {planes} planes, az {args.azimuth:g} el {args.elevation:g}, "
-                 f"PSNR / SSIM against level 0")
+        direction = f"view {args.view}" if args.view else f"az {azimuth:g} el {elevation:g}"
+        title = f"{name}: {args.method}, {planes} planes, {direction}, PSNR / SSIM against level 0"
         contact_sheet(renders, title=title).save(output)
         print(f"rendered {len(renders)} levels of {args.source} with {args.method} ({planes} planes at level 0) "
               f"on {device}")
@@ -103,8 +109,11 @@ def add_render(commands: Commands) -> None:
                         help="transfer function (default: ct for data with negative values, else mri)")
     render.add_argument("--window", type=float, default=None, help="window width, in data values (with --center)")
     render.add_argument("--center", type=float, default=None, help="window centre (level), in data values")
-    render.add_argument("--azimuth", type=float, default=30.0, help="degrees in the x-y plane from +x (default 30)")
-    render.add_argument("--elevation", type=float, default=20.0, help="degrees towards +z, the up axis (default 20)")
+    render.add_argument("--azimuth", type=float, default=None, help="degrees in the x-y plane from +x (default 30)")
+    render.add_argument("--elevation", type=float, default=None, help="degrees towards +z, the up axis (default 20)")
+    render.add_argument("--view", choices=tuple(VIEWS), default=None,
+                        help="look from this side of the patient towards the centre, superior up (anterior up from "
+                             "superior or inferior), in the source's world frame; a source without one is refused")
     render.add_argument("--perspective", action="store_true", help="perspective instead of orthographic")
     render.add_argument("--zoom", type=float, default=1.0, help="magnification (default 1: the volume always fits)")
     render.add_argument("--planes", type=int, default=None,

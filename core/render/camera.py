@@ -10,7 +10,7 @@ with its corner at the origin. Matrices use the column-vector convention
 An orbit camera circles the box centre: the azimuth turns in the x-y plane from +x
 towards +y, the elevation rises towards +z (array axis 0), which is the image's up.
 
-Anatomical views (:data:`VIEWS`, :func:`anatomical_orientation`) look from one side of the
+Anatomical views (:data:`haarvol.scene.frames.VIEWS`, :func:`anatomical_orientation`) look from one side of the
 patient towards the centre, in the RAS+ world of a volume's geometry: from the ``left``
 the eye is at -X looking towards +X, superior up (so anterior is on the image's left);
 ``superior`` and ``inferior`` have anterior up. The camera holds the view as an
@@ -30,26 +30,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError
+from haarvol.scene.frames import VIEWS, Vector
 
-__all__ = ["Camera", "Frame", "VIEWS", "anatomical_orientation", "look_at", "orthographic", "perspective"]
+__all__ = ["Camera", "Frame", "anatomical_orientation", "look_at", "orthographic", "perspective"]
 
 Projection = Literal["orthographic", "perspective"]
-Vector = tuple[float, float, float]
-
-# view -> (the RAS+ direction from the centre towards the eye, the image's up)
-VIEWS: dict[str, tuple[Vector, Vector]] = {
-    "anterior": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
-    "posterior": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
-    "left": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
-    "right": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
-    "superior": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
-    "inferior": ((0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),
-}
 
 
 def anatomical_orientation(view: str, directions: ArrayLike) -> tuple[Vector, Vector]:
     """The ``orientation`` (towards the eye, image up; box frame xyz) of an anatomical view
-    (:data:`VIEWS`) of a box whose axes x, y, z run along the columns of ``directions`` (3x3,
+    (:data:`haarvol.scene.frames.VIEWS`) of a box whose axes x, y, z run along the columns of ``directions`` (3x3,
     world RAS+ unit vectors; orthogonalised first, so a sheared affine is shown by its
     nearest rotation)."""
     if view not in VIEWS:

@@ -9,7 +9,7 @@ with peak 1, and SSIM (Wang et al. 2004: Gaussian window sigma 1.5, K1 0.01, K2 
 scikit-image's ``structural_similarity(gaussian_weights=True,
 use_sample_covariance=False, data_range=1)``, averaged over the channels).
 
-An anatomical ``view`` (``"left"``, ...: :data:`haarvol.render.camera.VIEWS`) needs a source
+An anatomical ``view`` (``"left"``, ...: :data:`haarvol.scene.frames.VIEWS`) needs a source
 with a world frame: every level is turned to its closest canonical (RAS+) axes
 (:func:`haarvol.scene.frames.to_canonical`, a view of the array) and the camera looks from
 that side of the patient, so the same head stored flipped or transposed renders the same
@@ -160,7 +160,7 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
         proxy = open_volume(source, budget=None, **(options or {}))
         data = proxy[...]
         full = tuple(float(s) for s in (spacing or proxy.spacing))
-        geometry = Geometry.from_spacing(full) if spacing else geometry_of(proxy)
+        geometry = Geometry.from_spacing(full) if spacing else geometry_of(proxy.source)
     else:
         data = np.asarray(source)
         full = tuple(float(s) for s in (spacing or (1.0, 1.0, 1.0)))
@@ -212,7 +212,8 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
     for item in iter_levels(source, level=level, spacing=spacing, options=options):
         if view is not None:
             if item.geometry.frame == "unknown":   # checked on the coarsest level, before the rest is read
-                where = f"{source}" if isinstance(source, (str, Path)) else "the volume"
+                where = source.url if isinstance(source, HaarStore) else (
+                    str(source) if isinstance(source, (str, Path)) else "the volume")
                 raise InvalidInputError(f"--view {view}: {where} has no anatomical orientation (its world frame is "
                                         f"unknown, source: {item.geometry.source_frame}); use --azimuth and "
                                         "--elevation")

@@ -31,6 +31,18 @@ from haarvol.errors import InvalidInputError
 from haarvol.volume.geometry import Geometry
 
 GeometryLike = Geometry | Sequence[float]   # a geometry, or the spacing (dz, dy, dx) of its unknown frame
+Vector = tuple[float, float, float]
+
+# anatomical view -> (the RAS+ direction from the centre towards the eye, the image's up):
+# from a side of the patient, superior up; from above or below, anterior up
+VIEWS: dict[str, tuple[Vector, Vector]] = {
+    "anterior": ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)),
+    "posterior": ((0.0, -1.0, 0.0), (0.0, 0.0, 1.0)),
+    "left": ((-1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "right": ((1.0, 0.0, 0.0), (0.0, 0.0, 1.0)),
+    "superior": ((0.0, 0.0, 1.0), (0.0, 1.0, 0.0)),
+    "inferior": ((0.0, 0.0, -1.0), (0.0, 1.0, 0.0)),
+}
 
 
 def zyx_to_xyz(values: Sequence[float]) -> tuple[float, float, float]:
@@ -59,6 +71,9 @@ def level_box_xyz(shape: Sequence[int], spacing: Sequence[float], level: int = 0
 def volume_box_xyz(shape: Sequence[int], spacing: Sequence[float]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The full-resolution volume's box in its frame, ``(x, y, z)``."""
     return level_box_xyz(shape[:3], spacing, 0)
+
+
+MILLIMETRE = 0.001   # metres: a geometry's unit (NIfTI, DICOM) in Blender's and USD's metre
 
 
 def fit_scale(shape: Sequence[int], spacing: Sequence[float], size: float) -> float:
@@ -186,3 +201,27 @@ def canonical_directions(geometry: Geometry) -> NDArray[np.float64]:
     signs = np.array([-1.0 if f else 1.0 for f in flips[::-1]])
     directions: NDArray[np.float64] = columns * signs
     return directions
+
+
+def root_matrix(geometry: Geometry, shape: Sequence[int], size: float, metres_per_unit: float = 1.0
+                ) -> NDArray[np.float64]:
+    """The world matrix (column vectors, scene units) of the root of a loaded volume: its
+    origin is the volume's centre, its children (in the frame) sit at ``-centre`` in its space.
+
+    ``size > 0``: the volume's longest side is ``size`` scene units, its centre at the
+    scene's origin, turned as the geometry lies (superior along +Z for a RAS+ frame; the
+    unknown frame is not turned). ``size <= 0``: where the geometry puts it, in world
+    millimetres, :data:`MILLIMETRE` metres each, in scene units of ``metres_per_unit``
+    metres (Blender's unit scale)."""
+    low, high = volume_box_xyz(shape, geometry.spacing)
+    turn = world_from_frame(geometry)
+    if size > 0:
+        turn[:3, 3] = 0.0
+        scale = fit_scale(shape, geometry.spacing, size)
+    else:
+        if not (np.isfinite(metres_per_unit) and metres_per_unit > 0):
+            raise InvalidInputError(f"metres per scene unit must be positive, got {metres_per_unit}")
+        turn[:3, 3] += turn[:3, :3] @ ((low + high) / 2.0)
+        scale = MILLIMETRE / metres_per_unit
+    matrix: NDArray[np.float64] = np.diag([scale, scale, scale, 1.0]) @ turn
+    return matrix

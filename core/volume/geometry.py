@@ -89,6 +89,9 @@ class NiftiFrame:
         that gives no valid affine (singular, a quaternion longer than 1) is passed over, and
         ``source_frame`` says why."""
         dx, dy, dz = self.zooms
+        # kept only where JSON (a store) can hold it: garbage in fields a code 0 leaves unused is not
+        values = [v for row in self.srow for v in row] + [*self.quatern, *self.qoffset, *self.pixdim]
+        kept = self if all(map(math.isfinite, values)) and 0 <= min(self.sform_code, self.qform_code) else None
         unusable: list[str] = []
         for name, code in (("sform", self.sform_code), ("qform", self.qform_code)):
             if code <= 0:
@@ -101,11 +104,11 @@ class NiftiFrame:
                     qfac = self.pixdim[0] if self.pixdim[0] in (-1.0, 1.0) else 1.0  # nibabel reads others as 1
                     affine = qform_affine(self.quatern, self.qoffset, qfac, (dx, dy, dz))
                 words = f"NIfTI {name} (code {code}, {NIFTI_CODES.get(code, 'not a NIfTI code')})"
-                return Geometry.from_nifti_affine(affine, "RAS", words, nifti=self, where=name)
+                return Geometry.from_nifti_affine(affine, "RAS", words, nifti=kept, where=name)
             except FormatError as exc:
                 unusable.append(f"{name} code {code} unusable: {exc}")
         words = "; ".join(unusable) if unusable else "sform and qform codes 0"
-        return replace(Geometry.from_spacing((dz, dy, dx)), source_frame=f"NIfTI ({words})", nifti=self)
+        return replace(Geometry.from_spacing((dz, dy, dx)), source_frame=f"NIfTI ({words})", nifti=kept)
 
     def to_dict(self) -> dict[str, Any]:
         return {"sform_code": self.sform_code, "qform_code": self.qform_code, "srow": [list(r) for r in self.srow],
@@ -123,7 +126,8 @@ class NiftiFrame:
         quatern = _numbers(d.get("quatern"), (3,), f"{where}.quatern", FormatError)
         qoffset = _numbers(d.get("qoffset"), (3,), f"{where}.qoffset", FormatError)
         pixdim = _numbers(d.get("pixdim"), (4,), f"{where}.pixdim", FormatError)
-        (r0, r1, r2), (b, c, q), (ox, oy, oz), (p0, p1, p2, p3) = srow.tolist(), quatern, qoffset, pixdim
+        (r0, r1, r2), (b, c, q), (ox, oy, oz), (p0, p1, p2, p3) = (
+            srow.tolist(), quatern.tolist(), qoffset.tolist(), pixdim.tolist())
         return cls(codes[0], codes[1], (tuple(r0), tuple(r1), tuple(r2)), (b, c, q), (ox, oy, oz),
                    (p0, p1, p2, p3))
 

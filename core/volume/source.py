@@ -26,7 +26,11 @@ __all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource
 
 @runtime_checkable
 class VolumeSource(Protocol):
-    """What every reader provides; ``read_box`` takes spatial ``(z, y, x)`` bounds."""
+    """What every reader provides; ``read_box`` takes spatial ``(z, y, x)`` bounds.
+
+    A reader whose format has a world frame also has a read-only ``geometry`` (a
+    :class:`~haarvol.volume.geometry.Geometry`); ``geometry_of(source)`` gives it, or the
+    unknown frame of the spacing for a source without one."""
 
     # read-only: a reader may hold these as attributes or compute them as properties
     @property

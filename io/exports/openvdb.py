@@ -228,10 +228,10 @@ def write_vdb(
     ``(dz, dy, dx)`` of an unknown frame (default 1, 1, 1; not both): the level's voxels are
     ``2**level`` times larger. ``origin`` (world ``(Z, Y, X)``) replaces the world centre of
     full-resolution voxel 0 (default: the geometry's). ``lo`` is the block's first voxel in
-    level indices ``(z, y, x)`` (for a region). ``window=(low, high)`` maps values to ``(v - low) / (high - low)`` clipped to
-    ``[0, 1]``. Voxels within ``tolerance`` of the background 0 (after the window) are
-    left inactive, so they cost nothing; ``tolerance=0`` keeps every nonzero value
-    exactly. Written to a temporary name and renamed over ``path``.
+    level indices ``(z, y, x)`` (for a region). ``window=(low, high)`` maps values to
+    ``(v - low) / (high - low)`` clipped to ``[0, 1]``. Voxels within ``tolerance`` of the
+    background 0 (after the window) are left inactive, so they cost nothing; ``tolerance=0``
+    keeps every nonzero value exactly. Written to a temporary name and renamed over ``path``.
     """
     started = time.perf_counter()
     path = Path(path)

@@ -23,8 +23,8 @@ position is the prim's local-to-world (identity) after the grid's index-to-world
 ``extent`` is the axis-aligned box around every level's voxel cells in that world. The stage
 is Z-up, which is superior for a RAS+ frame, and ``metersPerUnit`` says what the affine's
 unit is (0.001: millimetres, as in DICOM and NIfTI). A stage of an oriented store says so in
-the prim's ``customData``: ``haarvol:frame`` (``RAS``) and ``haarvol:sourceFrame`` (what
-the source said); a store without a frame writes exactly what it did before world frames.
+the prim's ``customData``: ``haarvol = {frame = "RAS", sourceFrame = ...}`` (what the source
+said); a store without a frame writes exactly what it did before world frames.
 Asset paths are relative to the stage.
 """
 

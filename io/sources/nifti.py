@@ -19,7 +19,7 @@ Values: ``scl_slope``/``scl_inter`` are applied, ``stored * slope + inter``; a s
 or a non-finite one means no scaling (the intercept is then ignored), as NIfTI says, and
 slope 1 with intercept 0 leaves the stored dtype. When the stored dtype is an integer and
 slope and intercept are integers, the values stay exact integers: the file is read once
-when opened, for its stored range, and the dtype is the narrowest integer dtype that holds
+when first opened, for its stored range, and the dtype is the narrowest integer dtype that holds
 the scaled range (unsigned where it has no negative value), e.g. int16 stored 0..4095 with
 intercept -1024 reads as int16 Hounsfield units. Otherwise the values are float32
 (float64 for stored float64, which float32 would round).
@@ -204,10 +204,17 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> NiftiVolume:
         file.close()
         raise
     paged = PagedFile(file, budget=budget)
-    return NiftiVolume(paged, layout, header, _scaled_dtype(header, paged, layout, budget))
+    return NiftiVolume(paged, layout, header, _scaled_dtype(path, header, paged, layout, budget))
 
 
-def _scaled_dtype(header: NiftiHeader, paged: PagedFile, layout: RawLayout, budget: int | None) -> np.dtype[Any]:
+# (path, size, mtime) -> stored (min, max) of the files opened last: an encode opens its
+# source more than once, and the range needs a whole read
+_STORED_RANGES: dict[tuple[str, int, int], tuple[int, int]] = {}
+_KEPT_RANGES = 16
+
+
+def _scaled_dtype(path: Path, header: NiftiHeader, paged: PagedFile, layout: RawLayout, budget: int | None
+                  ) -> np.dtype[Any]:
     """The dtype of the scaled values (the module docs give the rule)."""
     stored = header.dtype.newbyteorder("=")
     slope, inter = header.scl_slope, header.scl_inter
@@ -215,13 +222,17 @@ def _scaled_dtype(header: NiftiHeader, paged: PagedFile, layout: RawLayout, budg
         return stored
     if stored.kind not in "iu" or not (slope.is_integer() and inter.is_integer()):
         return np.dtype(np.float64 if stored == np.float64 else np.float32)
-    raw = RawVolume(paged, layout, dtype=stored, channels=1)
-    low, high = None, None
-    for start, stop in iter_slabs(raw.shape, 0, max(1 << 20, (budget or default_budget()) // 4), stored.itemsize):
-        box = raw.read_box(start, stop)
-        low = int(box.min()) if low is None else min(low, int(box.min()))
-        high = int(box.max()) if high is None else max(high, int(box.max()))
-    assert low is not None and high is not None  # a volume has at least one voxel
+    status = path.stat()
+    key = (str(path.resolve()), status.st_size, status.st_mtime_ns)
+    if key not in _STORED_RANGES:
+        raw = RawVolume(paged, layout, dtype=stored, channels=1)
+        slab = max(1 << 20, (budget or default_budget()) // 4)
+        ranges = [(int(box.min()), int(box.max())) for box in
+                  (raw.read_box(start, stop) for start, stop in iter_slabs(raw.shape, 0, slab, stored.itemsize))]
+        while len(_STORED_RANGES) >= _KEPT_RANGES:
+            del _STORED_RANGES[next(iter(_STORED_RANGES))]  # the oldest
+        _STORED_RANGES[key] = min(r[0] for r in ranges), max(r[1] for r in ranges)
+    low, high = _STORED_RANGES[key]
     ends = (int(slope) * low + int(inter), int(slope) * high + int(inter))
     found = integer_dtype_for(min(ends), max(ends))
     return np.dtype(np.float64) if found is None else found  # beyond 64-bit integers: only a float holds it

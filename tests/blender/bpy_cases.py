@@ -709,6 +709,27 @@ def case_async_file(work: Path, source: str) -> dict:
             "encode_thread": run._encode_thread is not None, "longest_slice": max(run.slices)}
 
 
+def case_world_placement(work: Path, stores: dict) -> dict:
+    """Each store loaded at Size 0 (world millimetres) and at Size 2 (fit), refined to full
+    resolution: the root's matrix and the volume object's world bounding box."""
+    from mathutils import Vector
+
+    m = fresh()
+    objects = m["targets.objects"]
+    out = {}
+    for name, store in stores.items():
+        for size in (0.0, 2.0):
+            root = load(m, store, "VOLUME", size=size)
+            assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+            bpy.context.view_layer.update()
+            (volume,) = objects.children(root, "volume")
+            corners = np.array([list(volume.matrix_world @ Vector(c)) for c in volume.bound_box])
+            out[f"{name} {size:g}"] = {"level": int(root["haarvol_level"]),
+                                       "root": [list(r) for r in root.matrix_world],
+                                       "low": corners.min(axis=0).tolist(), "high": corners.max(axis=0).tolist()}
+    return out
+
+
 def case_watch_views(work: Path, store: str) -> dict:
     m = fresh()
     headless = m["headless"]

@@ -295,3 +295,46 @@ def test_a_target_registered_from_outside_streams_and_unregisters_cleanly(bpy_ca
     assert "enum \"CUBE\" not found" in out["unknown_after"]
     assert "cube_wire" not in [name for kind, name in out["panel_after"] if kind == "prop"]
     assert "no target of kind 'CUBE' is registered" in out["refine_after"]
+
+
+def test_the_root_places_the_volume_in_world_millimetres(bpy_case, tmp_path) -> None:
+    """One head stored neurologically and radiologically (the array flipped along x, the
+    affine's x column negated): Blender shows its marker at the same world box, at its world
+    position (Size 0: 1 mm = 0.001 m, superior along +Z) or fitted to Size 2 around the origin."""
+    import nibabel as nib
+
+    shape = (32, 40, 24)                                        # NIfTI (i, j, k): whole 8^3 leaves
+    data = np.zeros(shape, np.uint8)
+    data[20:28, 24:32, 16:24] = 200                            # right, anterior, superior
+    data[20:22, 24:26, 8:12] = 100                             # and a smaller one below it
+    neuro = np.array([[1.0, 0, 0, -32], [0, 1.0, 0, -45], [0, 0, 1.0, -11], [0, 0, 0, 1]])
+    radio = neuro.copy()
+    radio[:3, 3] = neuro[:3] @ [shape[0] - 1, 0, 0, 1]
+    radio[:3, 0] *= -1
+    stores = {}
+    for name, array, affine in (("neuro", data, neuro), ("radio", data[::-1], radio)):
+        image = nib.Nifti1Image(np.ascontiguousarray(array), affine)
+        image.set_sform(affine, code=1)
+        nib.save(image, str(tmp_path / f"{name}.nii"))
+        haarvol.encode(tmp_path / f"{name}.nii", tmp_path / f"{name}.zarr", levels=1)
+        stores[name] = str(tmp_path / f"{name}.zarr")
+    out = bpy_case("world_placement", stores=stores)
+    # the marker's voxel cells in world millimetres, and the whole 8^3 leaves Blender bounds a grid by
+    cells = np.array([[19.5, 23.5, 7.5, 1.0], [27.5, 31.5, 23.5, 1.0]]) @ neuro.T
+    for size in ("0", "2"):
+        a, b = out[f"neuro {size}"], out[f"radio {size}"]
+        assert a["level"] == b["level"] == 0
+        np.testing.assert_allclose(a["low"], b["low"], atol=1e-6)
+        np.testing.assert_allclose(a["high"], b["high"], atol=1e-6)
+    world = out["neuro 0"]
+    leaf = 0.008
+    assert np.all(np.array(world["low"]) <= cells[0, :3] * 0.001 + 1e-6)
+    assert np.all(np.array(world["high"]) >= cells[1, :3] * 0.001 - 1e-6)
+    assert np.all(np.array(world["low"]) >= cells[0, :3] * 0.001 - leaf - 1e-6)
+    assert np.all(np.array(world["high"]) <= cells[1, :3] * 0.001 + leaf + 1e-6)
+    centre = (neuro @ [15.5, 19.5, 11.5, 1.0])[:3] * 0.001
+    assert np.array(world["root"])[:3, 3] == pytest.approx(centre)   # the root sits at the volume's centre
+    fitted = out["neuro 2"]            # Size 2: the longest side (40 mm) is 2 units, the centre at the origin
+    for end in ("low", "high"):
+        np.testing.assert_allclose(fitted[end], (np.array(world[end]) - centre) * (2.0 / 40 / 0.001), atol=1e-5)
+    assert np.array(out["radio 2"]["root"])[0, 0] < 0 < np.array(out["neuro 2"]["root"])[0, 0]   # mirrored

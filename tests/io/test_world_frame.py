@@ -400,3 +400,18 @@ def test_a_scaled_ct_is_stored_and_decoded_in_hounsfield_units(tmp_path: Path) -
     assert image.get_data_dtype() == np.int16
     assert struct.unpack_from("<2f", out.read_bytes(), 112) == (1.0, 0.0)  # values written scaled
     np.testing.assert_array_equal(np.asanyarray(image.dataobj), stored.astype(np.int32) - 1024)
+
+
+def test_garbage_in_an_unused_field_does_not_reach_the_store(tmp_path: Path) -> None:
+    qform = np.diag([2.0, 2.0, 2.0, 1.0])
+    path = save(np.zeros((4, 4, 4), np.uint8), tmp_path / "g.nii", None, qform)
+    raw = bytearray(path.read_bytes())
+    struct.pack_into("<4f", raw, 280, *[float("nan")] * 4)  # srow_x, which sform code 0 leaves unused
+    path.write_bytes(bytes(raw))
+    geometry = open_nifti(path).geometry
+    assert geometry.source_frame == "NIfTI qform (code 1, scanner)" and geometry.nifti is None
+    store, out = tmp_path / "g.haar", tmp_path / "out.nii"
+    assert main(["encode", str(path), str(store)]) == 0
+    assert open_store(str(store)).geometry == geometry
+    assert main(["decode", str(store), "-o", str(out)]) == 0
+    assert np.array_equal(nibabel.load(out).affine, nibabel.load(path).affine)

@@ -70,3 +70,33 @@ def test_bad_cameras_are_refused() -> None:
         Camera(view=np.eye(3))
     with pytest.raises(InvalidInputError):
         Camera(zoom=0)
+
+
+def test_anatomical_views_look_from_that_side_with_superior_up() -> None:
+    from haarvol.render.camera import anatomical_orientation
+
+    # the box frame is the world (RAS+): x right, y anterior, z superior
+    expected = {  # view: (forward, image right, image up)
+        "left": ([1, 0, 0], [0, -1, 0], [0, 0, 1]),        # anterior on the image's left
+        "right": ([-1, 0, 0], [0, 1, 0], [0, 0, 1]),
+        "anterior": ([0, -1, 0], [-1, 0, 0], [0, 0, 1]),   # facing the patient: their right on the left
+        "posterior": ([0, 1, 0], [1, 0, 0], [0, 0, 1]),
+        "superior": ([0, 0, -1], [1, 0, 0], [0, 1, 0]),    # from above, anterior up
+        "inferior": ([0, 0, 1], [-1, 0, 0], [0, 1, 0]),
+    }
+    for view, (forward, right, up) in expected.items():
+        frame = Camera(orientation=anatomical_orientation(view, np.eye(3))).frame(BOX, (64, 64))
+        np.testing.assert_allclose(frame.forward, forward, atol=1e-12, err_msg=view)
+        np.testing.assert_allclose(frame.view[0, :3], right, atol=1e-12, err_msg=view)
+        np.testing.assert_allclose(frame.view[1, :3], up, atol=1e-12, err_msg=view)
+        np.testing.assert_allclose(frame.eye + frame.forward * np.linalg.norm(frame.eye - BOX / 2), BOX / 2,
+                                   atol=1e-9)                       # aimed at the box centre
+    # a box turned in the world: the camera turns with it (box axis x runs along world +Y here)
+    turned = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    toward, up = anatomical_orientation("left", turned)
+    np.testing.assert_allclose(turned @ toward, [-1, 0, 0], atol=1e-12)   # from the world's -X
+    np.testing.assert_allclose(turned @ up, [0, 0, 1], atol=1e-12)
+    with pytest.raises(InvalidInputError, match="expected one of anterior"):
+        anatomical_orientation("sideways", np.eye(3))
+    with pytest.raises(InvalidInputError, match="perpendicular unit vectors"):
+        Camera(orientation=((1.0, 0.0, 0.0), (1.0, 0.0, 0.0)))
