@@ -130,14 +130,30 @@ def encode(
     files = open_byte_store(store)
     boxes = brick_boxes(spatial, brick)
     job = EncodeJob(str(source), store, meta, fine, budget, options)
-    if resume and files.exists():
+    if workers is not None or scheduler is not None:
+        _require_dask()  # before anything is written: a missing backend leaves no store behind
+    created = not (resume and files.exists())
+    if not created:
         done = prepare_resume(files, job, boxes)
     else:
         if files.exists():
             refuse_replacing(files, overwrite)
         create_skeleton(files, meta, full)
         done = {}
-    fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, progress)
+    finished = 0
+
+    def count(done_units: int, total: int) -> None:
+        nonlocal finished
+        finished = done_units
+        if progress is not None:
+            progress(done_units, total)
+
+    try:
+        fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, count)
+    except BaseException:
+        if created and finished == 0:  # nothing of this encode to resume: leave nothing behind
+            files.remove_tree("")
+        raise
     done.update((result.lo, result) for result in fresh)
     results = [done[lo] for lo, _ in boxes]  # brick order, however the bricks ran
     group = zarr.open_group(store, mode="r+")
@@ -183,10 +199,8 @@ def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]
             if progress:
                 progress(done, len(boxes))
         return results
-    try:
-        from dask.distributed import Client, LocalCluster, as_completed
-    except ImportError:
-        raise MissingDependencyError("distributed encoding needs dask.distributed; pip install haarvol[dask]") from None
+    _require_dask()
+    from dask.distributed import Client, LocalCluster, as_completed
     groups = [boxes[i : i + 4] for i in range(0, len(boxes), 4)]
     cluster = None
     if scheduler is None:
@@ -206,6 +220,14 @@ def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _require_dask() -> None:
+    try:
+        import dask.distributed  # noqa: F401 - only whether it imports
+    except ImportError:
+        raise MissingDependencyError("distributed encoding (--workers, --scheduler) needs dask.distributed; "
+                                     "pip install haarvol[dask]") from None
 
 
 def _write_coarse(group: zarr.Group, meta: StoreMeta, fine: tuple[bool, ...], results: list[BrickResult]) -> None:

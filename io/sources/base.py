@@ -79,7 +79,9 @@ class Format:
     case-insensitively). ``writer`` writes the suffixes in ``writes``; ``extra`` is the
     ``haarvol[...]`` pip extra whose backend the format needs; ``options`` names the reader
     options (keywords of :func:`~haarvol.io.sources.formats.open_source`, such as ``series``)
-    that ``open`` takes as keywords after the path and budget.
+    that ``open`` takes as keywords after the path and budget. ``keeps`` says what of a
+    volume's geometry its files hold besides the voxels: ``"spacing"`` and ``"frame"`` (the
+    world orientation and origin); writing a volume whose geometry a format drops warns.
     """
 
     name: str
@@ -91,6 +93,7 @@ class Format:
     writes: tuple[str, ...] = ()
     extra: str | None = None
     options: tuple[str, ...] = ()
+    keeps: tuple[str, ...] = ("spacing",)
 
     def __post_init__(self) -> None:
         where = f"format {self.name!r}"

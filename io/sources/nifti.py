@@ -303,4 +303,5 @@ def orientation_fields(geometry: Geometry, spacing: tuple[float, float, float]) 
 FORMAT: Format = Format(
     name="nifti", description="NIfTI-1", suffixes=(".nii", ".nii.gz"),
     open=lambda path, budget: open_nifti(path, budget=budget), writer=create_nifti, writes=(".nii",),
+    keeps=("spacing", "frame"),
 )

@@ -72,5 +72,5 @@ def create_npy(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spacing
 
 FORMAT: Format = Format(
     name="npy", description="NumPy array", suffixes=(".npy",),
-    open=lambda path, budget: open_npy(path), writer=create_npy, writes=(".npy",),
+    open=lambda path, budget: open_npy(path), writer=create_npy, writes=(".npy",), keeps=(),
 )

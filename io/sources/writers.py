@@ -10,6 +10,7 @@ sidecar of a VOL file) the handedness of the index axes, ``.npy`` and TIFF nothi
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -17,8 +18,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import DTypeLike
 
-from haarvol.errors import InvalidInputError
-from haarvol.io.sources.base import VolumeWriter, checked_spacing
+from haarvol.errors import HaarvolWarning, InvalidInputError
+from haarvol.io.sources.base import Format, VolumeWriter, checked_spacing
 from haarvol.io.sources.formats import FormatLabels, by_suffix
 from haarvol.volume.geometry import Geometry
 
@@ -47,4 +48,20 @@ def create_writer(
     if fmt is None or fmt.writer is None:
         raise InvalidInputError(f"{path}: cannot write this format; haarvol writes: " + "; ".join(WRITE_FORMATS))
     found: np.dtype[Any] = np.dtype(dtype)
-    return fmt.writer(path, tuple(shape), found, (dz, dy, dx), budget, geometry or Geometry.from_spacing((dz, dy, dx)))
+    geometry = geometry or Geometry.from_spacing((dz, dy, dx))
+    _warn_of_what_is_dropped(path, fmt, (dz, dy, dx), geometry)
+    return fmt.writer(path, tuple(shape), found, (dz, dy, dx), budget, geometry)
+
+
+def _warn_of_what_is_dropped(path: Path, fmt: Format, spacing: tuple[float, float, float], geometry: Geometry) -> None:
+    """A format that cannot hold the volume's spacing or world frame writes the voxels
+    alone: say so, so that nobody takes the file's frame for the scan's."""
+    dropped = []
+    if "spacing" not in fmt.keeps and spacing != (1.0, 1.0, 1.0):
+        dropped.append(f"spacing {spacing} (dz, dy, dx)")
+    if "frame" not in fmt.keeps and geometry.frame != "unknown":
+        dropped.append(f"the {geometry.frame} world frame (axes {geometry.axis_codes()}, origin "
+                       f"{tuple(round(v, 6) for v in geometry.origin)})")
+    if dropped:
+        warnings.warn(HaarvolWarning(f"{path}: a {fmt.name} file holds no {' and no '.join(dropped)}; they are not "
+                                     "written (write .nii to keep them)"), stacklevel=3)

@@ -145,7 +145,8 @@ def test_ctrl_c_during_encode_exits_130_with_the_resume_hint(tmp_path: Path) -> 
     child = subprocess.Popen([exe, "encode", str(tmp_path / "ct.npy"), str(target), "--chunk", "16"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
-    while not (target / ".haarvol-encode").exists():  # the skeleton is there: bricks are being encoded
+    bricks = target / ".haarvol-encode" / "bricks"
+    while not (bricks.is_dir() and any(bricks.iterdir())):  # a brick is journaled: there is work to resume
         assert child.poll() is None and time.monotonic() < deadline, child.communicate()
         time.sleep(0.01)
     child.send_signal(signal.SIGINT)
@@ -197,3 +198,15 @@ def test_progress_into_a_log_is_a_line_every_few_seconds() -> None:
     lines = log.text.splitlines()
     assert lines == ["encode: 50% (5/10), 5 s, 10.5 MB/s, ETA 5 s", "encode: 100% (10/10), 10 s, 10.5 MB/s"]
     assert "\r" not in log.text
+
+
+def test_an_encode_that_cannot_start_leaves_nothing_behind(tmp_path: Path) -> None:
+    """``--workers 2`` where dask.distributed cannot be imported: refused before any file
+    is written, so a retry is not refused as an existing store."""
+    np.save(tmp_path / "v.npy", shepp_logan((24, 24, 24)))
+    argv = ["encode", str(tmp_path / "v.npy"), str(tmp_path / "s.zarr"), "--workers", "2"]
+    script = f"import sys; sys.modules['dask.distributed'] = None; from haarvol.cli import main; sys.exit(main({argv!r}))"
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert_one_clear_line(result, 2, "needs dask.distributed", "pip install haarvol[dask]")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["v.npy"]
+    assert haarvol("encode", tmp_path / "v.npy", tmp_path / "s.zarr").returncode == 0  # the retry is not refused

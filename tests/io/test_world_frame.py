@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import struct
+import warnings
 from pathlib import Path
 
 import nibabel
@@ -19,10 +21,11 @@ import numpy as np
 import pytest
 
 from haarvol.cli import main
-from haarvol.errors import FormatError
+from haarvol.errors import FormatError, HaarvolWarning
 from haarvol.io.sources.formats import open_source
 from haarvol.io.sources.hdr import read_hdr
 from haarvol.io.sources.nifti import open_nifti
+from haarvol.io.sources.writers import create_writer
 from haarvol.stream.refine import open_store
 from haarvol.volume.geometry import Geometry, geometry_of
 from haarvol.volume.source import VolumeProxy
@@ -415,3 +418,17 @@ def test_garbage_in_an_unused_field_does_not_reach_the_store(tmp_path: Path) -> 
     assert open_store(str(store)).geometry == geometry
     assert main(["decode", str(store), "-o", str(out)]) == 0
     assert np.array_equal(nibabel.load(out).affine, nibabel.load(path).affine)
+
+
+@pytest.mark.parametrize("suffix, dropped", [(".npy", "no spacing (3.0, 2.0, 1.0) (dz, dy, dx) and no the RAS world"),
+                                             (".vols", "no the RAS world frame"), (".hdr", "no the RAS world frame")])
+def test_writing_a_format_that_drops_the_frame_warns(tmp_path, suffix: str, dropped: str) -> None:
+    """A .npy holds neither spacing nor orientation, VOL and .hdr no orientation: the
+    writer says what it leaves out instead of passing the file off as the scan."""
+    geometry = Geometry(((0.0, 0.0, -1.0, 10.0), (0.0, 2.0, 0.0, 20.0), (3.0, 0.0, 0.0, 30.0), (0.0, 0.0, 0.0, 1.0)),
+                        "RAS", "test")
+    with pytest.warns(HaarvolWarning, match=f"a .* file holds {re.escape(dropped)}"):
+        create_writer(tmp_path / f"v{suffix}", (4, 5, 6), np.uint8, spacing=(3.0, 2.0, 1.0), geometry=geometry).abort()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the NIfTI keeps both: no warning
+        create_writer(tmp_path / "v.nii", (4, 5, 6), np.uint8, spacing=(3.0, 2.0, 1.0), geometry=geometry).abort()
