@@ -205,7 +205,8 @@ def test_an_encode_that_cannot_start_leaves_nothing_behind(tmp_path: Path) -> No
     is written, so a retry is not refused as an existing store."""
     np.save(tmp_path / "v.npy", shepp_logan((24, 24, 24)))
     argv = ["encode", str(tmp_path / "v.npy"), str(tmp_path / "s.zarr"), "--workers", "2"]
-    script = f"import sys; sys.modules['dask.distributed'] = None; from haarvol.cli import main; sys.exit(main({argv!r}))"
+    script = ("import sys; sys.modules['dask.distributed'] = None  # as on a machine without it\n"
+              f"from haarvol.cli import main; sys.exit(main({argv!r}))")
     result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     assert_one_clear_line(result, 2, "needs dask.distributed", "pip install haarvol[dask]")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v.npy"]
