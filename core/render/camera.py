@@ -10,14 +10,14 @@ with its corner at the origin. Matrices use the column-vector convention
 An orbit camera circles the box centre: the azimuth turns in the x-y plane from +x
 towards +y, the elevation rises towards +z (array axis 0), which is the image's up.
 
-Anatomical views (:data:`haarvol.scene.frames.VIEWS`, :func:`anatomical_orientation`) look from one side of the
-patient towards the centre, in the RAS+ world of a volume's geometry: from the ``left``
-the eye is at -X looking towards +X, superior up (so anterior is on the image's left);
-``superior`` and ``inferior`` have anterior up. The camera holds the view as an
-``orientation`` of the box frame (towards the eye, image up), replacing the orbit's angles;
-:mod:`haarvol.render.sheet` turns the volume so that the box frame's axes are the world's
-(:func:`haarvol.scene.frames.to_canonical`), so a volume stored flipped or transposed gives
-the same image bit for bit.
+Anatomical views (:data:`haarvol.scene.frames.VIEWS`, :func:`anatomical_orientation`)
+look from one side of the patient towards the centre, in the RAS+ world of a volume's
+geometry: from the ``left`` the eye is at -X looking towards +X, superior up (so anterior
+is on the image's left); ``superior`` and ``inferior`` have anterior up. The camera holds
+the view as an ``orientation`` of the box frame (towards the eye, image up), replacing the
+orbit's angles; :mod:`haarvol.render.sheet` first turns the volume so that the box
+frame's axes are the world's (:func:`haarvol.scene.frames.to_canonical`), so a volume
+stored flipped or transposed gives the same image bit for bit.
 """
 
 from __future__ import annotations
@@ -39,9 +39,9 @@ Projection = Literal["orthographic", "perspective"]
 
 def anatomical_orientation(view: str, directions: ArrayLike) -> tuple[Vector, Vector]:
     """The ``orientation`` (towards the eye, image up; box frame xyz) of an anatomical view
-    (:data:`haarvol.scene.frames.VIEWS`) of a box whose axes x, y, z run along the columns of ``directions`` (3x3,
-    world RAS+ unit vectors; orthogonalised first, so a sheared affine is shown by its
-    nearest rotation)."""
+    (:data:`haarvol.scene.frames.VIEWS`) of a box whose axes x, y, z run along the columns
+    of ``directions`` (3x3, world RAS+ unit vectors; orthogonalised first, so a sheared
+    affine is shown by its nearest rotation)."""
     if view not in VIEWS:
         raise InvalidInputError(f"view {view!r}: expected one of {', '.join(VIEWS)}")
     u, _, vt = np.linalg.svd(np.asarray(directions, np.float64))

@@ -35,7 +35,7 @@ from haarvol.render.camera import Camera, anatomical_orientation
 from haarvol.render.geometry import default_planes, prepare
 from haarvol.render.reference import resolve_transfer
 from haarvol.render.transfer import TransferFunction
-from haarvol.scene.frames import canonical_axes, canonical_directions, to_canonical
+from haarvol.scene.frames import canonical_axes, canonical_geometry, index_directions, to_canonical
 from haarvol.store.bytes import is_store
 from haarvol.stream.refine import HaarStore, open_store
 from haarvol.transform.haar import forward, inverse
@@ -127,10 +127,11 @@ class LevelData:
 
     def canonical(self) -> LevelData:
         """This level turned to its closest canonical axes (see the module docstring): the
-        data a view of it, spacing and extent permuted with it."""
+        data a view of it, spacing, extent and geometry turned with it."""
         order, _ = canonical_axes(self.geometry)
         return LevelData(self.level, to_canonical(self.data, self.geometry), tuple(self.spacing[a] for a in order),
-                         tuple(self.extent[a] for a in order), self.nbytes, self.geometry)
+                         tuple(self.extent[a] for a in order), self.nbytes,
+                         canonical_geometry(self.geometry, self.data.shape))
 
 
 def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, spacing: Sequence[float] | None = None,
@@ -224,7 +225,7 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
         raise InvalidInputError("the source has no levels to render")
     finest = items[-1]
     if view is not None:
-        camera = replace(camera, orientation=anatomical_orientation(view, canonical_directions(finest.geometry)))
+        camera = replace(camera, orientation=anatomical_orientation(view, index_directions(finest.geometry)))
     full_spacing = min(finest.spacing) / (1 << finest.level)
     finest_prepared = prepare(finest.data, finest.spacing, extent=finest.extent)
     tf = resolve_transfer(transfer, finest_prepared, window)

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -32,6 +33,7 @@ from haarvol.volume.geometry import Geometry
 
 GeometryLike = Geometry | Sequence[float]   # a geometry, or the spacing (dz, dy, dx) of its unknown frame
 Vector = tuple[float, float, float]
+MILLIMETRE = 0.001   # metres: a geometry's unit (NIfTI, DICOM) in Blender's and USD's metre
 
 # anatomical view -> (the RAS+ direction from the centre towards the eye, the image's up):
 # from a side of the patient, superior up; from above or below, anterior up
@@ -71,9 +73,6 @@ def level_box_xyz(shape: Sequence[int], spacing: Sequence[float], level: int = 0
 def volume_box_xyz(shape: Sequence[int], spacing: Sequence[float]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """The full-resolution volume's box in its frame, ``(x, y, z)``."""
     return level_box_xyz(shape[:3], spacing, 0)
-
-
-MILLIMETRE = 0.001   # metres: a geometry's unit (NIfTI, DICOM) in Blender's and USD's metre
 
 
 def fit_scale(shape: Sequence[int], spacing: Sequence[float], size: float) -> float:
@@ -193,14 +192,19 @@ def to_canonical(data: NDArray[Any], geometry: Geometry) -> NDArray[Any]:
     return turned[tuple(slice(None, None, -1) if f else slice(None) for f in flips)]
 
 
-def canonical_directions(geometry: Geometry) -> NDArray[np.float64]:
-    """3x3, column ``i``: the world unit vector axis ``i`` (x, y, z) of the array that
-    :func:`to_canonical` gives runs along: the identity for an axis-aligned geometry."""
+def canonical_geometry(geometry: Geometry, shape: Sequence[int]) -> Geometry:
+    """The geometry of what :func:`to_canonical` gives for an array of ``shape`` ``(z, y, x)``:
+    every voxel keeps its world position; the directions of its axes are the identity for
+    an axis-aligned geometry (an oblique one keeps the rest of its rotation)."""
     order, flips = canonical_axes(geometry)
-    columns = index_directions(geometry)[:, [2 - a for a in order[::-1]]]
-    signs = np.array([-1.0 if f else 1.0 for f in flips[::-1]])
-    directions: NDArray[np.float64] = columns * signs
-    return directions
+    to_stored = np.zeros((4, 4))          # canonical index (z, y, x, 1) -> stored index
+    to_stored[3, 3] = 1.0
+    for axis, (stored, flipped) in enumerate(zip(order, flips)):
+        to_stored[stored, axis] = -1.0 if flipped else 1.0
+        to_stored[stored, 3] = shape[stored] - 1.0 if flipped else 0.0
+    affine = geometry.matrix @ to_stored
+    rows = tuple((float(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in affine.tolist())
+    return replace(geometry, affine=rows)
 
 
 def root_matrix(geometry: Geometry, shape: Sequence[int], size: float, metres_per_unit: float = 1.0

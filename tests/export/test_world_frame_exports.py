@@ -309,8 +309,9 @@ def test_the_left_view_renders_the_same_image(tmp_path: Path, heads, capsys) -> 
 
 def test_any_stored_orientation_turns_to_the_same_canonical_array() -> None:
     """Axes transposed and flipped in storage (a sagittal or LPS acquisition) come back to
-    RAS+ order, bit for bit, with directions the identity: what the views render."""
-    from haarvol.scene.frames import canonical_axes, canonical_directions, to_canonical
+    RAS+ order, bit for bit, every voxel where it was in the world and the axes along the
+    world's: what the views render."""
+    from haarvol.scene.frames import canonical_geometry, index_directions, to_canonical
 
     data = np.arange(4 * 5 * 6, dtype=np.int16).reshape(4, 5, 6)            # (z, y, x), RAS+
     ras = Geometry(((0.0, 0.0, 0.5, 10.0), (0.0, 2.0, 0.0, -3.0), (1.5, 0.0, 0.0, 7.0), (0.0, 0.0, 0.0, 1.0)),
@@ -327,9 +328,9 @@ def test_any_stored_orientation_turns_to_the_same_canonical_array() -> None:
                 to_data[axis, 3] = n - 1.0 if flips[q] else 0.0
             geometry = Geometry(tuple(map(tuple, ras.matrix @ to_data)), "RAS", "test")
             assert np.array_equal(to_canonical(stored, geometry), data), (order, flips)
-            assert np.array_equal(canonical_directions(geometry), np.eye(3)), (order, flips)
-            turned, _ = canonical_axes(geometry)
-            assert tuple(geometry.spacing[a] for a in turned) == ras.spacing
+            turned = canonical_geometry(geometry, stored.shape)
+            assert turned.affine == ras.affine, (order, flips)
+            assert np.array_equal(index_directions(turned), np.eye(3))
 
 
 def test_the_root_places_the_frame_in_world_millimetres(heads) -> None:
