@@ -4,6 +4,8 @@ is a haarvol store."""
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from haarvol.encoder.layout import JOURNAL
@@ -38,8 +40,8 @@ def refuse_replacing(files: ByteStore, overwrite: bool) -> None:
     try:
         complete = read_group_meta(open_byte_store(files.url)).complete
     except (FormatError, OSError) as error:
-        raise InvalidInputError(f"{files.url}: already exists and is not a haarvol store ({error}); haarvol "
-                                "replaces only stores it made, so choose another path") from None
+        raise InvalidInputError(f"{files.url}: already exists and is not a haarvol store: {_what_is_there(files.url)} "
+                                f"({error}); haarvol replaces only stores it made, so choose another path") from None
     if not overwrite:
         hint = "" if complete else " or resume=True (--resume) to finish it"
         raise InvalidInputError(f"{files.url}: already exists; pass overwrite=True (--overwrite) to replace it{hint}")
@@ -67,3 +69,16 @@ def _skeleton(folder: str, meta: StoreMeta, full: Plan) -> None:
             attributes={"zigzag": key is not None and stored.kind == "u"},
         )
     open_byte_store(folder).make_dirs(f"{JOURNAL}/bricks")
+
+
+def _what_is_there(url: str) -> str:
+    """A local target in words (a file of N bytes, a folder of N entries); a URL as a URL."""
+    path = Path(url.removeprefix("file://"))
+    if "://" in url and not url.startswith("file://"):
+        return "an object at that URL"
+    if path.is_symlink():
+        return f"a link to {os.readlink(path)}"
+    if path.is_dir():
+        entries = sum(1 for _ in path.iterdir())
+        return f"a folder of {entries} entr{'y' if entries == 1 else 'ies'}"
+    return f"a file of {path.stat().st_size:,} bytes"

@@ -420,7 +420,8 @@ def test_overwrite_replaces_only_a_haarvol_store(tmp_path: Path, kind: str) -> N
             (target / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {}}')
     before = {p: p.read_bytes() for p in [target, *target.rglob("*")] if p.is_file()}
     for overwrite in (False, True):
-        with pytest.raises(InvalidInputError, match=r"not a haarvol store.*choose another path") as caught:
+        what = "a file of 348 bytes" if kind == "nifti file" else "a folder of"
+        with pytest.raises(InvalidInputError, match=rf"not a haarvol store: {what}.*choose another path") as caught:
             haarvol.encode(source, target, levels=1, overwrite=overwrite)
         assert "--overwrite" not in str(caught.value)
     assert {p: p.read_bytes() for p in [target, *target.rglob("*")] if p.is_file()} == before
