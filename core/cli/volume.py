@@ -8,6 +8,7 @@ from typing import Any
 
 from haarvol.cli.args import Commands, add_json, add_memory_budget, add_reader_options, reader_options
 from haarvol.cli.store import _store_info
+from haarvol.errors import InvalidInputError
 from haarvol.io.sources.formats import READ_FORMATS, open_volume
 from haarvol.io.sources.writers import WRITE_FORMATS
 from haarvol.store.bytes import is_store
@@ -35,6 +36,9 @@ def _info(args: argparse.Namespace) -> int:
     import json
 
     if is_store(args.path):
+        if reader_options(args):
+            raise InvalidInputError(f"{args.path}: a store takes no --{' --'.join(reader_options(args))} (it chooses "
+                                    "what to read from a volume file, which its encode already did)")
         return _store_info(args)
     from haarvol.cli.progress import stderr_progress
     from haarvol.volume.ops import value_range

@@ -148,6 +148,9 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
     if isinstance(source, (str, Path)) and is_store(str(source)):
         source = open_store(str(source))
     if isinstance(source, HaarStore):
+        if options:
+            raise InvalidInputError(f"{source.url}: a store takes no reader options ({', '.join(options)}: they "
+                                    "choose what to read from a volume file, which its encode already did)")
         full = tuple(float(s) for s in source.spacing)
         extent = tuple(n * s for n, s in zip(source.shape[:3], full))
         for result in source.refine(source.request(level)):

@@ -211,3 +211,10 @@ def test_an_encode_that_cannot_start_leaves_nothing_behind(tmp_path: Path) -> No
     assert_one_clear_line(result, 2, "needs dask.distributed", "pip install haarvol[dask]")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["v.npy"]
     assert haarvol("encode", tmp_path / "v.npy", tmp_path / "s.zarr").returncode == 0  # the retry is not refused
+
+
+def test_a_reader_option_on_a_store_is_refused(store: Path, tmp_path: Path) -> None:
+    """``--series`` chooses what to read from a volume file; a store already holds one."""
+    assert_one_clear_line(haarvol("info", store, "--series", "3"), 2, "a store takes no --series")
+    assert_one_clear_line(haarvol("render", store, "--series", "3", "-o", tmp_path / "r.png"), 2,
+                          "a store takes no reader options")
