@@ -58,10 +58,11 @@ def _warn_of_what_is_dropped(path: Path, fmt: Format, spacing: tuple[float, floa
     alone: say so, so that nobody takes the file's frame for the scan's."""
     dropped = []
     if "spacing" not in fmt.keeps and spacing != (1.0, 1.0, 1.0):
-        dropped.append(f"spacing {spacing} (dz, dy, dx)")
+        dropped.append(f"the spacing {spacing} (dz, dy, dx)")
     if "frame" not in fmt.keeps and geometry.frame != "unknown":
         dropped.append(f"the {geometry.frame} world frame (axes {geometry.axis_codes()}, origin "
                        f"{tuple(round(v, 6) for v in geometry.origin)})")
     if dropped:
-        warnings.warn(HaarvolWarning(f"{path}: a {fmt.name} file holds no {' and no '.join(dropped)}; they are not "
-                                     "written (write .nii to keep them)"), stacklevel=3)
+        what, them = (dropped[0], "it is") if len(dropped) == 1 else (" or ".join(dropped), "they are")
+        warnings.warn(HaarvolWarning(f"{path}: a {fmt.name} file cannot hold {what}; {them} not written (write "
+                                     ".nii to keep the frame)"), stacklevel=3)

@@ -420,14 +420,15 @@ def test_garbage_in_an_unused_field_does_not_reach_the_store(tmp_path: Path) -> 
     assert np.array_equal(nibabel.load(out).affine, nibabel.load(path).affine)
 
 
-@pytest.mark.parametrize("suffix, dropped", [(".npy", "no spacing (3.0, 2.0, 1.0) (dz, dy, dx) and no the RAS world"),
-                                             (".vols", "no the RAS world frame"), (".hdr", "no the RAS world frame")])
+@pytest.mark.parametrize("suffix, dropped", [
+    (".npy", "cannot hold the spacing (3.0, 2.0, 1.0) (dz, dy, dx) or the RAS world frame (axes LAS"),
+    (".vols", "cannot hold the RAS world frame (axes LAS"), (".hdr", "cannot hold the RAS world frame (axes LAS")])
 def test_writing_a_format_that_drops_the_frame_warns(tmp_path, suffix: str, dropped: str) -> None:
     """A .npy holds neither spacing nor orientation, VOL and .hdr no orientation: the
     writer says what it leaves out instead of passing the file off as the scan."""
     geometry = Geometry(((0.0, 0.0, -1.0, 10.0), (0.0, 2.0, 0.0, 20.0), (3.0, 0.0, 0.0, 30.0), (0.0, 0.0, 0.0, 1.0)),
                         "RAS", "test")
-    with pytest.warns(HaarvolWarning, match=f"a .* file holds {re.escape(dropped)}"):
+    with pytest.warns(HaarvolWarning, match=f"a .* file {re.escape(dropped)}"):
         create_writer(tmp_path / f"v{suffix}", (4, 5, 6), np.uint8, spacing=(3.0, 2.0, 1.0), geometry=geometry).abort()
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # the NIfTI keeps both: no warning
