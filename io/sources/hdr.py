@@ -5,8 +5,10 @@ One ``Key: value`` per line, ``#`` starts a comment line. Keys: ``Datafile``,
 ``RGBA``, ``MULTI N``), ``FieldType`` (``BYTE`` = uint8, ``SHORT`` = int16, ``INT`` =
 int32, ``FLOAT`` = float32), ``MinVal``, ``MaxVal``, ``ByteOrder`` (``MSB``, the
 default, or ``LSB``), ``CoordSystem`` (``RIGHT_HANDED``, the default, or
-``LEFT_HANDED``), ``SkipBytes``. Unknown keys, repeated keys and malformed values are
-errors naming the line.
+``LEFT_HANDED``), ``SkipBytes``, and haarvol's own extension ``Order``: ``Z_FASTEST`` (the
+default: the VOL family's order, X slowest) or ``X_FASTEST`` (Z slowest: a ``(z, y, x)``
+array in C order, as ``numpy.ndarray.tofile`` writes it). Unknown keys, repeated keys and
+malformed values are errors naming the line.
 
 World frame: a ``.hdr`` names no anatomy, so its geometry is the unknown frame of the
 spacing (:meth:`MeshHeader.geometry`); ``LEFT_HANDED`` index axes are the mirror image of
@@ -14,12 +16,14 @@ that frame, the Z axis (fastest in the file) pointing the other way. The writer 
 handedness of the geometry it is given the same way.
 
 The data file is read in the VOL family's order (X slowest, Z fastest), as the toolkit's
-own example (``SkipBytes: 18`` over a ``#VOLC`` file) implies.
+own example (``SkipBytes: 18`` over a ``#VOLC`` file) implies, unless ``Order`` says
+otherwise; data whose rows line up far better in the other order get a warning naming the key.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -28,7 +32,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from haarvol.atomic import atomic_write_text
-from haarvol.errors import FormatError
+from haarvol.errors import FormatError, HaarvolWarning
 from haarvol.io.sources.base import Format
 from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.geometry import Geometry
@@ -44,7 +48,9 @@ VOL_AXES = (2, 1, 0)
 FIELD_TYPES = {"BYTE": "u1", "SHORT": "i2", "INT": "i4", "FLOAT": "f4"}
 VOXEL_TYPES = {"SCALAR": 1, "RGB": 3, "RGBA": 4}
 _KEYS = ("Datafile", "Resolution", "Spacing", "VoxelType", "FieldType", "MinVal", "MaxVal",
-         "ByteOrder", "CoordSystem", "SkipBytes")
+         "ByteOrder", "CoordSystem", "SkipBytes", "Order")
+C_ORDER_AXES = (0, 1, 2)  # Order: X_FASTEST, the file is (z, y, x) slowest first
+_PLAUSIBILITY_BYTES = 4 << 20  # the start of the data the order check reads
 MAX_HDR_BYTES = 1 << 16
 _T = TypeVar("_T")
 
@@ -64,6 +70,15 @@ class MeshHeader:
     byte_order: str = "MSB"
     coord_system: str = "RIGHT_HANDED"
     skip_bytes: int = 0
+    order: str = "Z_FASTEST"
+
+    @property
+    def layout(self) -> RawLayout:
+        """Where the voxels lie in the data file, in the order ``Order`` names."""
+        if self.order == "X_FASTEST":
+            x, y, z = self.resolution
+            return RawLayout(self.skip_bytes, (z, y, x), C_ORDER_AXES, self.dtype, self.channels)
+        return RawLayout(self.skip_bytes, self.resolution, VOL_AXES, self.dtype, self.channels)
 
     @property
     def dtype(self) -> np.dtype[Any]:
@@ -98,6 +113,8 @@ class MeshHeader:
         if self.max_val is not None:
             lines.append(f"MaxVal: {self.max_val!r}")
         lines += [f"ByteOrder: {self.byte_order}", f"CoordSystem: {self.coord_system}", f"SkipBytes: {self.skip_bytes}"]
+        if self.order != "Z_FASTEST":
+            lines.append(f"Order: {self.order}")
         return "\n".join(lines) + "\n"
 
     @classmethod
@@ -143,6 +160,7 @@ class MeshHeader:
             byte_order=optional("ByteOrder", _one_of("MSB", "LSB"), cls.byte_order),
             coord_system=optional("CoordSystem", _one_of("RIGHT_HANDED", "LEFT_HANDED"), cls.coord_system),
             skip_bytes=optional("SkipBytes", _skip_bytes, cls.skip_bytes),
+            order=optional("Order", _one_of("Z_FASTEST", "X_FASTEST"), cls.order),
         )
 
 
@@ -241,14 +259,44 @@ def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | No
     path = Path(path)
     header = read_hdr(path)
     data_path = (path.parent / header.datafile)
-    layout = RawLayout(header.skip_bytes, header.resolution, VOL_AXES, header.dtype, header.channels)
+    layout = header.layout
     file = LocalFile(data_path)
     try:
         layout.check_fits(str(data_path), file.size(), exact=True)
     except FormatError:
         file.close()
         raise
+    _warn_if_the_other_order_fits(path, data_path, header)
     return HdrVolume(path, PagedFile(file, budget=budget, page_size=page_size), layout, header)
+
+
+def _warn_if_the_other_order_fits(path: Path, data_path: Path, header: MeshHeader) -> None:
+    """Warn when the data's rows line up much better read in the other order (a C-order
+    array described as VOL order comes out scrambled, with no error to say so): the mean
+    step between neighbouring rows of the start of the file, in each reading."""
+    x, y, z = header.resolution
+    if header.channels != 1 or x == z:  # the same row length either way: nothing to tell
+        return
+    declared, other = (z, x) if header.order == "Z_FASTEST" else (x, z)
+    plane = y * max(declared, other)
+    count = min(_PLAUSIBILITY_BYTES // header.dtype.itemsize, x * y * z) // plane * plane
+    if count == 0:
+        return
+    with data_path.open("rb") as handle:
+        handle.seek(header.skip_bytes)
+        samples = np.frombuffer(handle.read(count * header.dtype.itemsize), header.dtype).astype(np.float64)
+
+    def row_step(row: int) -> float:
+        rows = samples[: samples.size // (y * row) * (y * row)].reshape(-1, y, row)
+        return float(np.mean(np.abs(np.diff(rows, axis=1)))) if rows.size else 0.0
+
+    said, alternative = row_step(declared), row_step(other)
+    if alternative * 4 < said:
+        other_order = "X_FASTEST" if header.order == "Z_FASTEST" else "Z_FASTEST"
+        warnings.warn(HaarvolWarning(
+            f"{path}: the data look stored in the other order (rows differ by {said:.3g} on average as read, "
+            f"{alternative:.3g} read as Order: {other_order}); if the volume comes out scrambled, add the line "
+            f"'Order: {other_order}' to the header"), stacklevel=3)
 
 
 def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype[Any], spacing_zyx: tuple[float, float, float],

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from haarvol.errors import FormatError
+from haarvol.errors import FormatError, HaarvolWarning
 from haarvol.io import open_volume
 from haarvol.io.sources.hdr import MeshHeader, open_hdr, read_hdr
 from haarvol.io.sources.vol import VOLC_BITS, create_vol
+from haarvol.volume.phantom import shepp_logan
 
 FULL = """# Comment Line
 Datafile:    ct.raw
@@ -117,3 +119,26 @@ def test_data_file_must_match_the_header(tmp_path: Path) -> None:
     (tmp_path / "f.hdr").write_bytes(b"Datafile: \xff\n")
     with pytest.raises(FormatError, match="not ASCII text"):
         read_hdr(tmp_path / "f.hdr")
+
+
+def test_a_c_order_raw_is_read_with_order_x_fastest_and_flagged_without_it(tmp_path: Path) -> None:
+    """``numpy.tofile`` of a (z, y, x) array is X fastest; described as VOL order it
+    would come out scrambled: the reader warns, and ``Order: X_FASTEST`` reads it exactly."""
+    ct = shepp_logan((24, 30, 40))  # int16, three different lengths
+    ct.tofile(tmp_path / "ct.raw")
+    header = "Datafile: ct.raw\nResolution: 40 30 24\nFieldType: SHORT\nByteOrder: LSB\n"
+    (tmp_path / "vol-order.hdr").write_text(header)
+    with pytest.warns(HaarvolWarning, match=r"vol-order.hdr: the data look stored in the other order.*X_FASTEST"):
+        open_volume(tmp_path / "vol-order.hdr")
+    (tmp_path / "c-order.hdr").write_text(header + "Order: X_FASTEST\n")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(open_volume(tmp_path / "c-order.hdr")[...], ct)
+    # data really in VOL order (X slowest) raise no warning
+    np.ascontiguousarray(ct.transpose(2, 1, 0)).tofile(tmp_path / "vol.raw")
+    (tmp_path / "vol.hdr").write_text(header.replace("ct.raw", "vol.raw"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        np.testing.assert_array_equal(open_volume(tmp_path / "vol.hdr")[...], ct)
+    with pytest.raises(FormatError, match="line 5: Order: bad value 'Y_FASTEST'"):
+        MeshHeader.parse(header + "Order: Y_FASTEST\n", "bad.hdr")
