@@ -7,8 +7,9 @@ Regenerate (only on purpose, with the code whose files are the reference):
 
 Only names that both the old and the new code have are used here. A ``.vdb`` file holds a
 random UUID per write, and its grids' metadata the store's URL (a temporary folder) and
-haarvol's version: :func:`normalised_vdb` masks those three, and the file offsets of each
-grid that follow from their lengths, nothing else.
+haarvol's version, and its header the OpenVDB file and library versions (224 from the
+OpenVDB of bpy 5.0, 225 from that of bpy 5.3: the same grids): :func:`normalised_vdb`
+masks those, and the file offsets of each grid that follow from their lengths, nothing else.
 """
 
 from __future__ import annotations
@@ -107,9 +108,13 @@ def _mask_offsets(raw: bytes) -> bytes:
     return bytes(out + raw[start:])
 
 
+_VERSIONS = slice(8, 16)  # the file format and library versions of the OpenVDB that wrote it
+
+
 def normalised_vdb(path: Path) -> bytes:
-    """The bytes of a ``.vdb`` with its UUID, source URL, haarvol version and grid offsets masked."""
+    """The bytes of a ``.vdb`` with its versions, UUID, source URL, haarvol version and grid offsets masked."""
     raw = bytearray(path.read_bytes())
+    raw[_VERSIONS] = b"-" * (_VERSIONS.stop - _VERSIONS.start)
     raw[_UUID] = b"-" * (_UUID.stop - _UUID.start)
     return _mask_offsets(_mask_string(_mask_string(bytes(raw), "source"), "haarvol_version"))
 
