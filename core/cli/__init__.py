@@ -4,7 +4,6 @@ Each command is one module here, its parser beside the function that runs it."""
 from __future__ import annotations
 
 import argparse
-import errno
 import os
 import sys
 import warnings
@@ -95,10 +94,9 @@ def _warn_in_one_line(command: str) -> None:
 
 
 def describe_os_error(exc: OSError) -> str:
-    """``path: reason`` (or ``host:port: reason``) from an OSError, in words."""
+    """``path: reason`` from an OSError, in words (a port ``serve`` cannot bind is its own
+    error, raised where the server is made)."""
     reason = exc.strerror or str(exc)
-    if exc.errno == errno.EADDRINUSE:
-        reason += " (another program serves on it; choose another --port)"
     if exc.filename is not None:
         return f"{exc.filename}: {reason}"
     return reason

@@ -21,7 +21,7 @@ from haarvol.metrics import ErrorStats, error_stats, expand
 from haarvol.store.bytes import is_store, open_byte_store
 from haarvol.store.chunks import read_group_meta
 from haarvol.store.meta import LevelInfo, StoreMeta
-from haarvol.store.serve import is_loopback, make_server
+from haarvol.store.serve import is_loopback, make_server, server_url
 from haarvol.store.verify import verify
 from haarvol.stream.refine import open_store
 from haarvol.stream.requests import LevelResult, Request
@@ -183,7 +183,7 @@ def _decode(args: argparse.Namespace) -> int:
 
 def _serve(args: argparse.Namespace) -> int:
     server = make_server(args.store, args.host, args.port, verbose=True)
-    host, port = server.server_address[:2]
+    host = server.server_address[0]
     assert isinstance(host, str)  # an IPv4 or IPv6 server's host is a str
     if not is_loopback(host):
         print(f"haarvol serve: warning: {host} is reachable from other machines; the store is readable by "
@@ -191,8 +191,7 @@ def _serve(args: argparse.Namespace) -> int:
     if not read_group_meta(open_byte_store(args.store)).complete:
         print(f"haarvol serve: warning: {args.store} is incomplete (its encode did not finish); readers will "
               "refuse it until `haarvol encode --resume` completes it", file=sys.stderr)
-    url_host = f"[{host}]" if ":" in host else host
-    print(f"serving {args.store} read-only at http://{url_host}:{port}/ (Ctrl-C stops)", flush=True)
+    print(f"serving {args.store} read-only at {server_url(server)}/ (Ctrl-C stops)", flush=True)
     try:
         server.serve_forever()
     except KeyboardInterrupt:

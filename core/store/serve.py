@@ -14,7 +14,8 @@ from typing import BinaryIO
 
 from haarvol.errors import InvalidInputError
 
-__all__ = ["StoreRequestHandler", "StoreServer", "StoreServer6", "make_server", "serve_in_thread", "is_loopback"]
+__all__ = ["StoreRequestHandler", "StoreServer", "StoreServer6", "make_server", "serve_in_thread", "server_url",
+           "url_host", "is_loopback"]
 
 
 class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
@@ -75,7 +76,7 @@ def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, ve
     try:
         server = server_class((host, port), handler)
     except OSError as exc:  # a busy port, an address this machine does not have, a privileged port
-        where = f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+        where = f"{url_host(host)}:{port}"
         busy = " (another program serves on it: choose another --port)" if exc.errno == errno.EADDRINUSE else ""
         raise InvalidInputError(f"{where}: cannot serve there: {exc.strerror or exc}{busy}") from None
     server.daemon_threads = True
@@ -89,12 +90,18 @@ def serve_in_thread(store: str | Path, host: str = "127.0.0.1", port: int = 0
     server = make_server(store, host, port)
     thread = threading.Thread(target=server.serve_forever, name="haarvol-serve", daemon=True)
     thread.start()
+    return server, server_url(server)
+
+
+def server_url(server: StoreServer) -> str:
+    """The base URL a server answers on, its bound address and port."""
     address, bound = server.server_address[:2]
     assert isinstance(address, str)  # an IPv4 or IPv6 server's host is a str
-    return server, f"http://{_url_host(address)}:{bound}"
+    return f"http://{url_host(address)}:{bound}"
 
 
-def _url_host(address: str) -> str:
+def url_host(address: str) -> str:
+    """An address as a URL's host: an IPv6 one in brackets."""
     return f"[{address}]" if ":" in address else address
 
 
