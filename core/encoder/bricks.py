@@ -3,6 +3,7 @@ entries, return their coarse coefficients and error sums (serially or on a Dask 
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -13,6 +14,7 @@ from haarvol.codecs.base import ValueTransform, zigzag
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import journal_key, pack_brick
 from haarvol.encoder.layout import brick_chunk_keys
+from haarvol.errors import HaarvolWarning
 from haarvol.metrics import level_error_sums
 from haarvol.store.bytes import open_byte_store
 from haarvol.store.exceptions import volume_positions
@@ -20,17 +22,27 @@ from haarvol.store.meta import array_path
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
 from haarvol.transform.prediction import prediction, predicts
+from haarvol.volume.source import VolumeSource
+
+
+def reopen_source(source: str, budget: int, options: tuple[tuple[str, str | int], ...]) -> VolumeSource:
+    """The encode's source opened again (per brick group, on any worker) without the
+    warnings its first open already gave the user (skipped localizers, a doubtful order):
+    they would repeat once per brick."""
+    from haarvol.io.sources.formats import open_source
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", HaarvolWarning)
+        return open_source(source, budget=budget, **dict(options))
 
 
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
     """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest."""
     import zarr
 
-    from haarvol.io.sources.formats import open_source
-
     meta = job.meta
     files = open_byte_store(job.store)
-    source = open_source(job.source, budget=job.budget // 4, **dict(job.reader_options))
+    source = reopen_source(job.source, job.budget // 4, job.reader_options)
     arrays: dict[str, zarr.Array[Any]] = {}
 
     def array(level: int, key: str | None) -> zarr.Array[Any]:

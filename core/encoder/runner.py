@@ -29,7 +29,7 @@ import numpy as np
 from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.quantize import Quantizer
-from haarvol.encoder.bricks import encode_bricks
+from haarvol.encoder.bricks import encode_bricks, reopen_source
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import prepare_resume
 from haarvol.encoder.layout import (
@@ -175,12 +175,11 @@ def _quantizer(source: str, options: tuple[tuple[str, str | int], ...], dtype: n
                budget: int) -> Quantizer | None:
     """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
     the source's value range, which costs one extra read of the source."""
-    from haarvol.io.sources.formats import open_source
     from haarvol.volume.ops import value_range
 
     if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
         return None
-    src = open_source(source, budget=budget // 4, **dict(options))
+    src = reopen_source(source, budget // 4, options)
     try:
         found = value_range(src, budget=budget // 4)
     finally:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from haarvol.cli import main
 from haarvol.errors import FormatError, HaarvolWarning
 from haarvol.io import open_volume
 from haarvol.io.sources.hdr import MeshHeader, open_hdr, read_hdr
@@ -142,3 +143,10 @@ def test_a_c_order_raw_is_read_with_order_x_fastest_and_flagged_without_it(tmp_p
         np.testing.assert_array_equal(open_volume(tmp_path / "vol.hdr")[...], ct)
     with pytest.raises(FormatError, match="line 5: Order: bad value 'Y_FASTEST'"):
         MeshHeader.parse(header + "Order: Y_FASTEST\n", "bad.hdr")
+
+
+def test_an_encode_gives_the_order_warning_once_not_once_per_brick(tmp_path: Path, capsys) -> None:
+    shepp_logan((64, 70, 80)).tofile(tmp_path / "ct.raw")
+    (tmp_path / "ct.hdr").write_text("Datafile: ct.raw\nResolution: 80 70 64\nFieldType: SHORT\nByteOrder: LSB\n")
+    assert main(["encode", str(tmp_path / "ct.hdr"), str(tmp_path / "s.zarr"), "--levels", "2", "--chunk", "16"]) == 0
+    assert capsys.readouterr().err.count("the data look stored in the other order") == 1  # 19 bricks
