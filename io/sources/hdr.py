@@ -22,6 +22,7 @@ otherwise; data whose rows line up far better in the other order get a warning n
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable
@@ -266,23 +267,32 @@ def open_hdr(path: str | Path, *, budget: int | None = None, page_size: int | No
     except FormatError:
         file.close()
         raise
-    _warn_if_the_other_order_fits(path, data_path, header)
+    stat = data_path.stat()
+    measured = _row_steps(str(data_path), stat.st_size, stat.st_mtime_ns, header)
+    if measured is not None and measured[1] * 4 < measured[0]:
+        other_order = "X_FASTEST" if header.order == "Z_FASTEST" else "Z_FASTEST"
+        warnings.warn(HaarvolWarning(
+            f"{path}: the data look stored in the other order (rows differ by {measured[0]:.3g} on average as read, "
+            f"{measured[1]:.3g} read as Order: {other_order}); if the volume comes out scrambled, add the line "
+            f"'Order: {other_order}' to the header"), stacklevel=2)
     return HdrVolume(path, PagedFile(file, budget=budget, page_size=page_size), layout, header)
 
 
-def _warn_if_the_other_order_fits(path: Path, data_path: Path, header: MeshHeader) -> None:
-    """Warn when the data's rows line up much better read in the other order (a C-order
-    array described as VOL order comes out scrambled, with no error to say so): the mean
-    step between neighbouring rows of the start of the file, in each reading."""
+@functools.lru_cache(maxsize=64)
+def _row_steps(data_path: str, size: int, mtime_ns: int, header: MeshHeader) -> tuple[float, float] | None:
+    """The mean step between neighbouring rows of the start of the data, read as the header
+    says and in the other order (a C-order array described as VOL order comes out
+    scrambled, with no error to say so); None where the two readings cannot differ. Once
+    per file version (``size``, ``mtime_ns``) and process: an encode reopens its source per brick."""
     x, y, z = header.resolution
     if header.channels != 1 or x == z:  # the same row length either way: nothing to tell
-        return
+        return None
     declared, other = (z, x) if header.order == "Z_FASTEST" else (x, z)
     plane = y * max(declared, other)
     count = min(_PLAUSIBILITY_BYTES // header.dtype.itemsize, x * y * z) // plane * plane
     if count == 0:
-        return
-    with data_path.open("rb") as handle:
+        return None
+    with open(data_path, "rb") as handle:
         handle.seek(header.skip_bytes)
         samples = np.frombuffer(handle.read(count * header.dtype.itemsize), header.dtype).astype(np.float64)
 
@@ -290,13 +300,7 @@ def _warn_if_the_other_order_fits(path: Path, data_path: Path, header: MeshHeade
         rows = samples[: samples.size // (y * row) * (y * row)].reshape(-1, y, row)
         return float(np.mean(np.abs(np.diff(rows, axis=1)))) if rows.size else 0.0
 
-    said, alternative = row_step(declared), row_step(other)
-    if alternative * 4 < said:
-        other_order = "X_FASTEST" if header.order == "Z_FASTEST" else "Z_FASTEST"
-        warnings.warn(HaarvolWarning(
-            f"{path}: the data look stored in the other order (rows differ by {said:.3g} on average as read, "
-            f"{alternative:.3g} read as Order: {other_order}); if the volume comes out scrambled, add the line "
-            f"'Order: {other_order}' to the header"), stacklevel=3)
+    return row_step(declared), row_step(other)
 
 
 def header_for(datafile: str, shape_zyx: tuple[int, ...], dtype: np.dtype[Any], spacing_zyx: tuple[float, float, float],
