@@ -15,24 +15,34 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "export", help="export levels of a store as OpenVDB, USD, a TIFF stack or slice images",
         description="Export --level L (or --all-levels) of STORE, optionally a --roi, to any combination of "
-                    "--vdb DIR, --usd FILE, --tiff FILE and --slices DIR. Level files are numbered from the "
-                    "coarsest (name_0001.vdb) to full resolution.")
+                    "--vdb DIR, --usd FILE, --tiff FILE and --slices DIR. Levels are numbered as the store numbers "
+                    "them (0 = full resolution): with several levels FILE.tif becomes FILE_level<k>.tif and DIR "
+                    "gets a level<k> folder each. A .vdb is named by its frame, name_NNNN.vdb, numbered from the "
+                    "coarsest (0001) to full resolution, because Blender plays only numbered files as a sequence: "
+                    "level k is frame LEVELS - k + 1 (its grids' haarvol_level says it). The table printed names "
+                    "the level of every file.")
     parser.add_argument("store", help="a haarvol store (folder or URL)")
     which = parser.add_mutually_exclusive_group(required=True)
     which.add_argument("--level", type=int, help="the level to export (0 = full resolution)")
     which.add_argument("--all-levels", action="store_true", help="every level, coarsest first")
     add_roi(parser)
-    parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR")
+    parser.add_argument("--vdb", metavar="DIR", help="write name_NNNN.vdb level files into DIR (NNNN: the frame, "
+                                                     "0001 the coarsest level)")
     parser.add_argument("--usd", metavar="FILE", help="write a USD stage (.usda/.usd/.usdc) referencing the .vdb "
-                                                      "files (written beside it without --vdb)")
-    parser.add_argument("--tiff", metavar="FILE", help="write a multi-page TIFF (one z page per slice)")
-    parser.add_argument("--slices", metavar="DIR", help="write one image per slice into DIR")
+                                                      "files (written beside it without --vdb); the stage holds no "
+                                                      "values of its own, never windowed")
+    parser.add_argument("--tiff", metavar="FILE", help="write a multi-page TIFF (one z page per slice; "
+                                                       "FILE_level<k>.tif per level with several)")
+    parser.add_argument("--slices", metavar="DIR", help="write one image per slice into DIR (DIR/level<k>/ per level "
+                                                        "with several)")
     parser.add_argument("--slice-axis", choices=("z", "y", "x"), default="z", help="the axis slices cut (default z)")
     parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
                         help="slice image format (default png)")
     parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
     parser.add_argument("--window", type=argparse_type(number_list(2, ":", "window")), default=None, metavar="LOW:HIGH",
-                        help="map VDB values to (v - LOW) / (HIGH - LOW), clipped to 0..1 "
+                        help="display window for the VDB grids, the TIFF and the slices: w = (v - LOW) / (HIGH - "
+                             "LOW) clipped to 0..1, in VDB and EXR as it is, in PNG and TIFF as 8 bits "
+                             "round(255 w); default: none, every output holds the level's values "
                              "(negative LOW: --window=-1000:3000)")
     parser.add_argument("--tolerance", type=float, default=0.0,
                         help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
@@ -58,15 +68,17 @@ def run_export(args: argparse.Namespace) -> int:
                     tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,
                     slice_format=args.slice_format, meters_per_unit=args.meters_per_unit,
                     progress=stderr_progress("export", 0, 1) if show else None)
-    print(f"exported {report.store}: {len(report.levels)} level(s) in {report.seconds:.2f} s")
-    print("| level | shape | files | bytes | active voxels | seconds |")
-    print("|---|---|---|---|---|---|")
+    print(f"exported {report.store}: {len(report.levels)} level(s) in {report.seconds:.2f} s "
+          "(level 0 = full resolution; each row's files hold that level)")
+    print("| level | shape | files | VDB frame | window | bytes | active voxels | seconds |")
+    print("|---|---|---|---|---|---|---|---|")
     for item in report.levels:
-        files = [str(p) for p in (item.vdb.path if item.vdb else None, item.tiff,
-                                  item.slices.folder if item.slices else None) if p is not None]
+        files = ", ".join(map(str, item.files))
+        frame = "-" if item.frame is None else str(item.frame)
+        window = "none (values)" if item.window is None else f"{item.window[0]:g}:{item.window[1]:g}"
         active = f"{item.vdb.active_voxels:,}" if item.vdb else "-"
-        print(f"| {item.level} | {'x'.join(map(str, item.shape))} | {', '.join(files)} | {item.file_bytes:,} | "
-              f"{active} | {item.seconds:.3f} |")
+        print(f"| {item.level} | {'x'.join(map(str, item.shape))} | {files} | {frame} | {window} | "
+              f"{item.file_bytes:,} | {active} | {item.seconds:.3f} |")
     if report.usd is not None:
         print(f"USD stage: {report.usd}")
     return 0

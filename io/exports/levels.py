@@ -3,16 +3,24 @@
 :func:`export` streams a store coarse to fine (``haarvol.open`` + ``refine``) and writes
 each wanted level as it arrives, so a level is in memory only while it is written:
 
-* ``vdb=DIR``: ``DIR/name_NNNN.vdb`` per level (:mod:`haarvol.io.exports.openvdb`), numbered
-  from 1 at the store's coarsest level to ``levels + 1`` at full resolution: the same
-  level always gets the same file name, and the numbers are a sequence Blender plays;
+* ``vdb=DIR``: ``DIR/name_NNNN.vdb`` per level (:mod:`haarvol.io.exports.openvdb`), NNNN the
+  frame :func:`~haarvol.io.exports.openvdb.sequence_number`, 1 at the store's coarsest level
+  to ``levels + 1`` at full resolution (level ``k`` is frame ``levels - k + 1``): Blender
+  plays only numbered files as a sequence, the number being the frame; the same level
+  always gets the same file name, and its grids' ``haarvol_level`` says which it is;
 * ``usd=FILE``: a stage referencing those files (:mod:`haarvol.io.exports.usd`); without
   ``vdb`` they are written beside it;
 * ``tiff=FILE``: a multi-page TIFF of z pages (:func:`haarvol.io.sources.tiff.write_tiff_stack`);
 * ``slices=DIR``: one image per slice along ``slice_axis`` (:mod:`haarvol.io.sources.slices`).
 
-With ``all_levels`` a TIFF and a slice folder are written per level:
-``FILE`` becomes ``stem_level<k>.tif`` and ``DIR`` gets a ``level<k>`` folder each.
+Every other per-level name is the level's own, ``level<k>`` (0 = full resolution), as the
+stage's ``lod`` variants name them: with more than one level ``FILE`` becomes
+``stem_level<k>.tif`` and ``DIR`` gets a ``level<k>`` folder each; one level is written to
+the name given. Each :class:`LevelExport` says which level its files hold.
+
+Values: a window (``window``, else :func:`haarvol.io.exports.window.default_window` of the
+level) turns the VDB grids, the TIFF and the slices into display values
+(:mod:`haarvol.io.exports.window`); without one they all hold the level's values.
 
 :func:`haarvol.cli.export.add_export` registers ``haarvol export`` on the CLI's subparsers.
 """
@@ -31,7 +39,8 @@ import numpy as np
 
 from haarvol.errors import InvalidInputError
 from haarvol.io.exports.openvdb import grid_names, level_box, level_file_name, load_openvdb, sequence_number, write_vdb
-from haarvol.io.exports.usd import UsdLevel, require_usd, write_usd_stage
+from haarvol.io.exports.usd import UsdLevel, require_usd, variant_name, write_usd_stage
+from haarvol.io.exports.window import Window, checked_window, default_window, display_dtype, display_values
 from haarvol.io.sources.slices import check_slice_dtype, write_slices
 from haarvol.io.sources.tiff import WRITE_DTYPES, write_tiff_stack
 from haarvol.stream.refine import HaarStore, open_store
@@ -53,14 +62,22 @@ _AXES = {"z": 0, "y": 1, "x": 2, "0": 0, "1": 1, "2": 2}
 class LevelExport:
     """What was written for one level, and how long it took (refinement excluded)."""
 
-    level: int
+    level: int                       # every file below holds this level (0 = full resolution)
     shape: tuple[int, ...]
     lo: tuple[int, int, int]
     seconds: float = 0.0
+    window: Window | None = None     # applied to the VDB grids, the TIFF and the slices; None: values as stored
     vdb: VdbReport | None = None
+    frame: int | None = None         # the .vdb's sequence number (its name's NNNN)
     tiff: Path | None = None
     tiff_bytes: int = 0
     slices: SliceReport | None = None
+
+    @property
+    def files(self) -> list[Path]:
+        """The level's files (a slice folder as the folder), in the order written."""
+        return [p for p in (self.vdb.path if self.vdb else None, self.tiff,
+                            self.slices.folder if self.slices else None) if p is not None]
 
     @property
     def file_bytes(self) -> int:
@@ -79,19 +96,15 @@ class ExportReport:
     refine_seconds: float = 0.0
 
 
-def _window(window: Sequence[float] | None) -> tuple[float, float] | None:
-    if window is None:
-        return None
-    low, high = (float(w) for w in window)
-    if not (math.isfinite(low) and math.isfinite(high) and high > low):
-        raise InvalidInputError(f"window must be (low, high) with low < high, got {tuple(window)}")
-    return low, high
+_WINDOW_HINT = "give --window LOW:HIGH (window=(low, high)) for 8-bit display values"
 
 
 def _per_level(path: Path, level: int, many: bool, *, folder: bool) -> Path:
+    """The file or folder of ``level``: ``path`` itself for a single level."""
     if not many:
         return path
-    return path / f"level{level}" if folder else path.with_name(f"{path.stem}_level{level}{path.suffix}")
+    tag = variant_name(level)
+    return path / tag if folder else path.with_name(f"{path.stem}_{tag}{path.suffix}")
 
 
 def export(
@@ -117,7 +130,9 @@ def export(
     an opened :class:`haarvol.stream.refine.HaarStore`), optionally a ``roi`` of
     full-resolution voxels, to any combination of outputs (see the module docstring).
 
-    ``window``/``tolerance`` shape the VDB values (:func:`haarvol.io.exports.openvdb.write_vdb`).
+    ``window=(low, high)`` maps the values of the VDB grids, the TIFF and the slices to display
+    values (:mod:`haarvol.io.exports.window`; default :func:`~haarvol.io.exports.window.default_window`);
+    ``tolerance`` thins the VDB grids (:func:`haarvol.io.exports.openvdb.write_vdb`).
     The VDB grids and the stage's extent are in the store's world frame (``store.geometry``,
     each level's full affine); ``origin`` (world ``(Z, Y, X)``) replaces its centre of voxel 0
     (default: the store's; the unknown frame's is 0). Arguments are all checked
@@ -133,7 +148,7 @@ def export(
                                 "--slices DIR")
     if isinstance(roi, str):
         roi = parse_roi(roi)
-    window = _window(window)
+    window = checked_window(window, "--window") if window is not None else None
     if not (math.isfinite(tolerance) and tolerance >= 0):
         raise InvalidInputError(f"tolerance must be a finite number >= 0, got {tolerance}")
     axis = _AXES.get(str(slice_axis).lower()) if not isinstance(slice_axis, int) else slice_axis
@@ -154,11 +169,12 @@ def export(
     dtype = opened.meta.dtype if opened.meta.mode == "lossless" else np.dtype("f8")  # average mode: float64
     if slices is not None:
 
-        check_slice_dtype(slice_format, dtype, f"--slices {slices} (levels of {opened.url})")
-    if tiff_path is not None:
-
-        if dtype not in WRITE_DTYPES:
-            raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels")
+        check_slice_dtype(slice_format, dtype if window is None else display_dtype(slice_format),
+                          f"--slices {slices} (levels of {opened.url})",
+                          advice=f"{_WINDOW_HINT}, or --slice-format tif for the values")
+    if tiff_path is not None and window is None and dtype not in WRITE_DTYPES:
+        raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels; "
+                                f"{_WINDOW_HINT}")
     vdb_dir = Path(vdb) if vdb is not None else (usd_path.parent if usd_path is not None else None)
     stem = name or (usd_path.stem if usd_path is not None else _store_stem(url))
     if vdb_dir is not None:
@@ -195,33 +211,37 @@ def export(
         if result.level not in wanted:
             continue
         many = all_levels and len(wanted) > 1
-        item = LevelExport(result.level, tuple(result.data.shape), result.lo)
+        shown = window if window is not None else default_window(result.data)
+        item = LevelExport(result.level, tuple(result.data.shape), result.lo, window=shown)
         began = time.perf_counter()
         scale = 1 << result.level
         dz, dy, dx = opened.spacing
         level_spacing = (dz * scale, dy * scale, dx * scale)
         if vdb_dir is not None:
 
-            number = sequence_number(opened.levels, result.level)
-            item.vdb = write_vdb(vdb_dir / level_file_name(stem, number), result.data, geometry=opened.geometry,
-                                 level=result.level, lo=result.lo, origin=origin, window=window,
+            item.frame = sequence_number(opened.levels, result.level)
+            item.vdb = write_vdb(vdb_dir / level_file_name(stem, item.frame), result.data, geometry=opened.geometry,
+                                 level=result.level, lo=result.lo, origin=origin, window=shown,
                                  tolerance=tolerance, source=url, levels=opened.levels)
             if usd_path is not None:
 
                 low, high = level_box(result.data.shape, opened.geometry, result.level, origin, result.lo)
-                usd_levels.append(UsdLevel(result.level, number, item.vdb.path, tuple(low), tuple(high)))
+                usd_levels.append(UsdLevel(result.level, item.frame, item.vdb.path, tuple(low), tuple(high)))
             done_writes += 1
         if tiff_path is not None:
 
-            item.tiff = write_tiff_stack(_per_level(tiff_path, result.level, many, folder=False), result.data,
+            values = result.data if shown is None else display_values(result.data, shown, "tif")
+            item.tiff = write_tiff_stack(_per_level(tiff_path, result.level, many, folder=False), values,
                                          spacing=level_spacing)
             item.tiff_bytes = item.tiff.stat().st_size
             done_writes += 1
         if slices is not None:
 
-            item.slices = write_slices(_per_level(Path(slices), result.level, many, folder=True), result.data,
+            values = result.data if shown is None else display_values(result.data, shown, slice_format)
+            metadata = {"source": url, "level": result.level, "lo": list(result.lo)}
+            item.slices = write_slices(_per_level(Path(slices), result.level, many, folder=True), values,
                                        axis=axis, format=slice_format, name=stem, spacing=level_spacing,
-                                       metadata={"source": url, "level": result.level, "lo": list(result.lo)})
+                                       metadata=metadata if shown is None else {**metadata, "window": list(shown)})
             done_writes += 1
         item.seconds = time.perf_counter() - began
         report.levels.append(item)

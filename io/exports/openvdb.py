@@ -52,6 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 from haarvol._version import __version__
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.io.exports.window import Window, checked_window, window_fraction
 from haarvol.scene.frames import as_geometry, level_box, level_transform
 from haarvol.volume.geometry import Geometry
 
@@ -165,7 +166,10 @@ def grid_names(channels: int) -> list[str]:
 
 def sequence_number(levels: int, level: int) -> int:
     """The frame/file number of ``level`` in a store of ``levels`` cycles: the coarsest
-    is 1, full resolution ``levels + 1`` (so the sequence refines as it plays)."""
+    is 1, full resolution ``levels + 1`` (so the sequence refines as it plays). Blender
+    plays numbered files as a volume sequence, the number being the frame (also through
+    a USD stage's time samples), so a ``.vdb`` is named by this number, not by its level;
+    the level is in its grids' ``haarvol_level``."""
     if not 0 <= level <= levels:
         raise InvalidInputError(f"level {level} is outside 0..{levels}")
     return levels - level + 1
@@ -217,7 +221,7 @@ def write_vdb(
     level: int = 0,
     lo: Sequence[int] = (0, 0, 0),
     origin: Sequence[float] | None = None,
-    window: tuple[float, float] | None = None,
+    window: Window | None = None,
     tolerance: float = 0.0,
     source: str = "",
     levels: int | None = None,
@@ -229,7 +233,8 @@ def write_vdb(
     ``2**level`` times larger. ``origin`` (world ``(Z, Y, X)``) replaces the world centre of
     full-resolution voxel 0 (default: the geometry's). ``lo`` is the block's first voxel in
     level indices ``(z, y, x)`` (for a region). ``window=(low, high)`` maps values to
-    ``(v - low) / (high - low)`` clipped to ``[0, 1]``. Voxels within ``tolerance`` of the
+    ``(v - low) / (high - low)`` clipped to ``[0, 1]`` (:mod:`haarvol.io.exports.window`);
+    without one the grid holds the values themselves (as float32). Voxels within ``tolerance`` of the
     background 0 (after the window) are left inactive, so they cost nothing; ``tolerance=0``
     keeps every nonzero value exactly. Written to a temporary name and renamed over ``path``.
     """
@@ -243,9 +248,7 @@ def write_vdb(
     if not math.isfinite(tolerance) or tolerance < 0:
         raise InvalidInputError(f"{path}: tolerance must be a finite number >= 0, got {tolerance}")
     if window is not None:
-        low, high = (float(w) for w in window)
-        if not (math.isfinite(low) and math.isfinite(high) and high > low):
-            raise InvalidInputError(f"{path}: window must be (low, high) with low < high, got {window}")
+        window = checked_window(window, str(path))
     if len(lo) != 3 or any(int(v) != v or v < 0 for v in lo):
         raise InvalidInputError(f"{path}: lo must be three level indices >= 0 (z, y, x), got {tuple(lo)}")
     if spacing is not None and geometry is not None:
@@ -265,10 +268,7 @@ def write_vdb(
                                     "which a fog volume cannot hold")
         v_min, v_max = float(values.min()), float(values.max())
         ranges.append((v_min, v_max))
-        dense = values.astype(np.float32)
-        if window is not None:
-            dense = (dense - np.float32(low)) / np.float32(high - low)
-            np.clip(dense, 0.0, 1.0, out=dense)
+        dense = values.astype(np.float32) if window is None else window_fraction(values, window)
         if tolerance > 0:
             # thresholded here: copyFromArray's own tolerance also merges any leaf whose values are
             # within tolerance of each other into one tile, changing kept values by up to tolerance
@@ -301,7 +301,7 @@ def write_vdb(
         if levels is not None:
             _set_meta(grid, "haarvol_levels", int(levels))
         if window is not None:
-            _set_meta(grid, "haarvol_window", (low, high))
+            _set_meta(grid, "haarvol_window", window)
         if frame.frame != "unknown":  # the unknown frame writes what it always did
             _set_meta(grid, "haarvol_geometry", json.dumps(frame.to_dict()))
         grids.append(grid)

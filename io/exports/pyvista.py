@@ -69,7 +69,8 @@ def to_pyvista(data: ArrayLike | LevelResult, frame: GeometryLike = (1.0, 1.0, 1
     store's ``geometry``) or spacing ``(dz, dy, dx)`` (the unknown frame); ``origin`` (world
     ``(Z, Y, X)``) replaces the world centre of full-resolution voxel 0 (default: the
     frame's). ``level`` and ``lo`` default to 0, i.e. the frame is the block's own.
-    Channels become one multi-component array ``name``.
+    Channels become one multi-component array ``name``, of the values as they are: no
+    window is applied (:mod:`haarvol.io.exports.window`; VTK's transfer functions map them).
     """
     pyvista = _pyvista()
     if hasattr(data, "data") and hasattr(data, "level") and hasattr(data, "lo"):  # a LevelResult

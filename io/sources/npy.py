@@ -1,5 +1,7 @@
 """NumPy ``.npy`` files: read memory-mapped (the array is in haarvol's order already), written
-box by box after a version 1.0 header. ``.npy`` has no spacing: it reads as ``(1, 1, 1)``."""
+box by box after a version 1.0 header. ``.npy`` has no spacing: it reads as ``(1, 1, 1)``;
+writing one of a volume with a spacing or frame warns that they are dropped
+(:mod:`haarvol.io.sources.writers`), and nothing is written beside it (docs/FORMATS.md)."""
 
 from __future__ import annotations
 

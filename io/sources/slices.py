@@ -58,15 +58,16 @@ def _format_key(fmt: str) -> str:
     return key
 
 
-def check_slice_dtype(fmt: str, dtype: DTypeLike, where: str) -> str:
-    """The normalised format name, if ``fmt`` holds ``dtype`` exactly; else UnsupportedDtypeError."""
+def check_slice_dtype(fmt: str, dtype: DTypeLike, where: str,
+                      advice: str = "window the level to uint8/uint16 for PNG, or choose tif") -> str:
+    """The normalised format name, if ``fmt`` holds ``dtype`` exactly; else UnsupportedDtypeError
+    ending in ``advice`` (what to do instead, in the caller's terms)."""
     key = _format_key(fmt)
     found = np.dtype(dtype).newbyteorder("=")
     if found not in SLICE_FORMATS[key]:
         raise UnsupportedDtypeError(
             f"{where}: {key.upper()} slices cannot hold {found} exactly; {key} takes "
-            + ", ".join(str(t) for t in SLICE_FORMATS[key])
-            + " (window the level to uint8/uint16 for PNG, or choose tif)")
+            + ", ".join(str(t) for t in SLICE_FORMATS[key]) + f" ({advice})")
     return key
 
 

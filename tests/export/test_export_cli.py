@@ -53,8 +53,10 @@ def test_all_outputs_at_once(tmp_path: Path, phantom, capsys) -> None:
     store = haarvol.open(phantom.url)
     for k in range(phantom.levels + 1):
         assert (tmp_path / f"ct_level{k}.tif").is_file()
+        # --window applies to the slices too: 8 bits of (v + 1000) / 2000, clipped, rounded half up
+        eight_bit = (np.clip((store.read(k).astype(np.float32) + 1000) / 2000, 0, 1) * 255 + 0.5).astype(np.uint8)
         assert np.array_equal(open_slices(tmp_path / "sl" / f"level{k}").read_box((0, 0, 0), store.level_shape(k)),
-                              store.read(k))
+                              eight_bit)
         grid = read_vdb(tmp_path / "vdb" / f"ct_{phantom.levels - k + 1:04d}.vdb")["density"]
         assert grid.metadata["haarvol_window"] == (-1000.0, 1000.0)
 
