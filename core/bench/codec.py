@@ -10,7 +10,6 @@ codecs on every chunk of the same stores, from memory.
 
 from __future__ import annotations
 
-import json
 import time
 import uuid
 from collections.abc import Callable
@@ -22,9 +21,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from haarvol.bench.ceilings import COMPRESS_1, DECOMPRESS_1, store_chunks
 from haarvol.bench.data import save_source
 from haarvol.bench.rate import STORE_CODECS, coef_label, slices_coded, whole_coded
-from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
+from haarvol.bench.report import CEILING, NOT_INSTALLED, Context, Section, Table, Volume, optional, save_plot
 from haarvol.bench.speed import timed_refinement
 from haarvol.codecs.base import Codec
 from haarvol.codecs.coef import CoefCodec
@@ -163,17 +163,9 @@ def _in_memory(store: Path) -> tuple[ByteStore, Chunks]:
     disk), and the chunks."""
     memory = ByteStore(f"memory://haarvol-bench-{uuid.uuid4().hex}")
     chunks: Chunks = []
-    for meta in sorted(store.rglob("zarr.json")):
-        document = json.loads(meta.read_text())
-        if document.get("node_type") != "array":
-            continue
-        info = ArrayMeta.from_document(document, str(meta))
-        for file in sorted((meta.parent / "c").rglob("*")):
-            if file.is_file():
-                key = file.relative_to(store).as_posix()
-                raw = file.read_bytes()
-                memory.put(key, raw)
-                chunks.append((key, info, len(raw)))
+    for key, info, raw in store_chunks(store):
+        memory.put(key, raw)
+        chunks.append((key, info, len(raw)))
     return memory, chunks
 
 
@@ -202,12 +194,16 @@ def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, float]:
     return cpu, wall
 
 
-def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
+def speed_rows(ctx: Context, volume: Volume, repeats: int, ceilings: Volume | None = None) -> Table:
     """Decode and encode speed of each store codec on every chunk of the volume's store
     (copied into memory first: no disk I/O timed; decoded through :func:`read_chunk`, the
-    reader's own path), in MB/s of coefficients, CPU time."""
+    reader's own path), in MB/s of coefficients, CPU time, also against the one-thread
+    codec ceilings of ``ceilings`` (the volume's own if None)."""
     table = Table(["codec", "chunks", "bits/voxel", "decode MB/s", "decode MB/s (wall)", "encode MB/s",
-                   "decoded Mvoxel/s", "network it keeps up with, Mbit/s"])
+                   "decoded Mvoxel/s", "network it keeps up with, Mbit/s", f"{CEILING} (decode)",
+                   f"{CEILING} (encode)"])
+    borrowed = ceilings is not None and ceilings is not volume
+    bounds = ceilings or volume
     for label, codec in STORE_CODECS:
         memory, chunks = _in_memory(ctx.store(volume, codec))
         try:
@@ -222,7 +218,9 @@ def speed_rows(ctx: Context, volume: Volume, repeats: int) -> Table:
         enc_cpu, _ = _best(partial(_encode_all, codec, decoded), repeats)
         table.add(label, len(chunks), compressed * 8 / volume.data.size, coefficient_bytes / dec_cpu / 1e6,
                   coefficient_bytes / dec_wall / 1e6, coefficient_bytes / enc_cpu / 1e6,
-                  volume.data.size / dec_cpu / 1e6, compressed * 8 / dec_cpu / 1e6)
+                  volume.data.size / dec_cpu / 1e6, compressed * 8 / dec_cpu / 1e6,
+                  ctx.bound(bounds, DECOMPRESS_1, volume.data.size, dec_cpu, borrowed=borrowed),
+                  ctx.bound(bounds, COMPRESS_1, volume.data.size, enc_cpu, borrowed=borrowed))
     table.ratio("decode MB/s", STORE_CODECS[0][0])
     table.ratio("encode MB/s", STORE_CODECS[0][0])
     return table
@@ -310,9 +308,10 @@ def run(ctx: Context) -> Section:
         section.table(f"{volume.name} — {shape} {volume.data.dtype}, {levels} level{'s' * (levels != 1)}: "
                       "lossless size", table)
     speeds = []
-    for volume in (volumes[0], volumes[len(ctx.volumes)]):   # the MRI and the noisy phantom
+    # the MRI, and the noisy phantom against the CT phantom's ceilings
+    for volume, ceilings in ((volumes[0], volumes[0]), (volumes[len(ctx.volumes)], ctx.volumes[1])):
         ctx.log(f"[7] speed, {volume.name}")
-        speeds.append((volume.name, speed_rows(ctx, volume, 1 if ctx.quick else 3)))
+        speeds.append((volume.name, speed_rows(ctx, volume, 1 if ctx.quick else 3, ceilings)))
     section.text("**Findings (computed from this run's figures)**", "",
                  *findings(sizes, speeds[0][1], speeds[0][0]), "")
     section.text(DEVELOPMENT)
@@ -321,7 +320,9 @@ def run(ctx: Context) -> Section:
         "reads it (`read_chunk`: fetch, checksum, decode) and re-encoded; MB/s of coefficients in CPU time, best of "
         f"{1 if ctx.quick else 3} (the wall-clock column shows the machine's load); the last column is the "
         "compressed bitrate one core consumes, i.e. the network speed below which fetching, not decoding, bounds "
-        "reading. The cross-level prediction the reader adds back after decoding (`predict`) is not timed here.",
+        "reading. The cross-level prediction the reader adds back after decoding (`predict`) is not timed here. "
+        "*÷ ceiling*: the CPU-time rate (one core's work, whatever Blosc's thread count) against section 0's Blosc "
+        "store codec on one thread (the noisy phantom against the CT phantom's).",
         "")
     for name, table in speeds:
         section.table(f"{name} — decode and encode speed", table)

@@ -14,7 +14,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, median_of, optional, save_plot
+from haarvol.bench.ceilings import MEMCPY
+from haarvol.bench.report import CEILING, NOT_INSTALLED, Context, Section, Table, median_of, optional, save_plot
 from haarvol.errors import MissingDependencyError
 
 if TYPE_CHECKING:
@@ -176,7 +177,9 @@ def run(ctx: Context) -> Section:
         f"level's voxels (the raw bytes). *ms*: median of {repeat} write(s), after one untimed write per output "
         "(its imports), each to a temporary name renamed into place where the writer does so; *active voxels*: "
         "the grid's `activeVoxelCount()`; *read back*: every file read with haarvol (openvdb for the VDBs, "
-        "pyvista for the `.vti`, usdchecker's validators for the stage) and compared with the level.",
+        "pyvista for the `.vti`, usdchecker's validators for the stage) and compared with the level. "
+        "*÷ ceiling*: the level's voxels per second against section 0's memcpy of the volume (writing a file "
+        "into the page cache is at least a copy).",
         "")
     coarsest = results[max(results)]
     for writer in outputs:   # untimed: each writer's imports and first-call costs
@@ -189,10 +192,10 @@ def run(ctx: Context) -> Section:
     for level in sorted(results, reverse=True):
         result = results[level]
         ctx.log(f"[10] level {level}")
-        table = Table(["output", "ms", "file bytes", "active voxels", "% active", "read back"])
+        table = Table(["output", "ms", "file bytes", "active voxels", "% active", "read back", CEILING])
         for writer in outputs:
             if isinstance(writer, tuple):
-                table.add(writer[0], writer[1], None, None, None, None)
+                table.add(writer[0], writer[1], None, None, None, None, "")
                 continue
             if writer.setup is not None:
                 writer.setup(ctx.work, result)
@@ -210,7 +213,8 @@ def run(ctx: Context) -> Section:
             size = file_bytes(Path(path))
             active = getattr(last, "active_voxels", None)
             table.add(writer.label, seconds * 1e3, size, "" if active is None else active,
-                      "" if active is None else 100.0 * active / last.dense_voxels, writer.check(last, result))
+                      "" if active is None else 100.0 * active / last.dense_voxels, writer.check(last, result),
+                      ctx.bound(volume, MEMCPY, result.data.size, seconds))
             plot.setdefault(writer.label, {})[level] = (seconds * 1e3, size)
         table.ratio("file bytes", RAW)
         if any(isinstance(w, Writer) and w.label == VDB for w in outputs):

@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["cpu_model", "memory_total", "filesystem_of", "source_revision", "version", "Load", "machine_lines"]
+__all__ = ["cpu_model", "memory_total", "usable_cpus", "filesystem_of", "source_revision", "version", "Load",
+           "machine_lines"]
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -36,6 +37,14 @@ def memory_total() -> str:
         return f"{os.sysconf('SC_PAGE_SIZE') * os.sysconf('SC_PHYS_PAGES') / (1 << 30):.1f} GiB"
     except (ValueError, OSError, AttributeError):
         return "unknown"
+
+
+def usable_cpus() -> int:
+    """The CPUs this process may run on (its affinity), else the logical CPUs."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def filesystem_of(path: str) -> str:
@@ -112,11 +121,6 @@ class Load:
 def machine_lines(command: str) -> list[str]:
     import haarvol
 
-    usable: int | None
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        usable = os.cpu_count()
     libs = ", ".join(f"{name} {version(name)}" for name in (
         "zarr", "numcodecs", "imagecodecs", "PyWavelets", "matplotlib", "moderngl", "dask", "distributed", "bpy"))
     return [
@@ -125,7 +129,7 @@ def machine_lines(command: str) -> list[str]:
         f"- Command: `{command}`",
         f"- Date: {_dt.datetime.now(_dt.UTC):%Y-%m-%d %H:%M:%S} UTC",
         f"- Platform: {platform.platform()} ({platform.machine()})",
-        f"- CPU: {cpu_model()}; logical CPUs {os.cpu_count()} (usable {usable}); memory {memory_total()}",
+        f"- CPU: {cpu_model()}; logical CPUs {os.cpu_count()} (usable {usable_cpus()}); memory {memory_total()}",
         f"- Python {platform.python_version()} ({platform.python_implementation()}), `{sys.executable}`",
         f"- numpy {np.__version__}; haarvol {haarvol.__version__} (compiled kernel: "
         f"{'yes' if haarvol.compiled_kernel_available() else 'no'}); {libs}",

@@ -5,6 +5,7 @@ LocalCluster, each run in a fresh child process so that its peak is its own."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import resource
 import sys
@@ -12,9 +13,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from haarvol.bench.ceilings import COMPRESS_ALL
 from haarvol.bench.data import SAMPLE_VOLS, write_ct_vols
 from haarvol.bench.machine import child_figures
-from haarvol.bench.report import Context, Section, Table, optional, save_plot
+from haarvol.bench.report import CEILING, Context, Section, Table, optional, save_plot
+from haarvol.io.sources.vol import open_vol
 
 __all__ = ["run", "peak_kib"]
 
@@ -91,7 +94,10 @@ def run(ctx: Context) -> Section:
     painted = write_ct_vols(ct, edge)
     # 2.75 MiB is about the least a 64³ uint8 brick needs (choose_brick)
     small = 11 * MiB // 4
-    cases = [("Colin27 T1 MRI", SAMPLE_VOLS, small), (f"CT-like {edge}³ uint8", ct, small if ctx.quick else 32 * MiB)]
+    colin, phantom = ctx.volumes
+    # (name, source, budget, the volume whose ceiling bounds it, whether that is another volume's)
+    cases = [("Colin27 T1 MRI", SAMPLE_VOLS, small, colin, ctx.quick),   # quick: the ceilings saw a crop
+             (f"CT-like {edge}³ uint8", ct, small if ctx.quick else 32 * MiB, phantom, True)]
     has_dask = optional("distributed") is not None
     section.text(
         "`haarvol.encode(source, store, budget=B)` of a `.vols` read through haarvol's paged reader, the source "
@@ -103,29 +109,34 @@ def run(ctx: Context) -> Section:
         "`LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host='127.0.0.1')` started (and the "
         "task's modules imported on its workers) outside the timing; `scheduler=` its address. MB/s = source "
         "bytes ÷ 10⁶ ÷ seconds. The budget bounds the encoder's bricks and page cache, not the interpreter "
-        "and its libraries.",
+        "and its libraries. *÷ ceiling*: against section 0's store codec compressing on every core (the CT-like "
+        "source against the CT phantom's, voxels per second).",
         "",
         f"The CT-like source is the phantom's ellipsoids in HU plus Gaussian noise (σ 10 HU) through a "
         f"soft-tissue window (level 40, width 400) to uint8, painted 16 x-columns at a time into the `.vols` "
         f"({painted:.1f} s; never whole in memory).",
         "")
     figures: dict[str, dict[str, dict[str, Any]]] = {}
-    for name, source, budget in cases:
+    for name, source, budget, volume, borrowed in cases:
         ctx.log(f"[4] {name}")
         size = source.stat().st_size
+        probe = open_vol(source)
+        voxels = math.prod(probe.shape)
+        probe.close()
         table = Table(["encoder", "seconds", "MB/s", "peak RSS MiB", "before encode MiB", "peak − before MiB",
-                       "worker peak RSS MiB", "stored bytes"])
+                       "worker peak RSS MiB", "stored bytes", CEILING])
         figures[name] = {}
         rows = [("serial", 0)] + [("Dask, 2 workers", 2)]
         for label, workers in rows:
             if workers and not has_dask:
-                table.add(label, "dask[distributed] not installed", None, None, None, None, None, None)
+                table.add(label, "dask[distributed] not installed", None, None, None, None, None, None, "")
                 continue
             r = run_child(source, ctx.work / f"ooc-{source.stem}-{workers}.zarr", budget, workers)
             figures[name][label] = r
             table.add(label, r["seconds"], size / r["seconds"] / 1e6, r["peak_kib"] / 1024,
                       r["before_kib"] / 1024, (r["peak_kib"] - r["before_kib"]) / 1024,
-                      r["worker_peak_kib"] / 1024 if workers else "", r["stored_bytes"])
+                      r["worker_peak_kib"] / 1024 if workers else "", r["stored_bytes"],
+                      ctx.bound(volume, COMPRESS_ALL, voxels, r["seconds"], borrowed=borrowed))
         table.ratio("seconds", "serial")
         table.ratio("MB/s", "serial")
         note = (f"Source {size:,} bytes, budget {budget / MiB:g} MiB: {size / budget:.1f}× the budget."

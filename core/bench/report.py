@@ -5,6 +5,10 @@ A ratio column is named ``"<absolute column> ÷ <row label>"``: each of its cell
 row's absolute figure divided by the figure of the row whose first cell is ``<row
 label>`` (the baseline, measured in the same run). The smoke test recomputes them from
 the printed figures, so the convention is part of the report's format.
+
+A *÷ ceiling* column (its name has no spaced ``÷``: it is not a row ratio) gives each
+row's throughput as a multiple of the ceiling that bounds it, a figure of section 0
+(:mod:`haarvol.bench.ceilings`), and names that ceiling: :meth:`Context.bound`.
 """
 
 from __future__ import annotations
@@ -24,11 +28,13 @@ from numpy.typing import NDArray
 from haarvol.atomic import atomic_path
 from haarvol.codecs.base import Codec
 
-__all__ = ["RATIO", "NOT_INSTALLED", "Table", "Section", "Context", "Volume", "fmt", "median_of", "save_plot",
-           "optional"]
+__all__ = ["RATIO", "NOT_INSTALLED", "CEILING", "NO_CEILINGS", "Table", "Section", "Context", "Volume", "fmt",
+           "median_of", "best_of", "save_plot", "optional"]
 
 RATIO = " ÷ "
 NOT_INSTALLED = "not installed"
+CEILING = "÷ ceiling"
+NO_CEILINGS = "n/a (ceilings not run)"
 
 
 def fmt(value: Any) -> str:
@@ -120,7 +126,8 @@ class Volume:
 
 @dataclass
 class Context:
-    """What the sections share: mode, folders, volumes and the encoded stores."""
+    """What the sections share: mode, folders, volumes, the encoded stores and the
+    ceilings (volume name -> ceiling name -> MB/s of the volume's source bytes)."""
 
     quick: bool
     report_dir: Path
@@ -129,6 +136,7 @@ class Context:
     log: Callable[[str], None]
     stores: dict[tuple[str, str], Path] = field(default_factory=dict)
     encode_seconds: dict[Path, float] = field(default_factory=dict)
+    ceilings: dict[str, dict[str, float]] = field(default_factory=dict)
 
     def store(self, volume: Volume, codec: Codec | None = None) -> Path:
         """The store of ``volume`` with ``codec`` (the default one if None), encoded once."""
@@ -145,6 +153,20 @@ class Context:
             self.stores[key] = path
         return self.stores[key]
 
+    def bound(self, volume: Volume, ceiling: str, voxels: int, seconds: float, *, borrowed: bool = False) -> str:
+        """A *÷ ceiling* cell: ``voxels`` in ``seconds`` as a multiple of the ``ceiling``
+        measured on ``volume`` (voxels per second against voxels per second). A row on
+        another volume ``borrowed`` its ceiling: the cell names the volume."""
+        if not self.ceilings:
+            return NO_CEILINGS
+        measured = self.ceilings[volume.name].get(ceiling)
+        if measured is None:
+            return f"n/a ({ceiling} not measured)"
+        ratio = voxels * volume.data.itemsize / seconds / 1e6 / measured if seconds > 0 else math.inf
+        if not math.isfinite(ratio):
+            return "n/a"
+        return f"{ratio:.3g}× {ceiling}" + (f" of {volume.name}" if borrowed else "")
+
     def plot_path(self, name: str) -> Path:
         return self.report_dir / name
 
@@ -158,6 +180,23 @@ def median_of(fn: Callable[[], Any], repeat: int) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def best_of(fn: Callable[[], Any], repeat: int) -> float:
+    """Best wall time of ``repeat`` calls with the garbage collector off inside each (its
+    pauses are not the call's); the result is dropped outside the timed region."""
+    best = math.inf
+    for _ in range(max(1, repeat)):
+        gc.collect()
+        gc.disable()
+        try:
+            t0 = time.perf_counter()
+            result = fn()
+            best = min(best, time.perf_counter() - t0)
+        finally:
+            gc.enable()
+        del result
+    return best
 
 
 def optional(module: str) -> Any | None:

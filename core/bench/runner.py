@@ -1,12 +1,13 @@
 """Runs the sections in order, prints each as it finishes and writes the report (and
 its plots, beside it) atomically at the end.
 
-Ten sections (:data:`SECTIONS`), on the Colin27 MRI sample and a 512³ CT phantom
-(tiny versions with ``quick``) and, for the codecs, more samples: rate against
-distortion, speed against error, the transform, out-of-core encoding, rendering,
-Blender, coefficient coding (``haarvol-coef``), the error-bounded lossy mode, paged
-access and scene exports. Every comparison is measured in the same run and shown as
-absolute figures and as ratios; plots are PNGs beside the report.
+Eleven sections (:data:`SECTIONS`), on the Colin27 MRI sample and a 512³ CT phantom
+(tiny versions with ``quick``) and, for the codecs, more samples: the ceilings (first:
+later sections divide by them), rate against distortion, speed against error, the
+transform, out-of-core encoding, rendering, Blender, coefficient coding
+(``haarvol-coef``), the error-bounded lossy mode, paged access and scene exports.
+Every comparison is measured in the same run and shown as absolute figures and as
+ratios; plots are PNGs beside the report.
 Heavy backends (matplotlib, imagecodecs, PyWavelets, moderngl, bpy, dask) load lazily.
 """
 
@@ -24,15 +25,23 @@ from pathlib import Path
 from haarvol.atomic import atomic_write_text
 from haarvol.bench.data import load_volumes
 from haarvol.bench.machine import Load, machine_lines
-from haarvol.bench.report import Context, Section
+from haarvol.bench.report import NO_CEILINGS, Context, Section
 from haarvol.errors import InvalidInputError
 
 __all__ = ["SECTIONS", "DEFAULT_REPORT", "run"]
 
 # section key -> module of haarvol.bench with a run(ctx) -> Section, in report order
-SECTIONS = {"rate": "rate", "speed": "speed", "transform": "transform", "outofcore": "outofcore",
-            "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy", "read": "read",
-            "export": "export"}
+SECTIONS = {"ceilings": "ceilings", "rate": "rate", "speed": "speed", "transform": "transform",
+            "outofcore": "outofcore", "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy",
+            "read": "read", "export": "export"}
+CEILINGS_NOTE = (
+    "A `÷ ceiling` column gives each row's throughput as a multiple of the ceiling it names. Section 0 measures, "
+    "on each volume's own bytes, the plain steps every operation is made of: a memory copy, `numpy.load` and a "
+    "file-order read of the raw file, the store codec compressing and decompressing the store's own chunks on one "
+    "thread and on every core, the compiled Haar kernel alone and crc32c. Nothing built from these steps can run "
+    "faster than the slowest it needs, so the column shows how much of the gap is haarvol's own overhead and "
+    "keeps it in view from run to run (0.5× is half the ceiling's speed; a row on another volume names the "
+    f"volume whose ceiling it borrows). Run without section 0 it says `{NO_CEILINGS}`.")
 DEFAULT_REPORT = Path("haarvol-bench.md")  # the working folder: never the repository's shipped report
 REPORT_TITLE = "# haarvol benchmarks"
 READING = re.compile(r"<!-- reading -->\n(.*?)<!-- /reading -->", re.S)
@@ -77,6 +86,8 @@ def run(output: str | Path = DEFAULT_REPORT, *, quick: bool = False, only: Seque
         "",
         "Every comparison below was measured side by side in this one run. A ratio column "
         "`<column> ÷ <row>` divides each row's figure by that of the row named (the baseline, same table).",
+        "",
+        CEILINGS_NOTE,
         "",
         *machine_lines(command),
         load.line(elapsed),

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from haarvol.bench.report import Context, Section, Table, Volume, median_of, save_plot
+from haarvol.bench.ceilings import NP_LOAD
+from haarvol.bench.report import CEILING, Context, Section, Table, Volume, median_of, save_plot
 
 __all__ = ["run", "timed_refinement", "plain_http_server"]
 
@@ -115,15 +116,19 @@ def median_run(url: str, repeat: int) -> Run:
     return runs[(len(runs) - 1) // 2]
 
 
-def level_table(volume: Volume, run: Run, raw_label: str, raw_seconds: float, raw_bytes: int) -> Table:
+def level_table(ctx: Context, volume: Volume, run: Run, raw_label: str, raw_seconds: float, raw_bytes: int) -> Table:
+    """The levels' times against the raw volume's; the raw read and level 0 (the whole
+    volume) also against the warm ``numpy.load`` ceiling."""
     table = Table(["what", "shape (z, y, x)", "bytes", "bits/voxel", "max abs", "PSNR dB", "open ms", "fetch ms",
-                   "reconstruct ms", "total ms"])
+                   "reconstruct ms", "total ms", CEILING])
     table.add(raw_label, "×".join(map(str, volume.data.shape)), raw_bytes, raw_bytes * 8 / volume.data.size, 0.0,
-              math.inf, "", "", "", raw_seconds * 1e3)
+              math.inf, "", "", "", raw_seconds * 1e3, ctx.bound(volume, NP_LOAD, volume.data.size, raw_seconds))
     for i, lt in enumerate(run.levels):
+        whole = lt.level == 0
         table.add(f"L{lt.level}" + (" (preview)" if i == 0 else ""), "×".join(map(str, lt.shape)), lt.bytes,
                   lt.bytes * 8 / volume.data.size, lt.max_abs, lt.psnr, run.opened * 1e3 if i == 0 else "",
-                  lt.fetch * 1e3, lt.reconstruct * 1e3, lt.total * 1e3)
+                  lt.fetch * 1e3, lt.reconstruct * 1e3, lt.total * 1e3,
+                  ctx.bound(volume, NP_LOAD, volume.data.size, lt.total) if whole else "")
     table.ratio("total ms", raw_label)
     table.ratio("bytes", raw_label)
     return table
@@ -143,7 +148,8 @@ def run(ctx: Context) -> Section:
         "folder with the OS page cache warm. HTTP: `haarvol.store.serve.serve_in_thread(store)` on 127.0.0.1 "
         "(haarvol's HTTP client, `http.client` with retries and timeouts). The baselines read the raw volume "
         "whole: `numpy.load` of the `.npy` (page cache warm), and its download from a plain `http.server` with "
-        "the same client.",
+        "the same client. *÷ ceiling*: the whole volume's rate (the raw read, level 0) against section 0's warm "
+        "`numpy.load` of the same `.npy`.",
         "")
     plot: dict[str, dict[str, Any]] = {}
     for volume in ctx.volumes:
@@ -162,9 +168,9 @@ def run(ctx: Context) -> Section:
             http_raw = median_of(functools.partial(client.get, raw.name), repeat)
         with store_server(store) as url:
             remote = median_run(url, repeat)
-        section.table(f"{volume.name} — local", level_table(volume, local, "raw .npy, numpy.load", local_raw,
+        section.table(f"{volume.name} — local", level_table(ctx, volume, local, "raw .npy, numpy.load", local_raw,
                                                            raw_bytes))
-        section.table(f"{volume.name} — loopback HTTP", level_table(volume, remote, "raw .npy, HTTP download",
+        section.table(f"{volume.name} — loopback HTTP", level_table(ctx, volume, remote, "raw .npy, HTTP download",
                                                                    http_raw, raw_bytes))
         plot[volume.name] = {"local": (local, local_raw), "HTTP": (remote, http_raw)}
 

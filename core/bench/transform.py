@@ -3,8 +3,6 @@ kernel and the numpy fallback, against PyWavelets and the memory-copy ceiling.""
 
 from __future__ import annotations
 
-import gc
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -13,7 +11,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.bench.report import NOT_INSTALLED, Context, Section, Table, optional, save_plot
+from haarvol.bench.ceilings import KERNEL_FORWARD, KERNEL_FORWARD_32, KERNEL_INVERSE, KERNEL_INVERSE_32, MEMCPY
+from haarvol.bench.report import CEILING, NOT_INSTALLED, Context, Section, Table, Volume, best_of, optional, save_plot
 
 __all__ = ["run", "methods"]
 
@@ -26,23 +25,6 @@ class Method:
     forward: Callable[[NDArray[Any], int], Any]
     inverse: Callable[[Any], NDArray[Any]]
     levels: Callable[[tuple[int, ...], int], int] = lambda shape, levels: levels   # the levels it runs
-
-
-def best_time(fn: Callable[[], Any], repeat: int) -> float:
-    """Best of ``repeat`` calls with the garbage collector off inside each (its pauses
-    are not the transform's); the result is dropped outside the timed region."""
-    best = math.inf
-    for _ in range(repeat):
-        gc.collect()
-        gc.disable()
-        try:
-            t0 = time.perf_counter()
-            result = fn()
-            best = min(best, time.perf_counter() - t0)
-        finally:
-            gc.enable()
-        del result
-    return best
 
 
 def methods() -> list[Method | str]:
@@ -79,7 +61,7 @@ def exact(method: Method, x: NDArray[Any], decomposition: Any) -> bool | float:
 def copy_mb_s(x: NDArray[Any], repeat: int) -> float:
     dst = np.empty_like(x)
     np.copyto(dst, x)   # fault the pages in, untimed
-    return x.nbytes / best_time(lambda: np.copyto(dst, x), repeat) / 1e6
+    return x.nbytes / best_of(lambda: np.copyto(dst, x), repeat) / 1e6
 
 
 def throughput(method: Method, x: NDArray[Any], levels: int, repeat: int) -> tuple[float, float, bool | float, int]:
@@ -90,8 +72,8 @@ def throughput(method: Method, x: NDArray[Any], levels: int, repeat: int) -> tup
     check = exact(method, x, decomposition)
     if time.perf_counter() - t0 > SLOW_SECONDS:
         repeat = 1
-    fwd = x.nbytes / best_time(lambda: method.forward(x, levels), repeat) / 1e6
-    inv = x.nbytes / best_time(lambda: method.inverse(decomposition), repeat) / 1e6
+    fwd = x.nbytes / best_of(lambda: method.forward(x, levels), repeat) / 1e6
+    inv = x.nbytes / best_of(lambda: method.inverse(decomposition), repeat) / 1e6
     return fwd, inv, check, repeat
 
 
@@ -101,8 +83,11 @@ def run(ctx: Context) -> Section:
     section = Section("3. The transform")
     repeat = 2 if ctx.quick else 3
     colin, ct = ctx.volumes
-    arrays = [(f"uint8 ({colin.name})", colin.data), (f"int16 ({ct.name})", ct.data),
-              (f"float32 ({ct.name} as float32)", ct.data.astype(np.float32))]
+    # (name, array, the volume whose kernel ceilings bound it, those ceilings): float32 runs the kernel on int32
+    arrays = [(f"uint8 ({colin.name})", colin.data, colin, (KERNEL_FORWARD, KERNEL_INVERSE)),
+              (f"int16 ({ct.name})", ct.data, ct, (KERNEL_FORWARD, KERNEL_INVERSE)),
+              (f"float32 ({ct.name} as float32)", ct.data.astype(np.float32), ct,
+               (KERNEL_FORWARD_32, KERNEL_INVERSE_32))]
     section.text(
         "`haarvol.forward(x, L)` and `haarvol.inverse(d)` with all levels (`haarvol.max_levels`), per backend, "
         "against `pywt.wavedecn` / `pywt.waverecn` ('haar', as many levels up to `pywt.dwtn_max_level`; "
@@ -111,27 +96,35 @@ def run(ctx: Context) -> Section:
         "read and written once). MB/s = input bytes ÷ 10⁶ ÷ seconds, best of N timed calls (N = "
         f"{repeat}, or 1 where the untimed warm-up round trip, the one checked, took over {SLOW_SECONDS:g} s) "
         "with the garbage collector off inside each. Single process, not pinned; every method is "
-        "single-threaded.",
+        "single-threaded. *÷ ceiling*: against section 0's `numpy.copyto` (memcpy) for the copy, and for the "
+        "transforms its compiled kernel alone, one cycle forward or back with preallocated outputs (on an int32 "
+        "copy for float32, whose order-preserving map the kernel lifts); all levels do about 8/7 of one "
+        "cycle's work.",
         "")
     results: dict[str, dict[str, tuple[float, float]]] = {}
-    for name, x in arrays:
+    for name, x, volume, (forward_ceiling, inverse_ceiling) in arrays:
         ctx.log(f"[3] {name}")
         levels = haarvol.max_levels(x.shape)
-        table = Table(["method", "levels", "forward MB/s", "inverse MB/s", "round trip", "N"])
+
+        def bound(ceiling: str, mb_s: float, x: NDArray[Any] = x, volume: Volume = volume) -> str:
+            return ctx.bound(volume, ceiling, x.size, x.nbytes / mb_s / 1e6)
+
+        table = Table(["method", "levels", "forward MB/s", "inverse MB/s", "round trip", "N", f"{CEILING} (forward)",
+                       f"{CEILING} (inverse)"])
         copy = copy_mb_s(x, max(repeat, 5))   # cheap: a few more repeats steady the ceiling
-        table.add("numpy.copyto", "", copy, copy, "", max(repeat, 5))
+        table.add("numpy.copyto", "", copy, copy, "", max(repeat, 5), bound(MEMCPY, copy), bound(MEMCPY, copy))
         results[name] = {"numpy.copyto": (copy, copy)}
         has_pywt = False
         for method in methods():
             if isinstance(method, str):
                 label, why = method.split(": ", 1)
-                table.add(label, "", why, why, "", "")
+                table.add(label, "", why, why, "", "", "", "")
                 continue
             runs = method.levels(x.shape, levels)
             fwd, inv, check, used = throughput(method, x, runs, repeat)
             table.add(method.label, runs, fwd, inv,
                       ("bit-exact" if check else "NOT EXACT") if isinstance(check, bool) else f"max abs {check:.3g}",
-                      used)
+                      used, bound(forward_ceiling, fwd), bound(inverse_ceiling, inv))
             results[name][method.label] = (fwd, inv)
             has_pywt |= method.label == "PyWavelets"
         table.ratio("forward MB/s", "numpy.copyto")

@@ -65,7 +65,7 @@ def test_sections_machine_header_and_no_missing_backend(report: tuple[Path, str]
     _, text = report
     headings = re.findall(r"^## (.+)$", text, re.M)
     assert headings[:2] == ["Machine", "Volumes"]
-    assert headings[2:] == SECTIONS
+    assert headings[2:] == ["0. Ceilings", *SECTIONS]   # the ceilings first: tests/bench/test_ceilings.py
     for field in ("- Date: ", "- Platform: ", "- CPU: ", "- Python ", "- numpy ", "- Other load: ", "- Command: "):
         assert field in text, field
     assert "Colin27" in text and "CT phantom 64³" in text
