@@ -130,7 +130,8 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
             props.put(root, "max_axis", int(settings.max_grid_axis))
             if props.get(root, "preset") != settings.preset:
                 props.put(root, "preset", settings.preset)
-                props.drop(root, "window")
+                for key in ("window", "table", "transfer"):  # resolved again from the next level loaded
+                    props.drop(root, key)
             props.put(root, "auto", settings.level_mode == props.LevelMode.AUTO)
             if self.cache_dir:
                 props.put(root, "cache", bpy.path.abspath(self.cache_dir))

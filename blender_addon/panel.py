@@ -67,6 +67,8 @@ class HAARVOL_PT_main(bpy.types.Panel):
 
         layout.prop(settings, "preset")
         root = props.active_root(context)
+        if root is not None and props.get(root, "transfer"):
+            layout.label(text=f"Shown with {props.get(root, 'transfer')}")
         if settings.preset == props.Preset.CUSTOM and root is not None and ramp_node(root) is not None:
             layout.template_color_ramp(ramp_node(root), "color_ramp", expand=True)
 

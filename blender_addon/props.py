@@ -31,8 +31,10 @@ KEYS = {
     "shape": "haarvol_shape",          # (z, y, x) full resolution
     "spacing": "haarvol_spacing",      # (dz, dy, dx)
     "roi": "haarvol_roi",              # (z0, z1, y0, y1, x0, x1) full-resolution voxels
-    "preset": "haarvol_preset",        # a Preset: MRI, CT or CUSTOM
+    "preset": "haarvol_preset",        # a Preset: AUTO, MRI, CT or CUSTOM
     "window": "haarvol_window",        # (low, high) data values the ramp spans
+    "table": "haarvol_table",          # the preset ("ct", "mri") whose table the ramp holds (AUTO chooses)
+    "transfer": "haarvol_transfer",    # the resolved function's name: what AUTO chose, and why
     "target": "haarvol_target",        # the target's kind (VOLUME, PLANES, or a registered one)
     "cache": "haarvol_cache",          # the cache folder the level files went to
     "max_axis": "haarvol_max_grid_axis",
@@ -54,12 +56,16 @@ class Preset(enum.StrEnum):
     """The Transfer function list (and a root's ``preset``): a preset of
     :mod:`haarvol.render.transfer` by its name in capitals, or the user's own ramp."""
 
+    AUTO = "AUTO"            # the store's recorded modality and values choose (auto_transfer)
     MRI = "MRI"
     CT = "CT"
     CUSTOM = "CUSTOM"        # the ramp as the user edited it, over the MRI preset's window
 
 
-PRESETS = [(Preset.MRI.value, "MRI", "Window from the data; background clear, tissue warm"),
+PRESETS = [(Preset.AUTO.value, "Automatic", "From the modality and values the store recorded: CT's Hounsfield "
+                                            "window for CT, MRI over the 0.5th..99.5th percentiles for MR, over the "
+                                            "1st..99.5th when unknown"),
+           (Preset.MRI.value, "MRI", "Window from the data; background clear, tissue warm"),
            (Preset.CT.value, "CT", "Hounsfield window -1000..2000: air clear, bone white"),
            (Preset.CUSTOM.value, "Custom ramp", "Edit the colour ramp below (colour, and opacity per voxel in alpha)")]
 LEVEL_MODES = [(LevelMode.TARGET.value, "Target level", "Refine to the level set here"),
@@ -196,7 +202,7 @@ class HAARVOL_Settings(bpy.types.PropertyGroup):
         name="Memory budget (MiB)", default=max(16, default_memory_budget() // MIB), min=16,
         description="Largest level loaded into the scene: float32 voxels of the grids, or the plane textures. "
                     "The default (an eighth of the RAM, at most 4 GiB) stays inside Blender's limits")
-    preset: EnumProperty(name="Transfer function", items=PRESETS, default=Preset.MRI.value)  # type: ignore[valid-type]
+    preset: EnumProperty(name="Transfer function", items=PRESETS, default=Preset.AUTO.value)  # type: ignore[valid-type]
     size: FloatProperty(  # type: ignore[valid-type]
         name="Size", default=2.0, min=0.0, unit="LENGTH",
         description="Longest side of the volume in the scene, turned as the patient lies (superior up); "

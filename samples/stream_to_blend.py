@@ -18,7 +18,7 @@ once into the cache folder first). It drives the HaarVol add-on's own streaming 
     --save scene.blend            save the scene (level files go to a cache beside it)
     --strip strip.png             with --all-levels: the renders side by side, coarsest left
 
-and ``--preset mri|ct``, ``--size PIXELS`` (64), ``--samples N`` (16), ``--planes N``,
+and ``--preset auto|mri|ct``, ``--size PIXELS`` (64), ``--samples N`` (16), ``--planes N``,
 ``--stacks three|one``, ``--axis z|y|x``, ``--cache DIR``, ``--azimuth``/``--elevation``
 (degrees, as ``haarvol render``). Prints one line per level: time, bytes fetched, and
 the time split into fetch, reconstruct, export and Blender load.
@@ -48,7 +48,7 @@ def parse(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--strip", default=None, metavar="STRIP.png",
                         help="with --all-levels and --render: also the level renders side by side, coarsest "
                              "left (with --target both: STRIP-volume.png and STRIP-planes.png)")
-    parser.add_argument("--preset", choices=("mri", "ct"), default="mri")
+    parser.add_argument("--preset", choices=("auto", "mri", "ct"), default="auto")
     parser.add_argument("--size", type=int, default=64, help="render width and height in pixels")
     parser.add_argument("--samples", type=int, default=16)
     parser.add_argument("--planes", type=int, default=0, help="planes per stack (0: one per slice)")

@@ -140,7 +140,7 @@ def plane_count(root: Any, n: int) -> int | None:
 
 def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     """The atlas pixels of each stack (numpy), then one commit per stack and the level's bookkeeping."""
-    tf = transfer_function(root, result.data)
+    tf = transfer_function(root, result.data, store.meta)
     pending = Pending(result.level)
     data = result.data if result.data.ndim == 3 else result.data[..., 0]
     level_plan = LevelPlan()

@@ -4,6 +4,7 @@ node group (Map Range over the window, then a colour ramp) the materials use."""
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import replace
 from typing import Any
 
 import bpy
@@ -12,24 +13,33 @@ import numpy as np
 from haarvol.errors import InvalidInputError
 from haarvol.render.transfer import TransferFunction
 from haarvol.render.transfer import preset as tf_preset
-from haarvol.scene.shading import ramp_points
+from haarvol.scene.shading import ramp_points, scene_transfer
+from haarvol.store.meta import StoreMeta
 
 from .. import props
 
 
-def transfer_function(root: Any, data: np.ndarray | None = None) -> TransferFunction:
-    """The root's transfer function, its window fixed once (from the first level loaded)
-    so that every level is shown the same way."""
+def transfer_function(root: Any, data: np.ndarray | None = None, meta: StoreMeta | None = None
+                      ) -> TransferFunction:
+    """The root's transfer function, its window (and, for AUTO, its table) fixed once, from
+    the first level loaded and the store's ``meta`` (its recorded values and modality), so
+    that every level is shown the same way."""
     preset = props.preset_of(root)
-    tf = tf_preset((props.Preset.MRI if preset is props.Preset.CUSTOM else preset).lower())
     window = props.get(root, "window")
-    if window:
-        return tf.with_range(float(window[0]), float(window[1]))
+    table = props.get(root, "table")
+    if window and (table or preset is not props.Preset.AUTO):
+        base = table or (props.Preset.MRI if preset is props.Preset.CUSTOM else preset).lower()
+        tf = tf_preset(base).with_range(float(window[0]), float(window[1]))
+        return replace(tf, name=str(props.get(root, "transfer", tf.name)))
     if data is None:
         raise InvalidInputError(f"{root.name}: no window yet ({props.KEYS['window']}) and no level data to "
                                 "take it from")
-    tf = tf.resolved(data)
+    name = props.Preset.MRI if preset is props.Preset.CUSTOM else preset
+    tf, base = scene_transfer(name.lower(), data, None if meta is None else meta.values,
+                              None if meta is None else meta.modality)
     props.put(root, "window", list(window_of(tf)))
+    props.put(root, "table", base)
+    props.put(root, "transfer", tf.name)
     return tf
 
 

@@ -101,7 +101,7 @@ def store_identity(store: HaarStore) -> str:
 def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     """One file write per brick, then the commit. Files of this level and region
     written before are reused as they are."""
-    tf = transfer_function(root, result.data)
+    tf = transfer_function(root, result.data, store.meta)
     load_openvdb()  # here, on the main thread: finding Blender's bundled module calls bpy
     lo = tuple(int(v) for v in result.lo)
     hi = tuple(a + n for a, n in zip(lo, result.data.shape[:3]))

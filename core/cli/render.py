@@ -15,6 +15,13 @@ from haarvol.cli.args import add_reader_options, reader_options
 from haarvol.errors import InvalidInputError
 from haarvol.scene.frames import VIEWS
 
+# haarvol.render.transfer's AUTO and PRESET_CHOICES, not imported: building the parser loads no renderer
+AUTO = "auto"
+PRESET_CHOICES = (AUTO, "ct", "mri")
+AUTO_HELP = ("auto: the modality recorded at encode (else the source's hint, else the value range) picks ct (its "
+             "Hounsfield window) for CT, mri over the 0.5th..99.5th percentiles for MR, and mri over the 1st..99.5th "
+             "percentiles when unknown")
+
 if TYPE_CHECKING:
     from haarvol.cli.args import Commands
     from haarvol.render.transfer import TransferFunction
@@ -35,14 +42,14 @@ def parse_size(text: str) -> tuple[int, int]:
 
 
 def _transfer(args: argparse.Namespace) -> tuple[TransferFunction | None, tuple[float, float] | None]:
-    """The preset (None: chosen per volume, CT for data with negative values, else MRI)
-    and the ``--window``/``--center`` that replaces its window."""
+    """The preset (None: ``auto``, resolved per source by the renderer from its recorded or
+    measured values) and the ``--window``/``--center`` that replaces its window."""
     from haarvol.render.transfer import preset
 
     if (args.window is None) != (args.center is None):
         raise InvalidInputError("--window and --center go together (window width and centre, in data values)")
     window = None if args.window is None else (float(args.window), float(args.center))
-    return (None if args.preset is None else preset(args.preset)), window
+    return (None if args.preset == AUTO else preset(args.preset)), window
 
 
 def run_render(args: argparse.Namespace) -> int:
@@ -69,6 +76,9 @@ def run_render(args: argparse.Namespace) -> int:
                                 options=reader_options(args), view=args.view)
         planes = renderer.last.get("planes")
         device = renderer.device
+        used = renderer.last["transfer"]
+    low, high = used.window_ends()
+    print(f"transfer function: {used.name}, window {low:g} .. {high:g}")
     if args.all_levels:
         name = Path(str(args.source).rstrip("/")).name or str(args.source)
         direction = f"view {args.view}" if args.view else f"az {azimuth:g} el {elevation:g}"
@@ -105,8 +115,8 @@ def add_render(commands: Commands) -> None:
                        help="render every level into a contact sheet annotated with level, bytes and PSNR")
     render.add_argument("--method", choices=("planes3d", "stacks2d"), default="planes3d",
                         help="view-aligned planes through a 3-D texture, or the facing stack of 2-D slices")
-    render.add_argument("--preset", choices=("ct", "mri"), default=None,
-                        help="transfer function (default: ct for data with negative values, else mri)")
+    render.add_argument("--preset", choices=PRESET_CHOICES, default=AUTO,
+                        help=f"transfer function (default {AUTO}); {AUTO_HELP}".replace("%", "%%"))
     render.add_argument("--window", type=float, default=None, help="window width, in data values (with --center)")
     render.add_argument("--center", type=float, default=None, help="window centre (level), in data values")
     render.add_argument("--azimuth", type=float, default=None, help="degrees in the x-y plane from +x (default 30)")

@@ -29,6 +29,7 @@ from haarvol.transform.plan import MODES
 from haarvol.volume.geometry import shortest
 from haarvol.volume.ops import convert
 from haarvol.volume.source import ArraySource
+from haarvol.volume.stats import SAMPLE_STEP
 
 DEFAULT_CODEC = StoreCodec.cli_name
 
@@ -50,6 +51,23 @@ def _values_line(meta: StoreMeta) -> str:
             "voxels stored exactly)")
 
 
+def _recorded_lines(meta: StoreMeta) -> list[str]:
+    """The modality and the value statistics the encoder recorded, as ``info`` prints them."""
+    if meta.values is None or meta.modality is None:
+        return ["modality and value range: not recorded (a store written before they were); auto presets take "
+                "them from the data"]
+    stats = meta.values
+    lines = [f"modality: {meta.modality.name} ({meta.modality.reason})"]
+    how = "exact histogram" if stats.exact else f"from a 1/{SAMPLE_STEP ** 3} sample"
+    non_finite = f"; {stats.non_finite:,} NaN or infinite" if stats.non_finite else ""
+    if stats.minimum is None or stats.maximum is None:
+        lines.append(f"value range: no finite value{non_finite}")
+        return lines
+    shown = ", ".join(f"p{q:g} {stats.percentile(q):g}" for q in (0.5, 1.0, 99.5))
+    lines.append(f"value range: {stats.minimum:g} .. {stats.maximum:g} ({shown}; {how}{non_finite})")
+    return lines
+
+
 def _store_info(args: argparse.Namespace) -> int:
     store = open_store(args.path)
     meta = store.meta
@@ -65,6 +83,8 @@ def _store_info(args: argparse.Namespace) -> int:
         print(f"{label}: {text}")
     print(f"levels: {meta.levels}  brick: {meta.brick}  codec: {meta.codec.to_dict()}")
     print(_values_line(meta))
+    for line in _recorded_lines(meta):
+        print(line)
     raw = math.prod(meta.shape) * meta.dtype.itemsize
     print("| level | shape | stored bytes | cumulative | bits/voxel | max abs err | RMSE | PSNR dB |")
     print("|---|---|---|---|---|---|---|---|")

@@ -23,6 +23,7 @@ from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
 from haarvol.transform.prediction import prediction, predicts
 from haarvol.volume.source import VolumeSource
+from haarvol.volume.stats import ValueStatsAccumulator
 
 
 def reopen_source(source: str, budget: int, options: tuple[tuple[str, str | int], ...]) -> VolumeSource:
@@ -66,6 +67,8 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                          allow_excess=True)
                 dec = decompose(coded, p)
                 result = BrickResult(lo)
+                result.values = ValueStatsAccumulator(data.dtype)
+                result.values.add(data, lo)  # the brick's own voxels: read_box stops at the volume's edge
                 result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
                 # every level's approximation: for the error figures, and what predicts its details
                 approximations = [inverse(dec, level) for level in range(meta.levels + 1)]

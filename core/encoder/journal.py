@@ -15,6 +15,7 @@ from haarvol.metrics import ErrorSums
 from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.chunks import read_group_meta
 from haarvol.store.meta import StoreMeta, array_path
+from haarvol.volume.stats import ValueStatsAccumulator
 
 
 def journal_key(lo: Sequence[int]) -> str:
@@ -22,11 +23,14 @@ def journal_key(lo: Sequence[int]) -> str:
 
 
 def pack_brick(result: BrickResult) -> bytes:
-    """A brick's journal entry: its coarse coefficients and its error sums, exactly
-    (float64 holds every field bit for bit, the integer sums of 8/16-bit data included)."""
+    """A brick's journal entry: its coarse coefficients, its error sums and its value
+    statistics, exactly (float64 holds every error-sum field bit for bit, the integer sums of
+    8/16-bit data included; the statistics are their own arrays, under ``values/``)."""
     sums = np.array([[s.max_abs, s.squares, s.count, s.low, s.high, s.scale_exp] for s in result.partials],
                     np.float64)
     arrays = {f"coarse/{level}/{key or 'approx'}": band for (level, key), band in result.coarse.items()}
+    if result.values is not None:
+        arrays.update((f"values/{name}", array) for name, array in result.values.to_arrays().items())
     buffer = io.BytesIO()
     np.savez(buffer, partials=sums, exceptions=result.exceptions, **arrays)
     return buffer.getvalue()
@@ -34,7 +38,8 @@ def pack_brick(result: BrickResult) -> bytes:
 
 def unpack_brick(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys: set[tuple[int, str | None]]
                  ) -> BrickResult | None:
-    """The entry back; None for one that is not readable or not of this store (encode it again)."""
+    """The entry back; None for one that is not readable or not of this store, or written
+    before entries held value statistics (encode it again)."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as entry:
             sums = entry["partials"]
@@ -44,14 +49,18 @@ def unpack_brick(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys:
                 if name.startswith("coarse/"):
                     _, level, key = name.split("/")
                     coarse[(int(level), None if key == "approx" else key)] = entry[name]
-    except (OSError, ValueError, KeyError, EOFError):
+            values = ValueStatsAccumulator.from_arrays({name.removeprefix("values/"): entry[name]
+                                                        for name in entry.files if name.startswith("values/")})
+    except (OSError, ValueError, KeyError, EOFError):  # InvalidInputError (values) is a ValueError
+        return None
+    if values.dtype != meta.dtype.newbyteorder("="):
         return None
     if sums.shape != (meta.levels + 1, 6) or set(coarse) != coarse_keys or exceptions.dtype != np.uint64 \
             or exceptions.ndim != 2 or exceptions.shape[0] != 2:
         return None
     partials = [ErrorSums(float(m), float(q), int(c), float(low), float(high), int(e))
                 for m, q, c, low, high, e in sums]
-    return BrickResult(lo, coarse, partials, exceptions)
+    return BrickResult(lo, coarse, partials, exceptions, values)
 
 
 _RESUMED_FIELDS = ("format_version", "source", "shape", "dtype", "channels", "spacing", "levels", "mode",

@@ -6,8 +6,10 @@ into bricks of ``S = 2**L * m`` voxels per axis; each brick is transformed on it
 exactly one chunk, written by whoever encoded the brick. Levels whose share per brick
 would be smaller than :data:`MIN_FINE_CHUNK` are "coarse": bricks return those
 (small) coefficients and the coordinator writes them, so no two writers ever touch
-one chunk. The error of every level against the full-resolution data is summed per
-brick, in brick order, so serial and distributed runs write identical stores.
+one chunk. The error of every level against the full-resolution data and the value
+statistics (:mod:`haarvol.volume.stats`, recorded with the modality they and the source's
+hint suggest) are gathered per brick and merged in brick order, so serial and distributed
+runs write identical stores.
 
 Crash safety (``docs/FORMAT.md``, "Interrupted encodes"): the store appears atomically
 with ``complete=false``; every finished brick is recorded in a journal inside the store
@@ -50,6 +52,7 @@ from haarvol.store.meta import LevelInfo, StoreMeta, array_path
 from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.geometry import geometry_of
 from haarvol.volume.paged import default_budget
+from haarvol.volume.stats import ValueStats, ValueStatsAccumulator, guess_modality
 
 if TYPE_CHECKING:
     import zarr
@@ -99,6 +102,7 @@ def encode(
     try:
         shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, src.spacing
         geometry = geometry_of(src)
+        hint: str | None = getattr(src, "modality_hint", None)  # optional: DICOM and NIfTI sources give one
     finally:
         src.close()
     quantizer: ValueTransform | None = None  # the lossy mode's map of values to the indices coded
@@ -161,7 +165,9 @@ def encode(
         _write_coarse(group, meta, fine, results)
         if quantizer is not None:
             quantizer = _write_exceptions(group, files, meta, results)
-    final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True)
+    values = _value_stats(results)
+    final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True,
+                    values=values, modality=guess_modality(hint, values))
     files.sync_under([f"{array_path(level, key)}/c" for level, key in coarse_arrays(meta, fine)])
     # the journal goes first: a kill from here to the commit leaves an incomplete store
     # whose resume encodes every brick again (still right, only slower), never a
@@ -254,6 +260,19 @@ def _level_info(meta: StoreMeta, full: Plan, results: list[BrickResult], files: 
         info.append(LevelInfo(level, full.approx_shape(level), files.stored_bytes(prefix), stats.max_abs,
                               stats.rmse, stats.psnr))
     return tuple(info)
+
+
+def _value_stats(results: list[BrickResult]) -> ValueStats:
+    """The bricks' value statistics merged in brick order (a sampled dtype's sample
+    depends on the order once decimated: serial and distributed runs agree)."""
+    merged: ValueStatsAccumulator | None = None
+    for result in results:
+        assert result.values is not None  # set by every brick task and by every journal entry kept
+        if merged is None:
+            merged = ValueStatsAccumulator(result.values.dtype)
+        merged.merge(result.values)
+    assert merged is not None  # a volume has at least one brick
+    return merged.result()
 
 
 def _write_exceptions(group: zarr.Group, files: ByteStore, meta: StoreMeta, results: list[BrickResult]

@@ -23,6 +23,7 @@ from haarvol.errors import InvalidInputError, UnsupportedDtypeError
 from haarvol.render.camera import Frame
 from haarvol.render.transfer import auto_window
 from haarvol.stream.lod import slice_indices
+from haarvol.volume.stats import ValueStats, value_stats
 
 __all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "stack_slices", "Slices", "METHODS"]
 
@@ -57,6 +58,7 @@ class Prepared:
     rgba: bool
     value_range: tuple[float, float]   # of the data (scalar volumes)
     _memo: dict[str, tuple[float, float]] = field(default_factory=dict, repr=False)
+    _stats: list[ValueStats] = field(default_factory=list, repr=False)   # value_stats(), once computed
 
     @property
     def shape_xyz(self) -> tuple[int, int, int]:
@@ -81,6 +83,13 @@ class Prepared:
                                                  else texels.astype(np.float64))
             self._memo["auto"] = auto_window(values)
         return self._memo["auto"]
+
+    def value_stats(self) -> ValueStats:
+        """The :class:`~haarvol.volume.stats.ValueStats` of the values the texels hold
+        (``offset`` plus the texel: exact histograms for integer data), computed once."""
+        if not self._stats:
+            self._stats.append(value_stats(self.texels).shifted(self.offset))
+        return self._stats[0]
 
     @property
     def min_spacing(self) -> float:

@@ -280,6 +280,7 @@ class Renderer:
             program, texture, axis = self.program2d, volume.stack(slices.axis), np.eye(3)[slices.axis]
             self.last = {"method": method, "planes": len(slices.indices), "step": step, "axis": "xyz"[slices.axis],
                          "triangles": len(triangles) // 3}
+        self.last["transfer"] = tf  # resolved: what the frame was drawn with
         self._set_uniforms(program, frame, prepared, tf, step, axis)
         fbo = self._fbo
         fbo.use()
@@ -348,8 +349,8 @@ class Renderer:
         ``volume``: an uploaded :class:`GLVolume`, or an array (``(z, y, x)`` scalar of
         any dtype, or ``(z, y, x, 4)`` RGBA) with ``spacing`` ``(dz, dy, dx)`` and
         optional ``extent``, uploaded for this frame only. ``transfer``: a
-        :class:`TransferFunction` or preset name (default: CT for data with negative
-        values, else MRI). ``planes``: view-aligned planes (default one per smallest
+        :class:`TransferFunction` or preset name (default ``"auto"``, from the values:
+        :func:`~haarvol.render.reference.resolve_transfer`). ``planes``: view-aligned planes (default one per smallest
         voxel spacing of depth) or slices of the stack (default all of them).
         """
         handle = volume if isinstance(volume, GLVolume) else self.upload(volume, spacing, extent=extent)

@@ -21,22 +21,26 @@ from numpy.typing import NDArray
 from haarvol.errors import InvalidInputError
 from haarvol.render.camera import Camera
 from haarvol.render.geometry import METHODS, Prepared, default_planes, prepare, stack_slices, view_planes
-from haarvol.render.transfer import TransferFunction, correct_opacity, preset
+from haarvol.render.transfer import AUTO, TransferFunction, auto_transfer, correct_opacity, preset
+from haarvol.volume.stats import Modality, ValueStats, guess_modality
 
 __all__ = ["render_reference", "composite_along_axis", "resolve_transfer", "classify"]
 
 
 def resolve_transfer(transfer: TransferFunction | str | None, prepared: Prepared,
-                     window: tuple[float, float] | None = None) -> TransferFunction:
+                     window: tuple[float, float] | None = None, *, stats: ValueStats | None = None,
+                     modality: Modality | None = None, hint: str | None = None) -> TransferFunction:
     """A transfer function with a concrete window and opacity unit for this volume.
 
-    ``None`` picks the CT preset for data with negative values (Hounsfield units), else
-    the MRI one; ``window`` (width, centre) then replaces its window. A window left open
-    is taken from the texels' values, so GL and the reference, given the same volume,
+    ``None`` or ``"auto"`` is :func:`~haarvol.render.transfer.auto_transfer` of ``modality``
+    (None: guessed from the source's ``hint`` and the stats) and ``stats`` (None: those of
+    the texels' values); ``window`` (width, centre) then replaces its window. A window left
+    open is taken from the texels' values, so GL and the reference, given the same volume,
     always resolve to the same function.
     """
-    if transfer is None:
-        transfer = preset("ct" if prepared.value_range[0] < 0 else "mri")
+    if transfer is None or (isinstance(transfer, str) and transfer.lower() == AUTO):
+        values = stats if stats is not None else prepared.value_stats()
+        transfer = auto_transfer(modality if modality is not None else guess_modality(hint, values), values)
     elif isinstance(transfer, str):
         transfer = preset(transfer)
     if window is not None:

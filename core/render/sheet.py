@@ -40,6 +40,7 @@ from haarvol.store.bytes import is_store
 from haarvol.stream.refine import HaarStore, open_store
 from haarvol.transform.haar import forward, inverse
 from haarvol.volume.geometry import Geometry, geometry_of
+from haarvol.volume.stats import Modality, ValueStats
 
 if TYPE_CHECKING:
     from haarvol.render.gl import Renderer
@@ -124,14 +125,17 @@ class LevelData:
     extent: tuple[float, ...]    # (z, y, x) world size of the full-resolution volume
     nbytes: int                  # bytes needed to reach this level (cumulative)
     geometry: Geometry           # this level's world frame
+    values: ValueStats | None = None    # a store's recorded value statistics (of level 0)
+    modality: Modality | None = None    # a store's recorded modality
+    modality_hint: str | None = None    # a volume file's hint (its source's ``modality_hint``)
 
     def canonical(self) -> LevelData:
         """This level turned to its closest canonical axes (see the module docstring): the
         data a view of it, spacing, extent and geometry turned with it."""
         order, _ = canonical_axes(self.geometry)
-        return LevelData(self.level, to_canonical(self.data, self.geometry), tuple(self.spacing[a] for a in order),
-                         tuple(self.extent[a] for a in order), self.nbytes,
-                         canonical_geometry(self.geometry, self.data.shape))
+        return replace(self, data=to_canonical(self.data, self.geometry), spacing=tuple(self.spacing[a] for a in order),
+                       extent=tuple(self.extent[a] for a in order),
+                       geometry=canonical_geometry(self.geometry, self.data.shape))
 
 
 def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, spacing: Sequence[float] | None = None,
@@ -156,7 +160,7 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
         for result in source.refine(source.request(level)):
             scale = 1 << result.level
             yield LevelData(result.level, result.data, tuple(s * scale for s in full), extent, result.bytes_fetched,
-                            source.geometry.level(result.level))
+                            source.geometry.level(result.level), source.meta.values, source.meta.modality)
         return
 
     if isinstance(source, (str, Path)):
@@ -165,7 +169,9 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
         data = proxy[...]
         full = tuple(float(s) for s in (spacing or proxy.spacing))
         geometry = Geometry.from_spacing(full) if spacing else geometry_of(proxy.source)
+        hint: str | None = getattr(proxy.source, "modality_hint", None)
     else:
+        hint = None
         data = np.asarray(source)
         full = tuple(float(s) for s in (spacing or (1.0, 1.0, 1.0)))
         geometry = Geometry.from_spacing(full)
@@ -178,7 +184,7 @@ def iter_levels(source: HaarStore | str | Path | ArrayLike, *, level: int = 0, s
     for k in range(levels, level - 1, -1):
         scaled = tuple(s * (1 << k) for s in full)
         voxels = data if k == 0 else inverse(dec, k)
-        yield LevelData(k, voxels, scaled, extent, int(voxels.nbytes), geometry.level(k))
+        yield LevelData(k, voxels, scaled, extent, int(voxels.nbytes), geometry.level(k), modality_hint=hint)
 
 
 @dataclass(frozen=True, eq=False)
@@ -207,7 +213,8 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
     Every level is drawn at the full volume's world size with the same camera, the same
     plane count (``planes3d``: one per full-resolution spacing of depth unless given;
     ``stacks2d``: each level's own slices unless given) and one transfer function: an
-    open window is taken from the finest level rendered and the opacity unit is the
+    open window and the ``auto`` preset's statistics (where a store recorded none) are taken
+    from the finest level rendered, and the opacity unit is the
     full-resolution spacing, so the finest image is exactly what
     :meth:`Renderer.render` draws of that level's data alone.
     """
@@ -231,7 +238,8 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
         camera = replace(camera, orientation=anatomical_orientation(view, index_directions(finest.geometry)))
     full_spacing = min(finest.spacing) / (1 << finest.level)
     finest_prepared = prepare(finest.data, finest.spacing, extent=finest.extent)
-    tf = resolve_transfer(transfer, finest_prepared, window)
+    tf = resolve_transfer(transfer, finest_prepared, window, stats=finest.values, modality=finest.modality,
+                          hint=finest.modality_hint)
     if not (isinstance(transfer, TransferFunction) and transfer.unit):
         tf = tf.with_unit(full_spacing)
     count = planes

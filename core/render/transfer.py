@@ -23,8 +23,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError
+from haarvol.volume.stats import Modality, ValueStats, guess_modality
 
-__all__ = ["TransferFunction", "preset", "PRESETS", "correct_opacity", "auto_window"]
+__all__ = ["TransferFunction", "preset", "PRESETS", "PRESET_CHOICES", "AUTO", "correct_opacity", "auto_window",
+           "auto_transfer", "auto_table"]
 
 TABLE_SIZE = 256
 
@@ -184,14 +186,53 @@ def _mri() -> TransferFunction:
 
 
 PRESETS = {"ct": _ct, "mri": _mri}
+AUTO = "auto"
+PRESET_CHOICES = (AUTO, *PRESETS)   # what a user may pick: auto, or one of the presets
 
 
-def preset(name: str, *, window: tuple[float, float] | None = None, unit: float | None = None) -> TransferFunction:
-    """A preset (``"ct"`` or ``"mri"``), optionally with ``window=(width, centre)``."""
-    try:
-        tf = PRESETS[name.lower()]()
-    except KeyError:
-        raise InvalidInputError(f"unknown transfer preset {name!r}; choose one of {sorted(PRESETS)}") from None
+def auto_table(modality: Modality) -> str:
+    """The preset whose table :func:`auto_transfer` uses for ``modality``: ct or mri."""
+    return "ct" if modality.name == "CT" else "mri"
+
+
+def auto_transfer(modality: Modality | None, stats: ValueStats, *, unit: float | None = None) -> TransferFunction:
+    """The ``auto`` preset for values with ``stats`` of ``modality`` (None: guessed from
+    the stats, :func:`~haarvol.volume.stats.guess_modality`): CT, the ``ct`` preset and its
+    fixed Hounsfield window; MR, ``mri`` over ``[p0.5, p99.5]``; unknown, ``mri`` over
+    ``[p1, p99.5]``. Its name says which and why, e.g. ``"auto: ct (from the source: DICOM
+    Modality CT)"``."""
+    if modality is None:
+        modality = guess_modality(None, stats)
+    chosen = auto_table(modality)
+    if chosen == "ct":
+        tf = _ct()
+        low, high = _CT_LOW, _CT_HIGH
+    else:
+        tf = _mri()
+        if not stats.percentiles:
+            raise InvalidInputError("the auto transfer preset needs values with a finite one, found none "
+                                    f"({stats.non_finite} NaN or infinite)")
+        low, high = stats.percentile(0.5 if modality.name == "MR" else 1.0), stats.percentile(99.5)
+        if not high > low:
+            high = low + 1.0  # (nearly) constant values: any window shows them
+    tf = replace(tf, low=low, high=high, name=f"auto: {chosen} ({modality.name}: {modality.reason})")
+    return tf.with_unit(unit) if unit is not None else tf
+
+
+def preset(name: str, *, window: tuple[float, float] | None = None, unit: float | None = None,
+           modality: Modality | None = None, stats: ValueStats | None = None) -> TransferFunction:
+    """A preset (``"ct"``, ``"mri"``, or ``"auto"``: :func:`auto_transfer` of ``modality``
+    and ``stats``, which it needs), optionally with ``window=(width, centre)``."""
+    if name.lower() == AUTO:
+        if stats is None:
+            raise InvalidInputError("the auto transfer preset needs the data's value statistics (stats=...)")
+        tf = auto_transfer(modality, stats)
+    else:
+        try:
+            tf = PRESETS[name.lower()]()
+        except KeyError:
+            raise InvalidInputError(f"unknown transfer preset {name!r}; choose one of {list(PRESET_CHOICES)}"
+                                    ) from None
     if window is not None:
         tf = tf.with_window(*window)
     return tf.with_unit(unit) if unit is not None else tf

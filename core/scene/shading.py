@@ -1,5 +1,5 @@
-"""A transfer function as scene shading: a colour ramp, the extinction of a volume and the
-opacity of a plane standing for a slab."""
+"""A transfer function as scene shading: the function a scene preset resolves to, a colour
+ramp, the extinction of a volume and the opacity of a plane standing for a slab."""
 
 from __future__ import annotations
 
@@ -7,6 +7,22 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError
+from haarvol.render.transfer import AUTO, TransferFunction, auto_table, auto_transfer, preset
+from haarvol.volume.stats import Modality, ValueStats, guess_modality, value_stats
+
+
+def scene_transfer(name: str, data: ArrayLike, values: ValueStats | None = None,
+                   modality: Modality | None = None) -> tuple[TransferFunction, str]:
+    """Preset ``name`` (``"auto"``, ``"ct"`` or ``"mri"``) with its window resolved for a
+    scene whose first level loaded is ``data``, and the preset whose table it uses.
+    ``auto`` takes the store's recorded ``values`` and ``modality`` (a store without them:
+    those of ``data``, the modality guessed from its values); ``mri`` its window from
+    ``data`` (its minimum and 99.5th percentile)."""
+    if name.lower() != AUTO:
+        return preset(name).resolved(data), name.lower()
+    stats = values if values is not None else value_stats(data)
+    chosen = modality if modality is not None else guess_modality(None, stats)
+    return auto_transfer(chosen, stats), auto_table(chosen)
 
 
 def ramp_points(table: ArrayLike, max_points: int = 32, tolerance: float = 1e-4) -> list[tuple[float, ...]]:

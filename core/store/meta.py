@@ -7,7 +7,11 @@ fields wherever it is built, so an encoder cannot write what a reader refuses.
 The world frame is the ``geometry`` field (:class:`~haarvol.volume.geometry.Geometry`); a
 store written before it existed reads as the unknown frame of its spacing. Derived from it,
 for tools that read OME-NGFF-style metadata, ``coordinateTransformations`` lists each
-level's scale, translation (axis-aligned frames) and full affine; a reader ignores them."""
+level's scale, translation (axis-aligned frames) and full affine; a reader ignores them.
+
+``values`` (:class:`~haarvol.volume.stats.ValueStats`) and ``modality``
+(:class:`~haarvol.volume.stats.Modality`) are what the encoder found in the source, for
+``auto`` transfer presets; a store written before them reads both as None."""
 
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ from haarvol.codecs.registry import codec_for_chain, codec_from_dict, transform_
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.geometry import Geometry
+from haarvol.volume.stats import Modality, ValueStats
 
 FORMAT_VERSION = 1
 
@@ -87,6 +92,8 @@ class StoreMeta:
     format_version: int = FORMAT_VERSION
     quantizer: ValueTransform | None = None  # error-bounded lossy store: the coefficients code its indices
     geometry: Geometry = _NO_GEOMETRY  # the world frame; not given: the unknown frame of ``spacing``
+    values: ValueStats | None = None  # the source's value statistics; None: written before they were recorded
+    modality: Modality | None = None  # CT, MR or unknown, and why; None as for ``values``
 
     @property
     def plan(self) -> Plan:
@@ -108,6 +115,9 @@ class StoreMeta:
 
     def to_attrs(self) -> dict[str, Any]:
         lossy = {} if self.quantizer is None else {"quantizer": self.quantizer.to_dict()}
+        recorded = {} if self.values is None else {"values": self.values.to_dict()}
+        if self.modality is not None:
+            recorded["modality"] = self.modality.to_dict()
         return {
             "format_version": self.format_version,
             "source": self.source,
@@ -127,6 +137,7 @@ class StoreMeta:
             "geometry": self.geometry.to_dict(),
             "coordinateTransformations": [self._level_transforms(k) for k in range(self.levels + 1)],
             **lossy,
+            **recorded,
         }
 
     def _level_transforms(self, level: int) -> dict[str, Any]:
@@ -177,6 +188,8 @@ class StoreMeta:
                 format_version=version,
                 quantizer=transform_from_dict(data["quantizer"]) if "quantizer" in data else None,
                 geometry=Geometry.from_dict(data["geometry"], "field geometry") if "geometry" in data else _NO_GEOMETRY,
+                values=ValueStats.from_dict(data["values"]) if "values" in data else None,
+                modality=Modality.from_dict(data["modality"]) if "modality" in data else None,
             )
         except KeyError as exc:
             raise FormatError(f"{where}: field {exc.args[0]} is missing") from None

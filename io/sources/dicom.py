@@ -99,6 +99,7 @@ from haarvol.io.sources.dicom_slices import (
     stack_order,
 )
 from haarvol.volume.geometry import Geometry
+from haarvol.volume.stats import dicom_hint
 
 __all__ = ["DicomSeries", "SeriesInfo", "open_dicom_series", "list_series", "FORMAT"]
 
@@ -116,7 +117,8 @@ class DicomSeries:
 
     ``slices`` are in z order; ``positions`` are their offsets along the slice normal in
     mm (``None`` where the files give none); ``decoded`` counts decoded slices; ``series``
-    describes the series read; ``localizers`` names the files skipped as localizers, with why.
+    describes the series read; ``localizers`` names the files skipped as localizers, with why;
+    ``modality_hint`` is its Modality tag (:func:`haarvol.volume.stats.dicom_hint`).
     """
 
     format = "dicom"
@@ -152,6 +154,10 @@ class DicomSeries:
     def geometry(self) -> Geometry:
         """Where the voxels lie, in RAS+ millimetres (see the module docs)."""
         return self._geometry
+
+    @property
+    def modality_hint(self) -> str | None:
+        return dicom_hint(self.series.modality)
 
     @property
     def series_uid(self) -> str:

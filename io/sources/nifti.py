@@ -14,6 +14,9 @@ from the qform (quaternion, qfac, pixdim and offsets) if ``qform_code > 0``, els
 unknown frame of the spacing, in the precedence nibabel applies
 (:class:`~haarvol.volume.geometry.NiftiFrame`); the header's orientation fields travel with
 it, so that :func:`create_nifti` writes a geometry read from a NIfTI back bit for bit.
+Lengths (srow, qoffset, pixdim) are read in the unit ``xyzt_units`` names and come in as
+millimetres, haarvol's world unit: metres times 1000, microns times 0.001, each rounded to
+float32; mm, unknown (0) and undefined codes as they are. :func:`create_nifti` writes mm.
 
 Values: ``scl_slope``/``scl_inter`` are applied, ``stored * slope + inter``; a slope of 0
 or a non-finite one means no scaling (the intercept is then ignored), as NIfTI says, and
@@ -45,6 +48,7 @@ from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.geometry import Geometry, NiftiFrame, affine_qform
 from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile, default_budget
 from haarvol.volume.source import RawLayout, RawVolume, iter_slabs
+from haarvol.volume.stats import nifti_hint
 
 __all__ = ["NiftiHeader", "NiftiVolume", "open_nifti", "create_nifti", "orientation_fields", "HEADER_BYTES", "FORMAT"]
 
@@ -68,6 +72,13 @@ class NiftiHeader:
     scl_slope: float
     scl_inter: float
     frame: NiftiFrame
+    descrip: str = ""        # offset 148, free text (e.g. the sequence: "T1 MPRAGE")
+    intent_name: str = ""    # offset 328
+
+    @property
+    def modality_hint(self) -> str | None:
+        """What the texts say for :func:`haarvol.volume.stats.guess_modality`."""
+        return nifti_hint(self.intent_name, self.descrip)
 
     @property
     def payload_bytes(self) -> int:
@@ -80,6 +91,28 @@ def _endianness(path: Path, header: bytes) -> Literal["<", ">"]:
         if struct.unpack(endian + "i", header[:4])[0] == HEADER_BYTES:
             return endian
     raise FormatError(f"{path}: offset 0: sizeof_hdr is not {HEADER_BYTES} in either byte order")
+
+
+# xyzt_units (offset 123), its spatial code (bits 0-2) -> millimetres per unit: 1 metre, 3 micron;
+# 2 is mm, and 0 (unknown) or a code NIfTI-1 does not define reads as mm, as nibabel's affine does
+_MM_PER_UNIT = {1: 1000.0, 3: 0.001}
+
+
+def _in_millimetres(frame: NiftiFrame, xyzt_units: int) -> NiftiFrame:
+    """``frame`` with its lengths (srow, qoffset, pixdim[1:4]) in millimetres, haarvol's world
+    unit, each rounded to float32 as a header in mm would store it."""
+    scale = _MM_PER_UNIT.get(xyzt_units & 0x07)
+    if scale is None:
+        return frame
+
+    def mm(value: float) -> float:
+        return float(np.float32(value * scale))
+
+    x_row, y_row, z_row = ((mm(a), mm(b), mm(c), mm(d)) for a, b, c, d in frame.srow)
+    qx, qy, qz = (mm(v) for v in frame.qoffset)
+    qfac, dx, dy, dz = frame.pixdim
+    return NiftiFrame(frame.sform_code, frame.qform_code, (x_row, y_row, z_row), frame.quatern, (qx, qy, qz),
+                      (qfac, mm(dx), mm(dy), mm(dz)))
 
 
 def parse_header(path: Path, header: bytes) -> NiftiHeader:
@@ -116,14 +149,20 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
     if len(shape) > 3 and math.prod(shape[3:]) != 1:
         raise FormatError(f"{path}: offset 40: {ndim}-D data {shape}; only 3-D volumes are supported")
     x, y, z = (shape + (1, 1))[:3]
-    frame = NiftiFrame(sform_code, qform_code, srow, quatern, qoffset, pixdim[:4])
+    frame = _in_millimetres(NiftiFrame(sform_code, qform_code, srow, quatern, qoffset, pixdim[:4]), header[123])
     # 0 (unset, as some writers leave it) reads as 1; a NaN or infinite size is refused
     dx, dy, dz = checked_spacing(list(frame.zooms), f"{path}: offset 80: pixdim[1:4] (dx, dy, dz; 0 reads as 1)")
     if not (math.isfinite(slope) and slope != 0):
         slope, inter = 1.0, 0.0  # NIfTI: no scaling
     elif not math.isfinite(inter):
         raise FormatError(f"{path}: offset 116: scl_inter {inter} with scl_slope {slope}, expected a finite number")
-    return NiftiHeader((x, y, z), dtype, (dz, dy, dx), offset, slope, inter, frame)
+    return NiftiHeader((x, y, z), dtype, (dz, dy, dx), offset, slope, inter, frame, _text(header[148:228]),
+                       _text(header[328:344]))
+
+
+def _text(field: bytes) -> str:
+    """A NUL-padded header text field (any bytes read, as latin-1)."""
+    return field.split(b"\x00", 1)[0].decode("latin-1").strip()
 
 
 def _read_gzip(path: Path) -> tuple[NiftiHeader, bytes]:
@@ -153,7 +192,8 @@ def _read_gzip(path: Path) -> tuple[NiftiHeader, bytes]:
 class NiftiVolume(RawVolume):
     """A NIfTI-1 volume of scaled values (the module docs say how); ``scl_slope`` and
     ``scl_inter`` are the scaling applied (1 and 0 where the header's slope is 0 or not
-    finite), ``stored_dtype`` the file's dtype, ``geometry`` the world frame of the header."""
+    finite), ``stored_dtype`` the file's dtype, ``geometry`` the world frame of the header,
+    ``modality_hint`` its intent_name and descrip texts (None where both are empty)."""
 
     def __init__(self, paged: PagedFile, layout: RawLayout, header: NiftiHeader, dtype: np.dtype[Any]) -> None:
         slope, inter = header.scl_slope, header.scl_inter
@@ -174,6 +214,7 @@ class NiftiVolume(RawVolume):
         self.scl_inter = inter
         self.stored_dtype = header.dtype.newbyteorder("=")
         self._geometry = header.frame.geometry()
+        self.modality_hint = header.modality_hint
 
     @property
     def geometry(self) -> Geometry:
@@ -260,7 +301,7 @@ def create_nifti(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spaci
     struct.pack_into("<8f", header, 76, *frame.pixdim, 1.0, 1.0, 1.0, 1.0)
     struct.pack_into("<f", header, 108, float(HEADER_BYTES + 4))
     struct.pack_into("<2f", header, 112, 1.0, 0.0)
-    struct.pack_into("<B", header, 123, 2)  # xyzt_units: mm
+    struct.pack_into("<B", header, 123, 2)  # xyzt_units: mm, the unit of every geometry (the reader converts)
     struct.pack_into("<2h", header, 252, frame.qform_code, frame.sform_code)
     struct.pack_into("<3f", header, 256, *frame.quatern)
     struct.pack_into("<3f", header, 268, *frame.qoffset)

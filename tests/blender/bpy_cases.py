@@ -862,6 +862,19 @@ def case_toy_target(work: Path, store: str) -> dict:
     return out
 
 
+def case_auto_preset(work: Path, store: str) -> dict:
+    """Load Preview with the panel's default transfer function, then refine once: what it
+    resolved to, and the Map Range window the materials use."""
+    m = fresh()
+    default = bpy.context.scene.haarvol.preset
+    root = load(m, store, "VOLUME")
+    assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+    window = bpy.data.node_groups[f"HaarVol TF.{root.name}"].nodes["Window"]
+    return {"default": default, "preset": root["haarvol_preset"], "table": root["haarvol_table"],
+            "transfer": root["haarvol_transfer"], "window": list(root["haarvol_window"]),
+            "map_range": [window.inputs["From Min"].default_value, window.inputs["From Max"].default_value]}
+
+
 def main() -> int:
     case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
     try:
