@@ -39,11 +39,12 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
     parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
                         help="slice image format (default png)")
     parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
-    parser.add_argument("--window", type=argparse_type(number_list(2, ":", "window")), default=None, metavar="LOW:HIGH",
+    parser.add_argument("--window", type=argparse_type(_window), default=None, metavar="LOW:HIGH|auto",
                         help="display window for the VDB grids, the TIFF and the slices: w = (v - LOW) / (HIGH - "
                              "LOW) clipped to 0..1, in VDB and EXR as it is, in PNG and TIFF as 8 bits "
-                             "round(255 w); default: none, every output holds the level's values "
-                             "(negative LOW: --window=-1000:3000)")
+                             "round(255 w); auto: the auto preset's window from the values and modality the "
+                             "store recorded (CT: -1000:2000 HU); default: none, every output holds the level's "
+                             "values (negative LOW: --window=-1000:3000)")
     parser.add_argument("--tolerance", type=float, default=0.0,
                         help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
     parser.add_argument("--origin", type=argparse_type(number_list(3, ",", "origin")), default=None,
@@ -57,6 +58,11 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
     progress.add_argument("--no-progress", dest="progress", action="store_false")
     parser.set_defaults(run=run_export)
     return parser
+
+
+def _window(text: str) -> tuple[float, ...] | str:
+    """``--window``: ``auto`` or ``LOW:HIGH``."""
+    return "auto" if text.strip().lower() == "auto" else number_list(2, ":", "window")(text)
 
 
 def run_export(args: argparse.Namespace) -> int:

@@ -18,7 +18,8 @@ stage's ``lod`` variants name them: with more than one level ``FILE`` becomes
 ``stem_level<k>.tif`` and ``DIR`` gets a ``level<k>`` folder each; one level is written to
 the name given. Each :class:`LevelExport` says which level its files hold.
 
-Values: a window (``window``, else :func:`haarvol.io.exports.window.default_window` of the
+Values: a window (``window``: ``(low, high)`` or ``"auto"``, the ``auto`` preset's window from
+the statistics the store recorded, else :func:`haarvol.io.exports.window.default_window` of the
 level) turns the VDB grids, the TIFF and the slices into display values
 (:mod:`haarvol.io.exports.window`); without one they all hold the level's values.
 
@@ -40,7 +41,15 @@ import numpy as np
 from haarvol.errors import InvalidInputError
 from haarvol.io.exports.openvdb import grid_names, level_box, level_file_name, load_openvdb, sequence_number, write_vdb
 from haarvol.io.exports.usd import UsdLevel, require_usd, variant_name, write_usd_stage
-from haarvol.io.exports.window import Window, checked_window, default_window, display_dtype, display_values
+from haarvol.io.exports.window import (
+    AUTO,
+    Window,
+    auto_window,
+    checked_window,
+    default_window,
+    display_dtype,
+    display_values,
+)
 from haarvol.io.sources.slices import check_slice_dtype, write_slices
 from haarvol.io.sources.tiff import WRITE_DTYPES, write_tiff_stack
 from haarvol.stream.refine import HaarStore, open_store
@@ -96,7 +105,7 @@ class ExportReport:
     refine_seconds: float = 0.0
 
 
-_WINDOW_HINT = "give --window LOW:HIGH (window=(low, high)) for 8-bit display values"
+_WINDOW_HINT = "give --window LOW:HIGH or --window auto (window=(low, high) or \"auto\") for 8-bit display values"
 
 
 def _per_level(path: Path, level: int, many: bool, *, folder: bool) -> Path:
@@ -118,7 +127,7 @@ def export(
     tiff: str | Path | None = None,
     slices: str | Path | None = None,
     name: str | None = None,
-    window: Sequence[float] | None = None,
+    window: Sequence[float] | str | None = None,
     tolerance: float = 0.0,
     origin: Sequence[float] | None = None,
     slice_axis: int | str = 0,
@@ -131,7 +140,9 @@ def export(
     full-resolution voxels, to any combination of outputs (see the module docstring).
 
     ``window=(low, high)`` maps the values of the VDB grids, the TIFF and the slices to display
-    values (:mod:`haarvol.io.exports.window`; default :func:`~haarvol.io.exports.window.default_window`);
+    values (:mod:`haarvol.io.exports.window`; ``"auto"``: the ``auto`` preset's window,
+    :func:`~haarvol.io.exports.window.auto_window`, one for every level; default
+    :func:`~haarvol.io.exports.window.default_window`);
     ``tolerance`` thins the VDB grids (:func:`haarvol.io.exports.openvdb.write_vdb`).
     The VDB grids and the stage's extent are in the store's world frame (``store.geometry``,
     each level's full affine); ``origin`` (world ``(Z, Y, X)``) replaces its centre of voxel 0
@@ -148,7 +159,10 @@ def export(
                                 "--slices DIR")
     if isinstance(roi, str):
         roi = parse_roi(roi)
-    window = checked_window(window, "--window") if window is not None else None
+    automatic = isinstance(window, str)
+    if automatic and str(window).lower() != AUTO:
+        raise InvalidInputError(f"--window {window!r}: expected LOW:HIGH or auto")
+    fixed = checked_window(window, "--window") if window is not None and not isinstance(window, str) else None
     if not (math.isfinite(tolerance) and tolerance >= 0):
         raise InvalidInputError(f"tolerance must be a finite number >= 0, got {tolerance}")
     axis = _AXES.get(str(slice_axis).lower()) if not isinstance(slice_axis, int) else slice_axis
@@ -169,10 +183,10 @@ def export(
     dtype = opened.meta.dtype if opened.meta.mode == "lossless" else np.dtype("f8")  # average mode: float64
     if slices is not None:
 
-        check_slice_dtype(slice_format, dtype if window is None else display_dtype(slice_format),
+        check_slice_dtype(slice_format, dtype if fixed is None and not automatic else display_dtype(slice_format),
                           f"--slices {slices} (levels of {opened.url})",
                           advice=f"{_WINDOW_HINT}, or --slice-format tif for the values")
-    if tiff_path is not None and window is None and dtype not in WRITE_DTYPES:
+    if tiff_path is not None and fixed is None and not automatic and dtype not in WRITE_DTYPES:
         raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels; "
                                 f"{_WINDOW_HINT}")
     vdb_dir = Path(vdb) if vdb is not None else (usd_path.parent if usd_path is not None else None)
@@ -211,7 +225,9 @@ def export(
         if result.level not in wanted:
             continue
         many = all_levels and len(wanted) > 1
-        shown = window if window is not None else default_window(result.data)
+        if automatic and fixed is None:  # the first level exported decides, for a store with no statistics
+            fixed = auto_window(opened.meta.values, opened.meta.modality, result.data)
+        shown = fixed if fixed is not None else default_window(result.data)
         item = LevelExport(result.level, tuple(result.data.shape), result.lo, window=shown)
         began = time.perf_counter()
         scale = 1 << result.level

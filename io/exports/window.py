@@ -5,7 +5,9 @@ A window ``(low, high)`` (data values, ``low < high``) maps a value ``v`` to
 that show values hold what it gives: an OpenVDB density grid and an EXR slice ``w``
 itself, a PNG or TIFF slice and the multi-page TIFF the 8 bits ``floor(255 w + 0.5)``
 (``low`` is 0, ``high`` 255, rounded as :func:`haarvol.render.sheet.to_rgb8` rounds). Every
-channel gets the same window. Without a window (:func:`default_window` gives none) every
+channel gets the same window. ``"auto"`` (:func:`auto_window`) is the window of the ``auto``
+transfer preset (:func:`haarvol.render.transfer.auto_transfer`): from the statistics and
+modality the encoder recorded, so the same for every level. Without a window (:func:`default_window` gives none) every
 output holds the level's values as they are; the USD stage holds no values (it points at
 the ``.vdb`` files) and :func:`haarvol.io.exports.pyvista.to_pyvista` always the values.
 """
@@ -20,10 +22,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from haarvol.errors import InvalidInputError
+from haarvol.volume.stats import Modality, ValueStats, guess_modality, value_stats
 
-__all__ = ["Window", "checked_window", "default_window", "window_fraction", "display_values", "display_dtype"]
+__all__ = ["AUTO", "Window", "checked_window", "auto_window", "default_window", "window_fraction", "display_values",
+           "display_dtype"]
 
 Window = tuple[float, float]
+AUTO = "auto"
 
 
 def checked_window(window: Sequence[float], where: str) -> Window:
@@ -35,6 +40,18 @@ def checked_window(window: Sequence[float], where: str) -> Window:
     if not (math.isfinite(low) and math.isfinite(high) and high > low):
         raise InvalidInputError(f"{where}: window must be (low, high) with low < high, got {tuple(window)}")
     return low, high
+
+
+def auto_window(stats: ValueStats | None, modality: Modality | None, data: NDArray[Any]) -> Window:
+    """The ``auto`` preset's window, from the recorded ``stats`` and ``modality`` (a store's
+    ``meta.values``/``meta.modality``); a store written before they were recorded gives
+    ``None`` for both and the window comes from ``data`` (exact percentiles of a level)."""
+    from haarvol.render.transfer import auto_transfer
+
+    if stats is None:
+        stats = value_stats(data)
+        modality = modality or guess_modality(None, stats)
+    return auto_transfer(modality, stats).window_ends()
 
 
 def default_window(data: NDArray[Any]) -> Window | None:
