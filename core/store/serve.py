@@ -1,48 +1,160 @@
-"""Serve a store read-only over HTTP: GET and HEAD of files inside it, nothing else."""
+"""Serve a store read-only over HTTP: GET and HEAD of the regular files inside it, nothing else.
+
+Files are opened by :func:`haarvol.store.confine.open_inside` (no symlink is followed, so none
+swapped in during a request can lead out), connections are scheduled by
+:class:`haarvol.store.connections.PooledHTTPServer` (timeouts, a bounded pool of workers), and a
+GET may ask for one byte range (``Range: bytes=a-b``, ``a-``, ``-n``): 206 with Content-Range;
+416 with ``Content-Range: bytes */size`` when it is malformed or starts past the end; several
+ranges, another unit, or an ``If-Range`` are answered with the whole file (200), as RFC 9110 allows.
+"""
 
 from __future__ import annotations
 
 import errno
 import functools
 import http.server
+import io
 import ipaddress
 import os
+import re
 import socket
 import threading
+import urllib.parse
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 from haarvol.errors import InvalidInputError
+from haarvol.store.confine import open_inside
+from haarvol.store.connections import DEFAULT_LIMITS, PooledHTTPServer, PooledRequestHandler, ServeLimits
 
-__all__ = ["StoreRequestHandler", "StoreServer", "StoreServer6", "make_server", "serve_in_thread", "server_url",
-           "url_host", "is_loopback"]
+if TYPE_CHECKING:
+    from _typeshed import WriteableBuffer
+
+__all__ = ["StoreRequestHandler", "StoreServer", "StoreServer6", "ServeLimits", "make_server", "serve_in_thread",
+           "server_url", "url_host", "is_loopback", "byte_range"]
+
+_SPAN = re.compile(r"(\d*)-(\d*)")
+_DIGITS = 18  # a bound of more digits exceeds any file's size
 
 
-class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
-    """Files under the store's folder; no listings, no paths outside, no symlinks out."""
+def byte_range(header: str, size: int) -> tuple[int, int] | None:
+    """The bytes ``[start, stop)`` of a file of ``size`` bytes that a ``Range`` header asks for.
+
+    None when the whole file is to be sent instead (another unit than bytes, several ranges);
+    :class:`InvalidInputError` when the range is malformed or not satisfiable (416).
+    """
+    unit, _, spec = header.partition("=")
+    if unit.strip().lower() != "bytes" or "," in spec:
+        return None
+    match = _SPAN.fullmatch(spec.strip())
+    if match is None:
+        raise InvalidInputError(f"Range {header!r}: expected bytes=first-last, bytes=first- or bytes=-suffix")
+    first, last = (_bound(group, size) for group in match.groups())
+    if first is None:  # -suffix: the last bytes
+        if last is None:
+            raise InvalidInputError(f"Range {header!r}: expected bytes=first-last, bytes=first- or bytes=-suffix")
+        if last == 0 or size == 0:
+            raise InvalidInputError(f"Range {header!r}: an empty suffix of a {size}-byte file")
+        return max(0, size - last), size
+    if first >= size:
+        raise InvalidInputError(f"Range {header!r}: starts at or past the end of a {size}-byte file")
+    if last is None:
+        return first, size
+    if last < first:
+        raise InvalidInputError(f"Range {header!r}: last byte {last} before first byte {first}")
+    return first, min(last, size - 1) + 1
+
+
+def _bound(digits: str, size: int) -> int | None:
+    """One bound of a range: None if absent, ``size`` if longer than any file's (Python's int() refuses
+    thousands of digits)."""
+    if not digits:
+        return None
+    return int(digits) if len(digits) <= _DIGITS else size
+
+
+class _FileSlice(io.RawIOBase):
+    """Bytes ``[start, stop)`` of an open file, read with ``preadv`` at their own offset; owns the descriptor."""
+
+    def __init__(self, fd: int, start: int, stop: int, name: str) -> None:
+        super().__init__()
+        self._fd, self._offset, self._stop, self._name = fd, start, stop, name
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: WriteableBuffer, /) -> int:
+        view = memoryview(buffer).cast("B")[: self._stop - self._offset]
+        if not view:
+            return 0
+        got = os.preadv(self._fd, [view], self._offset)
+        if got == 0:  # the Content-Length sent can no longer be met: the connection must end, not go on short
+            raise OSError(errno.EIO, f"shorter than when its answer began (ends at byte {self._offset})", self._name)
+        self._offset += got
+        return got
+
+    def close(self) -> None:
+        if not self.closed:
+            os.close(self._fd)
+        super().close()
+
+
+def _names(target: str) -> list[str] | None:
+    """The path components a request target names inside the store; None for the root or a ``..``."""
+    path = urllib.parse.unquote(target.split("?", 1)[0].split("#", 1)[0])
+    names = [name for name in path.split("/") if name not in ("", ".")]
+    return names if names and ".." not in names else None
+
+
+class StoreRequestHandler(PooledRequestHandler, http.server.SimpleHTTPRequestHandler):
+    """Regular files under the store's folder; no listings, no paths outside, no symlinks."""
 
     server_version = "haarvol"
 
-    def list_directory(self, path: str | os.PathLike[str]) -> None:
-        self.send_error(404, "no listings")
-        return None
-
     def send_head(self) -> BinaryIO | None:
-        root = Path(self.directory).resolve()
+        names = _names(self.path)
         try:
-            target = Path(self.translate_path(self.path)).resolve()
-            inside = target == root or root in target.parents
-            is_dir = inside and target.is_dir()
-        except (OSError, ValueError, RuntimeError):  # a NUL byte, a symlink loop, a name too long
-            self.send_error(404, "not found")
-            return None
-        if not inside:
-            self.send_error(404, "outside the store")
-            return None
-        if is_dir:
+            if names is None:
+                raise IsADirectoryError(errno.EISDIR, "the store's folder", self.path)
+            fd, found = open_inside(self.directory, names)
+        except IsADirectoryError:
             self.send_error(404, "no listings")
             return None
-        return super().send_head()
+        except (OSError, InvalidInputError):  # missing, a symlink, a FIFO, a NUL byte, a name too long
+            self.send_error(404, "not found")
+            return None
+        name = "/".join(names)
+        try:
+            body = self._send_file_head(fd, found, name)
+        except BaseException:
+            os.close(fd)
+            raise
+        if body is None:
+            os.close(fd)
+        return body
+
+    def _send_file_head(self, fd: int, found: os.stat_result, name: str) -> BinaryIO | None:
+        """The head of a 200, 206 or 416 answer; the body (owning ``fd``) for the first two."""
+        size = found.st_size
+        ranged = self.command == "GET" and "Range" in self.headers and "If-Range" not in self.headers
+        try:
+            span = byte_range(self.headers["Range"], size) if ranged else None
+        except InvalidInputError:
+            self.send_response(416)
+            self.send_header("Content-Range", f"bytes */{size}")
+            self.send_header("Content-Length", "0")
+            self.end_headers()
+            return None
+        start, stop = span or (0, size)
+        self.send_response(200 if span is None else 206)
+        self.send_header("Content-Type", self.guess_type(name))
+        self.send_header("Content-Length", str(stop - start))
+        if span is not None:
+            self.send_header("Content-Range", f"bytes {start}-{stop - 1}/{size}")
+        self.send_header("Accept-Ranges", "bytes")
+        self.send_header("Last-Modified", self.date_time_string(int(found.st_mtime)))
+        self.end_headers()
+        return io.BufferedReader(_FileSlice(fd, start, stop, name), 1 << 16)
 
     def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - the base class's name
         if getattr(self.server, "verbose", False):
@@ -54,7 +166,7 @@ class StoreRequestHandler(http.server.SimpleHTTPRequestHandler):
     do_PUT = do_DELETE = do_PATCH = do_POST  # noqa: N815
 
 
-class StoreServer(http.server.ThreadingHTTPServer):
+class StoreServer(PooledHTTPServer):
     """The server of one store; ``verbose`` logs every request to stderr."""
 
     verbose = False
@@ -66,28 +178,28 @@ class StoreServer6(StoreServer):
     address_family = socket.AF_INET6
 
 
-def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, verbose: bool = False
-                ) -> StoreServer:
+def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, verbose: bool = False,
+                limits: ServeLimits = DEFAULT_LIMITS) -> StoreServer:
+    """A server of ``store`` bound to ``host:port`` (0: a free port), not yet serving."""
     root = Path(store)
     if not (root / "zarr.json").is_file():
         raise InvalidInputError(f"{root}: not a store folder (no zarr.json)")
     handler = functools.partial(StoreRequestHandler, directory=str(root.resolve()))
     server_class = StoreServer6 if ":" in host else StoreServer
     try:
-        server = server_class((host, port), handler)
+        server = server_class((host, port), handler, limits)
     except OSError as exc:  # a busy port, an address this machine does not have, a privileged port
         where = f"{url_host(host)}:{port}"
         busy = " (another program serves on it: choose another --port)" if exc.errno == errno.EADDRINUSE else ""
         raise InvalidInputError(f"{where}: cannot serve there: {exc.strerror or exc}{busy}") from None
-    server.daemon_threads = True
     server.verbose = verbose
     return server
 
 
-def serve_in_thread(store: str | Path, host: str = "127.0.0.1", port: int = 0
-                    ) -> tuple[StoreServer, str]:
-    """Start a server in a daemon thread; returns it and its base URL (call ``shutdown()``)."""
-    server = make_server(store, host, port)
+def serve_in_thread(store: str | Path, host: str = "127.0.0.1", port: int = 0, *,
+                    limits: ServeLimits = DEFAULT_LIMITS) -> tuple[StoreServer, str]:
+    """Start a server in a daemon thread; returns it and its base URL (call ``shutdown()``, then ``server_close()``)."""
+    server = make_server(store, host, port, limits=limits)
     thread = threading.Thread(target=server.serve_forever, name="haarvol-serve", daemon=True)
     thread.start()
     return server, server_url(server)

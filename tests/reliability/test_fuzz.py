@@ -290,7 +290,7 @@ def http_seeds(store):
     finally:
         server.shutdown()
         server.server_close()
-    assert all(s.startswith(b"HTTP/1.0 200") for s in seeds.values()), seeds
+    assert all(s.startswith(b"HTTP/1.1 200") for s in seeds.values()), seeds
     return seeds
 
 
