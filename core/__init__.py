@@ -2,33 +2,51 @@
 
 Axis convention: arrays are C-ordered ``(z, y, x)`` (``(z, y, x, c)`` with channels);
 spacing is ``(dz, dy, dx)``. See :mod:`haarvol.transform.plan` for shapes and subband keys.
-Importing haarvol needs only numpy; optional backends are imported when used.
+Importing haarvol needs only numpy; optional backends are imported when used. The names
+below load their modules on first use, so that ``import haarvol`` (and the command line's
+start) costs almost nothing.
 """
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+import importlib
+from typing import TYPE_CHECKING, Any
 
 from haarvol._version import __version__
 from haarvol.errors import HaarvolError
-from haarvol.store.verify import verify  # eager: the function must shadow its module haarvol.verify (numpy only)
-from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
-from haarvol.transform.plan import Plan, max_levels, plan
 
-if TYPE_CHECKING:  # type checkers see encode's real signature; at run time it loads on first call
-    from pathlib import Path
-    from typing import Any
-
+if TYPE_CHECKING:
     from haarvol.encoder.runner import encode
-    from haarvol.store.meta import StoreMeta
+    from haarvol.store.verify import verify
     from haarvol.stream.refine import HaarStore
-else:
-    def encode(source: str | Path, store: str | Path, **options: Any) -> StoreMeta:
-        """Encode a volume into a store (``max_error=E``: every voxel within E, the lossy
-        mode); see :func:`haarvol.encoder.runner.encode`."""
-        from haarvol.encoder.runner import encode as _encode
+    from haarvol.transform.haar import Decomposition, compiled_kernel_available, forward, inverse
+    from haarvol.transform.plan import Plan, max_levels, plan
 
-        return _encode(source, store, **options)
+# public name -> the module that defines it, imported by the first access (module __getattr__)
+_LAZY = {
+    "Decomposition": "haarvol.transform.haar",
+    "compiled_kernel_available": "haarvol.transform.haar",
+    "forward": "haarvol.transform.haar",
+    "inverse": "haarvol.transform.haar",
+    "Plan": "haarvol.transform.plan",
+    "max_levels": "haarvol.transform.plan",
+    "plan": "haarvol.transform.plan",
+    "encode": "haarvol.encoder.runner",
+    "verify": "haarvol.store.verify",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'haarvol' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value  # later accesses are plain lookups
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
 
 
 def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> HaarStore:  # noqa: A001

@@ -1,26 +1,24 @@
 """The ``haarvol`` command: takes a command line, gives an exit status (see :data:`EXIT`).
-Each command is one module here, its parser beside the function that runs it."""
+Each command is one module here, its parser beside the function that runs it; running a
+command imports its module alone (``haarvol info FILE`` loads no store, codec or export code)."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 from typing import TextIO
 
 from haarvol._version import __version__
-from haarvol.cli.bench import add_bench
-from haarvol.cli.export import add_export
-from haarvol.cli.render import add_render
-from haarvol.cli.store import add_decode, add_encode, add_serve, add_stream, add_verify
-from haarvol.cli.transform import add_transform
-from haarvol.cli.volume import add_convert, add_info
 from haarvol.errors import HaarvolError, HaarvolWarning
 
-COMMANDS = (add_transform, add_info, add_convert, add_encode, add_stream, add_decode, add_serve, add_verify,
-            add_bench, add_render, add_export)
+# command -> the module of haarvol.cli whose add_<command> adds its parser, in the order of the help
+COMMANDS = {"transform": "transform", "info": "volume", "convert": "volume", "encode": "store", "stream": "store",
+            "decode": "store", "serve": "store", "verify": "store", "bench": "bench", "render": "render",
+            "export": "export"}
 
 # Exit statuses, the same for every command: 0 done; 1 a store that verify found damaged;
 # 2 a clear error (bad input, a file that cannot be read or written, a missing optional
@@ -32,8 +30,8 @@ EXIT = {"ok": 0, "damaged": 1, "error": 2, "incomplete": 3, "interrupted": 130, 
 _RESUMABLE = {"encode"}
 
 
-def parser() -> argparse.ArgumentParser:
-    """The whole command line: one subcommand per entry of :data:`COMMANDS`."""
+def parser(commands: Iterable[str] = COMMANDS) -> argparse.ArgumentParser:
+    """The command line with the subcommands ``commands`` (default: all of :data:`COMMANDS`)."""
     command_line = argparse.ArgumentParser(
         prog="haarvol",
         description="Progressive, out-of-core 3-D Haar wavelet volumes: coarse preview first, exact at the end.",
@@ -41,17 +39,27 @@ def parser() -> argparse.ArgumentParser:
                "130 interrupted, 141 broken pipe",
     )
     command_line.add_argument("--version", action="version", version=f"haarvol {__version__}")
-    commands = command_line.add_subparsers(dest="command", metavar="COMMAND")
-    for add in COMMANDS:
-        add(commands)
+    subcommands = command_line.add_subparsers(dest="command", metavar="COMMAND")
+    for name in commands:
+        getattr(importlib.import_module(f"haarvol.cli.{COMMANDS[name]}"), f"add_{name}")(subcommands)
     return command_line
+
+
+def _needed(words: Sequence[str]) -> Iterable[str]:
+    """The subcommands that parsing ``words`` needs: the one they run (their first word: the
+    top level has no option that takes a value), none for a leading ``--version``, all for
+    the rest (help, usage errors)."""
+    if words[:1] and words[0] in COMMANDS:
+        return words[:1]
+    return () if words[:1] == ["--version"] else COMMANDS
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one command; every failure a user can cause is one line on stderr and an
     exit status from :data:`EXIT`, never a traceback."""
-    command_line = parser()
-    args = command_line.parse_args(argv)
+    words = sys.argv[1:] if argv is None else list(argv)
+    command_line = parser(_needed(words))
+    args = command_line.parse_args(words)
     if args.command is None:
         command_line.print_help()
         return EXIT["ok"]

@@ -10,7 +10,6 @@ from collections.abc import Callable
 from typing import TypeAlias, TypeVar
 
 from haarvol.errors import InvalidInputError
-from haarvol.stream.requests import parse_roi
 
 _UNITS = {"": 1, "K": 1 << 10, "M": 1 << 20, "G": 1 << 30, "T": 1 << 40}
 
@@ -82,6 +81,8 @@ def add_memory_budget(parser: argparse.ArgumentParser) -> None:
 
 
 def add_roi(parser: argparse.ArgumentParser) -> None:
+    from haarvol.stream.requests import parse_roi  # the store's stack: for the commands that take --roi
+
     parser.add_argument("--roi", type=argparse_type(parse_roi), default=None, metavar="z0:z1,y0:y1,x0:x1",
                         help="a region in full-resolution voxels")
 

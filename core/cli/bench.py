@@ -28,6 +28,6 @@ def add_bench(commands: Commands) -> None:
                        help="the report, in the working folder by default (haarvol-bench.md); the repository's "
                             "shipped report is docs/BENCHMARKS.md")
     bench.add_argument("--only", nargs="+", default=None, metavar="SECTION",
-                       help="run only these sections: ceilings rate speed transform outofcore render blender codec lossy "
-                            "read export")
+                       help="run only these sections: ceilings rate speed transform outofcore render blender codec "
+                            "lossy read export")
     bench.set_defaults(run=_bench)

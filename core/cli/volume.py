@@ -3,16 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from typing import Any
 
 from haarvol.cli.args import Commands, add_json, add_memory_budget, add_reader_options, reader_options
-from haarvol.cli.store import _store_info
 from haarvol.errors import InvalidInputError
 from haarvol.io.sources.formats import READ_FORMATS, open_volume
-from haarvol.io.sources.writers import WRITE_FORMATS
-from haarvol.store.bytes import is_store
 from haarvol.volume.geometry import geometry_of, shortest
+from haarvol.volume.ops import streaming_budget
 from haarvol.volume.source import VolumeProxy
 
 
@@ -32,18 +31,31 @@ def _describe(proxy: VolumeProxy) -> dict[str, Any]:
     }
 
 
+def _is_store(path: str) -> bool:
+    """:func:`~haarvol.store.bytes.is_store`, without loading the store's stack (HTTP, threads)
+    for a plain file, which is never a store."""
+    if os.path.isfile(path):
+        return False
+    from haarvol.store.bytes import is_store
+
+    return is_store(path)
+
+
 def _info(args: argparse.Namespace) -> int:
     import json
 
-    if is_store(args.path):
+    if _is_store(args.path):
         if reader_options(args):
             raise InvalidInputError(f"{args.path}: a store takes no --{' --'.join(reader_options(args))} (it chooses "
                                     "what to read from a volume file, which its encode already did)")
+        from haarvol.cli.store import _store_info  # the store's stack, for stores only
+
         return _store_info(args)
     from haarvol.cli.progress import stderr_progress
     from haarvol.volume.ops import value_range
 
-    proxy = open_volume(args.path, budget=args.memory_budget, **reader_options(args))
+    # one pass in file order: a page cache of a few slabs, whatever the budget
+    proxy = open_volume(args.path, budget=streaming_budget(args.memory_budget), **reader_options(args))
     info = _describe(proxy)
     progress = stderr_progress("info: value range", 256 << 20, info["nbytes"])
     found = value_range(proxy.source, budget=args.memory_budget, progress=progress)
@@ -65,7 +77,7 @@ def _convert(args: argparse.Namespace) -> int:
     from haarvol.cli.progress import stderr_progress
     from haarvol.volume.ops import convert
 
-    proxy = open_volume(args.source, budget=args.memory_budget, **reader_options(args))
+    proxy = open_volume(args.source, budget=streaming_budget(args.memory_budget), **reader_options(args))
     progress = stderr_progress("convert", 256 << 20, proxy.nbytes)
     start = time.perf_counter()
     target = convert(proxy.source, args.destination, budget=args.memory_budget, progress=progress,
@@ -88,6 +100,8 @@ def add_info(commands: Commands) -> None:
 
 def add_convert(commands: Commands) -> None:
     """``haarvol convert SOURCE DESTINATION``."""
+    from haarvol.io.sources.writers import WRITE_FORMATS
+
     convert = commands.add_parser("convert", help="convert a volume between formats, slab by slab",
                                   description="Convert SOURCE to DESTINATION; formats follow the extensions.")
     convert.add_argument("source", help="a volume: " + READ_FORMATS.as_help())

@@ -7,17 +7,24 @@ import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.errors import InvalidInputError
 from haarvol.volume.geometry import Geometry, geometry_of
 from haarvol.volume.paged import default_budget
 from haarvol.volume.source import VolumeSource, iter_slabs
 
-__all__ = ["ValueRange", "value_range", "convert", "Progress"]
+__all__ = ["ValueRange", "value_range", "convert", "Progress", "SLAB_BYTES", "streaming_budget"]
 
 Progress = Callable[[int, int], None]
+
+# the most a slab holds when slabs stream in file order (each byte read once): larger ones buy
+# nothing but memory, and this size stays in the last-level cache for the reductions and under
+# glibc's mmap threshold, so that each slab reuses the memory of the one before
+SLAB_BYTES = 16 << 20
 
 
 @dataclass(frozen=True)
@@ -29,9 +36,18 @@ class ValueRange:
     non_finite: int
 
 
-def _slab_bytes(budget: int | None) -> int:
-    # a quarter of the budget for the slab itself leaves room for its decoded copy
-    return max(1 << 20, (budget or default_budget()) // 4)
+def _slab_bytes(budget: int | None, *, streaming: bool) -> int:
+    """A quarter of the budget (room for the slab's decoded copy), at most :data:`SLAB_BYTES`
+    when ``streaming``; slabs across the file order re-read the source once each, so they are
+    as large as the budget allows."""
+    quarter = max(1 << 20, (budget or default_budget()) // 4)
+    return min(quarter, SLAB_BYTES) if streaming else quarter
+
+
+def streaming_budget(budget: int | None) -> int:
+    """The page-cache budget for a source or writer that one pass goes through in file order:
+    it reuses only the pages at slab edges, so a larger cache would only hold memory."""
+    return min(budget or default_budget(), 4 * SLAB_BYTES)
 
 
 def _voxel_bytes(source: VolumeSource) -> int:
@@ -39,14 +55,15 @@ def _voxel_bytes(source: VolumeSource) -> int:
 
 
 def value_range(source: VolumeSource, *, budget: int | None = None, progress: Progress | None = None) -> ValueRange:
-    """Min and max per channel, reading the source once in slabs."""
+    """Min and max per channel, reading the source once in file-order slabs of at most
+    :data:`SLAB_BYTES` (as the source returns them: no reordering copy)."""
     axis = getattr(source, "slab_axis", 0)
-    boxes = list(iter_slabs(source.shape, axis, _slab_bytes(budget), _voxel_bytes(source)))
+    boxes = list(iter_slabs(source.shape, axis, _slab_bytes(budget, streaming=True), _voxel_bytes(source)))
     lows = np.full(source.channels, np.inf)
     highs = np.full(source.channels, -np.inf)
     non_finite = 0
     for done, (start, stop) in enumerate(boxes, start=1):
-        slab = source.read_box(start, stop).reshape(-1, source.channels)
+        slab = _in_memory_order(source.read_box(start, stop)).reshape(-1, source.channels)
         if slab.dtype.kind == "f":
             finite = np.isfinite(slab)
             non_finite += int(slab.size - finite.sum())
@@ -63,6 +80,13 @@ def value_range(source: VolumeSource, *, budget: int | None = None, progress: Pr
     return ValueRange(tuple(as_number(v) for v in lows), tuple(as_number(v) for v in highs), non_finite)
 
 
+def _in_memory_order(box: NDArray[Any]) -> NDArray[Any]:
+    """``box`` with its spatial axes in the order of its memory (a view): a file-order box seen
+    in ``(z, y, x)`` is C-contiguous again, so that reshaping it copies nothing."""
+    order = sorted(range(3), key=lambda axis: -abs(box.strides[axis]))
+    return box.transpose(order + list(range(3, box.ndim)))
+
+
 def convert(source: VolumeSource, destination: str | Path, *, budget: int | None = None,
             progress: Progress | None = None, source_paths: Sequence[str | Path] = (),
             geometry: Geometry | None = None) -> Path:
@@ -71,11 +95,14 @@ def convert(source: VolumeSource, destination: str | Path, *, budget: int | None
     refuses a destination that is one of the source's files (``source.name`` and ``source_paths``)."""
     from haarvol.io.sources.writers import create_writer
 
+    # the writer's pages are written once, in its file order: a streaming cache
     writer = create_writer(destination, tuple(source.shape), source.dtype, spacing=tuple(source.spacing),
-                           budget=budget, geometry=geometry or geometry_of(source))
+                           budget=streaming_budget(budget), geometry=geometry or geometry_of(source))
     with writer:
         _refuse_writing_over_source([source.name, *source_paths], destination, writer.paths)
-        boxes = list(iter_slabs(source.shape, writer.slab_axis, _slab_bytes(budget), _voxel_bytes(source)))
+        streaming = getattr(source, "slab_axis", 0) == writer.slab_axis
+        boxes = list(iter_slabs(source.shape, writer.slab_axis, _slab_bytes(budget, streaming=streaming),
+                                _voxel_bytes(source)))
         for done, (start, stop) in enumerate(boxes, start=1):
             writer.write_box(start, source.read_box(start, stop))
             if progress:

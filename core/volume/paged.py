@@ -3,6 +3,11 @@ statistics, thread-safe reads, and writes with dirty-page write-back.
 
 This is haarvol's counterpart of the Vistools paged 1-D array: every byte of a volume
 file is reached through it, so memory stays within the budget however large the file.
+A box of voxels is read with :meth:`PagedFile.gather`, which copies only the runs of bytes
+the box needs and, when the cache cannot hold the file, reads whole pages it has no copy of
+straight into the box;
+:func:`c_order` is the cache-blocked copy of such a box into C order. Both are done in C
+(``haarvol.volume._paged``) where it is built, else by the numpy versions here.
 """
 
 from __future__ import annotations
@@ -12,13 +17,25 @@ import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
 
-__all__ = ["PositionalFile", "LocalFile", "MemoryFile", "PagedFile", "PageStats", "default_budget"]
+try:
+    import haarvol.volume._paged as _native
+except ImportError:  # not built (no C compiler): the numpy versions below
+    _native = None
+
+__all__ = ["PositionalFile", "LocalFile", "MemoryFile", "PagedFile", "PageStats", "default_budget", "c_order",
+           "native_copies_available"]
 
 DEFAULT_PAGE_SIZE = 1 << 20
+# at most this many pages are read straight into a box under the lock at once, so that a
+# long read does not hold other threads' reads back for long
+DIRECT_PAGES = 32
 
 
 def default_budget() -> int:
@@ -32,7 +49,9 @@ def default_budget() -> int:
 
 @runtime_checkable
 class PositionalFile(Protocol):
-    """Anything with positional reads (and, if writable, writes) and a size."""
+    """Anything with positional reads (and, if writable, writes) and a size. A file may also
+    have ``read_into(offset, buffer) -> count`` (:class:`LocalFile`, :class:`MemoryFile` do):
+    :class:`PagedFile` then reads pages, and whole pages a box needs, without a copy."""
 
     name: str
 
@@ -64,6 +83,15 @@ class LocalFile:
 
     def read_at(self, offset: int, length: int) -> bytes:
         return os.pread(self._fd, length, offset)
+
+    def read_into(self, offset: int, buffer: memoryview) -> int:
+        done = 0
+        while done < len(buffer):  # pread may return less than asked (signals, very large reads)
+            count = os.preadv(self._fd, [buffer[done:]], offset + done)
+            if count == 0:
+                break
+            done += count
+        return done
 
     def write_at(self, offset: int, data: bytes | bytearray | memoryview) -> None:
         view = memoryview(data)
@@ -143,13 +171,129 @@ class PagedFile:
         if length == 0:
             return b""
         out = bytearray(length)
-        first, last = offset // self.page_size, (offset + length - 1) // self.page_size
-        for index in range(first, last + 1):
-            page = self._page(index)
-            start = index * self.page_size
-            lo, hi = max(offset, start), min(offset + length, start + len(page))
-            out[lo - offset : hi - offset] = page[lo - start : hi - start]
+        self._read_range(offset, memoryview(out), direct=False)
         return bytes(out)
+
+    def gather(self, offset: int, shape: tuple[int, int, int], strides: tuple[int, int], out: NDArray[Any]) -> None:
+        """Fill ``out`` (C-contiguous, ``planes * rows * run`` bytes for ``shape`` ``(planes, rows,
+        run)``) with a box of runs: run ``(i, j)`` is the ``run`` bytes at ``offset + i * strides[0]
+        + j * strides[1]``. Only those bytes are copied out of the pages. When the budget is
+        smaller than the file, a whole page of a run that the cache does not hold is read from the
+        file straight into ``out`` and not cached: a slab streams past the cache instead of
+        evicting it. A box past the end raises FormatError."""
+        planes, rows, run = shape
+        plane_stride, row_stride = strides
+        if not out.flags.c_contiguous:
+            raise InvalidInputError("gather: out must be C-contiguous")
+        target = out.data.cast("B")
+        if len(target) != planes * rows * run:
+            raise InvalidInputError(f"gather: out holds {len(target)} bytes, the box {planes * rows * run}")
+        if len(target) == 0:
+            return
+        # adjacent runs are one run: whole rows of a plane, then whole planes
+        if rows == 1 or row_stride == run:
+            run, rows = run * rows, 1
+            row_stride = run
+        if planes == 1 or (rows == 1 and plane_stride == run):
+            run, planes = run * planes, 1
+            plane_stride = (rows - 1) * row_stride + run
+        if plane_stride <= 0 or row_stride <= 0:
+            raise InvalidInputError(f"gather: strides must be positive, got {strides}")
+        end = offset + (planes - 1) * plane_stride + (rows - 1) * row_stride + run
+        if offset < 0 or end > self._size:
+            raise FormatError(
+                f"{self.file.name}: read of a box of {len(target)} bytes at offsets {offset}..{end} passes the end "
+                f"of the file ({self._size} bytes)"
+            )
+        if run >= self.page_size:  # long runs: each is a range, read into place
+            for i in range(planes):
+                for j in range(rows):
+                    at = (i * rows + j) * run
+                    self._read_range(offset + i * plane_stride + j * row_stride, target[at : at + run],
+                                     direct=self._streams())
+            return
+        gather_page = _native.gather_page if _native is not None else gather_page_numpy
+        # a cache that cannot hold the file would mostly miss: then a page it lacks is not read
+        # whole, only the bytes of it that the box spans, into a scratch buffer
+        read_into = getattr(self.file, "read_into", None) if self._streams() else None
+        scratch = memoryview(bytearray(self.page_size)) if read_into is not None else None
+        for index, lo, hi in self._pages_of(offset, planes, rows, run, plane_stride, row_stride):
+            if scratch is not None and self._read_uncached(index, lo, scratch[: hi - lo]):
+                gather_page(scratch[: hi - lo], lo, offset, planes, rows, run, plane_stride, row_stride, target)
+            else:
+                gather_page(self._page(index), index * self.page_size, offset, planes, rows, run, plane_stride,
+                            row_stride, target)
+
+    def _streams(self) -> bool:
+        """Whether the cache is smaller than the file (reads of what it lacks then bypass it)."""
+        return self._max_pages * self.page_size < self._size
+
+    def _pages_of(self, offset: int, planes: int, rows: int, run: int, plane_stride: int, row_stride: int
+                  ) -> list[tuple[int, int, int]]:
+        """The pages holding a byte of a box's runs, in order, each with the file offsets
+        ``[lo, hi)`` of the bytes of it that the box spans."""
+        size = self.page_size
+        span = (rows - 1) * row_stride + run
+        if row_stride - run < size:  # no page fits between two runs: a plane touches every page it spans
+            firsts = [offset + i * plane_stride for i in range(planes)]
+            length = span
+        else:
+            firsts = [offset + i * plane_stride + j * row_stride for i in range(planes) for j in range(rows)]
+            length = run
+        pages: list[tuple[int, int, int]] = []
+        for first in firsts:
+            last = first + length
+            for index in range(first // size, (last - 1) // size + 1):
+                lo, hi = max(first, index * size), min(last, (index + 1) * size)
+                if pages and pages[-1][0] == index:
+                    lo = pages[-1][1]
+                    pages.pop()
+                pages.append((index, lo, hi))
+        return pages
+
+    def _read_uncached(self, index: int, offset: int, target: memoryview) -> bool:
+        """Read the bytes at ``offset`` of page ``index`` into ``target`` from the file, unless the
+        cache holds the page (its copy may be newer) or they pass what is on disk: False then."""
+        with self._lock:
+            if index in self._pages or offset + len(target) > self._disk_size:
+                return False
+            count = self.file.read_into(offset, target)  # type: ignore[attr-defined]
+            if count != len(target):
+                raise FormatError(f"{self.file.name}: read at offset {offset}: {count} bytes, expected "
+                                  f"{len(target)} (the file was truncated)")
+            self.stats.misses += 1
+            self.stats.bytes_read += count
+            return True
+
+    def _read_range(self, offset: int, target: memoryview, *, direct: bool) -> None:
+        """Copy the ``len(target)`` bytes at ``offset`` into ``target``; ``direct``: whole pages
+        not cached are read from the file into ``target`` (where the file has ``read_into``)."""
+        size = self.page_size
+        end = offset + len(target)
+        read_into = getattr(self.file, "read_into", None) if direct else None
+        index = offset // size
+        while index * size < end:
+            start = index * size
+            if read_into is not None and offset <= start and start + size <= min(end, self._disk_size):
+                with self._lock:
+                    stop = index
+                    while (stop - index < DIRECT_PAGES and (stop + 1) * size <= min(end, self._disk_size)
+                           and stop not in self._pages):
+                        stop += 1
+                    if stop > index:
+                        length = (stop - index) * size
+                        count = read_into(start, target[start - offset : start - offset + length])
+                        if count != length:
+                            raise FormatError(f"{self.file.name}: read at offset {start}: {count} bytes, expected "
+                                              f"{length} (the file was truncated)")
+                        self.stats.misses += stop - index
+                        self.stats.bytes_read += length
+                        index = stop
+                        continue
+            page = self._page(index)
+            lo, hi = max(offset, start), min(end, start + len(page))
+            target[lo - offset : hi - offset] = memoryview(page)[lo - start : hi - start]
+            index += 1
 
     def write(self, offset: int, data: bytes | bytearray | memoryview) -> None:
         """Write ``data`` at ``offset`` into cached pages (extending the file if needed)."""
@@ -206,7 +350,7 @@ class PagedFile:
                 self.stats.evictions += 1
             start = index * self.page_size
             on_disk = max(0, min(self.page_size, self._disk_size - start))
-            page = bytearray(self.file.read_at(start, on_disk)) if on_disk else bytearray()
+            page = self._read_page(start, on_disk)
             self.stats.bytes_read += len(page)
             if len(page) < on_disk:
                 raise FormatError(
@@ -219,6 +363,14 @@ class PagedFile:
                 page.extend(bytes(max(logical, need if for_write else 0) - len(page)))
             self._pages[index] = page
             return page
+
+    def _read_page(self, start: int, length: int) -> bytearray:
+        read_into = getattr(self.file, "read_into", None)
+        if read_into is None:
+            return bytearray(self.file.read_at(start, length))
+        page = bytearray(length)
+        del page[read_into(start, memoryview(page)) :]
+        return page
 
     def _write_back(self, index: int) -> None:
         page = self._pages[index]
@@ -242,8 +394,52 @@ class MemoryFile:
     def read_at(self, offset: int, length: int) -> bytes:
         return bytes(self._data[offset : offset + length])
 
+    def read_into(self, offset: int, buffer: memoryview) -> int:
+        part = self._data[offset : offset + len(buffer)]
+        buffer[: len(part)] = part
+        return len(part)
+
     def write_at(self, offset: int, data: bytes | bytearray | memoryview) -> None:
         raise InvalidInputError(f"{self.name}: an in-memory file is read-only")
 
     def close(self) -> None:
         pass
+
+
+def gather_page_numpy(page: bytes | bytearray | memoryview, page_start: int, base: int, planes: int, rows: int, run: int,
+                      plane_stride: int, row_stride: int, out: memoryview) -> None:
+    """What ``haarvol.volume._paged.gather_page`` does: copy the parts of a box's runs
+    (:meth:`PagedFile.gather`) that lie in the page at ``page_start`` into ``out``."""
+    lo, hi = page_start, page_start + len(page)
+    span = (rows - 1) * row_stride + run
+    src = np.frombuffer(page, np.uint8)
+    dst = np.frombuffer(out, np.uint8).reshape(planes, rows, run)
+    for i in range(max(0, (lo - base - span) // plane_stride + 1), min(planes, -((base - hi) // plane_stride))):
+        plane = base + i * plane_stride
+        j0, j1 = max(0, (lo - plane - run) // row_stride + 1), min(rows, -((plane - hi) // row_stride))
+        # the rows wholly in the page in one strided copy; the one or two it cuts, by slices
+        full0, full1 = max(j0, -((plane - lo) // row_stride)), min(j1, (hi - run - plane) // row_stride + 1)
+        if full1 > full0:
+            first = plane + full0 * row_stride - lo
+            dst[i, full0:full1] = np.lib.stride_tricks.as_strided(
+                src[first:], (full1 - full0, run), (row_stride, 1), writeable=False)
+        for j in [*range(j0, min(full0, j1)), *range(max(full0, full1, j0), j1)]:
+            start = plane + j * row_stride
+            a, b = max(start, lo), min(start + run, hi)
+            dst[i, j, a - start : b - start] = src[a - lo : b - lo]
+
+
+def native_copies_available() -> bool:
+    """Whether the C versions of the gather and of :func:`c_order` are built here."""
+    return _native is not None
+
+
+def c_order(array: NDArray[Any]) -> NDArray[Any]:
+    """A C-ordered copy of ``array``, as ``array.copy()``; a view whose axes are not in C order
+    (a file-order box seen in ``(z, y, x)``) is copied by a cache-blocked transpose."""
+    out = np.empty(array.shape, array.dtype)
+    if _native is not None and array.ndim <= 4 and array.dtype.kind in "biufc" and not array.flags.c_contiguous:
+        _native.copy(array, out)
+    else:
+        np.copyto(out, array)
+    return out

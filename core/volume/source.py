@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import DTypeLike, NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.volume.paged import PagedFile
+from haarvol.volume.paged import PagedFile, c_order
 
 __all__ = ["VolumeSource", "VolumeProxy", "RawVolume", "RawLayout", "ArraySource", "iter_slabs"]
 
@@ -30,7 +30,9 @@ class VolumeSource(Protocol):
 
     A reader whose format has a world frame also has a read-only ``geometry`` (a
     :class:`~haarvol.volume.geometry.Geometry`); ``geometry_of(source)`` gives it, or the
-    unknown frame of the spacing for a source without one."""
+    unknown frame of the spacing for a source without one. A reader whose format says
+    what was scanned also has ``modality_hint`` (``str | None``, read with
+    ``getattr(source, "modality_hint", None)``; :func:`haarvol.volume.stats.guess_modality`)."""
 
     # read-only: a reader may hold these as attributes or compute them as properties
     @property
@@ -136,8 +138,8 @@ class VolumeProxy:
         else:
             box = self.source.read_box(tuple(start), tuple(stop))
         selected = box[tuple(local)]
-        # a copy, so no view keeps the whole box alive; all-integer indices give a scalar
-        return selected.copy() if isinstance(selected, np.ndarray) else selected
+        # a C-order copy, so no view keeps the whole box alive; all-integer indices give a scalar
+        return c_order(selected) if isinstance(selected, np.ndarray) else selected
 
 
 def _normalise_index(key: Any, shape: tuple[int, ...]) -> list[int | tuple[int, int, int]]:
@@ -266,25 +268,12 @@ class RawVolume:
 
     def _read_file_box(self, start: list[int], stop: list[int]) -> NDArray[Any]:
         lay = self.layout
-        s0, s1, s2 = lay.file_shape
+        _, s1, s2 = lay.file_shape
         vb = lay.voxel_bytes
         counts = [stop[i] - start[i] for i in range(3)]
-        sample = lay.dtype
-        out = np.empty(counts + [lay.samples], sample)
-        row_bytes = s2 * vb
-        for i in range(start[0], stop[0]):
-            if row_bytes >= self.paged.page_size:
-                for j in range(start[1], stop[1]):
-                    offset = lay.offset + ((i * s1 + j) * s2 + start[2]) * vb
-                    run = self.paged.read(offset, counts[2] * vb)
-                    out[i - start[0], j - start[1]] = np.frombuffer(run, sample).reshape(counts[2], lay.samples)
-            else:  # one read from the box's first voxel in this plane to its last
-                offset = lay.offset + ((i * s1 + start[1]) * s2 + start[2]) * vb
-                length = ((counts[1] - 1) * s2 + counts[2]) * vb
-                span = np.frombuffer(self.paged.read(offset, length), sample)
-                out[i - start[0]] = np.lib.stride_tricks.as_strided(
-                    span, (counts[1], counts[2], lay.samples), (row_bytes, vb, sample.itemsize), writeable=False
-                )
+        out = np.empty(counts + [lay.samples], lay.dtype)
+        offset = lay.offset + ((start[0] * s1 + start[1]) * s2 + start[2]) * vb
+        self.paged.gather(offset, (counts[0], counts[1], counts[2] * vb), (s1 * s2 * vb, s2 * vb), out)
         return out
 
     def write_box(self, start: Sequence[int], data: NDArray[Any]) -> None:
@@ -303,7 +292,7 @@ class RawVolume:
             inverse_order[lay.axes[axis]] = axis
         file_box = data.transpose(inverse_order + [3])
         raw = self._encode(file_box) if self._encode is not None else file_box.astype(lay.dtype, copy=False)
-        raw = np.ascontiguousarray(raw)
+        raw = raw if raw.flags.c_contiguous else c_order(raw)
         fstart = [start[inverse_order[i]] for i in range(3)]
         s0, s1, s2 = lay.file_shape
         vb = lay.voxel_bytes
