@@ -55,6 +55,13 @@ smallest integer dtype that holds the rescaled range of the stored bits (BitsSto
 signed when PixelRepresentation is 1), e.g. 12 unsigned bits with intercept -1024 give
 int16; otherwise float32. Modality LUT sequences are not applied.
 
+Sizes: before any pixel data is read, every image's Rows, Columns, SamplesPerPixel and
+BitsAllocated must be positive, and the pixel data they declare (times NumberOfFrames) must
+fit in the file for a native (uncompressed) transfer syntax; pydicom decodes a whole frame
+at once, so a frame larger than the memory budget is refused, naming its size and the
+budget, for every transfer syntax (decoders write into a buffer of the declared size, so
+no compressed frame inflates past it).
+
 A multi-frame file (e.g. Enhanced CT/MR) is read on its own: pass its path, or a folder
 that holds it as its only image (of the chosen series). Frame geometry and rescale come
 from the per-frame, then the shared functional groups, then the top-level attributes.
@@ -99,6 +106,7 @@ from haarvol.io.sources.dicom_slices import (
     stack_order,
 )
 from haarvol.volume.geometry import Geometry
+from haarvol.volume.paged import default_budget
 from haarvol.volume.stats import dicom_hint
 
 __all__ = ["DicomSeries", "SeriesInfo", "open_dicom_series", "list_series", "FORMAT"]
@@ -106,6 +114,10 @@ __all__ = ["DicomSeries", "SeriesInfo", "open_dicom_series", "list_series", "FOR
 
 # what pydicom raises from a decoder on bad or unsupported pixel data
 _DECODE_ERRORS = (ValueError, TypeError, AttributeError, KeyError, IndexError, RuntimeError, OSError, EOFError)
+
+
+# the transfer syntaxes whose pixel data is stored as it is: Implicit VR, Explicit VR little and big endian
+_NATIVE_SYNTAXES = ("1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2")
 
 
 # DICOM's patient frame LPS+ to RAS+: X and Y change sign
@@ -205,9 +217,11 @@ class DicomSeries:
         return f"DicomSeries({self.name!r}, shape={self.shape}, dtype={self.dtype}, spacing={self.spacing})"
 
 
-def open_dicom_series(path: str | Path, series: str | int | None = None) -> DicomSeries:
+def open_dicom_series(path: str | Path, series: str | int | None = None, *, budget: int | None = None
+                      ) -> DicomSeries:
     """Open a DICOM series lazily: the one series of a folder (or a multi-frame file), or the
-    series that ``series`` names by SeriesNumber, SeriesInstanceUID or SeriesDescription."""
+    series that ``series`` names by SeriesNumber, SeriesInstanceUID or SeriesDescription;
+    ``budget`` (default :func:`~haarvol.volume.paged.default_budget`) bounds one frame."""
     pydicom = require_pydicom()
     path = Path(path)
     images, skipped = scan_folder(path, pydicom)
@@ -228,6 +242,8 @@ def open_dicom_series(path: str | Path, series: str | int | None = None) -> Dico
         )
     for syntax in {str(header.file_meta.get("TransferSyntaxUID", "")) for _, header in images}:
         _check_decoder(path, images, syntax, pydicom.pixels.get_decoder)
+    for file, header in images:
+        _check_pixel_bytes(file_label(path, file), file, header, default_budget() if budget is None else budget)
 
     slices, scouts = without_localizers(path, [item for file, header in images for item in _frames(path, file, header)])
     notes += [f"{item.label} ({why})" for item, why in scouts]
@@ -253,6 +269,28 @@ def _check_decoder(path: Path, images: Images, syntax: str, get_decoder: Any) ->
             + "; ".join(decoder.missing_dependencies)
             + " (pip install haarvol[io] covers uncompressed, deflated and RLE DICOM)"
         )
+
+
+def _check_pixel_bytes(label: str, file: Path, header: Any, budget: int) -> None:
+    """Refuse an image whose declared pixel data cannot be in its file, or whose frame the
+    budget cannot hold (see the module docs), before anything is read from its size."""
+    fmt = pixel_format(header, label)
+    frames = int_tag(header, "NumberOfFrames", 1, label)
+    for keyword, value in (("Rows", fmt["rows"]), ("Columns", fmt["columns"]), ("SamplesPerPixel", fmt["samples"]),
+                           ("BitsAllocated", fmt["bits_allocated"]), ("NumberOfFrames", frames)):
+        if value < 1:
+            raise FormatError(f"{label}: {keyword} {value}: expected a number >= 1")
+    frame_bytes = -(-fmt["rows"] * fmt["columns"] * fmt["samples"] * fmt["bits_allocated"] // 8)
+    described = (f"Rows {fmt['rows']} x Columns {fmt['columns']} x {fmt['samples']} samples of "
+                 f"{fmt['bits_allocated']} bits")
+    size = file.stat().st_size
+    if str(header.file_meta.get("TransferSyntaxUID", "")) in _NATIVE_SYNTAXES and frames * frame_bytes > size:
+        raise FormatError(f"{label}: {described} x {frames} frames declare {frames * frame_bytes} bytes of pixel "
+                          f"data; the file has {size} bytes (a truncated file or wrong Rows/Columns)")
+    if frame_bytes > budget:
+        raise FormatError(f"{label}: a frame of {described} is {frame_bytes} bytes, more than the memory budget of "
+                          f"{budget} bytes; DICOM frames are decoded whole: give a budget of at least "
+                          f"{frame_bytes} bytes")
 
 
 def _frames(folder: Path, file: Path, header: Any) -> list[DicomSlice]:
@@ -350,5 +388,5 @@ def _output_dtype(slices: Sequence[DicomSlice]) -> np.dtype[Any]:
 FORMAT: Format = Format(
     name="dicom", description="DICOM: a multi-frame file, or a folder of series (series= chooses one)",
     suffixes=(".dcm",), detect=Path.is_dir, extra="io", options=("series",),
-    open=lambda path, budget, series=None: open_dicom_series(path, series),
+    open=lambda path, budget, series=None: open_dicom_series(path, series, budget=budget),
 )

@@ -5,9 +5,15 @@ NIfTI stores x fastest, so the voxel bytes in C order are already haarvol's
 ``(z, y, x)``; ``pixdim[3], pixdim[2], pixdim[1]`` give ``(dz, dy, dx)`` (a 0 reads as 1; a
 negative one by its size, as nibabel reads it: a flip lives in the affine, not in pixdim;
 a NaN or infinite one is refused). A ``.nii`` is
-read through the page cache (out-of-core); gzip has no random access, so a ``.nii.gz``
-is decompressed into memory, in bounded chunks and never past the size its header
-declares. Volumes with a fourth dimension longer than 1 are refused.
+read through the page cache (out-of-core); so is a ``.nii.gz``, through
+:class:`~haarvol.io.sources.gzipped.GzipFile`: inflated once when opened to build a seek
+index (a sixteenth of the budget; the page cache gets the rest), then in pieces from the
+nearest index point, never as a whole and never past the size its header declares
+(``vox_offset`` + voxel bytes: a stream that inflates further is refused as a gzip bomb).
+Volumes with a fourth dimension longer than 1 are refused, and so are header numbers that
+cannot describe a file: a ``vox_offset`` that is NaN, infinite, not an integer, below 352
+dimensions that are not positive, and voxel bytes past the end of the file (or, for a
+``.nii.gz``, more than its compressed bytes can inflate to), before anything is read.
 
 World frame: the source's ``geometry`` comes from the sform if ``sform_code > 0``, else
 from the qform (quaternion, qfac, pixdim and offsets) if ``qform_code > 0``, else it is the
@@ -30,10 +36,8 @@ intercept -1024 reads as int16 Hounsfield units. Otherwise the values are float3
 
 from __future__ import annotations
 
-import gzip
 import math
 import struct
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,9 +48,10 @@ from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
 from haarvol.io.sources.base import Format, checked_spacing, integer_dtype_for
+from haarvol.io.sources.gzipped import POINT_BYTES, GzipFile, read_gzip_prefix
 from haarvol.io.sources.raw import RawVolumeWriter
 from haarvol.volume.geometry import Geometry, NiftiFrame, affine_qform
-from haarvol.volume.paged import LocalFile, MemoryFile, PagedFile, default_budget
+from haarvol.volume.paged import LocalFile, PagedFile, default_budget
 from haarvol.volume.source import RawLayout, RawVolume, iter_slabs
 from haarvol.volume.stats import nifti_hint
 
@@ -58,7 +63,8 @@ _DATATYPES = {
     1024: "i8", 1280: "u8",
 }
 _DATATYPE_CODES = {code: number for number, code in _DATATYPES.items()}
-_CHUNK = 16 << 20
+# the share of a .nii.gz's budget that its seek index may take
+_INDEX_SHARE = 16
 
 
 @dataclass(frozen=True)
@@ -142,9 +148,9 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
     dtype = np.dtype(_DATATYPES[datatype]).newbyteorder(endian)
     if bitpix != dtype.itemsize * 8:
         raise FormatError(f"{path}: offset 72: bitpix {bitpix}, expected {dtype.itemsize * 8} for datatype {datatype}")
-    offset = int(vox_offset)
-    if offset < HEADER_BYTES + 4 or vox_offset != offset:
+    if not (math.isfinite(vox_offset) and vox_offset.is_integer() and vox_offset >= HEADER_BYTES + 4):
         raise FormatError(f"{path}: offset 108: vox_offset {vox_offset}, expected an integer >= 352")
+    offset = int(vox_offset)
     shape = tuple(dim[1 : ndim + 1])
     if len(shape) > 3 and math.prod(shape[3:]) != 1:
         raise FormatError(f"{path}: offset 40: {ndim}-D data {shape}; only 3-D volumes are supported")
@@ -163,30 +169,6 @@ def parse_header(path: Path, header: bytes) -> NiftiHeader:
 def _text(field: bytes) -> str:
     """A NUL-padded header text field (any bytes read, as latin-1)."""
     return field.split(b"\x00", 1)[0].decode("latin-1").strip()
-
-
-def _read_gzip(path: Path) -> tuple[NiftiHeader, bytes]:
-    try:
-        with gzip.open(path, "rb") as stream:
-            header = parse_header(path, stream.read(HEADER_BYTES))
-            wanted = header.offset + header.payload_bytes - HEADER_BYTES
-            chunks: list[bytes] = []
-            got = 0
-            while got < wanted:
-                chunk = stream.read(min(_CHUNK, wanted - got))
-                if not chunk:
-                    break
-                chunks.append(chunk)
-                got += len(chunk)
-    except (OSError, EOFError, zlib.error) as exc:
-        raise FormatError(f"{path}: corrupt gzip stream: {exc}") from exc
-    body = b"".join(chunks)
-    if len(body) < wanted:
-        raise FormatError(
-            f"{path}: voxel data at offset {header.offset} is {max(0, len(body) - header.offset + HEADER_BYTES)} "
-            f"bytes, expected {header.payload_bytes} for shape {header.shape_xyz} of {header.dtype}"
-        )
-    return header, bytes(HEADER_BYTES) + body
 
 
 class NiftiVolume(RawVolume):
@@ -226,10 +208,13 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> NiftiVolume:
     path = Path(path)
     with open(path, "rb") if path.exists() else _missing(path) as probe:
         gzipped = probe.read(2) == b"\x1f\x8b"
-    file: LocalFile | MemoryFile
+    file: LocalFile | GzipFile
+    budget = default_budget() if budget is None else budget
     if gzipped:
-        header, data = _read_gzip(path)
-        file = MemoryFile(data, str(path))
+        header = parse_header(path, read_gzip_prefix(path, HEADER_BYTES))
+        index_budget = max(POINT_BYTES, budget // _INDEX_SHARE)
+        file = GzipFile(path, header.offset + header.payload_bytes, index_budget)
+        budget = max(budget - index_budget, index_budget)
     else:
         file = LocalFile(path)
         header = parse_header(path, file.read_at(0, HEADER_BYTES))

@@ -13,7 +13,11 @@ takes uint8/uint16, EXR float16/float32/uint32, TIFF the dtypes of
 
 Reading: :func:`open_slices` opens such a folder (or any folder of numbered slice
 images, given the axis) as a :class:`~haarvol.volume.source.VolumeSource` that decodes only
-the slices a box needs, one at a time.
+the slices a box needs, one at a time. A slice larger than a quarter of the memory
+budget is read in bands of rows, as :mod:`haarvol.io.sources.tiff` reads its pages: TIFF in
+whole strips or tile rows, EXR in bands of 256 rows (the largest scanline block of any
+OpenEXR compression); OpenImageIO decodes a PNG as a whole, so a PNG slice larger than the
+budget is refused, naming its size and the budget.
 """
 
 from __future__ import annotations
@@ -32,7 +36,8 @@ from numpy.typing import ArrayLike, DTypeLike, NDArray
 from haarvol.atomic import atomic_path, atomic_write_text
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
 from haarvol.io.sources.base import Format, checked_spacing
-from haarvol.io.sources.tiff import _OIIO_NAMES, _TYPES, WRITE_DTYPES, _oiio
+from haarvol.io.sources.tiff import _OIIO_NAMES, _TYPES, WRITE_DTYPES, _decode_unit, _oiio, band_rows, read_rows
+from haarvol.volume.paged import default_budget
 
 __all__ = ["SLICE_FORMATS", "MANIFEST", "SliceStack", "SliceReport", "write_slices", "open_slices",
            "check_slice_dtype", "FORMAT"]
@@ -48,6 +53,7 @@ SLICE_FORMATS: dict[str, tuple[np.dtype[Any], ...]] = {
 }
 _COMPRESSION = {"png": None, "exr": "zip", "tif": "zip"}
 _CHANNEL_NAMES = {1: ["Y"], 2: ["Y", "A"], 3: ["R", "G", "B"], 4: ["R", "G", "B", "A"]}
+_EXR_UNIT = 256  # rows: DWAB's scanline blocks, the largest of any OpenEXR compression
 
 
 def _format_key(fmt: str) -> str:
@@ -190,8 +196,9 @@ class SliceStack:
     format = "slices"
 
     def __init__(self, folder: Path, files: Sequence[Path], axis: int, plane: tuple[int, int], channels: int,
-                 dtype: np.dtype[Any], spacing: tuple[float, float, float]) -> None:
+                 dtype: np.dtype[Any], spacing: tuple[float, float, float], budget: int | None = None) -> None:
         self.name = str(folder)
+        self.budget = default_budget() if budget is None else budget
         self.files = tuple(files)
         self.axis = axis
         self.channels = channels
@@ -206,7 +213,8 @@ class SliceStack:
         self._lock = threading.Lock()
         self._oiio = _oiio()
 
-    def _read_slice(self, index: int) -> NDArray[Any]:
+    def _read_slice(self, index: int, box: tuple[int, int, int, int] | None = None) -> NDArray[Any]:
+        """Rows ``y0..y1`` and columns ``x0..x1`` (``box``; default all) of slice ``index``."""
         path = self.files[index]
         config = self._oiio.ImageSpec()
         config.attribute("oiio:RawColor", 1)
@@ -223,13 +231,15 @@ class SliceStack:
             found = _TYPES.get(str(spec.format))
             if found is None or np.dtype(found) != self.dtype:
                 raise FormatError(f"{path}: samples are {spec.format}, the stack's are {self.dtype}")
-            pixels = image.read_image(0, 0, 0, self.channels, _OIIO_NAMES[self.dtype])
-            if pixels is None:
-                raise FormatError(f"{path}: {image.geterror() or 'unreadable'}")
+            name = image.format_name()
+            unit = _decode_unit(spec) if name == "tiff" else _EXR_UNIT if name == "openexr" else rows
+            band = band_rows(str(path), spec, self.dtype, self.budget, unit)
+            pixels = read_rows(image, str(path), 0, box or (0, rows, 0, cols), band, self.dtype,
+                               _OIIO_NAMES[self.dtype])
         finally:
             image.close()
         self.slices_read += 1
-        return np.asarray(pixels).reshape(rows, cols, self.channels)
+        return pixels
 
     def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         start, stop = tuple(int(v) for v in start)[:3], tuple(int(v) for v in stop)[:3]
@@ -240,7 +250,8 @@ class SliceStack:
         if out.size:
             with self._lock:
                 for k, index in enumerate(range(start[self.axis], stop[self.axis])):
-                    plane = self._read_slice(index)[start[rows_axis]:stop[rows_axis], start[cols_axis]:stop[cols_axis]]
+                    plane = self._read_slice(index, (start[rows_axis], stop[rows_axis], start[cols_axis],
+                                                     stop[cols_axis]))
                     selector: list[slice | int] = [slice(None)] * 4
                     selector[self.axis] = k
                     out[tuple(selector)] = plane  # the plane's (rows, cols) are the box's remaining axes in order
@@ -258,8 +269,8 @@ def _number(path: Path) -> tuple[int, str]:
     return (int(digits[-1]) if digits else -1, path.name)
 
 
-def open_slices(folder: str | Path, *, axis: int | None = None,
-                spacing: Sequence[float] | None = None) -> SliceStack:
+def open_slices(folder: str | Path, *, axis: int | None = None, spacing: Sequence[float] | None = None,
+                budget: int | None = None) -> SliceStack:
     """Open a folder of slices lazily (headers of the first slice only).
 
     With a ``slices.json`` (as :func:`write_slices` writes) its axis, files and spacing
@@ -303,8 +314,8 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
                               f"first {missing[0]}")
         rows_axis, cols_axis = _plane_axes(stored_axis)
         stack = SliceStack(folder, files, stored_axis, (shape[rows_axis], shape[cols_axis]), channels, dtype,
-                           _spacing_argument(folder, spacing) or stored_spacing)
-        stack._read_slice(0)  # fail now, naming the file, if it does not match the manifest
+                           _spacing_argument(folder, spacing) or stored_spacing, budget)
+        stack._read_slice(0, (0, 1, 0, 1))  # fail now, naming the file, if it does not match the manifest
         stack.slices_read = 0
         return stack
     axis = 0 if axis is None else axis
@@ -330,11 +341,11 @@ def open_slices(folder: str | Path, *, axis: int | None = None,
     if fmt not in _TYPES:
         raise FormatError(f"{files[0]}: sample format {fmt} is not supported")
     return SliceStack(folder, files, axis, (height, width), channels, np.dtype(_TYPES[fmt]),
-                      _spacing_argument(folder, spacing) or (1.0, 1.0, 1.0))
+                      _spacing_argument(folder, spacing) or (1.0, 1.0, 1.0), budget)
 
 
 FORMAT: Format = Format(
     name="slices", description="a folder of EXR/PNG/TIFF slices with a slices.json, as haarvol export --slices "
     "writes it", suffixes=(), detect=lambda path: (path / MANIFEST).is_file(),
-    open=lambda path, budget: open_slices(path), extra="io",
+    open=lambda path, budget: open_slices(path, budget=budget), extra="io",
 )

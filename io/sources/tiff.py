@@ -15,6 +15,15 @@ tags are kept in :attr:`TiffStack.resolution`. A stack with an ImageJ descriptio
 :func:`write_tiff_stack` write it) is calibrated: ``dx = 1/XResolution``,
 ``dy = 1/YResolution`` and ``dz = spacing``, converted to mm when ``unit`` is a length
 (micron, nm, mm, cm, m, inch) and left in the file's unit otherwise.
+
+Budgets: before any page is decoded, the bytes the pages declare (width x height x
+samples) are checked against the file: uncompressed pages must fit in it, and compressed
+ones must not declare more than their compression can inflate the file to
+(:data:`MAX_RATIOS`; a TIFF bomb is refused here). A page larger than a quarter of the
+memory budget is read in bands of whole strips (or rows of tiles) that fit that quarter,
+only the bands a box needs; a page whose single strip or tile row exceeds the whole
+budget cannot be read in pieces and is refused, naming its size and the budget. libtiff
+decodes a strip into a buffer of its declared size, so no strip inflates past it.
 """
 
 from __future__ import annotations
@@ -33,9 +42,10 @@ from haarvol.errors import FormatError, InvalidInputError, MissingDependencyErro
 from haarvol.io.sources.base import Format, checked_spacing
 from haarvol.io.sources.raw import AtomicWriter
 from haarvol.volume.geometry import Geometry
+from haarvol.volume.paged import default_budget
 
-__all__ = ["TiffStack", "TiffStackWriter", "open_tiff_stack", "write_tiff_stack", "WRITE_DTYPES", "COMPRESSIONS",
-           "FORMAT"]
+__all__ = ["TiffStack", "TiffStackWriter", "open_tiff_stack", "write_tiff_stack", "band_rows", "read_rows",
+           "WRITE_DTYPES", "COMPRESSIONS", "MAX_RATIOS", "BAND_SHARE", "FORMAT"]
 
 # OpenImageIO's names for its TypeDesc base types
 _TYPES = {
@@ -46,6 +56,12 @@ _OIIO_NAMES = {np.dtype(code): name for name, code in _TYPES.items()}
 # float16 is left out: OpenImageIO reads a half-float TIFF back as float32
 WRITE_DTYPES = tuple(np.dtype(t) for t in ("u1", "i1", "u2", "i2", "u4", "i4", "f4", "f8"))
 COMPRESSIONS = ("zip", "lzw", "none")  # lossless only
+# the most that each compression (OpenImageIO's name) inflates its bytes by: deflate 258 bytes per
+# 2 bits; LZW a 12-bit code per string of at most 4096 bytes; PackBits 128 bytes per 2. Others
+# (zstd, JPEG...) have no useful bound: their pages are only read within the budget.
+MAX_RATIOS = {"none": 1, "zip": 1032, "lzw": 4096, "packbits": 64}
+# a page (or band of one) read at once holds at most this share of the memory budget
+BAND_SHARE = 4
 _MM_PER_UNIT = {
     "mm": 1.0, "millimeter": 1.0, "cm": 10.0, "centimeter": 10.0, "m": 1000.0, "meter": 1000.0,
     "micron": 1e-3, "um": 1e-3, "\u00b5m": 1e-3, "\\u00b5m": 1e-3, "microns": 1e-3, "nm": 1e-6,
@@ -69,7 +85,7 @@ class TiffStack:
 
     format = "tiff"
 
-    def __init__(self, path: Path, image_input: Any, pages: int, spec: Any, oiio_format: Any) -> None:
+    def __init__(self, path: Path, image_input: Any, pages: int, spec: Any, oiio_format: Any, budget: int) -> None:
         self.name = str(path)
         self._input = image_input
         self._format = oiio_format
@@ -86,6 +102,8 @@ class TiffStack:
         )
         self.spacing = _spacing(path, spec)
         self.pages_read = 0
+        # rows decoded at once: the whole page, or bands of whole strips within the budget
+        self.band = band_rows(f"{path}: page 0", spec, self.dtype, budget, _decode_unit(spec))
 
     def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         """Decode pages ``start[0]..stop[0]-1`` and crop them to the box's rows and columns."""
@@ -98,14 +116,9 @@ class TiffStack:
                 if self._input is None:
                     raise InvalidInputError(f"{self.name}: the TIFF stack is closed")
                 for k, page in enumerate(range(z0, z1)):
-                    # whole pages: OpenImageIO 3.0-3.2 return garbage from read_scanlines on a
-                    # row range of a float64 TIFF (and strips are decoded whole anyway)
-                    pixels = self._input.read_image(page, 0, 0, self.channels, self._format)
-                    if pixels is None:
-                        raise FormatError(f"{self.name}: page {page}: {self._input.geterror() or 'unreadable'}")
+                    out[k] = read_rows(self._input, f"{self.name}: page {page}", page, (y0, y1, x0, x1), self.band,
+                                       self.dtype, self._format)
                     self.pages_read += 1
-                    pixels = np.asarray(pixels).reshape(self.shape[1], self.shape[2], self.channels)
-                    out[k] = pixels[y0:y1, x0:x1]
         return out if self.channels > 1 else out[..., 0]
 
     def close(self) -> None:
@@ -118,8 +131,62 @@ class TiffStack:
         return f"TiffStack({self.name!r}, shape={self.shape}, dtype={self.dtype})"
 
 
-def open_tiff_stack(path: str | Path) -> TiffStack:
-    """Open a multi-page TIFF lazily; reads page headers only."""
+def _decode_unit(spec: Any) -> int:
+    """The fewest rows of a TIFF page that libtiff decodes at once: a row of tiles, or a strip."""
+    if spec.tile_width > 0:
+        return int(spec.tile_height)
+    rows = spec.getattribute("tiff:RowsPerStrip")
+    return int(rows) if isinstance(rows, int) and rows > 0 else int(spec.height)
+
+
+def band_rows(where: str, spec: Any, dtype: np.dtype[Any], budget: int, unit: int) -> int:
+    """How many rows of an image of ``spec`` (decoded ``unit`` rows at a time) to read at once
+    within ``budget``: all of them when the image fits :data:`BAND_SHARE`-th of it, else whole
+    units that fit (at least one). An image whose single unit exceeds the whole budget is
+    refused with a FormatError naming ``where``, its size and the budget."""
+    height = int(spec.height)
+    row_bytes = int(spec.width) * int(spec.nchannels) * dtype.itemsize
+    image_bytes = height * row_bytes
+    if image_bytes <= budget // BAND_SHARE:
+        return height
+    unit = min(max(1, unit), height)
+    if unit * row_bytes > budget:
+        whole = "as a whole" if unit == height else f"in pieces of {unit} rows ({unit * row_bytes} bytes)"
+        raise FormatError(f"{where}: a slice of {image_bytes} bytes is larger than the memory budget of {budget} "
+                          f"bytes, and its format decodes it {whole}: give a memory budget of at least "
+                          f"{unit * row_bytes} bytes, or store it in smaller strips or tiles")
+    return max(unit, budget // BAND_SHARE // row_bytes // unit * unit)
+
+
+def read_rows(image: Any, where: str, subimage: int, box: tuple[int, int, int, int], band: int,
+              dtype: np.dtype[Any], oiio_format: Any) -> NDArray[Any]:
+    """Rows ``y0..y1`` and columns ``x0..x1`` (``box``) of ``subimage`` of the open ImageInput
+    ``image``, ``(y1 - y0, x1 - x0, channels)``, decoded ``band`` rows at a time (the
+    bands that hold the box; a ``band`` of the image's height reads it whole)."""
+    y0, y1, x0, x1 = box
+    spec = image.spec_dimensions(subimage, 0)
+    height, width, channels = int(spec.height), int(spec.width), int(spec.nchannels)
+    if band >= height:
+        # whole pages: OpenImageIO 3.0-3.2 return garbage from read_scanlines on a row range
+        # of a float64 TIFF that does not start at a strip
+        pixels = image.read_image(subimage, 0, 0, channels, oiio_format)
+        if pixels is None:
+            raise FormatError(f"{where}: {image.geterror() or 'unreadable'}")
+        return np.asarray(pixels).reshape(height, width, channels)[y0:y1, x0:x1]
+    out = np.empty((y1 - y0, x1 - x0, channels), dtype)
+    for b0 in range(y0 // band * band, y1, band):  # bands start at strips: see above
+        b1 = min(b0 + band, height)
+        pixels = image.read_scanlines(subimage, 0, b0, b1, 0, 0, channels, oiio_format)
+        if pixels is None:
+            raise FormatError(f"{where}: rows {b0}..{b1 - 1}: {image.geterror() or 'unreadable'}")
+        lo, hi = max(y0, b0), min(y1, b1)
+        out[lo - y0 : hi - y0] = np.asarray(pixels).reshape(b1 - b0, width, channels)[lo - b0 : hi - b0, x0:x1]
+    return out
+
+
+def open_tiff_stack(path: str | Path, *, budget: int | None = None) -> TiffStack:
+    """Open a multi-page TIFF lazily; reads page headers only. ``budget`` (default
+    :func:`~haarvol.volume.paged.default_budget`) bounds what a read decodes at once."""
     oiio = _oiio()
     path = Path(path)
     if not path.is_file():
@@ -136,12 +203,16 @@ def open_tiff_stack(path: str | Path) -> TiffStack:
         check_directory_chain(path)
         first = image_input.spec()
         _check_page(path, 0, first, first)
+        inflated = _inflated_bytes(first)
         pages = 1
         while image_input.seek_subimage(pages, 0):
             _check_page(path, pages, image_input.spec(), first)
+            inflated += _inflated_bytes(image_input.spec())
             pages += 1
         _check_page_count(path, pages, first, image_input.geterror())
-        return TiffStack(path, image_input, pages, first, first.format)
+        _check_declared_size(path, pages, first, inflated)
+        return TiffStack(path, image_input, pages, first, first.format,
+                         default_budget() if budget is None else budget)
     except BaseException:
         image_input.close()
         raise
@@ -161,6 +232,28 @@ def _check_page(path: Path, page: int, spec: Any, first: Any) -> None:
         )
     if spec.deep or spec.depth != 1:
         raise FormatError(f"{path}: page {page}: deep or volumetric TIFF pages are not supported")
+
+
+def _page_bytes(spec: Any) -> int:
+    """The bytes a page declares: width x height x samples."""
+    return int(spec.width) * int(spec.height) * int(spec.nchannels) * np.dtype(_TYPES[str(spec.format)]).itemsize
+
+
+def _inflated_bytes(spec: Any) -> float:
+    """The file bytes a page needs at the least: its declared bytes over its compression's
+    :data:`MAX_RATIOS` (0 for a compression without a bound)."""
+    ratio = MAX_RATIOS.get(str(spec.getattribute("compression") or "none").lower())
+    return 0.0 if ratio is None else _page_bytes(spec) / ratio
+
+
+def _check_declared_size(path: Path, pages: int, first: Any, least: float) -> None:
+    """Refuse pages that declare more bytes than the file can hold, even compressed (a bomb)."""
+    size = path.stat().st_size
+    if least > size:
+        raise FormatError(
+            f"{path}: {pages} pages of {first.width}x{first.height} pixels, {first.nchannels} channels of "
+            f"{first.format} ({_page_bytes(first)} bytes each, compression {first.getattribute('compression')}) need "
+            f"at least {math.ceil(least)} bytes of file, the file has {size}: a truncated file or forged page sizes")
 
 
 def check_directory_chain(path: Path) -> int:
@@ -362,5 +455,6 @@ def _create_writer(path: Path, shape: tuple[int, ...], dtype: np.dtype[Any], spa
 
 FORMAT: Format = Format(
     name="tiff", description="multi-page TIFF stack, one page per z slice", suffixes=(".tif", ".tiff"),
-    open=lambda path, budget: open_tiff_stack(path), writer=_create_writer, writes=(".tif", ".tiff"), extra="io",
+    open=lambda path, budget: open_tiff_stack(path, budget=budget), writer=_create_writer, writes=(".tif", ".tiff"),
+    extra="io",
 )
