@@ -233,12 +233,12 @@ ALWAYS_INLINE uint64_t predict(const void *buf, size_t i, const size_t pos[3], c
         int64_t a = (int64_t)((uint64_t)load(buf, i - g->step[p], itemsize, is_signed) ^ flip);
         int64_t b = (int64_t)((uint64_t)load(buf, i - g->step[q], itemsize, is_signed) ^ flip);
         int64_t c = (int64_t)((uint64_t)load(buf, i - g->step[p] - g->step[q], itemsize, is_signed) ^ flip);
+        /* selects, not branches: on noisy data the comparisons are unpredictable */
         int64_t lo = a < b ? a : b, hi = a < b ? b : a;
-        if (c >= hi)
-            return (uint64_t)lo ^ flip;
-        if (c <= lo)
-            return (uint64_t)hi ^ flip;
-        return ((uint64_t)a + (uint64_t)b - (uint64_t)c) ^ flip;
+        uint64_t mid = (uint64_t)a + (uint64_t)b - (uint64_t)c;
+        uint64_t v = c >= hi ? (uint64_t)lo : mid;
+        v = c <= lo ? (uint64_t)hi : v;
+        return v ^ flip;
     }
     if (has_p)
         return (uint64_t)load(buf, i - g->step[p], itemsize, is_signed);
@@ -459,6 +459,548 @@ static int decode_chunk(Decoder *d, void *buf, size_t nz, size_t ny, size_t nx, 
     SPECIALISE(decode_loop, d, buf)
 }
 
+/* --- version 2: interleaved rANS over bit-length tokens ---------------------------------
+ *
+ * The same predictors and activity classes; each residual is one token (its bit length and,
+ * from 3 bits on, the bit below the leading one) coded by two interleaved rANS states with
+ * static per-chunk frequencies per activity class (its sum without W), and the rest of its bits and its sign
+ * raw in a separate bit stream. The decoder's inner loop is one table look-up, one multiply
+ * and at most one 16-bit refill per residual instead of one binary decision per bit. */
+
+#define R_BITS 11                      /* frequency precision: every table sums to 2**11 */
+#define R_M (1u << R_BITS)
+#define R_L (1u << 16)                 /* the state's lower bound; refills are 16-bit words */
+#define R_NCTX (N_ACT + 2)             /* activity classes, then the row flag by the previous row's */
+#define R_ROW N_ACT
+#define R_NTOK 128                     /* tokens of a 64-bit residual: 0..127 */
+
+/* token of a magnitude: u itself below 4, else 2 * k - 2 + (bit k - 2 of u), k = bit length */
+ALWAYS_INLINE int token_of(uint64_t u) {
+    int k = bit_length(u);
+    return u < 4 ? (int)u : 2 * k - 2 + (int)((u >> (k - 2)) & 1);
+}
+
+/* raw bits below a token's: 0 below token 4, else k - 2 */
+ALWAYS_INLINE int token_raw_bits(int tok) { return tok < 4 ? 0 : (tok >> 1) - 1; }
+
+ALWAYS_INLINE uint64_t token_base(int tok) {
+    return tok < 4 ? (uint64_t)tok : (uint64_t)(2 | (tok & 1)) << ((tok >> 1) - 1);
+}
+
+/* a residual's m in version 2: its token's least magnitude, capped; the context then
+ * waits for no raw bits */
+static uint32_t TOKEN_M[R_NTOK];
+static uint64_t TOKEN_BASE[R_NTOK];
+static int TOKEN_BITS[R_NTOK]; /* raw bits and sign bit after the token: 0 for token 0 */
+
+static void token_tables_init(void) {
+    for (int k = 0; k < R_NTOK; k++) {
+        TOKEN_BASE[k] = token_base(k);
+        TOKEN_M[k] = token_base(k) < MAG_CAP ? (uint32_t)token_base(k) : MAG_CAP;
+        TOKEN_BITS[k] = k ? token_raw_bits(k) + 1 : 0;
+    }
+}
+
+/* the activity class's sum for every x of the current row: version 2 leaves W out (W is
+ * the value just decoded; without it the row's contexts wait for nothing, 1.6x faster
+ * decoding for 0.5% more bytes on Colin27) */
+ALWAYS_INLINE void row_base(uint32_t *restrict base, const uint32_t *restrict cur, const uint32_t *restrict prev,
+                            size_t j0, size_t nx, size_t stride) {
+    for (size_t x = 0; x < nx; x++) {
+        size_t j = j0 + x;
+        base[x] = 2 * (cur[j - stride] + prev[j]) + cur[j - stride - 1] + cur[j - stride + 1] + prev[j - 1] +
+                  prev[j + 1] + prev[j - stride] + prev[j + stride];
+    }
+}
+
+ALWAYS_INLINE int activity_class(uint32_t a) {
+    int b = bit_length(a);
+    int q = b < 2 ? (int)a : 2 * b - 2 + (int)((a >> (b - 2)) & 1);
+    return q < N_ACT ? q : N_ACT - 1;
+}
+
+typedef struct {
+    uint8_t *buf;
+    size_t pos, cap;
+    uint64_t acc;
+    int n;
+    int oom;
+} BitWriter;
+
+static void bw_reserve(BitWriter *w, size_t extra) {
+    if (w->pos + extra <= w->cap || w->oom)
+        return;
+    size_t cap = (w->pos + extra) * 2 + 64;
+    uint8_t *grown = realloc(w->buf, cap);
+    if (!grown) {
+        w->oom = 1;
+        return;
+    }
+    w->buf = grown;
+    w->cap = cap;
+}
+
+/* n <= 56 bits of v, least significant first */
+ALWAYS_INLINE void bw_put(BitWriter *w, uint64_t v, int n) {
+    w->acc |= v << w->n;
+    w->n += n;
+    if (w->n >= 32) {
+        bw_reserve(w, 4);
+        if (w->oom)
+            return;
+        for (int s = 0; s < 4; s++)
+            w->buf[w->pos++] = (uint8_t)(w->acc >> (8 * s));
+        w->acc >>= 32;
+        w->n -= 32;
+    }
+}
+
+ALWAYS_INLINE void bw_put_long(BitWriter *w, uint64_t v, int n) {
+    if (n > 32) {
+        bw_put(w, v & 0xFFFFFFFFu, 32);
+        bw_put(w, v >> 32, n - 32);
+    } else {
+        bw_put(w, v, n);
+    }
+}
+
+static void bw_flush(BitWriter *w) {
+    bw_reserve(w, 8);
+    if (w->oom)
+        return;
+    while (w->n > 0) {
+        w->buf[w->pos++] = (uint8_t)w->acc;
+        w->acc >>= 8;
+        w->n -= 8;
+    }
+    w->n = 0;
+}
+
+typedef struct {
+    const uint8_t *in;
+    size_t pos, len;
+    uint64_t acc;
+    int n;
+    int overrun;
+} BitReader;
+
+ALWAYS_INLINE void br_refill(BitReader *r) {
+    if (r->pos + 8 <= r->len) {
+        uint64_t w;
+        memcpy(&w, r->in + r->pos, 8);
+#if __BYTE_ORDER__ != __ORDER_LITTLE_ENDIAN__
+        w = __builtin_bswap64(w);
+#endif
+        r->acc |= w << r->n;
+        r->pos += (size_t)((63 - r->n) >> 3);
+        r->n |= 56;
+    } else {
+        while (r->n <= 56 && r->pos < r->len) {
+            r->acc |= (uint64_t)r->in[r->pos++] << r->n;
+            r->n += 8;
+        }
+    }
+}
+
+/* n <= 32 bits; past the end of the stream: zeros and the overrun flag. The refill is
+ * unconditional (a few instructions; a branch on the fill level mispredicts) */
+ALWAYS_INLINE uint64_t br_get(BitReader *r, int n) {
+    br_refill(r);
+    if (r->n < n) {
+        r->overrun = 1;
+        r->n = n;
+    }
+    uint64_t v = r->acc & ((1ull << n) - 1);
+    r->acc >>= n;
+    r->n -= n;
+    return v;
+}
+
+ALWAYS_INLINE uint64_t br_get_long(BitReader *r, int n) {
+    if (n > 32) {
+        uint64_t lo = br_get(r, 32);
+        return lo | br_get(r, n - 32) << 32;
+    }
+    return br_get(r, n);
+}
+
+/* Decoding tables: per context the token of every slot (a byte: the tables of a chunk's
+ * contexts stay in the first-level cache) and per token frequency << 16 | start. An
+ * absent context's tables are all 0: frequency 0, which no present token has. */
+typedef struct {
+    const uint8_t *tok[R_NCTX];
+    const uint32_t *fs[R_NCTX];
+    uint8_t *tokmem;
+    uint32_t *fsmem;
+} Tables;
+
+typedef struct {
+    uint32_t x[2];
+    const uint8_t *in;
+    size_t pos, len;
+    int overrun;
+} RansDecoder;
+
+/* one symbol of context c from state x0 (then the states swap: symbol s is state s % 2's);
+ * missing collects "the context is absent" */
+#define RANS_GET(TOK, C)                                                                                     \
+    do {                                                                                                     \
+        uint32_t slot_ = x0 & (R_M - 1);                                                                     \
+        (TOK) = t->tok[C][slot_];                                                                            \
+        uint32_t e_ = t->fs[C][TOK];                                                                         \
+        missing |= e_ == 0;                                                                                  \
+        uint32_t x_ = (e_ >> 16) * (x0 >> R_BITS) + slot_ - (e_ & 0xFFFFu);                                  \
+        if (x_ < R_L) {                                                                                      \
+            if (rpos + 2 <= rlen) {                                                                          \
+                x_ = (x_ << 16) | rin[rpos] | (uint32_t)rin[rpos + 1] << 8;                                  \
+                rpos += 2;                                                                                   \
+            } else {                                                                                         \
+                d->overrun = 1;                                                                              \
+                x_ = R_L;                                                                                    \
+            }                                                                                                \
+        }                                                                                                    \
+        x0 = x1;                                                                                             \
+        x1 = x_;                                                                                             \
+    } while (0)
+
+/* 0, -1 no memory, -2 the streams run past their ends, -3 a context absent from the tables.
+ * The coder's state lives in locals here (the stores into buf could alias it otherwise). */
+ALWAYS_INLINE int decode2_loop(RansDecoder *d, BitReader *br, const Tables *t, void *buf, size_t nz, size_t ny,
+                               size_t nx, int itemsize, int is_signed, int pred) {
+    Planes pl;
+    Geometry g = {{1, nx, nx * ny}};
+    int bits = itemsize * 8;
+    size_t i = 0, pos[3];
+    int zero_row = 0;
+    uint32_t missing = 0, x0 = d->x[0], x1 = d->x[1];
+    const uint8_t *rin = d->in;
+    size_t rpos = d->pos, rlen = d->len;
+    BitReader r = *br;
+    uint32_t *base = malloc(nx * sizeof(uint32_t));
+    if (!base || planes_init(&pl, ny, nx) < 0) {
+        free(base);
+        return -1;
+    }
+    for (pos[2] = 0; pos[2] < nz && !(d->overrun | r.overrun | missing); pos[2]++) {
+        uint32_t *restrict cur = pl.mag[pos[2] & 1], *restrict prev = pl.mag[(pos[2] & 1) ^ 1];
+        for (pos[1] = 0; pos[1] < ny; pos[1]++) {
+            size_t j0 = (pos[1] + 1) * pl.stride + 1;
+            int flag;
+            RANS_GET(flag, R_ROW + zero_row);
+            zero_row = flag;
+            if (zero_row) {
+                memset(cur + j0, 0, nx * sizeof(uint32_t));
+                if (pred == 0) {
+                    memset((uint8_t *)buf + i * (size_t)itemsize, 0, nx * (size_t)itemsize);
+                    i += nx;
+                } else {
+                    for (pos[0] = 0; pos[0] < nx; pos[0]++, i++)
+                        store(buf, i, itemsize, predict(buf, i, pos, &g, pred, itemsize, is_signed));
+                }
+                continue;
+            }
+            row_base(base, cur, prev, j0, nx, pl.stride);
+            for (pos[0] = 0; pos[0] < nx; pos[0]++, i++) {
+                int tok;
+                RANS_GET(tok, activity_class(base[pos[0]]));
+                cur[j0 + pos[0]] = TOKEN_M[tok];
+                /* no branch on tok != 0: token 0 reads 0 bits and makes r = 0 */
+                int nbits = TOKEN_BITS[tok];
+                uint64_t v = itemsize == 8 ? br_get_long(&r, nbits) : br_get(&r, nbits);
+                uint64_t u = TOKEN_BASE[tok] | v >> 1;
+                uint64_t res = (uint64_t)wrap(v & 1 ? 0 - u : u, bits);
+                store(buf, i, itemsize, pred ? predict(buf, i, pos, &g, pred, itemsize, is_signed) + res : res);
+            }
+            if (missing)
+                break;
+        }
+    }
+    d->x[0] = x0;
+    d->x[1] = x1;
+    d->pos = rpos;
+    *br = r;
+    planes_free(&pl);
+    free(base);
+    if (missing)
+        return -3;
+    return d->overrun | br->overrun ? -2 : 0;
+}
+
+static int decode2_chunk(RansDecoder *d, BitReader *br, const Tables *t, void *buf, size_t nz, size_t ny, size_t nx,
+                         int itemsize, int is_signed, int pred) {
+    switch (itemsize * 2 + (is_signed != 0)) {
+    case 2: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 1, 0, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 1, 0, 0);
+    case 3: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 1, 1, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 1, 1, 0);
+    case 4: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 2, 0, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 2, 0, 0);
+    case 5: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 2, 1, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 2, 1, 0);
+    case 8: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 4, 0, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 4, 0, 0);
+    case 9: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 4, 1, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 4, 1, 0);
+    case 16: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 8, 0, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 8, 0, 0);
+    default: return pred ? decode2_loop(d, br, t, buf, nz, ny, nx, 8, 1, pred) : decode2_loop(d, br, t, buf, nz, ny, nx, 8, 1, 0);
+    }
+}
+
+/* Pass 1 of the encoder: every symbol (context << 8 | token, in coding order) and the raw bits. */
+ALWAYS_INLINE int tokenise_loop(uint16_t *restrict syms, size_t *count, BitWriter *bw, const void *buf, size_t nz,
+                                size_t ny, size_t nx, int itemsize, int is_signed, int pred) {
+    Planes pl;
+    Geometry g = {{1, nx, nx * ny}};
+    int bits = itemsize * 8;
+    size_t i = 0, s = 0, pos[3];
+    int zero_row = 0;
+    uint32_t *base = malloc(nx * sizeof(uint32_t));
+    if (!base || planes_init(&pl, ny, nx) < 0) {
+        free(base);
+        return -1;
+    }
+    for (pos[2] = 0; pos[2] < nz; pos[2]++) {
+        uint32_t *restrict cur = pl.mag[pos[2] & 1], *restrict prev = pl.mag[(pos[2] & 1) ^ 1];
+        for (pos[1] = 0; pos[1] < ny; pos[1]++) {
+            size_t j0 = (pos[1] + 1) * pl.stride + 1;
+            int flag = 1;
+            for (pos[0] = 0; pos[0] < nx && flag; pos[0]++)
+                flag = wrap((uint64_t)load(buf, i + pos[0], itemsize, is_signed) -
+                                predict(buf, i + pos[0], pos, &g, pred, itemsize, is_signed), bits) == 0;
+            syms[s++] = (uint16_t)((R_ROW + zero_row) << 8 | flag);
+            zero_row = flag;
+            if (flag) {
+                memset(cur + j0, 0, nx * sizeof(uint32_t));
+                i += nx;
+                continue;
+            }
+            row_base(base, cur, prev, j0, nx, pl.stride);
+            for (pos[0] = 0; pos[0] < nx; pos[0]++, i++) {
+                int64_t r = wrap((uint64_t)load(buf, i, itemsize, is_signed) -
+                                     predict(buf, i, pos, &g, pred, itemsize, is_signed), bits);
+                uint64_t u = r < 0 ? 0 - (uint64_t)r : (uint64_t)r;
+                int tok = token_of(u);
+                syms[s++] = (uint16_t)(activity_class(base[pos[0]]) << 8 | tok);
+                if (tok) {
+                    int nraw = token_raw_bits(tok);
+                    uint64_t v = (u & ((1ull << nraw) - 1)) << 1 | (uint64_t)(r < 0);
+                    if (itemsize == 8)
+                        bw_put_long(bw, v, nraw + 1);
+                    else
+                        bw_put(bw, v, nraw + 1);
+                }
+                cur[j0 + pos[0]] = TOKEN_M[tok];
+            }
+        }
+    }
+    *count = s;
+    planes_free(&pl);
+    free(base);
+    return bw->oom ? -1 : 0;
+}
+
+static int tokenise(uint16_t *syms, size_t *count, BitWriter *bw, const void *buf, size_t nz, size_t ny, size_t nx,
+                    int itemsize, int is_signed, int pred) {
+    switch (itemsize * 2 + (is_signed != 0)) {
+    case 2: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 1, 0, pred);
+    case 3: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 1, 1, pred);
+    case 4: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 2, 0, pred);
+    case 5: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 2, 1, pred);
+    case 8: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 4, 0, pred);
+    case 9: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 4, 1, pred);
+    case 16: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 8, 0, pred);
+    default: return tokenise_loop(syms, count, bw, buf, nz, ny, nx, 8, 1, pred);
+    }
+}
+
+/* counts of one context -> frequencies summing to R_M, every counted token at least 1 */
+static void normalise(const uint32_t *count, uint32_t *freq, int ntok) {
+    uint64_t total = 0;
+    int64_t sum = 0;
+    for (int k = 0; k < ntok; k++)
+        total += count[k];
+    for (int k = 0; k < ntok; k++) {
+        freq[k] = count[k] ? (uint32_t)((uint64_t)count[k] * R_M / total) : 0;
+        if (count[k] && freq[k] == 0)
+            freq[k] = 1;
+        sum += freq[k];
+    }
+    while (sum != R_M) { /* the rounding goes to (or comes from) the most frequent token */
+        int top = 0;
+        for (int k = 1; k < ntok; k++)
+            if (freq[k] > freq[top])
+                top = k;
+        int64_t change = R_M - sum;
+        if ((int64_t)freq[top] + change < 1)
+            change = 1 - (int64_t)freq[top];
+        freq[top] = (uint32_t)((int64_t)freq[top] + change);
+        sum += change;
+    }
+}
+
+ALWAYS_INLINE void put_varint(uint8_t *out, size_t *pos, uint32_t v) {
+    while (v >= 128) {
+        out[(*pos)++] = (uint8_t)(v | 128);
+        v >>= 7;
+    }
+    out[(*pos)++] = (uint8_t)v;
+}
+
+/* The version-2 payload: tables, the rANS stream's length and words, the raw bits. NULL: no memory. */
+static uint8_t *encode2(const void *buf, size_t nz, size_t ny, size_t nx, int itemsize, int is_signed, int pred,
+                        size_t *out_len) {
+    size_t n = nz * ny * nx, nsym = 0;
+    uint16_t *syms = malloc((n + nz * ny) * sizeof(uint16_t));
+    uint32_t(*count)[R_NTOK] = calloc(R_NCTX, sizeof *count);
+    uint32_t(*freq)[R_NTOK] = calloc(R_NCTX, sizeof *freq);
+    uint32_t(*start)[R_NTOK] = calloc(R_NCTX, sizeof *start);
+    BitWriter bw = {NULL, 0, 0, 0, 0, 0};
+    uint8_t *out = NULL, *words = NULL;
+    if (!syms || !count || !freq || !start || tokenise(syms, &nsym, &bw, buf, nz, ny, nx, itemsize, is_signed, pred) < 0)
+        goto done;
+    bw_flush(&bw);
+    if (bw.oom)
+        goto done;
+    for (size_t s = 0; s < nsym; s++)
+        count[syms[s] >> 8][syms[s] & 0xFF]++;
+    /* tables: a 64-bit mask of the present contexts, then per present context its token
+     * count and the frequencies as LEB128 varints */
+    size_t table_cap = 8 + R_NCTX * (1 + R_NTOK * 2), tpos = 8;
+    uint64_t mask = 0;
+    /* words: at most one per symbol, plus the two final states */
+    size_t wcap = 2 * nsym + 8, wpos = wcap;
+    out = malloc(table_cap + 4 + wcap + bw.pos);
+    words = malloc(wcap);
+    if (!out || !words) {
+        free(out);
+        out = NULL;
+        goto done;
+    }
+    for (int c = 0; c < R_NCTX; c++) {
+        int ntok = 0;
+        for (int k = 0; k < R_NTOK; k++)
+            if (count[c][k])
+                ntok = k + 1;
+        if (!ntok)
+            continue;
+        mask |= 1ull << c;
+        normalise(count[c], freq[c], ntok);
+        out[tpos++] = (uint8_t)ntok;
+        for (int k = 0, cum = 0; k < ntok; cum += (int)freq[c][k], k++) {
+            start[c][k] = (uint32_t)cum;
+            put_varint(out, &tpos, freq[c][k]);
+        }
+    }
+    for (int s = 0; s < 8; s++)
+        out[s] = (uint8_t)(mask >> (8 * s));
+    {
+        /* symbol s is coded by state s % 2; rANS codes in reverse, words pushed back to front */
+        uint32_t x[2] = {R_L, R_L};
+        for (size_t s = nsym; s-- > 0;) {
+            int c = syms[s] >> 8, k = syms[s] & 0xFF;
+            uint32_t f = freq[c][k], *st = &x[s & 1];
+            if ((uint64_t)*st >= (uint64_t)f << (32 - R_BITS)) {
+                words[--wpos] = (uint8_t)(*st >> 8);
+                words[--wpos] = (uint8_t)*st;
+                *st >>= 16;
+            }
+            *st = ((*st / f) << R_BITS) + (*st % f) + start[c][k];
+        }
+        for (int b = 1; b >= 0; b--) {
+            wpos -= 4;
+            for (int q = 0; q < 4; q++)
+                words[wpos + q] = (uint8_t)(x[b] >> (8 * q));
+        }
+    }
+    {
+        size_t wlen = wcap - wpos, o = tpos;
+        for (int q = 0; q < 4; q++)
+            out[o++] = (uint8_t)(wlen >> (8 * q));
+        memcpy(out + o, words + wpos, wlen);
+        o += wlen;
+        memcpy(out + o, bw.buf, bw.pos);
+        *out_len = o + bw.pos;
+    }
+done:
+    free(syms);
+    free(count);
+    free(freq);
+    free(start);
+    free(bw.buf);
+    free(words);
+    return out;
+}
+
+ALWAYS_INLINE uint32_t get_varint(const uint8_t *in, size_t *pos, size_t len, int *bad) {
+    uint32_t v = 0;
+    for (int shift = 0; shift < 21; shift += 7) {
+        if (*pos >= len) {
+            *bad = 1;
+            return 0;
+        }
+        uint8_t b = in[(*pos)++];
+        v |= (uint32_t)(b & 127) << shift;
+        if (!(b & 128))
+            return v;
+    }
+    *bad = 1;
+    return 0;
+}
+
+static void tables_free(Tables *t) {
+    free(t->tokmem);
+    free(t->fsmem);
+}
+
+/* Parse the tables; 0, or a message for a malformed stream (then nothing is allocated). */
+static const char *read_tables(Tables *t, const uint8_t *in, size_t len, size_t *pos, int bits) {
+    uint64_t mask = 0;
+    int present = 0, bad = 0;
+    memset(t, 0, sizeof *t);
+    if (len < 8)
+        return "the stream is shorter than its context mask";
+    for (int s = 0; s < 8; s++)
+        mask |= (uint64_t)in[s] << (8 * s);
+    if (mask >> R_NCTX)
+        return "the context mask names contexts beyond the last";
+    for (int c = 0; c < R_NCTX; c++)
+        present += (int)((mask >> c) & 1);
+    t->tokmem = calloc((size_t)(present + 1) * R_M, 1);
+    t->fsmem = calloc((size_t)(present + 1) * R_NTOK, sizeof(uint32_t));
+    if (!t->tokmem || !t->fsmem) {
+        tables_free(t);
+        return "";
+    }
+    for (int c = 0; c < R_NCTX; c++) {
+        t->tok[c] = t->tokmem + (size_t)present * R_M;
+        t->fs[c] = t->fsmem + (size_t)present * R_NTOK;
+    }
+    *pos = 8;
+    for (int c = 0, slot = 0; c < R_NCTX; c++, slot += (int)((mask >> c) & 1)) {
+        if (!((mask >> c) & 1))
+            continue;
+        uint8_t *tok = t->tokmem + (size_t)slot * R_M;
+        uint32_t *fs = t->fsmem + (size_t)slot * R_NTOK, cum = 0;
+        int ntok = *pos < len ? in[(*pos)++] : (bad = 1, 0);
+        int most = c >= R_ROW ? 2 : 2 * bits;
+        if (bad || ntok < 1 || ntok > most) {
+            tables_free(t);
+            return bad ? "the stream ends inside its tables" : "a table has more tokens than its context can code";
+        }
+        for (int k = 0; k < ntok; k++) {
+            uint32_t f = get_varint(in, pos, len, &bad);
+            if (bad || f > R_M - cum) {
+                tables_free(t);
+                return bad ? "the stream ends inside its tables" : "a table's frequencies sum to more than 2048";
+            }
+            memset(tok + cum, k, f);
+            fs[k] = f ? f << 16 | cum : 0;
+            cum += f;
+        }
+        if (cum != R_M) {
+            tables_free(t);
+            return "a table's frequencies do not sum to 2048";
+        }
+        t->tok[c] = tok;
+        t->fs[c] = fs;
+    }
+    return NULL;
+}
+
 /* --- Python ------------------------------------------------------------------------- */
 
 static int check_args(int itemsize, int rate_fast, int rate_slow, Py_ssize_t nz, Py_ssize_t ny, Py_ssize_t nx,
@@ -560,7 +1102,121 @@ static PyObject *py_decode(PyObject *self, PyObject *args) {
     Py_RETURN_NONE;
 }
 
+static PyObject *py_encode_rans(PyObject *self, PyObject *args) {
+    Py_buffer src;
+    Py_ssize_t nz, ny, nx;
+    int itemsize, is_signed, pred = -1;
+    uint8_t *coded = NULL;
+    size_t len = 0;
+    PyObject *out;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*(nnn)ii|i", &src, &nz, &ny, &nx, &itemsize, &is_signed, &pred))
+        return NULL;
+    if (check_args(itemsize, 1, 1, nz, ny, nx, src.len) < 0 || pred < -1 || pred >= N_PRED) {
+        if (!PyErr_Occurred())
+            PyErr_Format(PyExc_ValueError, "predictor %d is not in -1..%d", pred, N_PRED - 1);
+        PyBuffer_Release(&src);
+        return NULL;
+    }
+    Py_BEGIN_ALLOW_THREADS
+    if (pred < 0)
+        pred = choose_predictor(src.buf, nz, ny, nx, itemsize, is_signed);
+    coded = encode2(src.buf, nz, ny, nx, itemsize, is_signed, pred, &len);
+    Py_END_ALLOW_THREADS
+    PyBuffer_Release(&src);
+    if (!coded)
+        return PyErr_NoMemory();
+    out = Py_BuildValue("iy#", pred, (const char *)coded, (Py_ssize_t)len);
+    free(coded);
+    return out;
+}
+
+/* the version-2 payload's parts checked and decoded; NULL, or a message (and rc: 1 corrupt, -1 no memory) */
+static const char *decode_rans(const uint8_t *in, size_t len, void *dst, size_t nz, size_t ny, size_t nx,
+                               int itemsize, int is_signed, int pred, int *rc) {
+    Tables t;
+    size_t pos = 0, wlen = 0;
+    const char *why = read_tables(&t, in, len, &pos, itemsize * 8);
+    *rc = 1;
+    if (why) {
+        if (!*why)
+            *rc = -1;
+        return why;
+    }
+    if (len - pos < 4) {
+        tables_free(&t);
+        return "the stream ends before the length of its rANS words";
+    }
+    for (int q = 0; q < 4; q++)
+        wlen |= (size_t)in[pos + q] << (8 * q);
+    pos += 4;
+    if (wlen < 8 || wlen % 2 || wlen > len - pos) {
+        tables_free(&t);
+        return "the rANS words' length is odd, under 8 or past the stream's end";
+    }
+    RansDecoder d = {{0, 0}, in + pos, 8, wlen, 0};
+    BitReader br = {in + pos + wlen, 0, len - pos - wlen, 0, 0, 0};
+    for (int b = 0; b < 2; b++)
+        for (int q = 0; q < 4; q++)
+            d.x[b] |= (uint32_t)d.in[4 * b + q] << (8 * q);
+    if (d.x[0] < R_L || d.x[1] < R_L) {
+        tables_free(&t);
+        return "a rANS state starts below 2**16";
+    }
+    int r;
+    Py_BEGIN_ALLOW_THREADS
+    r = decode2_chunk(&d, &br, &t, dst, nz, ny, nx, itemsize, is_signed, pred);
+    Py_END_ALLOW_THREADS
+    tables_free(&t);
+    if (r == -1) {
+        *rc = -1;
+        return "";
+    }
+    if (r == -3)
+        return "a value's context has no table";
+    if (r == -2)
+        return "the stream ends before its last coefficient";
+    size_t used = br.pos * 8 - (size_t)br.n; /* raw bits consumed */
+    if (d.pos != d.len || (d.x[0] != R_L || d.x[1] != R_L))
+        return "the rANS words do not end where the last coefficient does";
+    if ((used + 7) / 8 != br.len)
+        return "it has bytes after its last coefficient (its raw bits end earlier)";
+    *rc = 0;
+    return NULL;
+}
+
+static PyObject *py_decode_rans(PyObject *self, PyObject *args) {
+    Py_buffer src, dst;
+    Py_ssize_t nz, ny, nx;
+    int itemsize, is_signed, pred, rc = 1;
+    const char *why = NULL;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*w*(nnn)iii", &src, &dst, &nz, &ny, &nx, &itemsize, &is_signed, &pred))
+        return NULL;
+    if (check_args(itemsize, 1, 1, nz, ny, nx, dst.len) < 0) {
+        rc = 1;
+    } else if (pred < 0 || pred >= N_PRED) {
+        PyErr_Format(PyExc_ValueError, "predictor %d is not in 0..%d", pred, N_PRED - 1);
+    } else {
+        why = decode_rans(src.buf, (size_t)src.len, dst.buf, nz, ny, nx, itemsize, is_signed, pred, &rc);
+        if (rc == -1)
+            PyErr_NoMemory();
+        else if (rc == 1)
+            PyErr_Format(PyExc_ValueError, "the coded stream of %zd bytes: %s", src.len, why);
+    }
+    PyBuffer_Release(&src);
+    PyBuffer_Release(&dst);
+    if (rc != 0)
+        return NULL;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef METHODS[] = {
+    {"encode_rans", py_encode_rans, METH_VARARGS,
+     "encode_rans(src, (nz, ny, nx), itemsize, signed, predictor=-1) -> (predictor, bytes): a version-2 payload; "
+     "-1 chooses the predictor"},
+    {"decode_rans", py_decode_rans, METH_VARARGS,
+     "decode_rans(coded, dst, (nz, ny, nx), itemsize, signed, predictor): fill dst from a version-2 payload"},
     {"encode", py_encode, METH_VARARGS,
      "encode(src, (nz, ny, nx), itemsize, signed, rate_fast, rate_slow, predictor=-1) -> (predictor, bytes); "
      "-1 chooses the predictor"},
@@ -572,4 +1228,7 @@ static PyMethodDef METHODS[] = {
 static struct PyModuleDef MODULE = {PyModuleDef_HEAD_INIT, "_coder", "Context-adaptive range coding of coefficients.",
                                     -1, METHODS};
 
-PyMODINIT_FUNC PyInit__coder(void) { return PyModule_Create(&MODULE); }
+PyMODINIT_FUNC PyInit__coder(void) {
+    token_tables_init();
+    return PyModule_Create(&MODULE);
+}

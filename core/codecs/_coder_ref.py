@@ -1,7 +1,8 @@
-"""A pure-Python decoder of the ``haarvol-coef`` range-coded payload, written from
-``docs/FORMAT.md`` alone: it checks that the document specifies the bit stream, and it
-reads stores where the compiled :mod:`haarvol.codecs._coder` is missing (slowly: about a
-microsecond per binary decision). Same interface as ``_coder.decode``."""
+"""Pure-Python decoders of the ``haarvol-coef`` payloads (version 1, the binary range
+coder: :func:`decode`; version 2, interleaved rANS: :func:`decode_rans`), written from
+``docs/FORMAT.md`` alone: they check that the document specifies the bit streams, and they
+read stores where the compiled :mod:`haarvol.codecs._coder` is missing (slowly: microseconds
+per value). Same interfaces as ``_coder.decode`` and ``_coder.decode_rans``."""
 
 from __future__ import annotations
 
@@ -66,6 +67,26 @@ class _Stream:
         return bit
 
 
+def _predict(out: memoryview, steps: tuple[int, int, int], predictor: int, i: int, pos: tuple[int, int, int]) -> int:
+    """The prediction of value ``i`` at ``pos`` (x, y, z) from the values already decoded."""
+    p, q = PRED_AXES[predictor]
+    if p is not None and q is not None and pos[p] > 0 and pos[q] > 0:
+        a, b, c = out[i - steps[p]], out[i - steps[q]], out[i - steps[p] - steps[q]]
+        lo, hi = min(a, b), max(a, b)
+        return lo if c >= hi else hi if c <= lo else a + b - c
+    if p is not None and pos[p] > 0:
+        return out[i - steps[p]]
+    if q is not None and pos[q] > 0:
+        return out[i - steps[q]]
+    return 0
+
+
+def _put(out: memoryview, i: int, value: int, bits: int, is_signed: int) -> None:
+    """Store ``value`` mod 2**bits, as the dtype's integer."""
+    value &= (1 << bits) - 1
+    out[i] = (value ^ 1 << (bits - 1)) - (1 << (bits - 1)) if is_signed else value
+
+
 def _contexts(count: int) -> list[list[int]]:
     return [[32768, 32768] for _ in range(count)]
 
@@ -99,20 +120,10 @@ def decode(coded: Any, dst: Any, shape: tuple[int, int, int], itemsize: int, is_
         return signs.get((z, y, x), 0)
 
     def predict(i: int, pos: tuple[int, int, int]) -> int:
-        p, q = PRED_AXES[predictor]
-        if p is not None and q is not None and pos[p] > 0 and pos[q] > 0:
-            a, b, c = out[i - steps[p]], out[i - steps[q]], out[i - steps[p] - steps[q]]
-            lo, hi = min(a, b), max(a, b)
-            return lo if c >= hi else hi if c <= lo else a + b - c
-        if p is not None and pos[p] > 0:
-            return out[i - steps[p]]
-        if q is not None and pos[q] > 0:
-            return out[i - steps[q]]
-        return 0
+        return _predict(out, steps, predictor, i, pos)
 
     def put(i: int, value: int) -> None:
-        value &= mask
-        out[i] = (value ^ half) - half if is_signed else value
+        _put(out, i, value, bits, is_signed)
 
     zero_row = 0
     i = 0
@@ -156,3 +167,148 @@ def decode(coded: Any, dst: Any, shape: tuple[int, int, int], itemsize: int, is_
         raise ValueError(f"the coded stream of {len(stream.data)} bytes ends before its last coefficient")
     if stream.pos != len(stream.data):
         raise ValueError(f"the coded stream has {len(stream.data) - stream.pos} bytes after its last coefficient")
+
+
+R_BITS, R_NCTX, R_ROW = 11, N_ACT + 2, N_ACT
+
+
+def _token_base(token: int) -> int:
+    return token if token < 4 else (2 | (token & 1)) << ((token >> 1) - 1)
+
+
+def _tables(data: memoryview, bits: int) -> tuple[dict[int, tuple[list[int], list[int]]], int]:
+    """Each present context's (token of every slot, frequency << 16 | start of every token),
+    and the offset after the tables."""
+    if len(data) < 8:
+        raise ValueError("the stream is shorter than its context mask")
+    mask, pos = int.from_bytes(bytes(data[:8]), "little"), 8
+    if mask >> R_NCTX:
+        raise ValueError("the context mask names contexts beyond the last")
+    tables = {}
+    for c in range(R_NCTX):
+        if not mask >> c & 1:
+            continue
+        if pos >= len(data):
+            raise ValueError("the stream ends inside its tables")
+        ntok, pos = data[pos], pos + 1
+        if not 1 <= ntok <= (2 if c >= R_ROW else 2 * bits):
+            raise ValueError("a table has more tokens than its context can code")
+        slots: list[int] = []
+        fs = []
+        for k in range(ntok):
+            f = shift = 0
+            while True:  # LEB128, at most 3 bytes
+                if pos >= len(data) or shift > 14:
+                    raise ValueError("the stream ends inside its tables")
+                byte, pos = data[pos], pos + 1
+                f |= (byte & 127) << shift
+                shift += 7
+                if byte < 128:
+                    break
+            if f > (1 << R_BITS) - len(slots):
+                raise ValueError(f"a table's frequencies sum to more than {1 << R_BITS}")
+            fs.append(f << 16 | len(slots) if f else 0)
+            slots += [k] * f
+        if len(slots) != 1 << R_BITS:
+            raise ValueError(f"a table's frequencies do not sum to {1 << R_BITS}")
+        tables[c] = slots, fs
+    return tables, pos
+
+
+def decode_rans(coded: Any, dst: Any, shape: tuple[int, int, int], itemsize: int, is_signed: int,
+                predictor: int) -> None:
+    """Fill ``dst`` (a writable buffer of ``nz * ny * nx`` items) from a version-2 payload."""
+    nz, ny, nx = shape
+    if itemsize not in (1, 2, 4, 8):
+        raise ValueError("itemsize must be 1, 2, 4 or 8")
+    bits = itemsize * 8
+    out = memoryview(dst).cast("B").cast(_FORMATS[itemsize, bool(is_signed)])
+    if len(out) != nz * ny * nx:
+        raise ValueError("the buffer does not hold nz * ny * nx items")
+    if not 0 <= predictor < len(PRED_AXES):
+        raise ValueError(f"predictor {predictor} is not in 0..{len(PRED_AXES) - 1}")
+    data = memoryview(coded).cast("B")
+    try:
+        _decode_rans(data, out, shape, bits, is_signed, predictor)
+    except ValueError as exc:
+        if str(exc).startswith("the coded stream"):
+            raise
+        raise ValueError(f"the coded stream of {len(data)} bytes: {exc}") from None
+
+
+def _decode_rans(data: memoryview, out: memoryview, shape: tuple[int, int, int], bits: int, is_signed: int,
+                 predictor: int) -> None:
+    nz, ny, nx = shape
+    tables, pos = _tables(data, bits)
+    if len(data) - pos < 4:
+        raise ValueError("the stream ends before the length of its rANS words")
+    wlen, pos = int.from_bytes(bytes(data[pos:pos + 4]), "little"), pos + 4
+    if wlen < 8 or wlen % 2 or wlen > len(data) - pos:
+        raise ValueError("the rANS words' length is odd, under 8 or past the stream's end")
+    words, raw = bytes(data[pos:pos + wlen]), bytes(data[pos + wlen:])
+    state = [int.from_bytes(words[0:4], "little"), int.from_bytes(words[4:8], "little")]
+    if min(state) < 1 << 16:
+        raise ValueError("a rANS state starts below 2**16")
+    wpos, raw_value, raw_used = 8, int.from_bytes(raw, "little"), 0
+    nsym = 0
+
+    def symbol(context: int) -> int:
+        nonlocal wpos, nsym
+        if context not in tables:
+            raise ValueError("a value's context has no table")
+        slots, fs = tables[context]
+        x = state[nsym & 1]
+        slot = x & ((1 << R_BITS) - 1)
+        token = slots[slot]
+        x = (fs[token] >> 16) * (x >> R_BITS) + slot - (fs[token] & 0xFFFF)
+        if x < 1 << 16:
+            if wpos + 2 > len(words):
+                raise ValueError("the stream ends before its last coefficient")
+            x, wpos = x << 16 | int.from_bytes(words[wpos:wpos + 2], "little"), wpos + 2
+        state[nsym & 1] = x
+        nsym += 1
+        return token
+
+    def take(n: int) -> int:
+        nonlocal raw_used
+        if raw_used + n > 8 * len(raw):
+            raise ValueError("the stream ends before its last coefficient")
+        value = raw_value >> raw_used & ((1 << n) - 1)
+        raw_used += n
+        return value
+
+    steps, mask, half = (1, nx, nx * ny), (1 << bits) - 1, 1 << (bits - 1)
+    mags: dict[tuple[int, int, int], int] = {}
+
+    def m(z: int, y: int, x: int) -> int:
+        return mags.get((z, y, x), 0) if 0 <= x < nx and 0 <= y < ny else 0
+
+    def predict(i: int, position: tuple[int, int, int]) -> int:
+        return _predict(out, steps, predictor, i, position)
+
+    def put(i: int, value: int) -> None:
+        _put(out, i, value, bits, is_signed)
+
+    zero_row, i = 0, 0
+    for z in range(nz):
+        for y in range(ny):
+            zero_row = symbol(R_ROW + zero_row)
+            for x in range(nx):
+                r = 0
+                if not zero_row:
+                    a = (2 * (m(z, y - 1, x) + m(z - 1, y, x)) + m(z, y - 1, x - 1) + m(z, y - 1, x + 1)
+                         + m(z - 1, y, x - 1) + m(z - 1, y, x + 1) + m(z - 1, y - 1, x) + m(z - 1, y + 1, x))
+                    b = a.bit_length()
+                    token = symbol(a if a < 2 else min(N_ACT - 1, 2 * b - 2 + ((a >> (b - 2)) & 1)))
+                    mags[(z, y, x)] = min(_token_base(token), MAG_CAP)
+                    if token:
+                        v = take(1 + (0 if token < 4 else (token >> 1) - 1))
+                        u = _token_base(token) | v >> 1
+                        r = ((-u if v & 1 else u) & mask ^ half) - half
+                put(i, predict(i, (x, y, z)) + r)
+                i += 1
+    if wpos != len(words) or state != [1 << 16, 1 << 16]:
+        raise ValueError("the rANS words do not end where the last coefficient does")
+    if (raw_used + 7) // 8 != len(raw):
+        raise ValueError(f"the coded stream of {len(data)} bytes: it has bytes after its last coefficient "
+                         "(its raw bits end earlier)")

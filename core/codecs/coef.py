@@ -40,7 +40,9 @@ except ImportError:  # pragma: no cover - exercised where no compiler was availa
 CODEC_NAME = "haarvol-coef"
 
 
-CHUNK_VERSION = 1
+# version 2: interleaved rANS (written); version 1: the binary range coder (still read)
+CHUNK_VERSION = 2
+CHUNK_VERSIONS = (1, 2)
 
 
 # the chunk's second byte: how its payload is stored
@@ -48,6 +50,10 @@ METHOD_CODED, METHOD_RAW, METHOD_BLOSC = 0, 1, 2
 
 
 _PREDICTORS = 7
+
+
+# chunks of at most this many values are also range-coded (version 1), the smaller kept
+_SMALL_CHUNK = 32 ** 3
 
 
 # method 2: Blosc of the values' bytes as one-byte items (docs/FORMAT.md; the shuffle of
@@ -69,7 +75,7 @@ class CoefCodec(Codec):
 
     name: ClassVar[str] = CODEC_NAME
     cli_name: ClassVar[str] = "coef"
-    cli_help: ClassVar[str] = ("context-adaptive range coding: 5-30% smaller, about 10x slower to decode; "
+    cli_help: ClassVar[str] = ("entropy coding (rANS): 5-30% smaller, about 5x slower to decode; "
                                "docs/BENCHMARKS.md section 7")
     zarr_chain: ClassVar[tuple[str, ...]] = (CODEC_NAME, "crc32c")
 
@@ -101,20 +107,25 @@ class CoefCodec(Codec):
             return bytes([CHUNK_VERSION, METHOD_BLOSC]) + _FLOAT_FALLBACK.encode_chunk(np.frombuffer(raw, np.uint8))
         if data.dtype.kind not in "iu":
             raise InvalidInputError(f"{CODEC_NAME} codes integer or float chunks, not {data.dtype}")
-        coded: bytes
-        predictor, coded = _require_coder().encode(data, _as_3d(data.shape), data.dtype.itemsize,
-                                                   data.dtype.kind == "i", self.rate_fast, self.rate_slow)
+        coder, dims, signed = _require_coder(), _as_3d(data.shape), data.dtype.kind == "i"
+        predictor, coded = coder.encode_rans(data, dims, data.dtype.itemsize, signed)
+        version = CHUNK_VERSION
+        if data.size <= _SMALL_CHUNK:  # the rANS tables' few hundred bytes can outweigh what they save
+            _, old = coder.encode(data, dims, data.dtype.itemsize, signed, self.rate_fast, self.rate_slow,
+                                              predictor)
+            if len(old) < len(coded):
+                version, coded = 1, old
         if len(coded) + 1 >= len(raw):  # incompressible (e.g. full-range noise): stored as it is
             return bytes([CHUNK_VERSION, METHOD_RAW]) + raw
-        return bytes([CHUNK_VERSION, METHOD_CODED, predictor]) + coded
+        return bytes([version, METHOD_CODED, predictor]) + coded
 
     def decode_chunk(self, body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str) -> NDArray[Any]:
         """The chunk of ``shape`` and ``dtype`` coded in ``body``; a :class:`FormatError`
         naming ``where`` for any malformed byte string, never a crash or a wrong size."""
         dtype = np.dtype(dtype).newbyteorder("=")
-        if len(body) < 2 or body[0] != CHUNK_VERSION:
+        if len(body) < 2 or body[0] not in CHUNK_VERSIONS:
             found = body[0] if body else "nothing"
-            raise FormatError(f"{where}: {CODEC_NAME} chunk header: expected version {CHUNK_VERSION}, found {found}")
+            raise FormatError(f"{where}: {CODEC_NAME} chunk header: expected version 1 or 2, found {found}")
         method = body[1]
         if method == METHOD_BLOSC:
             return _FLOAT_FALLBACK.decode_chunk(body[2:], shape, dtype.newbyteorder("<"), where)
@@ -129,10 +140,14 @@ class CoefCodec(Codec):
             raise FormatError(f"{where}: {CODEC_NAME} chunk header: predictor expected in 0..{_PREDICTORS - 1}, "
                               f"found {found}")
         out = np.empty(shape, dtype)
+        coder = _coder_ref if _coder is None else _coder
+        dims, payload = _as_3d(tuple(shape)), memoryview(body)[3:]
         try:
-            (_coder_ref if _coder is None else _coder).decode(memoryview(body)[3:], out, _as_3d(tuple(shape)),
-                                                              dtype.itemsize, dtype.kind == "i", body[2],
-                                                              self.rate_fast, self.rate_slow)
+            if body[0] == 1:
+                coder.decode(payload, out, dims, dtype.itemsize, dtype.kind == "i", body[2], self.rate_fast,
+                             self.rate_slow)
+            else:
+                coder.decode_rans(payload, out, dims, dtype.itemsize, dtype.kind == "i", body[2])
         except ValueError as exc:
             raise FormatError(f"{where}: corrupt {CODEC_NAME} chunk: {exc}") from None
         return out

@@ -118,7 +118,7 @@ def test_damaged_chunks_are_format_errors_naming_the_chunk(ct, tmp_path: Path) -
              (good[: len(good) // 2], "corrupt chunk"),
              (crc(good[:-4][: len(good) // 2]), f"corrupt {CODEC_NAME} chunk: the coded stream"),
              (crc(good[:-4] + b"\0\0"), "bytes after its last coefficient"),
-             (crc(b"\x05" + good[1:-4]), "expected version 1, found 5")]
+             (crc(b"\x05" + good[1:-4]), "expected version 1 or 2, found 5")]
     for damaged, message in cases:
         target.write_bytes(damaged)
         with pytest.raises(FormatError, match=rf"{key}: .*{message}"):

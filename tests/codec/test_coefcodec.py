@@ -124,7 +124,7 @@ def test_trailing_bytes_and_bad_headers_are_format_errors() -> None:
     chunk, body = coded_chunk()
     cases = {
         body + b"\0": "after its last coefficient",
-        bytes([2]) + body[1:]: "expected version 1, found 2",
+        bytes([3]) + body[1:]: "expected version 1 or 2, found 3",
         body[:1] + bytes([7]) + body[2:]: "unknown method 7",
         body[:2] + bytes([9]) + body[3:]: "predictor expected in 0..6, found 9",
         body[:3] + b"\x01" + body[4:]: "does not start with 0",
