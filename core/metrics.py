@@ -4,13 +4,14 @@ that the CLI, benchmarks and tests share."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["ErrorStats", "ErrorSums", "LevelFigures", "error_stats", "level_error_sums", "expand"]
+__all__ = ["ErrorStats", "ErrorSums", "LevelFigures", "error_stats", "level_error_sums", "levels_error_sums", "expand"]
 
 
 @dataclass(frozen=True)
@@ -134,7 +135,47 @@ def error_stats(reference: NDArray[Any], estimate: NDArray[Any], *, slab: int = 
 
 def level_error_sums(reference: NDArray[Any], approx: NDArray[Any], level: int) -> ErrorSums:
     """:class:`ErrorSums` of a level-``level`` approximation against ``reference``
-    (``(z, y, x[, c])``), expanding the approximation one slab at a time."""
+    (``(z, y, x[, c])``)."""
+    return levels_error_sums(reference, [approx], [level])[0]
+
+
+def levels_error_sums(reference: NDArray[Any], approximations: Sequence[NDArray[Any]], levels: Sequence[int]
+                      ) -> list[ErrorSums]:
+    """:func:`level_error_sums` of each approximation (``approximations[i]`` of level
+    ``levels[i]``) against ``reference``: for 8/16-bit integers both, in one compiled pass
+    over ``reference`` that expands no approximation (the same figures bit for bit)."""
+    kernel = _figures_kernel()
+    if kernel is None or not _small_integers(reference, *approximations) or reference.size == 0:
+        return [_slab_error_sums(reference, approx, level) for approx, level in zip(approximations, levels)]
+    for approx, level in zip(approximations, levels):
+        covers = [-(-n // (1 << level)) for n in reference.shape[:3]] + list(reference.shape[3:])
+        if approx.ndim != reference.ndim or any(a < n for a, n in zip(approx.shape, covers)) \
+                or approx.shape[3:] != reference.shape[3:]:
+            raise ValueError(f"level {level}: an approximation of shape {approx.shape} does not cover a reference "
+                             f"of shape {reference.shape} (expected at least {tuple(covers)})")
+    low, high, figures = kernel.level_sums(np.ascontiguousarray(reference),
+                                           [np.ascontiguousarray(a) for a in approximations], tuple(levels))
+    return [ErrorSums(float(max_abs), squares, reference.size, float(low), float(high))
+            for max_abs, squares in figures]
+
+
+def _small_integers(*arrays: NDArray[Any]) -> bool:
+    """Whether every array holds 8- or 16-bit integers (:meth:`ErrorSums.add`'s exact path)."""
+    return all(a.dtype.kind in "iu" and a.dtype.itemsize <= 2 for a in arrays)
+
+
+def _figures_kernel() -> Any:
+    """The compiled pass (:mod:`haarvol.encoder._figures`), or None where it is not built."""
+    try:
+        import haarvol.encoder._figures as figures
+    except ImportError:  # pragma: no cover - where no compiler was available
+        return None
+    return figures
+
+
+def _slab_error_sums(reference: NDArray[Any], approx: NDArray[Any], level: int) -> ErrorSums:
+    """:func:`level_error_sums` in numpy, expanding the approximation one slab at a time
+    (the compiled pass adds its sums of squares in the same slabs, in the same order)."""
     step = max(1 << level, 8)
     factors = (1 << level,) * 3 + (1,) * (reference.ndim - 3)
     sums = ErrorSums()

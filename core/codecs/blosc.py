@@ -9,7 +9,7 @@ from typing import Any, ClassVar, Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import Codec, array_from_bytes, little_endian_bytes
+from haarvol.codecs.base import Codec, little_endian_bytes, to_native_in_place
 from haarvol.codecs.registry import register_codec
 from haarvol.errors import FormatError, InvalidInputError
 
@@ -30,7 +30,7 @@ class StoreCodec(Codec):
     zarr_chain: ClassVar[tuple[str, ...]] = ("bytes", "blosc", "crc32c")
 
     cname: BloscName = "zstd"
-    clevel: int = 5
+    clevel: int = 1  # zstd level 1: as small as level 5 on coefficients, 5-7x faster (docs/FORMAT.md)
     shuffle: Shuffle = "shuffle"
     zigzag: bool = True
 
@@ -51,13 +51,24 @@ class StoreCodec(Codec):
         return bytes(blosc.encode(little_endian_bytes(chunk)))
 
     def decode_chunk(self, body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str) -> NDArray[Any]:
-        import numcodecs
+        """Decompressed straight into the returned array (no copy of the values on the way)."""
+        from numcodecs import blosc
 
-        try:  # a Blosc frame names its own compressor and shuffle
-            decoded = numcodecs.Blosc().decode(body)
-        except Exception as exc:  # blosc raises RuntimeError/ValueError variants
+        out = np.empty(shape, dtype.newbyteorder("="))
+        # a Blosc frame names its own compressor and shuffle, and in its 16-byte header
+        # the decompressed size (bytes 4..7, little-endian)
+        if len(body) < 16:
+            raise FormatError(f"{where}: cannot decompress the chunk: {len(body)} bytes, fewer than a Blosc "
+                              "header's 16")
+        size = int.from_bytes(body[4:8], "little")
+        if size != out.nbytes:
+            raise FormatError(f"{where}: decoded chunk is {size} bytes, expected {out.nbytes} "
+                              f"({list(shape)} x {dtype.newbyteorder('=')})")
+        try:
+            blosc.decompress(body, out)
+        except Exception as exc:  # blosc raises RuntimeError/ValueError/TypeError variants
             raise FormatError(f"{where}: cannot decompress the chunk: {exc}") from None
-        return array_from_bytes(bytes(decoded), shape, dtype, where)
+        return to_native_in_place(out, dtype)
 
     def zarr_compressors(self, itemsize: int) -> list[Any]:
         from zarr.codecs import BloscCodec, Crc32cCodec

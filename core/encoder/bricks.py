@@ -3,22 +3,26 @@ entries, return their coarse coefficients and error sums (serially or on a Dask 
 
 from __future__ import annotations
 
+import itertools
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, wait
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import ValueTransform, zigzag
+from haarvol.codecs.base import Codec, ValueTransform, zigzag
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import journal_key, pack_brick
-from haarvol.encoder.layout import brick_chunk_keys
+from haarvol.encoder.layout import brick_chunk_keys, chunk_key
 from haarvol.errors import HaarvolWarning
-from haarvol.metrics import level_error_sums
-from haarvol.store.bytes import open_byte_store
+from haarvol.metrics import levels_error_sums
+from haarvol.store.bytes import ByteStore, open_byte_store
+from haarvol.store.checksum import crc32c
+from haarvol.store.chunks import default_threads, worker_pool
 from haarvol.store.exceptions import volume_positions
-from haarvol.store.meta import array_path
+from haarvol.store.meta import StoreMeta
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
 from haarvol.transform.prediction import prediction, predicts
@@ -37,71 +41,129 @@ def reopen_source(source: str, budget: int, options: tuple[tuple[str, str | int]
         return open_source(source, budget=budget, **dict(options))
 
 
-def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]) -> list[BrickResult]:
-    """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest."""
-    import zarr
+def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]],
+                  done: Callable[[BrickResult], None] | None = None) -> list[BrickResult]:
+    """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest;
+    ``done(result)`` after each brick's journal entry.
 
+    A brick's chunks are compressed and written on the process's worker threads while the
+    next brick is read and transformed (codecs release the GIL), and its error figures are
+    computed meanwhile; its journal entry follows once they are synced."""
     meta = job.meta
     files = open_byte_store(job.store)
     source = reopen_source(job.source, job.budget // 4, job.reader_options)
-    arrays: dict[str, zarr.Array[Any]] = {}
-
-    def array(level: int, key: str | None) -> zarr.Array[Any]:
-        path = array_path(level, key)
-        if path not in arrays:
-            arrays[path] = zarr.open_array(job.store, path=path, mode="r+")
-        return arrays[path]
-
+    pool = worker_pool(default_threads())
     results = []
     channel_axis = -1 if meta.channels > 1 else None
+    pending: tuple[BrickResult, list[Future[None]], tuple[int, ...]] | None = None  # written, not yet journalled
+    writes: list[Future[None]] = []
     try:
-        # every chunk is written, all-zero ones too: a missing chunk must mean damage
-        with zarr.config.set({"array.write_empty_chunks": True}):
-            for lo, hi in boxes:
-                data = source.read_box(lo, hi)
-                coded, positions, bits = data, np.empty(0, np.int64), np.empty(0, np.uint64)
-                if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
-                    coded, positions, bits = meta.quantizer.quantize(data)
-                    meta.quantizer.check_exceptions(positions.size, data.size, f"{job.source} brick at {lo}")
-                p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis,
-                         allow_excess=True)
-                dec = decompose(coded, p)
-                result = BrickResult(lo)
-                result.values = ValueStatsAccumulator(data.dtype)
-                result.values.add(data, lo)  # the brick's own voxels: read_box stops at the volume's edge
-                result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
-                # every level's approximation: for the error figures, and what predicts its details
-                approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
-                predict = predicts(meta.codec.predict, meta.mode)
-                pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
-                for level, bands in enumerate(dec.details, start=1):
-                    approx = to_work_domain(approximations[level], p) if predict else None
-                    for name, band in bands.items():
-                        if approx is not None:  # the brick is one share of every level: clamped at its edges
-                            band = band - prediction(approx, (0, 0, 0), name, (0, 0, 0), band.shape[:3],
-                                                     meta.brick >> level, approx.shape[:3], band.dtype)
-                        pieces.append((level, name, band))
-                for level, key, band in pieces:
-                    stored = band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
-                    fine = job.fine[-1] if key is None else job.fine[level - 1]
-                    if not fine:
-                        result.coarse[(level, key)] = np.ascontiguousarray(stored)
-                    elif band.size:
-                        start = [a >> level for a in lo]
-                        region = tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))
-                        array(level, key)[region] = stored
-                # against the source: a lossy store reports its true error, level 0 included
-                result.partials = [level_error_sums(data, _reconstruct(meta.quantizer, coded_level, level, positions,
-                                                                       bits), level)
-                                   for level, coded_level in enumerate(approximations)]
-                # the journal entry only once the brick's chunks are on disk: a brick
-                # missing from the journal is encoded again by a resume, its chunks rewritten
-                files.sync(brick_chunk_keys(meta, job.fine, lo, hi))
-                files.put(journal_key(lo), pack_brick(result))
-                results.append(result)
+        for lo, hi in boxes:
+            data = source.read_box(lo, hi)
+            coded, positions, bits = data, np.empty(0, np.int64), np.empty(0, np.uint64)
+            if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
+                coded, positions, bits = meta.quantizer.quantize(data)
+                meta.quantizer.check_exceptions(positions.size, data.size, f"{job.source} brick at {lo}")
+            p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis,
+                     allow_excess=True)
+            dec = decompose(coded, p)
+            result = BrickResult(lo)
+            result.values = ValueStatsAccumulator(data.dtype)
+            result.values.add(data, lo)  # the brick's own voxels: read_box stops at the volume's edge
+            result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
+            # every level's approximation: for the error figures, and what predicts its details
+            approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
+            predict = predicts(meta.codec.predict, meta.mode)
+            pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
+            for level, bands in enumerate(dec.details, start=1):
+                approx = to_work_domain(approximations[level], p) if predict else None
+                for name, band in bands.items():
+                    if approx is not None:  # the brick is one share of every level: clamped at its edges
+                        band = band - prediction(approx, (0, 0, 0), name, (0, 0, 0), band.shape[:3],
+                                                 meta.brick >> level, approx.shape[:3], band.dtype)
+                    pieces.append((level, name, band))
+            writes = []
+            for level, key, band in pieces:
+                fine = job.fine[-1] if key is None else job.fine[level - 1]
+                if not fine:
+                    result.coarse[(level, key)] = np.ascontiguousarray(_stored(meta, key, band))
+                elif band.size:
+                    writes.append(pool.submit(_write_fine, files, meta, level, key, lo, band))
+            # against the source: a lossy store reports its true error, level 0 included
+            result.partials = levels_error_sums(
+                data, [_reconstruct(meta.quantizer, coded_level, level, positions, bits)
+                       for level, coded_level in enumerate(approximations)], range(meta.levels + 1))
+            if pending is not None:
+                results.append(_journal(files, job, *pending, done))
+            pending, writes = (result, writes, hi), []
+        if pending is not None:
+            results.append(_journal(files, job, *pending, done))
+            pending = None
     finally:
+        # nothing of this call may still be writing once it returns or raises
+        wait([*writes, *(pending[1] if pending else [])])
         source.close()
     return results
+
+
+def _journal(files: ByteStore, job: EncodeJob, result: BrickResult, writes: list[Future[None]],
+             hi: tuple[int, ...], done: Callable[[BrickResult], None] | None) -> BrickResult:
+    """Record a brick in the journal once its chunks are written and synced: a brick
+    missing from the journal is encoded again by a resume, its chunks rewritten."""
+    for write in writes:
+        write.result()  # a failed write raises here
+    files.sync(brick_chunk_keys(job.meta, job.fine, result.lo, hi))
+    files.put(journal_key(result.lo), pack_brick(result))
+    if done is not None:
+        done(result)
+    return result
+
+
+def _stored(meta: StoreMeta, key: str | None, band: NDArray[Any]) -> NDArray[Any]:
+    """A band's coefficients as its array stores them (zigzag-mapped details, where the codec says)."""
+    return band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
+
+
+def _write_fine(files: ByteStore, meta: StoreMeta, level: int, key: str | None, lo: Sequence[int],
+                band: NDArray[Any]) -> None:
+    """Write a brick's share ``band`` of a fine array (on a worker thread): exactly one
+    chunk per channel, full-size as zarr's regular grid stores it (an edge chunk's padding
+    is the fill value, 0)."""
+    stored = _stored(meta, key, band)
+    edge = meta.chunk_shape(level, key)
+    index = tuple((a >> level) // c for a, c in zip(lo, edge[:3]))
+    dtype = meta.stored_dtype(key)
+    for channel in range(meta.channels) if meta.channels > 1 else [None]:
+        values = stored if channel is None else stored[..., channel : channel + 1]
+        if values.shape == edge:
+            chunk = np.ascontiguousarray(values, dtype)
+        else:
+            chunk = np.zeros(edge, dtype)
+            chunk[tuple(slice(0, n) for n in values.shape)] = values
+        _write_chunk(files, meta.codec, chunk_key(level, key, index if channel is None else (*index, channel)), chunk)
+
+
+def write_array(files: ByteStore, codec: Codec, path: str, whole: NDArray[Any], chunks: tuple[int, ...]) -> None:
+    """Write every chunk of the array ``path`` holding ``whole``, on the worker threads."""
+    grid = [range(0, n, c) for n, c in zip(whole.shape, chunks)]
+    writes = []
+    for start in itertools.product(*grid):
+        part = whole[tuple(slice(s, s + c) for s, c in zip(start, chunks))]
+        chunk = part
+        if part.shape != chunks:  # an edge chunk: full-size, its padding the fill value
+            chunk = np.zeros(chunks, whole.dtype)
+            chunk[tuple(slice(0, n) for n in part.shape)] = part
+        key = f"{path}/c/" + "/".join(str(s // c) for s, c in zip(start, chunks))
+        writes.append(worker_pool(default_threads()).submit(_write_chunk, files, codec, key,
+                                                              np.ascontiguousarray(chunk)))
+    for write in writes:
+        write.result()
+
+
+def _write_chunk(files: ByteStore, codec: Codec, key: str, chunk: NDArray[Any]) -> None:
+    """Store a chunk as zarr's chain does: the codec's bytes, then their crc32c (little-endian)."""
+    body = codec.encode_chunk(chunk)
+    files.put(key, body + crc32c(body).to_bytes(4, "little"), durable=False)  # synced per brick
 
 
 def _reconstruct(quantizer: ValueTransform | None, coded: NDArray[Any], level: int, positions: NDArray[Any],

@@ -79,8 +79,13 @@ def brick_chunk_keys(meta: StoreMeta, fine: Sequence[bool], lo: Sequence[int], h
             continue
         edge = meta.chunk_shape(level, key)
         index = tuple((a >> level) // c for a, c in zip(lo, edge[:3]))
-        keys += [f"{array_path(level, key)}/c/" + "/".join(map(str, index + c)) for c in channels]
+        keys += [chunk_key(level, key, index + c) for c in channels]
     return keys
+
+
+def chunk_key(level: int, key: str | None, index: Sequence[int]) -> str:
+    """The store key of chunk ``index`` of the approximation (``key=None``) or a subband."""
+    return f"{array_path(level, key)}/c/" + "/".join(map(str, index))
 
 
 JOURNAL = ".haarvol-encode"  # inside the store while it is incomplete; not a zarr node

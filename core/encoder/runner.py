@@ -24,14 +24,14 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.quantize import Quantizer
-from haarvol.encoder.bricks import encode_bricks, reopen_source
+from haarvol.encoder.bricks import encode_bricks, reopen_source, write_array
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import prepare_resume
 from haarvol.encoder.layout import (
@@ -43,7 +43,7 @@ from haarvol.encoder.layout import (
     coarse_arrays,
     default_levels,
 )
-from haarvol.encoder.skeleton import create_skeleton, group_document, refuse_replacing
+from haarvol.encoder.skeleton import array_document, create_skeleton, group_document, refuse_replacing
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
 from haarvol.store.bytes import ByteStore, open_byte_store
@@ -53,9 +53,6 @@ from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.geometry import geometry_of
 from haarvol.volume.paged import default_budget
 from haarvol.volume.stats import ValueStats, ValueStatsAccumulator, guess_modality
-
-if TYPE_CHECKING:
-    import zarr
 
 
 def encode(
@@ -89,8 +86,6 @@ def encode(
     ``reader_options`` (``{"series": "3"}``) go to the source's reader, as
     :func:`haarvol.io.open_source` takes them, and are recorded with the source.
     """
-    import zarr
-
     from haarvol.io.sources.formats import open_source
 
     if mode not in MODES:
@@ -160,11 +155,9 @@ def encode(
         raise
     done.update((result.lo, result) for result in fresh)
     results = [done[lo] for lo, _ in boxes]  # brick order, however the bricks ran
-    group = zarr.open_group(store, mode="r+")
-    with zarr.config.set({"array.write_empty_chunks": True}):
-        _write_coarse(group, meta, fine, results)
-        if quantizer is not None:
-            quantizer = _write_exceptions(group, files, meta, results)
+    _write_coarse(files, meta, full, fine, results)
+    if quantizer is not None:
+        quantizer = _write_exceptions(files, meta, results)
     values = _value_stats(results)
     final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True,
                     values=values, modality=guess_modality(hint, values))
@@ -198,12 +191,14 @@ def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]
     if not boxes:  # a resume whose journal holds every brick
         return []
     if workers is None and scheduler is None:
-        results = []
-        for done, box in enumerate(boxes, start=1):
-            results += encode_bricks(job, [box])
+        finished = 0
+
+        def journalled(result: BrickResult) -> None:
+            nonlocal finished
+            finished += 1
             if progress:
-                progress(done, len(boxes))
-        return results
+                progress(finished, len(boxes))
+        return encode_bricks(job, boxes, journalled)
     _require_dask()
     from dask.distributed import Client, LocalCluster, as_completed
     groups = [boxes[i : i + 4] for i in range(0, len(boxes), 4)]
@@ -235,18 +230,16 @@ def _require_dask() -> None:
                                      "pip install haarvol[dask]") from None
 
 
-def _write_coarse(group: zarr.Group, meta: StoreMeta, fine: tuple[bool, ...], results: list[BrickResult]) -> None:
-    import zarr
-
+def _write_coarse(files: ByteStore, meta: StoreMeta, full: Plan, fine: tuple[bool, ...], results: list[BrickResult]
+                  ) -> None:
     for level, key in coarse_arrays(meta, fine):
-        target = group[array_path(level, key)]
-        assert isinstance(target, zarr.Array)  # the skeleton created every coarse array
-        whole = np.zeros(target.shape, target.dtype)
+        shape = full.approx_shape(level) if key is None else full.subband_shapes(level)[key]
+        whole = np.zeros(shape, meta.stored_dtype(key))
         for result in results:
             band = result.coarse[(level, key)]
             start = [a >> level for a in result.lo]
             whole[tuple(slice(s, s + n) for s, n in zip(start, band.shape[:3]))] = band
-        target[...] = whole
+        write_array(files, meta.codec, array_path(level, key), whole, meta.chunk_shape(level, key))
 
 
 def _level_info(meta: StoreMeta, full: Plan, results: list[BrickResult], files: ByteStore) -> tuple[LevelInfo, ...]:
@@ -275,19 +268,18 @@ def _value_stats(results: list[BrickResult]) -> ValueStats:
     return merged.result()
 
 
-def _write_exceptions(group: zarr.Group, files: ByteStore, meta: StoreMeta, results: list[BrickResult]
-                      ) -> ValueTransform:
+def _write_exceptions(files: ByteStore, meta: StoreMeta, results: list[BrickResult]) -> ValueTransform:
     """Write a lossy store's exceptions, sorted by position, as the array ``exceptions``;
     return the quantiser recording their count."""
     table = np.concatenate([result.exceptions for result in results], axis=1)
     table = table[:, np.argsort(table[0], kind="stable")]
     count = table.shape[1]
     if count:
-        target = group.create_array(EXCEPTIONS_PATH, shape=table.shape, dtype=np.uint64,
-                                    chunks=(2, min(EXCEPTION_CHUNK, count)), fill_value=0, overwrite=True,
-                                    serializer=meta.codec.zarr_serializer(), compressors=meta.codec.zarr_compressors(8),
-                                    attributes={"zigzag": False})
-        target[...] = table
+        chunks = (2, min(EXCEPTION_CHUNK, count))
+        files.remove_tree(EXCEPTIONS_PATH)  # what a killed run left
+        files.put(f"{EXCEPTIONS_PATH}/zarr.json", array_document(table.shape, table.dtype, chunks, meta.codec,
+                                                                  {"zigzag": False}), durable=False)
+        write_array(files, meta.codec, EXCEPTIONS_PATH, table, chunks)
         files.sync_under([EXCEPTIONS_PATH])
     assert meta.quantizer is not None
     return meta.quantizer.with_exceptions(count)

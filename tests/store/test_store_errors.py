@@ -333,7 +333,7 @@ def test_store_codec_validation() -> None:
         for shuffle in ("noshuffle", "shuffle", "bitshuffle"):
             codec = StoreCodec(cname, 3, shuffle, False)
             assert StoreCodec.from_dict(codec.to_dict()) == codec
-    assert StoreCodec().to_dict() == {"name": "blosc+crc32c", "cname": "zstd", "clevel": 5, "shuffle": "shuffle",
+    assert StoreCodec().to_dict() == {"name": "blosc+crc32c", "cname": "zstd", "clevel": 1, "shuffle": "shuffle",
                                       "zigzag": True}
 
 
