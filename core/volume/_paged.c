@@ -1,7 +1,9 @@
-/* haarvol.volume._paged: the two copies of haarvol.volume.paged in C.
+/* haarvol.volume._paged: the copies and the file gather of haarvol.volume.paged in C.
  *
  * gather_page: the bytes of a set of runs (a 3-D box of a C-ordered file, in bytes) that
  *   lie in one cached page, copied into the box's file-order buffer;
+ * gather_file: the same runs read from a file descriptor into that buffer, one pread per
+ *   range of runs (POSIX only);
  * copy: a strided array into another of the same shape, cache-blocked where the two
  *   have different fastest axes (a transposed view into a C-order array).
  * Python side: haarvol.volume.paged, which checks the arguments and keeps the numpy
@@ -12,6 +14,12 @@
 #include <string.h>
 #ifdef __SSE2__
 #include <emmintrin.h>
+#endif
+#if defined(__unix__) || defined(__APPLE__)
+#include <errno.h>
+#include <stdlib.h>
+#include <unistd.h>
+#define HAVE_GATHER_FILE 1
 #endif
 
 static Py_ssize_t floor_div(Py_ssize_t a, Py_ssize_t b) /* b > 0 */
@@ -69,6 +77,107 @@ static PyObject *gather_page(PyObject *self, PyObject *args)
     PyBuffer_Release(&out);
     Py_RETURN_NONE;
 }
+
+#ifdef HAVE_GATHER_FILE
+/* --- gather_file --------------------------------------------------------------------- */
+
+/* a gap of up to this many bytes between two runs is read with them, in the same pread: the
+ * kernel copies that many bytes out of its cache in about the time a further system call costs */
+#define MAX_GAP 16384
+/* runs read together go through a scratch buffer of this size (it stays in L2) and are copied
+ * out of it: one long contiguous copy by the kernel is faster than a preadv scattering them
+ * (one iovec per run and per gap) */
+#define SCRATCH (1 << 18)
+
+/* pread until `length` bytes are in `into` or the file ends: the bytes read, or -1 (errno set) */
+static Py_ssize_t read_fully(int fd, char *into, size_t length, off_t at)
+{
+    size_t done = 0;
+    while (done < length) {
+        ssize_t got = pread(fd, into + done, length - done, at + (off_t)done);
+        if (got < 0 && errno == EINTR) continue;
+        if (got < 0) return -1;
+        if (got == 0) break;
+        done += (size_t)got;
+    }
+    return (Py_ssize_t)done;
+}
+
+/* gather_file(fd, base, planes, rows, run, plane_stride, row_stride, out, page_size)
+ *   -> (bytes_read, pages, short)
+ * Run (i, j), `run` bytes at base + i*plane_stride + j*row_stride, goes to out[(i*rows + j)*run
+ * ...], as in gather_page; the runs must be in file order and not overlap. Runs at most MAX_GAP
+ * apart, within SCRATCH bytes, are one range, read by one pread into the scratch buffer; a run
+ * alone is read straight into out. bytes_read counts the gaps too; pages: the pages of page_size
+ * bytes the ranges touch; short: None, or (offset, expected, found) of the range the file ended
+ * in. */
+static PyObject *gather_file(PyObject *self, PyObject *args)
+{
+    Py_buffer out;
+    int fd;
+    Py_ssize_t base, planes, rows, run, ps, rs, page_size;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "innnnnnw*n", &fd, &base, &planes, &rows, &run, &ps, &rs, &out, &page_size))
+        return NULL;
+    if (base < 0 || planes < 0 || rows < 0 || run <= 0 || rs < run || ps < (rows - 1) * rs + run || page_size <= 0
+        || out.len < planes * rows * run) {
+        PyBuffer_Release(&out);
+        PyErr_SetString(PyExc_ValueError, "gather_file: bad geometry (runs out of order or overlapping) or output "
+                                          "too small");
+        return NULL;
+    }
+    char *scratch = malloc(SCRATCH);
+    if (scratch == NULL) {
+        PyBuffer_Release(&out);
+        return PyErr_NoMemory();
+    }
+    const Py_ssize_t total = planes * rows;
+    char *dst = (char *)out.buf;
+    Py_ssize_t bytes = 0, pages = 0, last_page = -1, k = 0, start = 0, end = 0;
+    Py_ssize_t found = -1; /* where the file ended: the bytes of the range it held */
+    int failed = 0;
+    Py_BEGIN_ALLOW_THREADS
+    while (k < total) {
+        const Py_ssize_t first_run = k;
+        start = base + (k / rows) * ps + (k % rows) * rs;
+        end = start + run;
+        for (k++; k < total; k++) {
+            const Py_ssize_t next = base + (k / rows) * ps + (k % rows) * rs;
+            if (next - end > MAX_GAP || next + run - start > SCRATCH) break;
+            end = next + run;
+        }
+        const int alone = k - first_run == 1;
+        const Py_ssize_t got = read_fully(fd, alone ? dst + first_run * run : scratch, (size_t)(end - start),
+                                          (off_t)start);
+        if (got < 0) {
+            failed = errno;
+            break;
+        }
+        bytes += got;
+        if (got < end - start) {
+            found = got;
+            break;
+        }
+        for (Py_ssize_t q = first_run; q < k && !alone; q++) {
+            const Py_ssize_t at = base + (q / rows) * ps + (q % rows) * rs;
+            memcpy(dst + q * run, scratch + (at - start), (size_t)run);
+        }
+        const Py_ssize_t first_page = start / page_size, last = (end - 1) / page_size;
+        pages += last - first_page + 1 - (first_page == last_page);
+        last_page = last;
+    }
+    Py_END_ALLOW_THREADS
+    free(scratch);
+    PyBuffer_Release(&out);
+    if (failed) {
+        errno = failed;
+        return PyErr_SetFromErrno(PyExc_OSError);
+    }
+    if (found >= 0)
+        return Py_BuildValue("nn(nnn)", bytes, pages, start, end - start, found);
+    return Py_BuildValue("nnO", bytes, pages, Py_None);
+}
+#endif
 
 /* --- copy ------------------------------------------------------------------------------ */
 
@@ -242,6 +351,9 @@ static PyObject *copy(PyObject *self, PyObject *args)
 static PyMethodDef methods[] = {
     {"gather_page", gather_page, METH_VARARGS, "Copy the parts of a box's runs that lie in one page."},
     {"copy", copy, METH_VARARGS, "Copy a strided array into another of the same shape (cache-blocked)."},
+#ifdef HAVE_GATHER_FILE
+    {"gather_file", gather_file, METH_VARARGS, "Read a box's runs from a file descriptor into its buffer."},
+#endif
     {NULL, NULL, 0, NULL},
 };
 

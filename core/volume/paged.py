@@ -4,8 +4,8 @@ statistics, thread-safe reads, and writes with dirty-page write-back.
 This is haarvol's counterpart of the Vistools paged 1-D array: every byte of a volume
 file is reached through it, so memory stays within the budget however large the file.
 A box of voxels is read with :meth:`PagedFile.gather`, which copies only the runs of bytes
-the box needs and, when the cache cannot hold the file, reads whole pages it has no copy of
-straight into the box;
+the box needs and, when the cache cannot hold the file, reads them from the file straight into
+the box (from a local file in C, one ``pread`` per range of runs);
 :func:`c_order` is the cache-blocked copy of such a box into C order. Both are done in C
 (``haarvol.volume._paged``) where it is built, else by the numpy versions here.
 """
@@ -51,7 +51,8 @@ def default_budget() -> int:
 class PositionalFile(Protocol):
     """Anything with positional reads (and, if writable, writes) and a size. A file may also
     have ``read_into(offset, buffer) -> count`` (:class:`LocalFile`, :class:`MemoryFile` do):
-    :class:`PagedFile` then reads pages, and whole pages a box needs, without a copy."""
+    :class:`PagedFile` then reads pages, and whole pages a box needs, without a copy; and
+    ``fileno()`` (:class:`LocalFile`): a box's runs are then read from it in C."""
 
     name: str
 
@@ -80,6 +81,9 @@ class LocalFile:
 
     def size(self) -> int:
         return os.fstat(self._fd).st_size
+
+    def fileno(self) -> int:
+        return self._fd
 
     def read_at(self, offset: int, length: int) -> bytes:
         return os.pread(self._fd, length, offset)
@@ -178,9 +182,10 @@ class PagedFile:
         """Fill ``out`` (C-contiguous, ``planes * rows * run`` bytes for ``shape`` ``(planes, rows,
         run)``) with a box of runs: run ``(i, j)`` is the ``run`` bytes at ``offset + i * strides[0]
         + j * strides[1]``. Only those bytes are copied out of the pages. When the budget is
-        smaller than the file, a whole page of a run that the cache does not hold is read from the
-        file straight into ``out`` and not cached: a slab streams past the cache instead of
-        evicting it. A box past the end raises FormatError."""
+        smaller than the file, what the cache does not hold is read from the file straight into
+        ``out`` and not cached (a slab streams past the cache instead of evicting it): whole pages
+        of a long run; the runs of a local file in C (:meth:`_gather_file`); else the bytes of each
+        page that the box spans. A box past the end raises FormatError."""
         planes, rows, run = shape
         plane_stride, row_stride = strides
         if not out.flags.c_contiguous:
@@ -212,6 +217,8 @@ class PagedFile:
                     self._read_range(offset + i * plane_stride + j * row_stride, target[at : at + run],
                                      direct=self._streams())
             return
+        if self._gather_file(offset, (planes, rows, run), (plane_stride, row_stride), end, target):
+            return
         gather_page = _native.gather_page if _native is not None else gather_page_numpy
         # a cache that cannot hold the file would mostly miss: then a page it lacks is not read
         # whole, only the bytes of it that the box spans, into a scratch buffer
@@ -223,6 +230,44 @@ class PagedFile:
             else:
                 gather_page(self._page(index), index * self.page_size, offset, planes, rows, run, plane_stride,
                             row_stride, target)
+
+    def _gather_file(self, offset: int, shape: tuple[int, int, int], strides: tuple[int, int], end: int,
+                     target: memoryview) -> bool:
+        """:meth:`gather` by ``haarvol.volume._paged.gather_file``: the runs read from the file
+        descriptor into ``target``, one ``pread`` per range of runs (gaps of up to 16 KiB read
+        with them), with no Python per page. Taken where it is built, the file has
+        ``fileno()``, the cache cannot hold the file (pages read whole would mostly be dropped
+        unused), the runs are in file order and the box holds no byte the file lacks or the cache
+        holds newer (a dirty page): False where it is not."""
+        planes, rows, run = shape
+        plane_stride, row_stride = strides
+        fileno = getattr(self.file, "fileno", None)
+        if (fileno is None or getattr(_native, "gather_file", None) is None or not self._streams()
+                or row_stride < run or plane_stride < (rows - 1) * row_stride + run):
+            return False
+        first, last = offset // self.page_size, (end - 1) // self.page_size
+        writable = getattr(self.file, "writable", True)
+        with self._lock:
+            clean = end <= self._disk_size and not any(first <= index <= last for index in self._dirty)
+            if clean and writable:  # a dirty page could be written back meanwhile: read under the lock
+                self._read_runs(fileno(), offset, shape, strides, target)
+                return True
+        if clean:  # nothing writes the file: other threads' reads go on meanwhile
+            self._read_runs(fileno(), offset, shape, strides, target)
+        return clean
+
+    def _read_runs(self, fd: int, offset: int, shape: tuple[int, int, int], strides: tuple[int, int],
+                   target: memoryview) -> None:
+        """The C read of :meth:`_gather_file`, counted in :attr:`stats`; FormatError where the file
+        ends before the box (truncated since it was opened)."""
+        count, pages, short = _native.gather_file(fd, offset, *shape, *strides, target, self.page_size)
+        with self._lock:
+            self.stats.misses += pages
+            self.stats.bytes_read += count
+        if short is not None:
+            at, expected, found = short
+            raise FormatError(f"{self.file.name}: read at offset {at}: {found} bytes, expected {expected} "
+                              "(the file was truncated)")
 
     def _streams(self) -> bool:
         """Whether the cache is smaller than the file (reads of what it lacks then bypass it)."""
@@ -406,8 +451,8 @@ class MemoryFile:
         pass
 
 
-def gather_page_numpy(page: bytes | bytearray | memoryview, page_start: int, base: int, planes: int, rows: int, run: int,
-                      plane_stride: int, row_stride: int, out: memoryview) -> None:
+def gather_page_numpy(page: bytes | bytearray | memoryview, page_start: int, base: int, planes: int, rows: int,
+                      run: int, plane_stride: int, row_stride: int, out: memoryview) -> None:
     """What ``haarvol.volume._paged.gather_page`` does: copy the parts of a box's runs
     (:meth:`PagedFile.gather`) that lie in the page at ``page_start`` into ``out``."""
     lo, hi = page_start, page_start + len(page)

@@ -1,6 +1,9 @@
 """The paged reader's fast paths against what they replace, bit for bit.
 
 - ``gather_page`` (C) and its numpy version against a plain loop over the runs;
+- ``gather_file`` (C: a box's runs read from a file descriptor) against the file's bytes, at
+  the edges of its gap and scratch sizes; the path a streaming read of a local file takes,
+  a writer's unflushed bytes in it, and a file truncated after it was opened (a FormatError);
 - ``c_order`` (the C cache-blocked transpose) against ``ndarray.copy()``, every dtype a
   volume can have, transposed, reversed, stepped and multi-channel views;
 - every read path (``read_box``, ``VolumeProxy`` indexing) of VOL (VOLS, VOLB, VOLC) and
@@ -12,6 +15,7 @@
 
 from __future__ import annotations
 
+import os
 import struct
 from pathlib import Path
 from typing import Any
@@ -20,6 +24,7 @@ import numpy as np
 import pytest
 
 import haarvol.volume.paged as paged_module
+from haarvol.errors import FormatError
 from haarvol.io.sources.formats import open_volume
 from haarvol.io.sources.hdr import MeshHeader, open_hdr, write_hdr
 from haarvol.io.sources.vol import decode_volc, open_vol
@@ -104,6 +109,180 @@ def test_gather_refuses_a_box_past_the_end(tmp_path: Path) -> None:
     path.write_bytes(bytes(3 * PS))
     with PagedFile(LocalFile(path), page_size=PS, budget=2 * PS) as paged, pytest.raises(ValueError, match="passes"):
         paged.gather(PS, (2, 1, PS), (PS + 1, PS), np.empty(2 * PS, np.uint8))
+
+
+# --- gather_file ------------------------------------------------------------------------
+
+MAX_GAP, SCRATCH = 16384, 1 << 18  # _paged.c: gaps read with the runs; the buffer runs are read into
+
+needs_gather_file = pytest.mark.skipif(getattr(paged_module._native, "gather_file", None) is None,
+                                       reason="haarvol.volume._paged (with gather_file) not built")
+
+
+def _geometries() -> list[tuple[int, int, int, int, int, int]]:
+    """(base, planes, rows, run, plane_stride, row_stride): gaps on both sides of MAX_GAP, ranges on
+    both sides of SCRATCH, runs longer than SCRATCH, then random ones."""
+    span = 8 * 1000 + 100  # rows=9, run=100, row_stride=1000
+    cases = [(0, 1, 1, 1, 1, 1), (3, 2, 3, 5, 40, 7), (7, 3, 2, 10, 10 + MAX_GAP + 10, 10 + MAX_GAP),
+             (7, 3, 2, 10, 10 + MAX_GAP + 11, 11 + MAX_GAP), (0, 2, 2, 1, 2 + 2 * MAX_GAP, 1 + MAX_GAP),
+             (5, 30, 9, 100, span + 1, 1000), (5, 40, 9, 100, span + MAX_GAP, 1000),
+             (1, 2, 1, SCRATCH, SCRATCH, SCRATCH), (1, 2, 1, SCRATCH + 1, SCRATCH + 2, SCRATCH + 1),
+             (0, 3, 2, SCRATCH // 2, SCRATCH + 9, SCRATCH // 2 + 1), (9, 1, 300, 1000, 300 * 1002, 1000 + 2)]
+    rng = np.random.default_rng(17)
+    for _ in range(30):
+        run = int(rng.integers(1, 3000))
+        row_stride = run + int(rng.choice([0, rng.integers(1, 200), rng.integers(MAX_GAP - 50, MAX_GAP + 50)]))
+        rows = int(rng.integers(1, 12))
+        plane_stride = (rows - 1) * row_stride + run + int(rng.choice([0, rng.integers(1, 3000),
+                                                                       rng.integers(MAX_GAP - 5, MAX_GAP + 5)]))
+        cases.append((int(rng.integers(0, 5000)), int(rng.integers(1, 8)), rows, run, plane_stride, row_stride))
+    return cases
+
+
+@needs_gather_file
+@pytest.mark.parametrize("geometry", _geometries(), ids=lambda g: "-".join(map(str, g)))
+def test_gather_file_reads_exactly_the_runs(tmp_path: Path, geometry: tuple[int, ...]) -> None:
+    base, planes, rows, run, plane_stride, row_stride = geometry
+    end = base + (planes - 1) * plane_stride + (rows - 1) * row_stride + run
+    data = np.random.default_rng(end).integers(0, 256, end + 33, dtype=np.uint8)
+    path = tmp_path / "d.bin"
+    path.write_bytes(data.tobytes())
+    want = np.lib.stride_tricks.as_strided(data[base:], (planes, rows, run), (plane_stride, row_stride, 1))
+    got = np.full((planes, rows, run), 0xEE, np.uint8)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        count, pages, short = paged_module._native.gather_file(fd, base, planes, rows, run, plane_stride,
+                                                                row_stride, got, PS)
+    finally:
+        os.close(fd)
+    assert short is None and np.array_equal(got, want)
+    # what it read: every byte of the box and no byte outside the box's span
+    assert got.size <= count <= end - base
+    holding = {(base + i * plane_stride + j * row_stride + t) // PS for i in range(planes) for j in range(rows)
+               for t in (0, run - 1)}
+    assert len(holding) <= pages <= (end - 1) // PS - base // PS + 1
+
+
+@needs_gather_file
+def test_gather_file_reports_where_the_file_ends_and_refuses_bad_geometry(tmp_path: Path) -> None:
+    path = tmp_path / "d.bin"
+    path.write_bytes(bytes(range(256)) * 40)  # 10240 bytes
+    gather = paged_module._native.gather_file
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        out = np.zeros((3, 2, 100), np.uint8)
+        # ranges (planes 30000 bytes apart) at 9000, 39000, ...: the second lies past the end
+        count, _, short = gather(fd, 9000, 3, 2, 100, 30000, 1000, out, PS)
+        assert short == (39000, 1100, 0) and count == 1100
+        assert out[0].tobytes() == (bytes(range(256)) * 40)[9000:9100] + (bytes(range(256)) * 40)[10000:10100]
+        count, _, short = gather(fd, 10000, 1, 1, 300, 300, 300, np.zeros(300, np.uint8), PS)
+        assert short == (10000, 300, 240) and count == 240
+        for geometry in [(2, 3, 10, 40, 5), (2, 3, 10, 20, 10), (1, 1, 0, 1, 1)]:  # overlapping runs, empty run
+            with pytest.raises(ValueError, match="gather_file"):
+                gather(fd, 0, *geometry, np.zeros(100, np.uint8), PS)
+        with pytest.raises(ValueError, match="too small"):
+            gather(fd, 0, 2, 2, 10, 100, 20, np.zeros(39, np.uint8), PS)
+    finally:
+        os.close(fd)
+    with pytest.raises(OSError):
+        gather(fd, 0, 1, 1, 10, 10, 10, np.zeros(10, np.uint8), PS)  # a closed descriptor
+
+
+class _CountingNative:
+    """The C module, counting gather_file calls (the path a read took)."""
+
+    def __init__(self, native: Any) -> None:
+        self._native = native
+        self.file_gathers = 0
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._native, name)
+
+    def gather_file(self, *args: Any) -> Any:
+        self.file_gathers += 1
+        return self._native.gather_file(*args)
+
+
+@needs_gather_file
+def test_streaming_boxes_of_a_local_file_are_read_in_c_and_others_through_pages(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    data = bytearray(np.random.default_rng(4).integers(0, 256, 40 * PS + 100, dtype=np.uint8).tobytes())
+    path = tmp_path / "d.bin"
+    path.write_bytes(data)
+    counting = _CountingNative(paged_module._native)
+    monkeypatch.setattr(paged_module, "_native", counting)
+    box_at, shape, strides = 11, (3, 4, 10), (3000, 700)
+
+    def expected() -> np.ndarray:
+        return np.lib.stride_tricks.as_strided(np.frombuffer(bytes(data), np.uint8)[box_at:], shape, (*strides, 1))
+
+    def gather(paged: PagedFile) -> tuple[np.ndarray, int]:
+        before = counting.file_gathers
+        box = np.empty(shape, np.uint8)
+        paged.gather(box_at, shape, strides, box)
+        return box, counting.file_gathers - before
+
+    with PagedFile(LocalFile(path), page_size=PS, budget=4 * PS) as paged:  # streaming, read-only
+        box, calls = gather(paged)
+        assert calls == 1 and np.array_equal(box, expected()) and paged.cached_bytes == 0
+        # one range (its gaps are under MAX_GAP) over pages 0..15, read once
+        assert paged.stats.bytes_read == 2 * 3000 + 3 * 700 + 10 and paged.stats.misses == 16
+    with PagedFile(LocalFile(path), page_size=PS, budget=64 * PS) as paged:  # the cache holds the file
+        box, calls = gather(paged)
+        assert calls == 0 and np.array_equal(box, expected()) and paged.cached_bytes > 0
+    with PagedFile(MemoryFile(bytes(data), "mirror"), page_size=PS, budget=4 * PS) as paged:  # no descriptor
+        box, calls = gather(paged)
+        assert calls == 0 and np.array_equal(box, expected())
+    with PagedFile(LocalFile(path, "r+"), page_size=PS, budget=4 * PS) as paged:  # a writer
+        box, calls = gather(paged)
+        assert calls == 1 and np.array_equal(box, expected())
+        # unflushed bytes in the box (run (1, 2) at 11 + 3000 + 1400): the box is read through the pages
+        paged.write(4413, b"dirty")
+        data[4413:4418] = b"dirty"
+        box, calls = gather(paged)
+        assert calls == 0 and np.array_equal(box, expected())
+        # dirty pages elsewhere do not stop the C read
+        paged.write(30 * PS, b"far away")
+        data[30 * PS : 30 * PS + 8] = b"far away"
+        box, calls = gather(paged)
+        assert calls == 0 and np.array_equal(box, expected())  # still dirty in the box
+        paged.flush()
+        box, calls = gather(paged)
+        assert calls == 1 and np.array_equal(box, expected())
+        # bytes past what is on disk (written, not flushed): the pages again, zeros between
+        paged.write(len(data) + 7, b"tail")
+        data.extend(bytes(7) + b"tail")
+        tail_at = len(data) - 3 * 50 - 1
+        box = np.empty((3, 1, 40), np.uint8)
+        before = counting.file_gathers
+        paged.gather(tail_at, (3, 1, 40), (50, 40), box)
+        assert counting.file_gathers == before
+        want = np.lib.stride_tricks.as_strided(np.frombuffer(bytes(data), np.uint8)[tail_at:], (3, 40), (50, 1))
+        assert np.array_equal(box[:, 0], want)
+
+
+@pytest.mark.parametrize("budget", [4 * PS, 1 << 22], ids=["streaming", "cached"])
+def test_a_file_truncated_after_opening_is_a_format_error(tmp_path: Path, copies: str, budget: int) -> None:
+    rng = np.random.default_rng(21)
+    file_array = rng.integers(0, 256, (13, 11, 57), dtype=np.uint8)  # x, y, z: x planes of 627 bytes
+    path = tmp_path / "v.vols"
+    _write_vol(path, "VOLS", file_array)
+    want = file_array.transpose(2, 1, 0)
+    source = open_vol(path, budget=budget, page_size=PS)
+    try:
+        proxy = VolumeProxy(source)
+        os.truncate(path, 17 + 6 * 627 + 100)  # x planes 0..5 whole, 6 in part
+        # short runs (5 z voxels of each row) and long ones (whole x planes), across the cut
+        for box in [(slice(0, 5), slice(None), slice(4, 9)), (slice(None), slice(None), slice(5, 8)),
+                    (slice(None), slice(None), slice(12, 13))]:
+            with pytest.raises(FormatError, match="truncated") as info:
+                proxy[box]
+            assert str(path) in str(info.value)
+        # what is still in the file (in pages wholly before the cut, for the cache) reads as before
+        for box in [(slice(0, 5), slice(None), slice(0, 5)), (slice(None), slice(2, 4), slice(1, 5))]:
+            assert np.array_equal(proxy[box], want[box])
+    finally:
+        source.close()
 
 
 # --- c_order ------------------------------------------------------------------------------
