@@ -6,6 +6,7 @@ accounting matches what they hold."""
 from __future__ import annotations
 
 import hashlib
+import os
 import subprocess
 import sys
 import threading
@@ -149,10 +150,14 @@ def test_processes_locally_and_over_http(store) -> None:
         assert out.split("\n")[:2] == want, (i, out)
 
 
-def test_page_cache_budget_under_eight_threads() -> None:
-    """8 threads read random slabs of the real Colin27 VOL file through one PagedFile of
-    a 256 KiB budget (pages of 64 KiB): bit-exact slabs, the budget never exceeded."""
-    budget = 256 << 10
+@pytest.mark.parametrize("cached", [False, True], ids=["streaming", "cached"])
+def test_page_cache_budget_under_eight_threads(cached: bool) -> None:
+    """8 threads read random slabs of the real Colin27 VOL file through one PagedFile:
+    bit-exact slabs and the budget never exceeded, both with a 256 KiB budget (smaller than
+    the file: reads stream past the cache, which stays within it) and with a budget that
+    holds the file (every page read is cached, then hit)."""
+    size = os.path.getsize(SAMPLE)
+    budget = (-(-size // (64 << 10)) * (64 << 10) + (1 << 20)) if cached else 256 << 10
     whole = open_volume(SAMPLE)[...]
     volume = open_volume(SAMPLE, budget=budget)
     paged = volume.source.paged
@@ -182,7 +187,9 @@ def test_page_cache_budget_under_eight_threads() -> None:
     finally:
         stop.set()
         sampler.join(5)
-    assert paged.budget == budget and 0 < peak[0] <= budget and paged.cached_bytes <= budget, peak
-    assert paged.stats.evictions > 0 and paged.stats.misses > 0
+    assert paged.budget == budget and peak[0] <= budget and paged.cached_bytes <= budget, peak
+    assert paged.stats.misses > 0
+    if cached:
+        assert 0 < peak[0] and paged.stats.hits > 0 and paged.stats.evictions == 0, paged.stats
     print(f"\npage cache: budget {budget}, peak {peak[0]} bytes sampled, {paged.stats.misses} misses, "
           f"{paged.stats.evictions} evictions, {paged.stats.hits} hits")
