@@ -1,6 +1,6 @@
-"""The cache folder in Blender: which one a scene uses, which files its roots use,
-clearing the rest, and moving an unsaved scene's cache beside the .blend on its first
-save. The decisions are :mod:`haarvol.scene.cache`'s."""
+"""The cache folders in Blender: the shared one volume files are encoded into, the one a
+scene's level files go to, which files its roots use, clearing the rest, and moving an
+unsaved scene's cache beside the .blend on its first save. The decisions are :mod:`haarvol.scene.cache`'s."""
 
 from __future__ import annotations
 
@@ -23,6 +23,13 @@ def chosen_cache(context: Any = None) -> str:
     return str(bpy.path.abspath(chosen)) if chosen else ""
 
 
+def shared_cache(context: Any = None) -> str:
+    """Where volume files are encoded into stores, shared by every scene (a store is named
+    by its source's content, :func:`haarvol.scene.sources.cached_store_path`): the
+    preferences' cache folder, else ``haarvol_cache`` in Blender's user data folder."""
+    return chosen_cache(context) or str(bpy.utils.user_resource("DATAFILES", path="haarvol_cache", create=True))
+
+
 def cache_root(context: Any = None) -> str:
     """The cache folder: the preferences' choice, else beside the saved .blend, else the
     temporary folder (an unsaved scene)."""
@@ -34,8 +41,9 @@ def all_roots() -> list[Any]:
 
 
 def folders(context: Any = None) -> set[str]:
-    """Every cache folder in use: the current one and each root's."""
-    return {cache_root(context)} | {props.get(o, "cache") for o in all_roots() if props.get(o, "cache")}
+    """Every cache folder in use: the current one, the shared one and each root's."""
+    roots = {props.get(o, "cache") for o in all_roots() if props.get(o, "cache")}
+    return {cache_root(context), shared_cache(context)} | roots
 
 
 def files_in_use() -> set[str]:

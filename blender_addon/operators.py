@@ -20,7 +20,7 @@ from haarvol.scene.levels import GoalKind
 
 from . import cache, props, session
 from .state import STATE
-from .targets.objects import children, remove_object
+from .targets.objects import children, remove_object, remove_root
 from .targets.registry import target_for
 from .views import face, view_params
 
@@ -62,9 +62,10 @@ class _Streaming:
     def _wait(self) -> bool:
         return self.mode == RunMode.WAIT or (self.mode == RunMode.AUTO and bpy.app.background)
 
-    def _go(self, context: Any, root: Any, goal: session.Goal, roi_object: str | None = None) -> set[str]:
+    def _go(self, context: Any, root: Any, goal: session.Goal, roi_object: str | None = None,
+            created: bool = False) -> set[str]:
         run = session.start(root, goal, budget=props.memory_budget(context), roi_object=roi_object,
-                            use_timer=not self._wait())
+                            use_timer=not self._wait(), created=created)
         if self._wait():
             session.run(run)
             if run.state is session.SessionState.FAILED:
@@ -111,6 +112,7 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
 
     def execute(self, context: Any) -> set[str]:
         settings = context.scene.haarvol
+        created = None
         try:
             source = _source_path(self.source or settings.source)
             target = target_for(settings.target)
@@ -119,6 +121,7 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
                 root = bpy.data.objects.new(os.path.basename(source.rstrip("/\\")).split(".")[0] or "HaarVol", None)
                 root.empty_display_type = "PLAIN_AXES"
                 context.scene.collection.objects.link(root)
+                created = root.name
                 root[props.ROOT] = source
                 props.put(root, "level", -1)
                 props.put(root, "size", float(settings.size))
@@ -135,6 +138,7 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
             props.put(root, "auto", settings.level_mode == props.LevelMode.AUTO)
             if self.cache_dir:
                 props.put(root, "cache", bpy.path.abspath(self.cache_dir))
+                props.put(root, "store_cache", bpy.path.abspath(self.cache_dir))
             elif not props.get(root, "cache"):
                 props.put(root, "cache", cache.cache_root(context))
             for obj in context.scene.objects:
@@ -142,8 +146,11 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
             root.select_set(True)
             context.view_layer.objects.active = root
             roi_object = settings.roi_object.name if settings.roi_object is not None else None
-            return self._go(context, root, session.Goal(GoalKind.PREVIEW), roi_object)
+            return self._go(context, root, session.Goal(GoalKind.PREVIEW), roi_object, created is not None)
         except (HaarvolError, OSError, ValueError) as exc:
+            made = bpy.data.objects.get(created) if created is not None else None
+            if made is not None:
+                remove_root(made)   # a failed load leaves nothing behind
             return _error(self, str(exc))
 
 

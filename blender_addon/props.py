@@ -37,6 +37,7 @@ KEYS = {
     "transfer": "haarvol_transfer",    # the resolved function's name: what AUTO chose, and why
     "target": "haarvol_target",        # the target's kind (VOLUME, PLANES, or a registered one)
     "cache": "haarvol_cache",          # the cache folder the level files went to
+    "store_cache": "haarvol_store_cache",  # a volume file is encoded here (none: the shared cache)
     "max_axis": "haarvol_max_grid_axis",
     "dtype": "haarvol_dtype",
     "centre": "haarvol_centre",        # frame point (x, y, z) at the root's origin: the volume's centre

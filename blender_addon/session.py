@@ -46,8 +46,9 @@ from haarvol.stream.refine import HaarStore, Refinement
 from haarvol.stream.requests import LevelResult
 
 from . import props
+from .cache import shared_cache
 from .state import STATE
-from .targets.objects import frame_to_world
+from .targets.objects import frame_to_world, remove_root
 from .units import Unit, UnitKind
 from .views import view_level
 
@@ -96,6 +97,7 @@ class Session:
     goal: Goal
     budget: int                          # bytes
     roi_object: str | None = None        # take the region from this object when opening
+    created: bool = False                # the root is new: a failure before its first level removes it
     state: SessionState = SessionState.STARTING
     error: str = ""
     warning: str = ""
@@ -151,11 +153,19 @@ class Session:
         self._units = []
 
     def _fail(self, exc: BaseException) -> None:
+        """End with ``exc`` as the message. A user's error (a bad file, a damaged store: a
+        HaarvolError or OSError) is that one line; anything else is a bug, and its
+        traceback goes to the console too. A root this session made and never showed
+        a level in goes, with what it holds, so nothing half-made stays in the scene."""
         self.state = SessionState.FAILED
-        self.error = str(exc) if isinstance(exc, (HaarvolError, OSError)) else f"{type(exc).__name__}: {exc}"
-        traceback.print_exception(type(exc), exc, exc.__traceback__)
+        user_error = isinstance(exc, (HaarvolError, OSError))
+        self.error = str(exc) if user_error else f"{type(exc).__name__}: {exc}"
+        if not user_error:
+            traceback.print_exception(type(exc), exc, exc.__traceback__)
         root = self.root
-        if root is not None:
+        if root is not None and self.created and self.level_shown < 0:
+            remove_root(root)
+        elif root is not None:
             props.put(root, "error", self.error)
         self._drop()
 
@@ -202,7 +212,7 @@ class Session:
             self._open(root, source)
             return
         self.state = SessionState.ENCODING
-        cache = props.get(root, "cache")
+        cache = props.get(root, "store_cache") or shared_cache()   # here: bpy is for the main thread only
 
         def progress(done: int, total: int) -> None:
             self.progress = done / max(1, total)
@@ -357,12 +367,14 @@ class Session:
 # --- the sessions and the timer ---------------------------------------------------------
 
 
-def start(root: Any, goal: Goal, *, budget: int, roi_object: str | None = None, use_timer: bool = True) -> Session:
-    """A new session for ``root`` (cancelling one already running there)."""
+def start(root: Any, goal: Goal, *, budget: int, roi_object: str | None = None, use_timer: bool = True,
+          created: bool = False) -> Session:
+    """A new session for ``root`` (cancelling one already running there); ``created``: the
+    root was made for it (see :meth:`Session._fail`)."""
     old = get(root.name)
     if old is not None and old.running:
         old.cancel()
-    session = Session(root.name, goal, int(budget), roi_object)
+    session = Session(root.name, goal, int(budget), roi_object, created)
     STATE.sessions[root.name] = session
     if use_timer and not bpy.app.timers.is_registered(timer_tick):
         bpy.app.timers.register(timer_tick, first_interval=0.0)

@@ -60,6 +60,13 @@ def remove_object(obj: Any) -> None:
             bpy.data.meshes.remove(data)
 
 
+def remove_root(root: Any) -> None:
+    """Delete a root and every object it holds."""
+    for child in children(root):
+        remove_object(child)
+    bpy.data.objects.remove(root, do_unlink=True)
+
+
 def level_dir(root: Any) -> str:
     """The root's folder of level files (made if missing)."""
     folder = os.path.join(props.get(root, "cache"), "levels")

@@ -1,7 +1,10 @@
 """The volume target: each level as OpenVDB files (one per brick) on volume objects.
 
-A level is written with :func:`haarvol.io.exports.openvdb.write_vdb` (raw values, float32, so
-the grid holds exactly the store's level; exact zeros are inactive background) under a
+A level is written with :func:`haarvol.io.exports.openvdb.write_vdb` as ``max(value - air,
+0)`` in float32, ``air`` being the largest value the transfer function shows as nothing
+(:func:`haarvol.scene.shading.grid_air`; an integer for integer data, so the grid holds the
+store's level exactly above it): air is the inactive background 0, and a CT shows no box
+of water where voxels were pruned. Written under a
 name no other content ever gets (:func:`haarvol.scene.names.level_file_stem` + the level's
 sequence number), then the volume objects' file paths are switched to the new files:
 Blender never reloads a file rewritten in place. A level longer than the grid limit on
@@ -9,7 +12,9 @@ an axis is split into bricks (:func:`haarvol.scene.limits.split_bricks`), one vo
 each, all with the same transform, so they line up exactly.
 
 The material is a Principled Volume driven by the grid through the transfer function:
-emission and absorption only (no scattering colour), extinction
+the grid value plus ``air`` (the node ``Air``) is the data value; a grid value of 0 (the
+background) gets no density whatever the ramp says. Emission and absorption only (no
+scattering colour), extinction
 ``sigma = -ln(1 - alpha) / unit`` per frame unit (Cycles measures a volume object's
 density in object space) where ``alpha`` is the ramp's opacity per full-resolution
 voxel, and emission ``sigma * colour``, the continuous form of the thesis'
@@ -25,10 +30,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import bpy
+import numpy as np
 
 from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
 from haarvol.scene.limits import GRID_VOXEL_BYTES, split_bricks
 from haarvol.scene.names import level_file_stem, region_key
+from haarvol.scene.shading import grid_air
 from haarvol.stream.refine import HaarStore
 from haarvol.stream.requests import LevelResult
 
@@ -43,17 +50,20 @@ PART = "volume"
 @dataclass
 class Pending:
     level: int
+    air: float
     paths: list[str] = field(default_factory=list)
     boxes: list[tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
 
 
-def material(root: Any, tf: Any) -> Any:
-    """``HaarVol Volume.<root>``: Attribute density -> TF -> Principled Volume."""
+def material(root: Any, tf: Any, air: float) -> Any:
+    """``HaarVol Volume.<root>``: Attribute density + Air -> TF -> Principled Volume, no
+    density where the grid is 0 (air)."""
     name = f"HaarVol Volume.{root.name}"
     group = tf_group(root, tf)
     mat = bpy.data.materials.get(name)
-    if mat is not None and mat.node_tree is not None and "Unit" in mat.node_tree.nodes:
+    if mat is not None and mat.node_tree is not None and "Air" in mat.node_tree.nodes:
         mat.node_tree.nodes["Unit"].outputs[0].default_value = opacity_unit(root)
+        mat.node_tree.nodes["Air"].outputs[0].default_value = air
         return mat
     mat = new_material(name)
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
@@ -62,7 +72,11 @@ def material(root: Any, tf: Any) -> Any:
     attribute = nodes.new("ShaderNodeAttribute")
     attribute.attribute_name = "density"
     attribute.location = (-600, 0)
-    transfer = tf_node(nodes, group, (-400, 0))
+    air_node = named_node(nodes, "ShaderNodeValue", "Air", (-600, -200))
+    air_node.outputs[0].default_value = air
+    value = math_node(nodes, "ADD", location=(-450, 0))                          # the data value
+    solid = math_node(nodes, "GREATER_THAN", b=0.0, location=(400, -250))     # 0: the background, air
+    transfer = tf_node(nodes, group, (-300, 0))
     unit = named_node(nodes, "ShaderNodeValue", "Unit", (-200, -250))
     # Cycles integrates a volume object's density along the ray in object space (measured:
     # scaling the object does not change its look), so the unit is in frame units
@@ -71,15 +85,21 @@ def material(root: Any, tf: Any) -> Any:
     floor = math_node(nodes, "MAXIMUM", b=1e-4, location=(0, -50))              # alpha < 1
     log = math_node(nodes, "LOGARITHM", b=2.718281828459045, location=(200, -50))  # ln(1 - alpha) <= 0
     per_unit = math_node(nodes, "DIVIDE", location=(400, -50))
-    sigma = math_node(nodes, "MULTIPLY", b=-1.0, location=(600, -50))          # -ln(1 - alpha) / unit
+    negate = math_node(nodes, "MULTIPLY", b=-1.0, location=(600, -50))         # -ln(1 - alpha) / unit
+    sigma = math_node(nodes, "MULTIPLY", location=(650, -150))                 # none in air
     sigma.name = sigma.label = "Extinction"
-    links.new(attribute.outputs["Fac"], transfer.inputs["Value"])
+    links.new(attribute.outputs["Fac"], value.inputs[0])
+    links.new(air_node.outputs[0], value.inputs[1])
+    links.new(value.outputs[0], transfer.inputs["Value"])
+    links.new(attribute.outputs["Fac"], solid.inputs[0])
     links.new(transfer.outputs["Alpha"], clear.inputs[1])
     links.new(clear.outputs[0], floor.inputs[0])
     links.new(floor.outputs[0], log.inputs[0])
     links.new(log.outputs[0], per_unit.inputs[0])
     links.new(unit.outputs[0], per_unit.inputs[1])
-    links.new(per_unit.outputs[0], sigma.inputs[0])
+    links.new(per_unit.outputs[0], negate.inputs[0])
+    links.new(negate.outputs[0], sigma.inputs[0])
+    links.new(solid.outputs[0], sigma.inputs[1])
     shader = nodes.new("ShaderNodeVolumePrincipled")
     shader.location = (700, 200)
     shader.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)            # no scattering
@@ -99,19 +119,22 @@ def store_identity(store: HaarStore) -> str:
 
 
 def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
-    """One file write per brick, then the commit. Files of this level and region
+    """One file write per brick, then the commit. Files of this level, region and air
     written before are reused as they are."""
     tf = transfer_function(root, result.data, store.meta)
+    values = store.meta.values
+    minimum = values.minimum if values is not None and values.minimum is not None else float(result.data.min())
+    air = grid_air(tf, result.data.dtype, minimum)
     load_openvdb()  # here, on the main thread: finding Blender's bundled module calls bpy
     lo = tuple(int(v) for v in result.lo)
     hi = tuple(a + n for a, n in zip(lo, result.data.shape[:3]))
     max_axis = int(props.get(root, "max_axis", 2048))
     bricks = split_bricks(lo, hi, max_axis)
     roi = props.get(root, "roi")
-    key = region_key(store.url, roi[0::2], roi[1::2], max_axis, store_identity(store))
+    key = region_key(store.url, roi[0::2], roi[1::2], max_axis, store_identity(store), f"air {air!r}")
     folder = level_dir(root)
     number = sequence_number(store.levels, result.level)
-    pending = Pending(result.level)
+    pending = Pending(result.level, air)
     level_plan = LevelPlan(commit=[lambda: commit_level(root, pending, tf)])
     for b, (blo, bhi) in enumerate(bricks):
         path = os.path.join(folder, level_file_name(level_file_stem(root.name, key, b, len(bricks)), number))
@@ -122,7 +145,8 @@ def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
         block = tuple(slice(a - o, b_ - o) for a, b_, o in zip(blo, bhi, lo))
 
         def write(path: str = path, block: tuple[slice, ...] = block, blo: tuple[int, ...] = blo) -> None:
-            write_vdb(path, result.data[block], spacing=store.spacing, level=result.level, lo=blo,
+            grid = np.maximum(result.data[block] - np.float64(air), 0.0).astype(np.float32)
+            write_vdb(path, grid, spacing=store.spacing, level=result.level, lo=blo,
                       source=store.url, levels=store.levels)
 
         level_plan.prepare.append(write)
@@ -131,7 +155,7 @@ def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
 
 def commit_level(root: Any, pending: Pending, tf: Any) -> None:
     """Point the root's volume objects (one per brick) at the level's files."""
-    mat = material(root, tf)
+    mat = material(root, tf, pending.air)
     objects = children(root, PART)
     many = len(pending.paths) > 1
     for extra in objects[len(pending.paths):]:
@@ -153,6 +177,7 @@ def commit_level(root: Any, pending: Pending, tf: Any) -> None:
             vol.materials.clear()
             vol.materials.append(mat)
         obj["haarvol_brick"] = [int(v) for v in pending.boxes[b][0] + pending.boxes[b][1]]
+        obj["haarvol_air"] = pending.air       # its grid holds max(value - air, 0)
 
 
 def grid_file(obj: Any) -> str:

@@ -39,12 +39,16 @@ def add_export(subparsers: Commands) -> argparse.ArgumentParser:
     parser.add_argument("--slice-format", choices=("png", "exr", "tif"), default="png",
                         help="slice image format (default png)")
     parser.add_argument("--name", default=None, help="file name stem (default: the USD file's or the store's)")
-    parser.add_argument("--window", type=argparse_type(_window), default=None, metavar="LOW:HIGH|auto",
+    values = parser.add_mutually_exclusive_group()
+    values.add_argument("--window", type=argparse_type(_window), default=None, metavar="LOW:HIGH|auto",
                         help="display window for the VDB grids, the TIFF and the slices: w = (v - LOW) / (HIGH - "
                              "LOW) clipped to 0..1, in VDB and EXR as it is, in PNG and TIFF as 8 bits "
                              "round(255 w); auto: the auto preset's window from the values and modality the "
-                             "store recorded (CT: -1000:2000 HU); default: none, every output holds the level's "
-                             "values (negative LOW: --window=-1000:3000)")
+                             "store recorded (CT: -1000:2000 HU); default: auto when the source declared its "
+                             "modality (DICOM, a NIfTI text naming CT or MR), else none, every output holding the "
+                             "level's values (negative LOW: --window=-1000:3000)")
+    values.add_argument("--raw", action="store_true",
+                        help="no window, whatever the modality: every output holds the level's values")
     parser.add_argument("--tolerance", type=float, default=0.0,
                         help="VDB voxels within this of 0 (after --window) stay inactive (default 0)")
     parser.add_argument("--origin", type=argparse_type(number_list(3, ",", "origin")), default=None,
@@ -71,7 +75,7 @@ def run_export(args: argparse.Namespace) -> int:
     show = True if args.progress is None else args.progress  # a bar on a terminal, else a line every few s
     report = export(args.store, level=args.level, all_levels=args.all_levels, roi=args.roi, vdb=args.vdb,
                     usd=args.usd, tiff=args.tiff, slices=args.slices, name=args.name, window=args.window,
-                    tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,
+                    raw=args.raw, tolerance=args.tolerance, origin=args.origin, slice_axis=args.slice_axis,
                     slice_format=args.slice_format, meters_per_unit=args.meters_per_unit,
                     progress=stderr_progress("export", 0, 1) if show else None)
     print(f"exported {report.store}: {len(report.levels)} level(s) in {report.seconds:.2f} s "

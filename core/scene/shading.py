@@ -3,6 +3,10 @@ ramp, the extinction of a volume and the opacity of a plane standing for a slab.
 
 from __future__ import annotations
 
+import itertools
+import math
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -47,6 +51,30 @@ def ramp_points(table: ArrayLike, max_points: int = 32, tolerance: float = 1e-4)
             break
         keep.add(worst)
     return [(float(t[i]), *(float(v) for v in rgba[i])) for i in sorted(keep)]
+
+
+def air_value(tf: TransferFunction, dtype: np.dtype[Any] | None = None) -> float | None:
+    """The largest data value at and below which ``tf`` (window resolved) shows nothing: the
+    end of the leading transparent run of its colour ramp (:func:`ramp_points`, what the
+    materials evaluate), or None when its very first stop is visible. For an integer
+    ``dtype`` it is rounded down to an integer, so that ``value - air`` stays exact in float32.
+    The volume target stores ``max(value - air, 0)``: air is the grid's background and
+    inactive, and the background 0 reads as ``air``, the transfer function's zero."""
+    clear = list(itertools.takewhile(lambda point: point[4] == 0.0, ramp_points(tf.table)))
+    if not clear:
+        return None
+    low, high = tf.window_ends()
+    air = low + clear[-1][0] * (high - low)
+    return float(math.floor(air)) if dtype is not None and np.dtype(dtype).kind in "uib" else float(air)
+
+
+def grid_air(tf: TransferFunction, dtype: np.dtype[Any], minimum: float) -> float:
+    """The value a volume grid's background stands for (:func:`air_value`); when ``tf`` shows
+    every value, one below the values' ``minimum`` (rounded down to an integer), so that
+    no voxel is lost and the background is still nothing (the material gives value 0 no
+    density)."""
+    air = air_value(tf, dtype)
+    return air if air is not None else float(math.floor(minimum) - 1)
 
 
 def extinction_scale(alpha: ArrayLike, unit: float) -> NDArray[np.float64]:

@@ -89,19 +89,38 @@ def inspect_source(source: str) -> SourceInfo:
     return SourceInfo(text, kind, shape, spacing, dtype, levels, per_level)
 
 
+SAMPLE_BYTES = 4096     # read at each of SAMPLES places of a file for its content key
+SAMPLES = 16
+
+
+def content_key(path: Path) -> str:
+    """What decides a volume file's content, as a short hash: its size, modification time,
+    first bytes (the header) and bytes sampled evenly through it; for a folder (a DICOM
+    series) the same of each file in it, by name. Not its path: a copy or another scene's
+    reference to the same file has the same key."""
+    digest = hashlib.sha1()
+    files = sorted(p for p in path.rglob("*") if p.is_file()) if path.is_dir() else [path]
+    for file in files:
+        st = file.stat()
+        digest.update(f"{file.relative_to(path) if path.is_dir() else ''}|{st.st_size}|{st.st_mtime_ns}|".encode())
+        with file.open("rb") as handle:
+            for place in sorted({0, *(st.st_size * i // SAMPLES for i in range(1, SAMPLES))}):
+                handle.seek(place)
+                digest.update(handle.read(SAMPLE_BYTES))
+    return digest.hexdigest()[:16]
+
+
 def cached_store_path(source: str, cache_dir: str | Path) -> Path:
     """Where the store encoded from a volume file goes in a cache folder: the file's
-    name and a hash of its absolute path, size and modification time, so an edited
-    file is encoded again."""
+    name and its :func:`content_key`, so every scene that reads the file shares one store
+    and an edited file is encoded again."""
     text = str(source)
     path = Path(text)
     if path.exists():
-        st = path.stat()
-        ident = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        key = content_key(path)
         stem = path.name.split(".")[0] or "volume"
     else:
-        ident, stem = text, "".join(c if c.isalnum() else "_" for c in text)
-    key = hashlib.sha1(ident.encode()).hexdigest()[:10]
+        key, stem = hashlib.sha1(text.encode()).hexdigest()[:16], "".join(c if c.isalnum() else "_" for c in text)
     return Path(cache_dir) / "stores" / f"{stem}_{key}.zarr"
 
 

@@ -19,9 +19,10 @@ stage's ``lod`` variants name them: with more than one level ``FILE`` becomes
 the name given. Each :class:`LevelExport` says which level its files hold.
 
 Values: a window (``window``: ``(low, high)`` or ``"auto"``, the ``auto`` preset's window from
-the statistics the store recorded, else :func:`haarvol.io.exports.window.default_window` of the
-level) turns the VDB grids, the TIFF and the slices into display values
-(:mod:`haarvol.io.exports.window`); without one they all hold the level's values.
+the statistics the store recorded; none given: :func:`haarvol.io.exports.window.default_window`,
+the ``auto`` one for a source that declared its modality; ``raw``: none) turns the VDB grids,
+the TIFF and the slices into display values (:mod:`haarvol.io.exports.window`); without one
+they all hold the level's values.
 
 :func:`haarvol.cli.export.add_export` registers ``haarvol export`` on the CLI's subparsers.
 """
@@ -49,6 +50,7 @@ from haarvol.io.exports.window import (
     default_window,
     display_dtype,
     display_values,
+    windows_by_default,
 )
 from haarvol.io.sources.slices import check_slice_dtype, write_slices
 from haarvol.io.sources.tiff import WRITE_DTYPES, write_tiff_stack
@@ -128,6 +130,7 @@ def export(
     slices: str | Path | None = None,
     name: str | None = None,
     window: Sequence[float] | str | None = None,
+    raw: bool = False,
     tolerance: float = 0.0,
     origin: Sequence[float] | None = None,
     slice_axis: int | str = 0,
@@ -142,7 +145,8 @@ def export(
     ``window=(low, high)`` maps the values of the VDB grids, the TIFF and the slices to display
     values (:mod:`haarvol.io.exports.window`; ``"auto"``: the ``auto`` preset's window,
     :func:`~haarvol.io.exports.window.auto_window`, one for every level; default
-    :func:`~haarvol.io.exports.window.default_window`);
+    :func:`~haarvol.io.exports.window.default_window`, the ``auto`` window for a source that
+    declared its modality); ``raw`` keeps the values (no window; not with ``window``);
     ``tolerance`` thins the VDB grids (:func:`haarvol.io.exports.openvdb.write_vdb`).
     The VDB grids and the stage's extent are in the store's world frame (``store.geometry``,
     each level's full affine); ``origin`` (world ``(Z, Y, X)``) replaces its centre of voxel 0
@@ -163,6 +167,8 @@ def export(
     if automatic and str(window).lower() != AUTO:
         raise InvalidInputError(f"--window {window!r}: expected LOW:HIGH or auto")
     fixed = checked_window(window, "--window") if window is not None and not isinstance(window, str) else None
+    if raw and window is not None:
+        raise InvalidInputError(f"--raw keeps the values: give it or --window {window!r}, not both")
     if not (math.isfinite(tolerance) and tolerance >= 0):
         raise InvalidInputError(f"tolerance must be a finite number >= 0, got {tolerance}")
     axis = _AXES.get(str(slice_axis).lower()) if not isinstance(slice_axis, int) else slice_axis
@@ -181,12 +187,13 @@ def export(
     request = opened.request(0 if all_levels else level, roi=roi)  # LevelError names a bad level
     wanted = set(range(request.level, opened.levels + 1)) if all_levels else {request.level}
     dtype = opened.meta.dtype if opened.meta.mode == "lossless" else np.dtype("f8")  # average mode: float64
+    windowed = fixed is not None or automatic or (not raw and windows_by_default(opened.meta.modality))
     if slices is not None:
 
-        check_slice_dtype(slice_format, dtype if fixed is None and not automatic else display_dtype(slice_format),
+        check_slice_dtype(slice_format, display_dtype(slice_format) if windowed else dtype,
                           f"--slices {slices} (levels of {opened.url})",
                           advice=f"{_WINDOW_HINT}, or --slice-format tif for the values")
-    if tiff_path is not None and fixed is None and not automatic and dtype not in WRITE_DTYPES:
+    if tiff_path is not None and not windowed and dtype not in WRITE_DTYPES:
         raise InvalidInputError(f"--tiff {tiff_path}: a TIFF stack cannot hold this store's {dtype} levels; "
                                 f"{_WINDOW_HINT}")
     vdb_dir = Path(vdb) if vdb is not None else (usd_path.parent if usd_path is not None else None)
@@ -225,9 +232,10 @@ def export(
         if result.level not in wanted:
             continue
         many = all_levels and len(wanted) > 1
-        if automatic and fixed is None:  # the first level exported decides, for a store with no statistics
-            fixed = auto_window(opened.meta.values, opened.meta.modality, result.data)
-        shown = fixed if fixed is not None else default_window(result.data)
+        if fixed is None and not raw:  # the first level exported decides, for a store with no statistics
+            meta = opened.meta
+            fixed = (auto_window if automatic else default_window)(meta.values, meta.modality, result.data)
+        shown = fixed
         item = LevelExport(result.level, tuple(result.data.shape), result.lo, window=shown)
         began = time.perf_counter()
         scale = 1 << result.level

@@ -24,7 +24,8 @@ from numpy.typing import ArrayLike, NDArray
 from haarvol.errors import InvalidInputError
 from haarvol.volume.stats import Modality, ValueStats, guess_modality, value_stats
 
-__all__ = ["AUTO", "Window", "checked_window", "auto_window", "default_window", "window_fraction", "display_values",
+__all__ = ["AUTO", "Window", "checked_window", "auto_window", "default_window", "windows_by_default",
+           "window_fraction", "display_values",
            "display_dtype"]
 
 Window = tuple[float, float]
@@ -54,11 +55,21 @@ def auto_window(stats: ValueStats | None, modality: Modality | None, data: NDArr
     return auto_transfer(modality, stats).window_ends()
 
 
-def default_window(data: NDArray[Any]) -> Window | None:
-    """The window of a level when none is given, from the level's ``data``: none, so every
-    output holds the values as they are (which is why ``export`` checks up front that each
-    output can hold the store's dtype). The one place the default is decided."""
-    return None
+def default_window(stats: ValueStats | None, modality: Modality | None, data: NDArray[Any]) -> Window | None:
+    """The window of a level when none is given (and ``--raw`` is not): the ``auto`` one
+    (:func:`auto_window`) when the source declared its modality (a DICOM Modality tag, a
+    NIfTI text naming CT or MR), so that a CT's grid is not a fog of active -1024 voxels;
+    else none, every output holding the values as they are (which is why ``export`` checks
+    up front that each output can hold the store's dtype). The one place the default is
+    decided."""
+    return auto_window(stats, modality, data) if windows_by_default(modality) else None
+
+
+def windows_by_default(modality: Modality | None) -> bool:
+    """Whether :func:`default_window` windows a store of ``modality``: one the source declared
+    as CT or MR. A modality only guessed from the values (or unknown) keeps the values."""
+    # guess_modality says "from the source" for exactly the modalities a source declared
+    return modality is not None and modality.name != "unknown" and modality.reason.startswith("from the source")
 
 
 def window_fraction(values: ArrayLike, window: Window) -> NDArray[np.float32]:

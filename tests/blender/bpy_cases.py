@@ -68,11 +68,19 @@ def grid_of(obj) -> dict:
             "location": [float(v) for v in obj.location]}
 
 
-def vdb_values(path: str) -> tuple[np.ndarray, tuple]:
+def vdb_values(obj) -> tuple[np.ndarray, tuple]:
+    """The values a volume object's grid shows: the grid holds ``max(value - air, 0)``, so
+    the grid plus the object's air (float64: exact for integer levels), air itself where
+    the level is at or below it."""
     from haarvol.io.exports.openvdb import read_vdb
 
-    grid = read_vdb(path)["density"]
-    return grid.data, grid.lo
+    grid = read_vdb(grid_of(obj)["file"])["density"]
+    return grid.data.astype(np.float64) + float(obj["haarvol_air"]), grid.lo
+
+
+def above_air(expected: np.ndarray, obj) -> np.ndarray:
+    """What :func:`vdb_values` gives for a level ``expected``: values at or below the air read as air."""
+    return np.maximum(expected, float(obj["haarvol_air"]))
 
 
 # --- cases ------------------------------------------------------------------------------
@@ -142,15 +150,15 @@ def case_volume_levels(work: Path, store: str, max_axis: int = 2048) -> dict:
         grids = [grid_of(o) for o in objects]
         assembled = np.zeros(expected.shape, np.float64)
         covered = np.zeros(expected.shape, np.int32)
-        for g in grids:
-            data, lo = vdb_values(g["file"])
+        for o in objects:
+            data, lo = vdb_values(o)
             box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
             assembled[box] += data
             covered[box] += 1
         levels.append({"level": level, "grids": grids, "bricks": len(objects),
-                       "max_abs": float(np.abs(assembled - expected).max()),
+                       "max_abs": float(np.abs(assembled - above_air(expected, objects[0])).max()),
                        "covered_once": bool(np.all(covered == 1)), "shape": list(expected.shape),
-                       "brick_shapes": [list(vdb_values(g["file"])[0].shape) for g in grids],
+                       "brick_shapes": [list(vdb_values(o)[0].shape) for o in objects],
                        "bound_box": [[float(v) for v in c] for c in objects[0].bound_box]})
         if level == 0:
             break
@@ -274,9 +282,9 @@ def shown_against_store(m, root, store: str, target: str, level: int, objects=No
         expected = haarvol.open(store).read(level)
         worst = 0.0
         for obj in objects if objects is not None else m["targets.objects"].children(root, "volume"):
-            data, lo = vdb_values(grid_of(obj)["file"])
+            data, lo = vdb_values(obj)
             box = tuple(slice(a, a + n) for a, n in zip(lo, data.shape))
-            worst = max(worst, float(np.abs(expected[box] - data).max()))
+            worst = max(worst, float(np.abs(above_air(expected[box], obj) - data).max()))
         return {"max_abs": worst}
     objects = objects if objects is not None else m["targets.objects"].children(root, "planes")
     return {"stack_levels": sorted({int(o["haarvol_level"]) for o in objects})}
@@ -351,9 +359,10 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
     level = int(root["haarvol_level"])
     out = {"before": before, "after": after, "level": level}
     if target == "VOLUME":
-        g = grid_of(m["targets.objects"].children(root, "volume")[0])
-        data, _ = vdb_values(g["file"])
-        out["reopened_max_abs"] = float(np.abs(data - opened.read(level)).max())
+        obj = m["targets.objects"].children(root, "volume")[0]
+        g = grid_of(obj)
+        data, _ = vdb_values(obj)
+        out["reopened_max_abs"] = float(np.abs(data - above_air(opened.read(level), obj)).max())
         out["file_beside_blend"] = os.path.commonpath([g["file"], str(work)]) == str(work)
     else:
         from haarvol.scene.stacks import atlas_pages, atlas_pixels, stack_layout
@@ -378,9 +387,9 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
     out["continued"] = sorted(result)
     out["level_after"] = int(root["haarvol_level"])
     if target == "VOLUME":
-        g = grid_of(m["targets.objects"].children(root, "volume")[0])
-        data, _ = vdb_values(g["file"])
-        out["continued_max_abs"] = float(np.abs(data - opened.read(out["level_after"])).max())
+        obj = m["targets.objects"].children(root, "volume")[0]
+        data, _ = vdb_values(obj)
+        out["continued_max_abs"] = float(np.abs(data - above_air(opened.read(out["level_after"]), obj)).max())
     return out
 
 
@@ -681,8 +690,9 @@ def case_region_and_custom_ramp(work: Path, store: str) -> dict:
     assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
     opened = haarvol.open(store)
     region = [(roi[0], roi[1]), (roi[2], roi[3]), (roi[4], roi[5])]
-    data, lo = vdb_values(grid_of(m["targets.objects"].children(root, "volume")[0])["file"])
-    expected = opened.read(0, roi=region)
+    obj = m["targets.objects"].children(root, "volume")[0]
+    data, lo = vdb_values(obj)
+    expected = above_air(opened.read(0, roi=region), obj)
     last = m["targets.shading"].ramp_node(root).color_ramp.elements[-1]
     return {"roi": roi, "level": int(root["haarvol_level"]), "lo": list(lo), "shape": list(data.shape),
             "max_abs": float(np.abs(data - expected).max()) if data.shape == expected.shape else -1.0,
@@ -874,6 +884,94 @@ def case_auto_preset(work: Path, store: str) -> dict:
             "transfer": root["haarvol_transfer"], "window": list(root["haarvol_window"]),
             "map_range": [window.inputs["From Min"].default_value, window.inputs["From Max"].default_value]}
 
+def case_air_coverage(work: Path, store: str, size: int = 64, samples: int = 8) -> dict:
+    """Render ``store`` at level 0 in the volume and the plane target (the same camera);
+    per target the fraction of pixels brighter than 0.02 inside the volume's projected
+    bounds, and what the volume's grids hold."""
+    from bpy_extras.object_utils import world_to_camera_view
+
+    import haarvol
+    from haarvol.io.exports.openvdb import load_openvdb
+
+    out: dict = {}
+    for target in ("VOLUME", "PLANES"):
+        m = fresh()
+        headless = m["headless"]
+        scene = bpy.context.scene
+        root = load(m, store, target)
+        assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}   # the target level: 0
+        assert int(root["haarvol_level"]) == 0
+        headless.setup_render(scene, size=size, samples=samples)
+        camera = headless.frame_camera(scene, root)
+        image = headless.render(scene, str(work / f"{target}.png"))
+        low, high = headless.world_box(root)
+        from mathutils import Vector
+
+        corners = [world_to_camera_view(scene, camera, Vector((x, y, z)))
+                   for x in (low[0], high[0]) for y in (low[1], high[1]) for z in (low[2], high[2])]
+        u = [c.x * size for c in corners]
+        v = [(1.0 - c.y) * size for c in corners]   # image row 0 is the top
+        box = image[max(0, int(min(v))):int(np.ceil(max(v))), max(0, int(min(u))):int(np.ceil(max(u)))]
+        luminance = box @ np.array([0.2126, 0.7152, 0.0722])
+        out[target] = {"coverage": float((luminance > 0.02).mean()), "box_pixels": int(luminance.size),
+                       "mean": float(image.mean())}
+        if target == "VOLUME":
+            obj = m["targets.objects"].children(root, "volume")[0]
+            openvdb = load_openvdb()
+            grid = openvdb.read(grid_of(obj)["file"], "density")
+            level = haarvol.open(store).read(0)
+            tf = m["targets.shading"].transfer_function(root)
+            air = float(obj["haarvol_air"])
+            mat = obj.data.materials[0]
+            out["grid"] = {"background": float(grid.background), "active": int(grid.activeVoxelCount()),
+                           "above_air": int((level > air).sum()), "voxels": int(level.size),
+                           "air": air, "material_air": float(mat.node_tree.nodes["Air"].outputs[0].default_value),
+                           "alpha_at_air": float(tf.lookup([air])[0, 3]),
+                           "alpha_above_air": float(tf.lookup([air + 1.0])[0, 3]), "minimum": float(level.min())}
+    return out
+
+
+def case_failed_load(work: Path, target: str, mode: str) -> dict:
+    """Load a file that is no volume; what the scene and the reports keep. The test reads
+    this process's stderr."""
+    m = fresh()
+    bad = work / "scan.nii"
+    bad.write_bytes(b"not a NIfTI header" * 40)
+    bpy.context.scene.haarvol.target = target
+    before = sorted(o.name for o in bpy.data.objects)
+    try:
+        result = sorted(bpy.ops.haarvol.load_preview(source=str(bad), mode=mode, new_object=True))
+        message = ""
+    except RuntimeError as exc:     # bpy raises the operator's error report
+        result, message = ["CANCELLED"], str(exc)
+    runs = m["session"].running()
+    while runs and m["session"].timer_tick() is not None:
+        pass
+    failed = [s.error for s in m["state"].STATE.sessions.values() if s.state == "failed"]
+    return {"result": result, "message": message, "session_errors": failed,
+            "objects_before": before, "objects_after": sorted(o.name for o in bpy.data.objects),
+            "volumes": len(bpy.data.volumes), "meshes": len(bpy.data.meshes)}
+
+
+def case_shared_cache(work: Path, source: str) -> dict:
+    """Two scenes saved in different folders load one volume file (the second a copy of it,
+    elsewhere): the store each streams from, and whether the second encoded again."""
+    import shutil
+
+    seen = []
+    for name in ("a", "b"):
+        m = fresh()
+        folder = work / name
+        folder.mkdir()
+        assert bpy.ops.wm.save_as_mainfile(filepath=str(folder / f"{name}.blend")) == {"FINISHED"}
+        scan = source if name == "a" else shutil.copy2(source, folder / Path(source).name)
+        root = load(m, str(scan), "VOLUME")
+        store = root["haarvol_store"]
+        seen.append({"store": store, "stamp": (Path(store) / "zarr.json").stat().st_mtime_ns,
+                     "levels_in": root["haarvol_cache"]})
+    return {"scenes": seen}
+
+
 
 def main() -> int:
     case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
@@ -892,3 +990,4 @@ def main() -> int:
 
 if __name__ == "__main__":
     main()
+

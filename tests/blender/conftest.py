@@ -65,11 +65,13 @@ def colin(tmp_path_factory: pytest.TempPathFactory) -> Store:
 
 
 def run_bpy(case: str, tmp_path: Path, timeout: float = 240, **arguments) -> dict:
-    """Run ``bpy_cases.CASE(work, **arguments)`` in a new Python process with bpy; its dict."""
+    """Run ``bpy_cases.CASE(work, **arguments)`` in a new Python process with bpy; its dict
+    (with ``_console=True``, plus the process's ``_stdout`` and ``_stderr``)."""
     work = tmp_path / f"work-{case}"
     work.mkdir(parents=True, exist_ok=True)
     user = Path(arguments.pop("_user", work / "blender-user"))  # share one between cases with _user=
     user.mkdir(parents=True, exist_ok=True)
+    console = bool(arguments.pop("_console", False))
     # TMPDIR: an unsaved scene's cache (the temporary folder's haarvol_cache) stays in the test's folder
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(user), PYTHONUNBUFFERED="1", TMPDIR=str(work))
     env.pop("PYTHONPATH", None)
@@ -79,7 +81,10 @@ def run_bpy(case: str, tmp_path: Path, timeout: float = 240, **arguments) -> dic
     output = f"--- stdout\n{process.stdout[-6000:]}\n--- stderr\n{process.stderr[-6000:]}"
     assert process.returncode == 0, f"case {case} failed (exit {process.returncode})\n{output}"
     assert result_file.is_file(), f"case {case} wrote no result\n{output}"
-    return json.loads(result_file.read_text())
+    result = json.loads(result_file.read_text())
+    if console:
+        result.update(_stdout=process.stdout, _stderr=process.stderr)
+    return result
 
 
 @pytest.fixture
