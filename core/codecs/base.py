@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError
+from haarvol.transform.haar import compiled_kernel
 
 
 def refuse_unknown_parameters(data: dict[str, Any], known: Sequence[str], field: str = "codec") -> None:
@@ -41,6 +42,18 @@ def unzigzag(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDArray[Any]:
     return detail
 
 
+def unzigzag_in_place(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDArray[Any]:
+    """:func:`unzigzag` overwriting ``stored`` (C-contiguous, writable, native byte order), in
+    the C kernel where it is built; the values, viewed as ``detail_dtype``."""
+    kernel = compiled_kernel()
+    if kernel is not None and stored.flags.c_contiguous:
+        kernel.unzigzag(stored, stored.dtype.itemsize)
+    else:
+        stored[...] = unzigzag(stored, detail_dtype).view(stored.dtype)
+    detail: NDArray[Any] = stored.view(detail_dtype)
+    return detail
+
+
 def little_endian_bytes(chunk: NDArray[Any]) -> bytes:
     """The values of ``chunk`` in C order, little-endian (the byte order of every store)."""
     return np.ascontiguousarray(chunk).astype(chunk.dtype.newbyteorder("<"), copy=False).tobytes()
@@ -55,6 +68,15 @@ def array_from_bytes(raw: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], w
         raise FormatError(f"{where}: {what} is {len(raw)} bytes, expected {expected} "
                           f"({list(shape)} x {dtype.newbyteorder('=')})")
     return np.frombuffer(raw, dtype).reshape(shape).astype(dtype.newbyteorder("="))
+
+
+def to_native_in_place(chunk: NDArray[Any], stored: np.dtype[Any]) -> NDArray[Any]:
+    """``chunk``, whose bytes hold values of ``stored`` (a little- or big-endian dtype), as
+    values in native byte order, swapped in place where the orders differ."""
+    native = stored.newbyteorder("=")
+    if stored != native:
+        chunk.view(stored).byteswap(inplace=True)
+    return chunk.view(native)
 
 
 class Codec(ABC):

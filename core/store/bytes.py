@@ -4,6 +4,7 @@ folder, an fsspec URL or ``http(s)://`` (read-only), remote reads retried."""
 from __future__ import annotations
 
 import http.client
+import json
 import math
 import os
 import random
@@ -23,6 +24,10 @@ from haarvol.atomic import atomic_path, directory_mode
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, NetworkError
 
 T = TypeVar("T")
+
+# what names a volume to read, not a store: neuroglancer's data-source prefixes, which haarvol.io's
+# OME-Zarr and precomputed readers take before a URL (``zarr://https://...``) or a folder
+VOLUME_URL_PREFIXES = ("zarr://", "precomputed://")
 
 
 class ByteStore:
@@ -70,6 +75,11 @@ class ByteStore:
         else:
             self.root = self.url.removeprefix("file://")
             self._local = Path(self.root)
+
+    @property
+    def local(self) -> bool:
+        """Whether the store is a local folder (reads there are cheap to run side by side)."""
+        return self._local is not None
 
     def get(self, key: str) -> bytes | None:
         """The bytes of ``key``, or ``None`` if the store has no such key."""
@@ -223,15 +233,25 @@ class ByteStore:
             else:
                 old.unlink()
 
-    def put(self, key: str, data: bytes) -> None:
+    def put(self, key: str, data: bytes, *, durable: bool = True) -> None:
         """Write ``key`` atomically: a temporary name renamed over it on a filesystem, one
-        whole-object PUT on an object store."""
+        whole-object PUT on an object store. ``durable=False`` skips the fsync before the
+        rename, for a writer that syncs many keys together afterwards (:meth:`sync`)."""
         self._refuse_http("write")
         if self._fs is not None:
             self._fs.pipe_file(self.path(key), data)
             return
         target = Path(self.path(key))
         target.parent.mkdir(parents=True, exist_ok=True)
+        if not durable:
+            temp = target.with_name(f".{target.name}.{uuid.uuid4().hex}.partial")
+            try:
+                temp.write_bytes(data)
+                os.replace(temp, target)
+            except BaseException:
+                temp.unlink(missing_ok=True)
+                raise
+            return
         with atomic_path(target) as temp:  # fsynced before the rename
             temp.write_bytes(data)
 
@@ -321,8 +341,23 @@ def _fsync(path: str) -> None:
 
 def is_store(source: str) -> bool:
     """A URL (``http(s)://``, ``s3://``...) or a folder with a ``zarr.json``: a store;
-    anything else is a volume file to encode first."""
+    anything else is a volume file to encode first, and so are a name with one of
+    :data:`VOLUME_URL_PREFIXES` and an OME-Zarr 0.5 image (:func:`is_ome_zarr_group`)."""
     text = str(source)
+    if text.startswith(VOLUME_URL_PREFIXES):
+        return False
     if "://" in text and not text.startswith("file://"):
         return True
-    return (Path(text.removeprefix("file://")) / "zarr.json").is_file()
+    folder = Path(text.removeprefix("file://"))
+    return (folder / "zarr.json").is_file() and not is_ome_zarr_group(folder)
+
+
+def is_ome_zarr_group(folder: Path) -> bool:
+    """Whether ``folder``'s ``zarr.json`` is readable JSON with ``attributes.ome`` (OME-Zarr
+    0.5); a store's, even a damaged one's, is not."""
+    try:
+        document = json.loads((folder / "zarr.json").read_bytes())
+    except (OSError, ValueError):
+        return False
+    attributes = document.get("attributes") if isinstance(document, dict) else None
+    return isinstance(attributes, dict) and "ome" in attributes

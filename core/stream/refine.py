@@ -11,6 +11,7 @@ or one slab of one inverse cycle) so that a UI timer can drive it; iterating yie
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections import deque
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, InvalidInputError, LevelError
 from haarvol.store.bytes import open_byte_store
-from haarvol.store.chunks import ChunkReader, read_group_meta
+from haarvol.store.chunks import ChunkId, ChunkReader, chunk_overlap, read_group_meta, worker_pool
 from haarvol.store.exceptions import apply_exceptions, read_exceptions
 from haarvol.store.meta import LevelInfo, StoreMeta
 from haarvol.stream.lod import CameraView, box_at_level, level_for_budget, level_for_camera
@@ -40,14 +41,15 @@ Box = tuple[tuple[int, ...], tuple[int, ...]]  # a block's corners: [lo, hi) alo
 class HaarStore:
     """A haarvol store opened for reading (a folder, ``file://``, ``http(s)://``, ``s3://``)."""
 
-    def __init__(self, url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> None:
+    def __init__(self, url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0,
+                 threads: int | None = None) -> None:
         self.url = str(url)
         self.bytes = open_byte_store(self.url, retries=retries, timeout=timeout)
         self.meta: StoreMeta = read_group_meta(self.bytes)
         if not self.meta.complete:
             raise FormatError(f"{self.url}/zarr.json: field complete is false: the store is incomplete "
                               "(its encode did not finish)")
-        self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes)
+        self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes, threads=threads)
         self.plan = self.meta.plan
         self._exceptions: tuple[NDArray[Any], NDArray[Any]] | None = None
 
@@ -146,11 +148,14 @@ class HaarStore:
         return last[0].data
 
 
-def open_store(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> HaarStore:
+def open_store(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0,
+               threads: int | None = None) -> HaarStore:
     """Open a store; metadata is read now, voxels only when refined. A remote fetch is
     retried ``retries`` times after a transient failure; ``timeout`` (seconds) bounds
-    connecting and each read."""
-    return HaarStore(str(url), cache_bytes=cache_bytes, retries=retries, timeout=timeout)
+    connecting and each read. ``threads`` (default: the CPU cores) decode chunks of a
+    local store and undo inverse cycles side by side; the results are the same for any
+    number."""
+    return HaarStore(str(url), cache_bytes=cache_bytes, retries=retries, timeout=timeout, threads=threads)
 
 
 class Refinement:
@@ -246,29 +251,32 @@ class Refinement:
         step = max(2, (_SLAB_VOXELS // plane) // 2 * 2)
         return [(s, min(s + step, z1)) for s in range(z0, z1, step)]
 
-    def _fetch(self, level: int, key: str | None) -> Generator[None, None, NDArray[Any]]:
-        """Yield after each chunk fetched; return the assembled box (of the held block;
-        details outside the needed box are 0)."""
+    def _fetch(self, level: int, keys: Sequence[str | None]) -> Generator[None, None, dict[str | None, _Pieces]]:
+        """Fetch the chunks of the held block's boxes of ``keys`` (the approximation: None)
+        at ``level``, in order, several decoded ahead on a local store; yield after each
+        chunk; return each box as its chunks (details outside the needed box are 0)."""
         reader = self.store.reader
-        parts: list[NDArray[Any]] = []
-        boxes = self._held if key is None else self._needed
-        for lo, hi in self._channel_boxes(*self._box_parts(level, key, boxes)):
-            steps = reader.read_box_steps(level, key, lo, hi)
-            while True:
-                try:
-                    next(steps)
-                except StopIteration as done:
-                    parts.append(done.value)
-                    break
-                self._done_units += 1
-                yield None
-        data = parts[0] if len(parts) == 1 else np.concatenate(parts, axis=-1)
-        if boxes is self._held:
-            return data
-        (lo, hi), (need_lo, _) = self._box_parts(level, key), self._box_parts(level, key, boxes)
-        held = np.zeros(tuple(b - a for a, b in zip(lo, hi)) + data.shape[3:], data.dtype)
-        held[tuple(slice(n - a, n - a + m) for n, a, m in zip(need_lo, lo, data.shape))] = data
-        return held
+        boxes: dict[str | None, _Pieces] = {}
+        wanted: list[ChunkId] = []
+        places: list[tuple[_Pieces, tuple[int, ...], tuple[int, ...], tuple[int, ...], int]] = []
+        channels = () if self._channels is None else (len(self._channels),)
+        for key in keys:
+            held_lo, held_hi = self._box_parts(level, key)
+            need_lo, need_hi = self._box_parts(level, key, self._held if key is None else self._needed)
+            dtype = self.store.meta.approx_dtype if key is None else self.store.meta.detail_dtype
+            box = boxes[key] = _Pieces(tuple(b - a for a, b in zip(held_lo, held_hi)) + channels, dtype)
+            offset = tuple(n - a for n, a in zip(need_lo, held_lo))
+            for column, (lo, hi) in enumerate(self._channel_boxes(need_lo, need_hi)):
+                for index in reader.chunk_indices(level, key, lo, hi):
+                    wanted.append((level, key, index))
+                    places.append((box, lo, hi, offset, column))
+        for (_, key, index), (box, lo, hi, offset, column), data in zip(wanted, places, reader.chunks(wanted)):
+            dst, src = chunk_overlap(lo, hi, index, self.store.meta.chunk_shape(level, key), data.shape)
+            where = tuple(slice(d.start + o, d.stop + o) for d, o in zip(dst, offset))
+            box.add(where + ((slice(column, column + 1),) if channels else ()), data[src])
+            self._done_units += 1
+            yield None
+        return boxes
 
     def _result(self, level: int, block: NDArray[Any]) -> LevelResult:
         stats = self.store.reader.stats
@@ -287,12 +295,11 @@ class Refinement:
 
     def _run(self) -> Generator[LevelResult | None, None, None]:
         meta = self.store.meta
-        block = yield from self._fetch(meta.levels, None)
+        approx = (yield from self._fetch(meta.levels, (None,)))[None]
+        block = approx.rows(0, approx.shape[0], fresh=True)  # the result's own array, not the cache's
         yield self._result(meta.levels, block)
         for level in range(meta.levels, self.request.level, -1):
-            details: dict[str, NDArray[Any]] = {}
-            for key in subband_keys(3):
-                details[key] = yield from self._fetch(level, key)
+            details = yield from self._fetch(level, subband_keys(3))
             lo, hi = self._held[level]
             parent_shape = self.store.level_shape(level - 1)[:3]
             out_hi = tuple(min(2 * h, n) for h, n in zip(hi, parent_shape))
@@ -300,20 +307,39 @@ class Refinement:
             channels = block.shape[3:]
             parent = np.empty(tuple(b - a for a, b in zip(out_lo, out_hi)) + channels, block.dtype)
             for s, e in self._slabs(level):
-                a0 = (s - out_lo[0]) // 2
-                a1 = a0 + (e - s + 1) // 2
-                d1 = a0 + (e - s) // 2
-                sub = {k: v[a0 : (d1 if k[0] == "d" else a1)] for k, v in details.items()}
-                if self._predict:  # stored: detail - P, with P from this level's approximation
-                    sub = self._add_prediction(level, block, lo, a0, sub)
-                shape = (e - s,) + parent.shape[1:]
-                parent[s - out_lo[0] : e - out_lo[0]] = inverse_cycle_block(block[a0:a1], sub, self.store.plan, shape)
+                self._undo_slab(level, block, details, s - out_lo[0], e - out_lo[0], parent)
+                for box in details.values():  # rows behind the slab are needed no more
+                    box.release((e - out_lo[0] + 1) // 2)
                 self._done_units += 1
                 yield None
             want_lo, want_hi = self._held[level - 1]
             crop = tuple(slice(w - o, w - o + (b - w)) for w, b, o in zip(want_lo, want_hi, out_lo))
             block = parent[crop]
             yield self._result(level - 1, block)
+
+    def _undo_slab(self, level: int, block: NDArray[Any], details: dict[str | None, _Pieces], s: int, e: int,
+                   parent: NDArray[Any]) -> None:
+        """Undo cycle ``level`` for the parent block's rows ``[s, e)`` (``s`` even), straight into
+        ``parent``; split into even-aligned parts run side by side by the reader's threads."""
+        threads = self.store.reader.threads
+        step = 2 * -(-(e - s) // (2 * threads))  # rows per part, even
+        parts = [(a, min(a + step, e)) for a in range(s, e, step)]
+        if len(parts) == 1:
+            self._undo_rows(level, block, details, s, e, parent)
+            return
+        undo = functools.partial(self._undo_rows, level, block, details, parent=parent)
+        list(worker_pool(threads).map(lambda part: undo(*part), parts))
+
+    def _undo_rows(self, level: int, block: NDArray[Any], details: dict[str | None, _Pieces], s: int, e: int,
+                   parent: NDArray[Any]) -> None:
+        a0 = s // 2
+        a1 = a0 + (e - s + 1) // 2
+        d1 = a0 + (e - s) // 2
+        sub = {k: v.rows(a0, d1 if k[0] == "d" else a1) for k, v in details.items() if k is not None}
+        lo = self._held[level][0]
+        if self._predict:  # stored: detail - P, with P from this level's approximation
+            sub = self._add_prediction(level, block, lo, a0, sub)
+        inverse_cycle_block(block[a0:a1], sub, self.store.plan, (e - s,) + parent.shape[1:], out=parent[s:e])
 
     def _add_prediction(self, level: int, block: NDArray[Any], lo: tuple[int, ...], row: int,
                         residuals: dict[str, NDArray[Any]]) -> dict[str, NDArray[Any]]:
@@ -351,3 +377,39 @@ class Refinement:
             if self._finished:
                 return
             self.step()
+
+
+class _Pieces:
+    """A box of one array at one level as the chunks that cover it, not assembled: an
+    inverse slab copies out only its rows (or takes a chunk's own rows where one chunk
+    spans them), and the chunks behind the last slab are let go."""
+
+    def __init__(self, shape: tuple[int, ...], dtype: np.dtype[Any]) -> None:
+        self.shape = shape
+        self.dtype = dtype
+        self._parts: list[tuple[tuple[slice, ...], NDArray[Any]]] = []  # (where in the box, the chunk's part)
+        self._covered = 0
+
+    def add(self, where: tuple[slice, ...], part: NDArray[Any]) -> None:
+        self._parts.append((where, part))
+        self._covered += part.size
+
+    def rows(self, a: int, b: int, *, fresh: bool = False) -> NDArray[Any]:
+        """Rows ``[a, b)`` along z, all else whole; a view of a (read-only) chunk where one
+        chunk spans them, unless ``fresh``; zeros where no chunk is."""
+        for where, part in self._parts:
+            if (where[0].start <= a and b <= where[0].stop and part.dtype == self.dtype
+                    and all(w.start == 0 and w.stop == n for w, n in zip(where[1:], self.shape[1:]))):
+                view = part[a - where[0].start : b - where[0].start]
+                return view.copy() if fresh else view
+        whole = self._covered == math.prod(self.shape)
+        out = (np.empty if whole else np.zeros)((b - a,) + self.shape[1:], self.dtype)
+        for where, part in self._parts:
+            top, bottom = max(a, where[0].start), min(b, where[0].stop)
+            if top < bottom:
+                out[(slice(top - a, bottom - a),) + where[1:]] = part[top - where[0].start : bottom - where[0].start]
+        return out
+
+    def release(self, row: int) -> None:
+        """Let go of the chunks that end at or before ``row``."""
+        self._parts = [(where, part) for where, part in self._parts if where[0].stop > row]

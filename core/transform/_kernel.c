@@ -220,11 +220,52 @@ fail_plain:
     return NULL;
 }
 
+/* The inverse of the store's zigzag map of detail coefficients, in place on unsigned
+ * values of `width` bytes: u -> (u >> 1) ^ -(u & 1), the two's complement bits of the
+ * signed detail (haarvol.codecs.base.unzigzag is the numpy reference). */
+#define UNZIGZAG(T)                                                                  \
+    do {                                                                             \
+        T *v = (T *)buf.buf;                                                         \
+        for (size_t i = 0; i < n; i++)                                               \
+            v[i] = (T)((v[i] >> 1) ^ (T)(0 - (v[i] & 1)));                           \
+    } while (0)
+
+static PyObject *unzigzag(PyObject *self, PyObject *args)
+{
+    Py_buffer buf;
+    int width;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "w*i", &buf, &width))
+        return NULL;
+    if ((width != 1 && width != 2 && width != 4 && width != 8) || buf.len % width) {
+        PyErr_Format(PyExc_ValueError, "unzigzag: %zd bytes are not whole values of 1, 2, 4 or 8 bytes (width %d)",
+                     buf.len, width);
+        PyBuffer_Release(&buf);
+        return NULL;
+    }
+    {
+        const size_t n = (size_t)buf.len / (size_t)width;
+        Py_BEGIN_ALLOW_THREADS
+        switch (width) {
+        case 1: UNZIGZAG(uint8_t); break;
+        case 2: UNZIGZAG(uint16_t); break;
+        case 4: UNZIGZAG(uint32_t); break;
+        default: UNZIGZAG(uint64_t); break;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&buf);
+    Py_RETURN_NONE;
+}
+#undef UNZIGZAG
+
 static PyMethodDef METHODS[] = {
     {"forward_cycle", forward_cycle, METH_VARARGS,
      "forward_cycle(code, (Z, Y, X, C), src, approx, details7): one lossless cycle."},
     {"inverse_cycle", inverse_cycle, METH_VARARGS,
      "inverse_cycle(code, (Z, Y, X, C), approx, details7, dst): undo one lossless cycle."},
+    {"unzigzag", unzigzag, METH_VARARGS,
+     "unzigzag(buffer, width): undo the zigzag map in place on a C-contiguous buffer of width-byte values."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -34,7 +34,7 @@ except ImportError:  # pragma: no cover - exercised where no compiler was availa
 Backend = Literal["auto", "numpy", "compiled"]
 
 __all__ = ["Decomposition", "forward", "inverse", "decompose", "inverse_cycle_block", "to_work_domain",
-           "from_work_domain", "compiled_kernel_available"]
+           "from_work_domain", "compiled_kernel_available", "compiled_kernel"]
 
 # Bytes of input per slab: keeps the numpy path's temporaries small and cache-friendly.
 _SLAB_BYTES = 1 << 20
@@ -73,6 +73,12 @@ class Decomposition:
 def compiled_kernel_available() -> bool:
     """Whether the fused C kernel was built and may be used."""
     return _kernel is not None and os.environ.get("HAARVOL_KERNEL", "") != "numpy"
+
+
+def compiled_kernel() -> Any | None:
+    """The C kernel module (its other loops too: ``unzigzag``), or None where it is not built
+    or ``HAARVOL_KERNEL=numpy`` asks for the numpy reference."""
+    return _kernel if compiled_kernel_available() else None
 
 
 # --- the working integer domain ------------------------------------------------------
@@ -195,9 +201,8 @@ def _forward_cycle_numpy(src: NDArray[Any], n_axes: int, p: Plan, level: int
 
 
 def _inverse_cycle_numpy(approx: NDArray[Any], details: dict[str, NDArray[Any]], n_axes: int, p: Plan,
-                         parent: tuple[int, ...]) -> NDArray[Any]:
+                         parent: tuple[int, ...], out: NDArray[Any]) -> NDArray[Any]:
     lossless = p.mode == "lossless"
-    out = np.empty(parent, p.approx_dtype)
     all_low = "a" * n_axes
     step = _slab_planes(parent, p.approx_dtype.itemsize)
     for start in range(0, parent[0], step):
@@ -267,12 +272,15 @@ def _forward_cycle_compiled(src: NDArray[Any], n_axes: int, p: Plan, level: int,
 
 
 def _inverse_cycle_compiled(approx: NDArray[Any], details: dict[str, NDArray[Any]], n_axes: int, p: Plan,
-                            parent: tuple[int, ...], code: int) -> NDArray[Any]:
-    out = np.empty(parent, p.approx_dtype)
+                            parent: tuple[int, ...], code: int, out: NDArray[Any]) -> NDArray[Any]:
     empty = np.empty(0, p.detail_dtype)
     ins = tuple(np.ascontiguousarray(details[k]) if k else empty for k in _keys_3d(n_axes))
     shape = _as_3d(parent, n_axes, p.channel_axis is not None)
-    _kernel.inverse_cycle(code, shape, np.ascontiguousarray(approx), ins, out)
+    # the kernel writes a C-contiguous buffer; any other target gets the result copied in
+    target = out if out.flags.c_contiguous else np.empty(parent, p.approx_dtype)
+    _kernel.inverse_cycle(code, shape, np.ascontiguousarray(approx), ins, target)
+    if target is not out:
+        out[...] = target
     return out
 
 
@@ -373,22 +381,29 @@ def inverse(decomposition: Decomposition, level: int = 0, *, backend: Backend = 
 
 
 def _inverse_cycle(approx: NDArray[Any], details: dict[str, NDArray[Any]], p: Plan, parent: tuple[int, ...],
-                   code: int | None) -> NDArray[Any]:
+                   code: int | None, out: NDArray[Any] | None = None) -> NDArray[Any]:
+    if out is None:
+        out = np.empty(parent, p.approx_dtype)
     if code is None:
-        return _inverse_cycle_numpy(approx, details, len(p.axes), p, parent)
-    return _inverse_cycle_compiled(approx, details, len(p.axes), p, parent, code)
+        return _inverse_cycle_numpy(approx, details, len(p.axes), p, parent, out)
+    return _inverse_cycle_compiled(approx, details, len(p.axes), p, parent, code, out)
 
 
 def inverse_cycle_block(approx: NDArray[Any], details: dict[str, NDArray[Any]], p: Plan, parent: tuple[int, ...],
-                        *, backend: Backend = "auto") -> NDArray[Any]:
+                        *, backend: Backend = "auto", out: NDArray[Any] | None = None) -> NDArray[Any]:
     """Undo one cycle on a block: ``approx`` and ``details`` cover coefficients
     ``[lo, hi)`` of one level (canonical layout: transformed axes, then channels) and
-    ``parent`` is the block's shape one level finer, starting at ``2 * lo``.
+    ``parent`` is the block's shape one level finer, starting at ``2 * lo``; the result
+    is written into ``out`` (of that shape and the approximation dtype) when given, and
+    returned.
 
     Each coefficient yields two samples, and a block that ends at an odd volume edge
     carries its last sample, so the block of the reconstruction is exact.
     """
-    return _inverse_cycle(approx, details, p, tuple(parent), _use_kernel(p, backend))
+    parent = tuple(parent)
+    if out is not None and (out.shape != parent or out.dtype != p.approx_dtype):
+        raise InvalidInputError(f"out is {out.dtype} {out.shape}, expected {p.approx_dtype} {parent}")
+    return _inverse_cycle(approx, details, p, parent, _use_kernel(p, backend), out)
 
 
 def to_work_domain(data: NDArray[Any], p: Plan) -> NDArray[Any]:
