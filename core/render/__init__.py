@@ -13,7 +13,7 @@ _EXPORTS = {
     "Camera": "camera", "Frame": "camera",
     "TransferFunction": "transfer", "preset": "transfer", "PRESETS": "transfer", "correct_opacity": "transfer",
     "prepare": "geometry", "Prepared": "geometry", "METHODS": "geometry",
-    "render_reference": "reference", "composite_along_axis": "reference",
+    "render_reference": "reference", "composite_along_axis": "reference", "ray_march": "raymarch",
     "ImageError": "sheet", "image_error": "sheet", "ssim": "sheet", "LevelRender": "sheet",
     "render_levels": "sheet", "contact_sheet": "sheet", "to_rgb8": "sheet", "save_png": "sheet",
 }

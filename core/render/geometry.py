@@ -25,7 +25,8 @@ from haarvol.render.transfer import auto_window
 from haarvol.stream.lod import slice_indices
 from haarvol.volume.stats import ValueStats, value_stats
 
-__all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "stack_slices", "Slices", "METHODS"]
+__all__ = ["Prepared", "prepare", "view_planes", "clip_planes", "stack_axis", "stack_slices", "Slices", "METHODS",
+           "JITTER_TILE", "jitter_pattern", "jitter_offsets"]
 
 METHODS = ("planes3d", "stacks2d")
 
@@ -167,6 +168,36 @@ def default_planes(frame: Frame, box: NDArray[np.float64], spacing: float) -> in
     """One view-aligned plane per ``spacing`` (the smallest voxel spacing) of depth."""
     depths = frame.depth(_CORNERS * box)
     return max(1, math.ceil((float(depths.max()) - float(depths.min())) / spacing - 1e-9))
+
+
+JITTER_TILE = 64   # the jitter pattern repeats every 64 pixels in x and y
+
+
+def jitter_pattern() -> NDArray[np.float32]:
+    """Per-pixel plane offsets in ``[0, 1)``, ``(64, 64)`` float32, indexed ``[y % 64, x % 64]``
+    with ``(x, y)`` GL's window pixel (``y`` counted from the bottom row).
+
+    Interleaved gradient noise (Jimenez 2014), ``fract(52.9829189 * fract(0.06711056 x +
+    0.00583715 y))``: neighbouring pixels get offsets far apart, so the bands of fixed-depth
+    planes break up into fine grain rather than a coarse noise. Evaluated once in float64 and
+    stored as a float32 table, which the GL shader fetches texel by texel: both renderers
+    use the very same offsets, and every render is reproducible.
+    """
+    y, x = np.mgrid[0:JITTER_TILE, 0:JITTER_TILE].astype(np.float64)
+    inner = np.modf(0.06711056 * x + 0.00583715 * y)[0]
+    pattern: NDArray[np.float32] = np.modf(52.9829189 * inner)[0].astype(np.float32)   # max 0.99986: below 1
+    return pattern
+
+
+def jitter_offsets(size: tuple[int, int], step: float) -> NDArray[np.float64]:
+    """The shift along the planes' normal of every pixel's samples, ``(height, width)``
+    (row 0 at the top), in world units: ``(pattern - 0.5) * step``, so each sample stays
+    inside its own slab of depth and the slabs still tile the box."""
+    width, height = size
+    rows = (height - 1 - np.arange(height)) % JITTER_TILE    # GL counts window rows from the bottom
+    cols = np.arange(width) % JITTER_TILE
+    offsets: NDArray[np.float64] = (jitter_pattern()[rows[:, None], cols[None, :]].astype(np.float64) - 0.5) * step
+    return offsets
 
 
 def view_planes(frame: Frame, box: NDArray[np.float64], planes: int) -> tuple[NDArray[np.float64], float]:

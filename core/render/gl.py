@@ -41,6 +41,7 @@ from haarvol.render.geometry import (
     Slices,
     clip_planes,
     default_planes,
+    jitter_pattern,
     prepare,
     stack_slices,
     view_planes,
@@ -82,23 +83,36 @@ void main() {
 }
 """
 
-# Classification and opacity correction, shared by both methods. The transfer table is
-# interpolated by hand with texelFetch: exact float arithmetic on any GPU, where a
-# hardware-filtered lookup may use 8-bit weights.
+# Classification, jitter and opacity correction, shared by both methods. The transfer
+# table is interpolated by hand with texelFetch: exact float arithmetic on any GPU, where
+# a hardware-filtered lookup may use 8-bit weights. The jitter offset is fetched from the
+# same float32 table the numpy reference reads, so both shift every sample alike.
 _SHADE = """
 uniform sampler2D lut;
+uniform sampler2D jitter_table;   // (64, 64) offsets in [0, 1), geometry.jitter_pattern
+uniform int jitter;
 uniform int lut_n;
 uniform int rgba_mode;
 uniform float c0;        // window coordinate t = c0 + c1 * texel
 uniform float c1;
 uniform float ratio;     // plane step / opacity unit
+uniform float step;      // world distance between planes
 uniform int perspective;
 uniform vec3 eye;
 uniform vec3 forward;
 uniform vec3 axis;       // the planes' normal
+uniform vec3 inv_extent; // 1 / the world size the texture spans (xyz)
 in vec3 v_world;
 in vec3 v_tex;
 out vec4 colour;
+
+vec3 ray_dir() { return perspective == 1 ? normalize(v_world - eye) : forward; }
+
+// how far along the normal this pixel's sample moves: within its slab of depth
+float offset() {
+    if (jitter == 0) return 0.0;
+    return (texelFetch(jitter_table, ivec2(gl_FragCoord.xy) % 64, 0).r - 0.5) * step;
+}
 
 vec4 classify(vec4 s) {
     if (rgba_mode == 1) return s;
@@ -108,20 +122,41 @@ vec4 classify(vec4 s) {
     return mix(texelFetch(lut, ivec2(i0, 0), 0), texelFetch(lut, ivec2(i0 + 1, 0), 0), x - float(i0));
 }
 
-vec4 shade(vec4 s) {
+vec4 shade(vec4 s, float cos_normal) {
     vec4 c = classify(s);
-    vec3 dir = perspective == 1 ? normalize(v_world - eye) : forward;
-    float a = 1.0 - pow(1.0 - clamp(c.a, 0.0, 1.0), ratio / abs(dot(dir, axis)));
+    float a = 1.0 - pow(1.0 - clamp(c.a, 0.0, 1.0), ratio / abs(cos_normal));
     return vec4(c.rgb * a, a);
 }
 """
 
 _FRAGMENT_3D = "#version 330\nuniform sampler3D volume;\n" + _SHADE + """
-void main() { colour = shade(texture(volume, v_tex)); }
+void main() {
+    vec3 dir = ray_dir();
+    float cos_normal = dot(dir, axis);
+    vec3 shift = dir * (offset() / cos_normal);
+    colour = shade(texture(volume, v_tex + shift * inv_extent), cos_normal);
+}
 """
 
+# A jittered sample of a stack lies between two layers: both are sampled bilinearly and
+# mixed, which is trilinear filtering (clamped at the first and last layer, as GL clamps).
 _FRAGMENT_2D = "#version 330\nuniform sampler2DArray stack;\n" + _SHADE + """
-void main() { colour = shade(texture(stack, v_tex)); }
+uniform ivec2 layer_axes;  // world axes of the layer's cols and rows
+uniform float inv_pitch;   // 1 / the world distance between neighbouring layers
+uniform float last_layer;
+void main() {
+    vec3 dir = ray_dir();
+    float cos_normal = dot(dir, axis);
+    float d = offset();
+    vec3 shift = dir * (d / cos_normal);
+    vec2 uv = v_tex.xy + vec2(shift[layer_axes.x] * inv_extent[layer_axes.x],
+                              shift[layer_axes.y] * inv_extent[layer_axes.y]);
+    float layer = v_tex.z + d * inv_pitch;
+    float l0 = floor(layer);
+    vec4 s0 = texture(stack, vec3(uv, clamp(l0, 0.0, last_layer)));
+    vec4 s1 = texture(stack, vec3(uv, clamp(l0 + 1.0, 0.0, last_layer)));
+    colour = shade(mix(s0, s1, layer - l0), cos_normal);
+}
 """
 
 # world axis -> (texel transpose from (z, y, x), world axes of the layer's cols and rows)
@@ -200,6 +235,9 @@ class Renderer:
         self.program2d = self.ctx.program(vertex_shader=_VERTEX, fragment_shader=_FRAGMENT_2D)
         self._lut: Any = None
         self._lut_table: NDArray[np.float32] | None = None
+        pattern = jitter_pattern()
+        self._jitter = self.ctx.texture(pattern.shape[::-1], 1, pattern.tobytes(), dtype="f4")
+        self._jitter.filter = (moderngl.NEAREST, moderngl.NEAREST)
         self._fbo: Any = None
         self.size = (0, 0)
         self.resize(size)
@@ -257,7 +295,8 @@ class Renderer:
     # -- drawing -----------------------------------------------------------------
 
     def draw(self, volume: GLVolume, *, transfer: TransferFunction | str | None = None,
-             camera: Camera | None = None, method: str = "planes3d", planes: int | None = None) -> Frame:
+             camera: Camera | None = None, method: str = "planes3d", planes: int | None = None,
+             jitter: bool = True) -> Frame:
         """Draw one frame into the framebuffer (no read-back); returns the resolved camera."""
         if method not in METHODS:
             raise InvalidInputError(f"method must be one of {METHODS}, got {method!r}")
@@ -273,6 +312,7 @@ class Renderer:
             tex = triangles / prepared.tex_extent
             program, texture, axis = self.program3d, volume.texture3d(), frame.forward
             self.last = {"method": method, "planes": len(depths), "step": step, "triangles": len(triangles) // 3}
+            layout: dict[str, Any] = {}
         else:
             slices = stack_slices(frame, prepared, planes)
             triangles, tex = _slice_rectangles(prepared, slices)
@@ -280,8 +320,13 @@ class Renderer:
             program, texture, axis = self.program2d, volume.stack(slices.axis), np.eye(3)[slices.axis]
             self.last = {"method": method, "planes": len(slices.indices), "step": step, "axis": "xyz"[slices.axis],
                          "triangles": len(triangles) // 3}
+            _, col_axis, row_axis = _STACK_LAYOUT[slices.axis]
+            layers = prepared.shape_xyz[slices.axis]
+            layout = {"layer_axes": (col_axis, row_axis), "last_layer": float(layers - 1),
+                      "inv_pitch": layers / float(prepared.tex_extent[slices.axis])}
         self.last["transfer"] = tf  # resolved: what the frame was drawn with
-        self._set_uniforms(program, frame, prepared, tf, step, axis)
+        self.last["jitter"] = jitter
+        self._set_uniforms(program, frame, prepared, tf, step, axis, {**layout, "jitter": int(jitter)})
         fbo = self._fbo
         fbo.use()
         self.ctx.viewport = (0, 0, *self.size)
@@ -293,6 +338,7 @@ class Renderer:
         vao = self.ctx.vertex_array(program, [(buffer, "3f 3f", "in_world", "in_tex")])
         texture.use(location=0)
         self._lut_texture(tf.table).use(location=1)
+        self._jitter.use(location=2)
         self.ctx.disable(self.moderngl.DEPTH_TEST | self.moderngl.CULL_FACE)
         self.ctx.enable(self.moderngl.BLEND)
         self.ctx.blend_func = self.moderngl.ONE, self.moderngl.ONE_MINUS_SRC_ALPHA
@@ -305,14 +351,16 @@ class Renderer:
         return frame
 
     def _set_uniforms(self, program: Any, frame: Frame, prepared: Prepared, tf: TransferFunction, step: float,
-                      axis: NDArray[np.float64]) -> None:
+                      axis: NDArray[np.float64], extra: dict[str, Any]) -> None:
         unit = tf.unit
         assert unit is not None  # resolve_transfer always sets it
-        values = {
+        values: dict[str, Any] = {**extra,
             "mvp": tuple(frame.view_projection.astype(np.float32).T.ravel()),   # column-major for GL
             "lut_n": len(tf.table),
             "rgba_mode": int(prepared.rgba),
             "ratio": step / unit,
+            "step": step,
+            "inv_extent": tuple(float(1.0 / e) for e in prepared.tex_extent),
             "perspective": int(not frame.orthographic),
             "eye": tuple(frame.eye),
             "forward": tuple(frame.forward),
@@ -326,6 +374,7 @@ class Renderer:
         sampler = "volume" if program is self.program3d else "stack"
         values[sampler] = 0
         values["lut"] = 1
+        values["jitter_table"] = 2
         for name, value in values.items():
             member = program.get(name, None)   # the GLSL compiler drops uniforms a shader ignores
             if member is not None:
@@ -342,8 +391,8 @@ class Renderer:
 
     def render(self, volume: NDArray[Any] | Prepared | GLVolume, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
                transfer: TransferFunction | str | None = None, camera: Camera | None = None,
-               method: str = "planes3d", planes: int | None = None, extent: Sequence[float] | None = None
-               ) -> NDArray[np.float32]:
+               method: str = "planes3d", planes: int | None = None, extent: Sequence[float] | None = None,
+               jitter: bool = True) -> NDArray[np.float32]:
         """Render and read back one image (see the module docstring).
 
         ``volume``: an uploaded :class:`GLVolume`, or an array (``(z, y, x)`` scalar of
@@ -351,11 +400,15 @@ class Renderer:
         optional ``extent``, uploaded for this frame only. ``transfer``: a
         :class:`TransferFunction` or preset name (default ``"auto"``, from the values:
         :func:`~haarvol.render.reference.resolve_transfer`). ``planes``: view-aligned planes (default one per smallest
-        voxel spacing of depth) or slices of the stack (default all of them).
+        voxel spacing of depth) or slices of the stack (default all of them). ``jitter``
+        (default on): every pixel's samples move along its ray within their slab by a fixed
+        per-pixel offset (:func:`~haarvol.render.geometry.jitter_pattern`), so the bands that
+        planes at fixed depths cut into a surface break up into fine, reproducible grain;
+        ``False`` samples at the planes themselves, as the thesis does.
         """
         handle = volume if isinstance(volume, GLVolume) else self.upload(volume, spacing, extent=extent)
         try:
-            self.draw(handle, transfer=transfer, camera=camera, method=method, planes=planes)
+            self.draw(handle, transfer=transfer, camera=camera, method=method, planes=planes, jitter=jitter)
             return self.read()
         finally:
             if handle is not volume:  # uploaded for this frame only

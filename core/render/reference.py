@@ -2,11 +2,14 @@
 
 For every pixel centre the ray is intersected with each plane the GL renderer draws
 (the same depths and slices, from :mod:`haarvol.render.geometry`); where the hit lies in
-the box the texture is sampled as GL samples it (trilinear for ``planes3d``, bilinear
-within a slice for ``stacks2d``, clamp to edge, texel centres at ``(i + 0.5) / n``), the
-transfer function is applied, the opacity corrected for the ray's length through the
+the box the texture is sampled as GL samples it (trilinear, clamp to edge, texel centres
+at ``(i + 0.5) / n``; a ``stacks2d`` slice is sampled bilinearly, and a jittered one
+between its two neighbouring layers, which is the same trilinear formula), the transfer
+function is applied, the opacity corrected for the ray's length through the
 slab between planes, and the samples are composited back to front with premultiplied
-"over". :func:`composite_along_axis` is the plain slice compositing of an axis-aligned
+"over". With ``jitter`` (the default) every pixel's samples move along its ray by its
+offset from :func:`~haarvol.render.geometry.jitter_offsets`, within the slab.
+:func:`composite_along_axis` is the plain slice compositing of an axis-aligned
 orthographic view, one pixel per voxel, with no resampling at all.
 """
 
@@ -20,7 +23,15 @@ from numpy.typing import NDArray
 
 from haarvol.errors import InvalidInputError
 from haarvol.render.camera import Camera
-from haarvol.render.geometry import METHODS, Prepared, default_planes, prepare, stack_slices, view_planes
+from haarvol.render.geometry import (
+    METHODS,
+    Prepared,
+    default_planes,
+    jitter_offsets,
+    prepare,
+    stack_slices,
+    view_planes,
+)
 from haarvol.render.transfer import AUTO, TransferFunction, auto_transfer, correct_opacity, preset
 from haarvol.volume.stats import Modality, ValueStats, guess_modality
 
@@ -86,32 +97,11 @@ def trilinear(texels: NDArray[np.float64], tex: NDArray[np.float64]) -> NDArray[
     return sample
 
 
-def bilinear(layer: NDArray[np.float64], u: NDArray[np.float64], v: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Sample a ``(rows, cols[, c])`` slice at ``u`` (along cols) and ``v`` (along rows)."""
-    values = layer if layer.ndim == 3 else layer[..., None]
-    rows, cols = values.shape[:2]
-    c0, c1, wu = _linear(u, cols)
-    r0, r1, wv = _linear(v, rows)
-    wu, wv = wu[..., None], wv[..., None]
-    top = values[r0, c0] * (1 - wu) + values[r0, c1] * wu
-    bottom = values[r1, c0] * (1 - wu) + values[r1, c1] * wu
-    sample: NDArray[np.float64] = top * (1 - wv) + bottom * wv
-    return sample
-
-
-def _stack_layer(texels: NDArray[np.float64], axis: int, index: int) -> tuple[NDArray[np.float64], int, int]:
-    """Slice ``index`` of the stack along world ``axis``, and the world axes of its cols and rows."""
-    if axis == 0:   # x: a (z, y) image
-        return texels[:, :, index], 1, 2
-    if axis == 1:   # y: a (z, x) image
-        return texels[:, index, :], 0, 2
-    return texels[index], 0, 1   # z: a (y, x) image
-
-
 def render_reference(volume: NDArray[Any] | Prepared, spacing: Sequence[float] = (1.0, 1.0, 1.0), *,
                      transfer: TransferFunction | str | None = None, camera: Camera | None = None,
                      size: tuple[int, int] = (64, 64), method: str = "planes3d", planes: int | None = None,
-                     extent: Sequence[float] | None = None, margin: float = 0.0) -> NDArray[np.float64]:
+                     extent: Sequence[float] | None = None, jitter: bool = True, margin: float = 0.0
+                     ) -> NDArray[np.float64]:
     """The image ``(height, width, 4)`` (premultiplied RGBA, float64, row 0 at the top)
     the GL renderer draws for the same arguments; see :meth:`Renderer.render`.
 
@@ -134,34 +124,29 @@ def render_reference(volume: NDArray[Any] | Prepared, spacing: Sequence[float] =
     if method == "planes3d":
         count = planes if planes is not None else default_planes(frame, box, prepared.min_spacing)
         depths, step = view_planes(frame, box, count)
-        along = directions @ frame.forward                         # cos of the ray to the view axis
+        along = directions @ frame.forward                         # cos of the ray to the planes' normal
         start = (origins - frame.eye) @ frame.forward
-        ratio = step / (unit * np.abs(along))
-        for depth in depths:
-            t = (depth - start) / along
-            points = origins + t[..., None] * directions
-            inside = np.all((points >= -margin) & (points <= box + margin), axis=-1)
-            if not inside.any():
-                continue
-            rgba = classify(prepared, tf, trilinear(texels, points[inside] / prepared.tex_extent))
-            _over(image, inside, rgba, ratio[inside])
+        crossings = [(depth - start) / along for depth in depths]
     else:
         slices = stack_slices(frame, prepared, planes)
-        a = slices.axis
-        along = directions[..., a]
-        ratio = slices.step / (unit * np.abs(along))
-        for index, position in zip(slices.indices, slices.positions):
-            with np.errstate(divide="ignore", invalid="ignore"):
-                t = (position - origins[..., a]) / along
-            points = origins + t[..., None] * directions
-            layer, col_axis, row_axis = _stack_layer(texels, a, int(index))
-            inside = np.isfinite(t) & _in_plane(points, box, a, margin)
-            if not inside.any():
-                continue
-            hit = points[inside]
-            samples = bilinear(layer, hit[:, col_axis] / prepared.tex_extent[col_axis],
-                               hit[:, row_axis] / prepared.tex_extent[row_axis])
-            _over(image, inside, classify(prepared, tf, samples), ratio[inside])
+        step = slices.step
+        along = directions[..., slices.axis]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            crossings = [(position - origins[..., slices.axis]) / along for position in slices.positions]
+    # the sample moves along the ray so that its depth across the planes moves by the offset
+    with np.errstate(divide="ignore", invalid="ignore"):
+        shift = (jitter_offsets(size, step) / along if jitter else np.zeros(along.shape))[..., None] * directions
+    ratio = step / (unit * np.abs(along))
+    for t in crossings:
+        points = origins + t[..., None] * directions
+        if method == "planes3d":
+            inside = np.all((points >= -margin) & (points <= box + margin), axis=-1)
+        else:
+            inside = np.isfinite(t) & _in_plane(points, box, slices.axis, margin)
+        if not inside.any():
+            continue
+        samples = trilinear(texels, (points[inside] + shift[inside]) / prepared.tex_extent)
+        _over(image, inside, classify(prepared, tf, samples), ratio[inside])
     return image
 
 

@@ -203,12 +203,14 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
                   transfer: TransferFunction | str | None = None, method: str = "planes3d",
                   planes: int | None = None, spacing: Sequence[float] | None = None,
                   level: int = 0, every: bool = True, window: tuple[float, float] | None = None,
-                  options: Mapping[str, str | int] | None = None, view: str | None = None) -> list[LevelRender]:
+                  options: Mapping[str, str | int] | None = None, view: str | None = None,
+                  jitter: bool = True) -> list[LevelRender]:
     """Render the levels of ``source`` (see :func:`iter_levels`) down to ``level``,
     coarsest first, each compared with the finest (``every=False``: only the finest,
     with no error figures); ``window`` (width, centre) replaces the transfer function's.
     ``view``: an anatomical view (see the module docstring), replacing the camera's
-    azimuth and elevation (its projection, zoom and distance kept).
+    azimuth and elevation (its projection, zoom and distance kept). ``jitter``: as
+    :meth:`Renderer.render` (per-pixel plane offsets; ``False``: fixed depths).
 
     Every level is drawn at the full volume's world size with the same camera, the same
     plane count (``planes3d``: one per full-resolution spacing of depth unless given;
@@ -249,7 +251,7 @@ def render_levels(source: HaarStore | str | Path | ArrayLike, renderer: Renderer
     for item in items:
         prepared = finest_prepared if item is finest else prepare(item.data, item.spacing, extent=item.extent)
         start = time.perf_counter()
-        image = renderer.render(prepared, transfer=tf, camera=camera, method=method, planes=count)
+        image = renderer.render(prepared, transfer=tf, camera=camera, method=method, planes=count, jitter=jitter)
         renders.append(LevelRender(item.level, tuple(item.data.shape), item.nbytes, image,
                                    time.perf_counter() - start, None))
     if not every:
@@ -304,7 +306,7 @@ def contact_sheet(renders: Sequence[LevelRender], *, title: str = "",
     Image, ImageDraw, _ = require_pillow()
     height, width = renders[0].image.shape[:2]
     gap = 8
-    font_size = max(11, min(16, width // 14))
+    font_size = max(11, min(28, width // 14, 12 + width // 64))   # 16 px at 256 wide, 24 at 768
     font, title_font = _font(font_size), _font(font_size + 2)
     line = font_size + 4
     caption = 4 * line + gap

@@ -7,7 +7,9 @@ axis-aligned views, <= 9.6e-6 on rotated ones). On an edge, coverage is the rast
 call (llvmpipe snaps vertices to 1/256 pixel), so one sample more or fewer is no error:
 those pixels are found by rendering the reference with the box grown and shrunk by a
 sliver, and only bounded in number (measured: <= 0.2% of the pixels). Tests allow 2e-5
-(twice the worst measured) and 2% of the pixels on edges.
+(twice the worst measured) and 2% of the pixels on edges. Jitter changes none of this:
+both renderers read the same float32 offset table and move each sample by the same
+formula, so the jittered images agree to the same bound (measured <= 4.4e-6).
 """
 
 from __future__ import annotations
@@ -57,22 +59,27 @@ def _compare(gl_image: np.ndarray, args: dict, margin: float) -> tuple[float, fl
     return float(off_edge), float((diff.max(axis=-1) > TOLERANCE).mean()), float(diff.mean())
 
 
+@pytest.mark.parametrize("jitter", [True, False], ids=["jittered", "fixed depths"])
 @pytest.mark.parametrize("method", ["planes3d", "stacks2d"])
 @pytest.mark.parametrize("view", sorted(CAMERAS))
 @pytest.mark.parametrize("name", sorted(VOLUMES))
-def test_gl_matches_the_reference_on_rotated_views(gl, name: str, view: str, method: str) -> None:
+def test_gl_matches_the_reference_on_rotated_views(gl, name: str, view: str, method: str, jitter: bool) -> None:
     volume, transfer = VOLUMES[name]
     size = (40, 32)
     gl.resize(size)
     args = dict(volume=volume, spacing=(2.0, 1.0, 0.6), transfer=transfer, camera=CAMERAS[view], size=size,
-                method=method, planes=24)
-    image = gl.render(volume, (2.0, 1.0, 0.6), transfer=transfer, camera=CAMERAS[view], method=method, planes=24)
+                method=method, planes=24, jitter=jitter)
+    image = gl.render(volume, (2.0, 1.0, 0.6), transfer=transfer, camera=CAMERAS[view], method=method, planes=24,
+                      jitter=jitter)
     assert image.shape == (32, 40, 4) and image.dtype == np.float32
     assert image[..., 3].max() > 0.05                        # something was drawn
     off_edge, disagreeing, mean = _compare(image, args, margin=0.02)
     assert off_edge <= TOLERANCE, (off_edge, disagreeing)
     assert disagreeing <= EDGE_FRACTION
     assert mean <= 1e-3                                     # measured <= 9e-5, all of it on edges
+    # the bound can tell the two samplings apart: the other one is off by 0.04..0.28 (measured)
+    other = render_reference(**{**args, "jitter": not jitter})
+    assert np.abs(image - other).max() > 100 * TOLERANCE
 
 
 @pytest.mark.parametrize("method", ["planes3d", "stacks2d"])
@@ -82,12 +89,13 @@ def test_axis_aligned_views_are_exact_slice_compositing(gl, method: str) -> None
     nz, ny, nx = volume.shape
     tf = MRI.resolved(volume)
     gl.resize((nx, ny))
-    top = gl.render(volume, sp, transfer=tf, camera=Camera(-90, 90, ortho_height=ny * 0.75), method=method, planes=nz)
+    top = gl.render(volume, sp, transfer=tf, camera=Camera(-90, 90, ortho_height=ny * 0.75), method=method, planes=nz,
+                    jitter=False)
     expected = composite_along_axis(volume, sp, tf, axis=0)[::-1]     # row 0 is the top: y high
     assert np.abs(top - expected).max() <= TOLERANCE
     gl.resize((ny, nz))
     side = gl.render(volume, (0.75, 0.75, 2.0), transfer=tf, camera=Camera(0, 0, ortho_height=nz * 0.75),
-                     method=method, planes=nx)
+                     method=method, planes=nx, jitter=False)
     expected = composite_along_axis(volume, (0.75, 0.75, 2.0), tf, axis=2)[::-1]
     assert np.abs(side - expected).max() <= TOLERANCE
 

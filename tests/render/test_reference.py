@@ -54,16 +54,16 @@ def test_axis_aligned_views_are_plain_slice_compositing(method: str) -> None:
     tf = TransferFunction.from_points([(0, 0, 0, 0, 0), (1, 1, 0.8, 0.6, 0.4)], low=0, high=255)
     sp = (1.5, 1.5, 1.5)
     nz, ny, nx = volume.shape
-    # down z: x right, y up; pixel centres on voxel centres
+    # fixed depths (no jitter): every sample on a voxel centre; down z: x right, y up; pixel centres on voxel centres
     top = render_reference(volume, sp, transfer=tf, camera=Camera(-90, 90, ortho_height=ny * 1.5), size=(nx, ny),
-                           method=method, planes=nz)
+                           method=method, planes=nz, jitter=False)
     np.testing.assert_allclose(top, composite_along_axis(volume, sp, tf, axis=0)[::-1], atol=1e-12)
     # from +x: y right, z up
     side = render_reference(volume, sp, transfer=tf, camera=Camera(0, 0, ortho_height=nz * 1.5), size=(ny, nz),
-                            method=method, planes=nx)
+                            method=method, planes=nx, jitter=False)
     np.testing.assert_allclose(side, composite_along_axis(volume, sp, tf, axis=2)[::-1], atol=1e-12)
     # from -y: x right, z up; the viewer is on the low side of y
     front = render_reference(volume, sp, transfer=tf, camera=Camera(-90, 0, ortho_height=nz * 1.5), size=(nx, nz),
-                             method=method, planes=ny)
+                             method=method, planes=ny, jitter=False)
     np.testing.assert_allclose(front, composite_along_axis(volume, sp, tf, axis=1, towards_higher=True)[::-1],
                                atol=1e-12)
