@@ -49,12 +49,14 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0) -> HaarStore:  # noqa: A001
+def open(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0,  # noqa: A001
+         threads: int | None = None) -> HaarStore:
     """Open a haarvol store (folder, ``file://``, ``http(s)://``, ``s3://``) for progressive reading;
-    remote fetches time out after ``timeout`` seconds and are retried ``retries`` times."""
+    remote fetches time out after ``timeout`` seconds and are retried ``retries`` times; chunks
+    decode on ``threads`` threads (None: the cores; 1: serially)."""
     from haarvol.stream.refine import open_store
 
-    return open_store(url, cache_bytes=cache_bytes, retries=retries, timeout=timeout)
+    return open_store(url, cache_bytes=cache_bytes, retries=retries, timeout=timeout, threads=threads)
 
 
 __all__ = [
