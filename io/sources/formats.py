@@ -10,8 +10,10 @@ read the table: a new format is its module's ``FORMAT`` and one line here (or on
 
 Lookup: the first format in table order whose ``detect`` claims the path; failing that,
 for an existing path, the format with the longest suffix that ends its name. DICOM claims
-every folder that no format before it claims. Format modules are light to import; their
-backends (pydicom, OpenImageIO) are imported only when a file is opened.
+every folder that no format before it claims. A source with ``://`` (``zarr://https://...``)
+reaches its format's ``open`` as the string given, other sources as a Path. Format modules
+are light to import; their backends (pydicom, OpenImageIO) are imported only when a file is
+opened.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 from typing import overload
 
 from haarvol.errors import FormatError, InvalidInputError
-from haarvol.io.sources import dicom, hdr, nifti, npy, phantom, slices, tiff, vol
+from haarvol.io.sources import dicom, hdr, nifti, npy, ome_zarr, phantom, precomputed, slices, tiff, vol
 from haarvol.io.sources.base import Format, ReaderOption
 from haarvol.volume.source import VolumeProxy, VolumeSource
 
@@ -128,7 +130,8 @@ def open_source(source: str | Path, *, budget: int | None = None, **options: Rea
     if refused:
         takes = f"; it takes {', '.join(fmt.options)}" if fmt.options else ""
         raise InvalidInputError(f"{source}: the {fmt.name} reader takes no option {', '.join(refused)}{takes}")
-    return fmt.open(Path(source), budget, **given)
+    # a URL as given (zarr://https://...): a Path would collapse its "//"
+    return fmt.open(source if isinstance(source, str) and "://" in source else Path(source), budget, **given)
 
 
 def open_volume(source: str | Path, *, budget: int | None = None, **options: ReaderOption | None) -> VolumeProxy:
@@ -137,7 +140,8 @@ def open_volume(source: str | Path, *, budget: int | None = None, **options: Rea
     return VolumeProxy(open_source(source, budget=budget, **options))
 
 
-# phantom:N before any folder; DICOM, which claims every folder, last
-for _built_in in (vol.FORMAT, hdr.FORMAT, nifti.FORMAT, npy.FORMAT, tiff.FORMAT, phantom.FORMAT, slices.FORMAT,
-                  dicom.FORMAT):
+# phantom:N before any folder; the pyramids (zarr://, precomputed://, their folders) before the slices' folders;
+# DICOM, which claims every folder, last
+for _built_in in (vol.FORMAT, hdr.FORMAT, nifti.FORMAT, npy.FORMAT, tiff.FORMAT, phantom.FORMAT, ome_zarr.FORMAT,
+                  precomputed.FORMAT, slices.FORMAT, dicom.FORMAT):
     register_format(_built_in)

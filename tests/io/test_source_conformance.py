@@ -6,9 +6,10 @@ as the file holds them, spacing in ``(dz, dy, dx)`` order, ``read_box`` equal bi
 to the same box of the whole volume (random boxes, boxes on each face, single voxels), and
 ``close()`` releasing every file it opened; :class:`FileConformance` adds that a truncated
 file is a :class:`FormatError` naming that file. One small class per reader builds its file
-with haarvol's writers or the format's reference library (nibabel, pydicom, numpy), and
-every format of the table has at least one. The three axis lengths differ, and so do the
-three spacings, so that any swap of axes shows.
+with haarvol's writers or the format's reference library (nibabel, pydicom, numpy; ngff-zarr,
+ome-zarr-py and CloudVolume for the pyramids), and every format of the table has at least
+one. The three axis lengths differ, and so do the three spacings, so that any swap of axes
+shows.
 
 The last part registers a toy format from outside haarvol, through the table only, and
 drives ``haarvol info``, ``encode`` and ``convert`` on it in-process.
@@ -29,8 +30,10 @@ from typing import Any
 
 import nibabel
 import numpy as np
+import ome_zarr.writer
 import pydicom
 import pytest
+import zarr
 from pydicom.data import get_testdata_file
 from pydicom.dataset import Dataset, FileMetaDataset
 from pydicom.uid import EnhancedCTImageStorage, ExplicitVRLittleEndian, generate_uid
@@ -54,6 +57,8 @@ from haarvol.io.sources.writers import WRITE_FORMATS, create_writer
 from haarvol.volume.paged import LocalFile, PagedFile
 from haarvol.volume.phantom import shepp_logan
 from haarvol.volume.source import RawLayout, RawVolume, VolumeSource
+
+from .pyramids import cloud_volume, ngff
 
 SHAPE = (7, 10, 13)           # (z, y, x): three distinct lengths
 SPACING = (2.5, 0.75, 0.5)    # (dz, dy, dx): three distinct sizes
@@ -360,6 +365,73 @@ class TestSliceFolder(FileConformance):
 
     def damage(self, path: Path) -> Path:
         return truncate(path / "slice_0003.png")
+
+
+MM = {"z": "millimeter", "y": "millimeter", "x": "millimeter"}
+
+
+def chunk_file(folder: Path) -> Path:
+    """The first chunk file (by name) under ``folder``: what a test of a pyramid damages."""
+    return min(p for p in folder.rglob("*") if p.is_file() and not p.name.startswith((".z", "zarr.json", "info")))
+
+
+class TestOmeZarr04(FileConformance):
+    """OME-Zarr 0.4 on Zarr v2, written by ngff-zarr in chunks of 4 (partial at every far face)."""
+
+    format_name, source_format, dtype = "ome-zarr", "ome-zarr", "u2"
+    version = "0.4"
+
+    def build(self, folder: Path, data: np.ndarray) -> Path:
+        dz, dy, dx = self.spacing
+        return ngff(folder / "image.ome.zarr", data, self.version, scale={"z": dz, "y": dy, "x": dx}, units=MM,
+                    levels=2)
+
+    def damage(self, path: Path) -> Path:
+        return truncate(chunk_file(path / "scale0"))
+
+
+class TestOmeZarr05(TestOmeZarr04):
+    """OME-Zarr 0.5 on Zarr v3 (a ``zarr.json`` folder, which is not a haarvol store)."""
+
+    dtype, version = "f4", "0.5"
+
+
+class TestOmeZarrChannels(FileConformance):
+    """OME-Zarr 0.5 with a channel axis first (``czyx``), written by ome-zarr-py."""
+
+    format_name, source_format, dtype, channels = "ome-zarr", "ome-zarr", "u1", 3
+
+    def build(self, folder: Path, data: np.ndarray) -> Path:
+        dz, dy, dx = self.spacing
+        group = zarr.open_group(folder / "channels.zarr", mode="w")
+        ome_zarr.writer.write_image(np.ascontiguousarray(np.moveaxis(data, -1, 0)), group, axes="czyx",
+                                    scale_factors=[2], scale={"c": 1.0, "z": dz, "y": dy, "x": dx}, axes_units=MM,
+                                    storage_options={"chunks": (1, 4, 4, 4)})
+        return folder / "channels.zarr"
+
+    def damage(self, path: Path) -> Path:
+        return truncate(chunk_file(path / "s0"))
+
+
+class TestPrecomputedRaw(FileConformance):
+    """Raw chunk files, written by CloudVolume uncompressed, 4^3 chunks from a voxel offset."""
+
+    format_name, source_format, dtype = "precomputed", "precomputed", "i2"
+    compress: str | bool = False
+
+    def build(self, folder: Path, data: np.ndarray) -> Path:
+        resolution = tuple(s * 1e6 for s in self.spacing[::-1])  # nm, x y z
+        return cloud_volume(folder / "volume", data, compress=self.compress, resolution=resolution,
+                            voxel_offset=(3, 1, 2))
+
+    def damage(self, path: Path) -> Path:
+        return truncate(chunk_file(path))
+
+
+class TestPrecomputedGzip(TestPrecomputedRaw):
+    """Gzipped chunk files (``.gz``, as CloudVolume names them in a folder), three channels."""
+
+    dtype, channels, compress = "f4", 3, "gzip"
 
 
 class TestPhantom(SourceConformance):
