@@ -196,6 +196,8 @@ class PooledHTTPServer(http.server.HTTPServer):
     def server_close(self) -> None:
         """Stop listening, close every waiting connection and end the workers once they have answered."""
         super().server_close()
+        if not hasattr(self, "_reception"):  # the bind failed (a busy port): socketserver closes before we began
+            return
         with self._lock:
             self._closing.set()
         self._wake_reception()
