@@ -1,18 +1,22 @@
 """The cache folders in Blender: the shared one volume files are encoded into, the one a
-scene's level files go to, which files its roots use, clearing the rest, and moving an
-unsaved scene's cache beside the .blend on its first save. The decisions are :mod:`haarvol.scene.cache`'s."""
+scene's level files go to, which files its roots use, deleting superseded level files,
+clearing the rest (and saying what first), moving an unsaved scene's cache beside the
+.blend on its first save, and keeping the roots' paths relative to the .blend as it is
+saved. The decisions are :mod:`haarvol.scene.cache`'s."""
 
 from __future__ import annotations
 
 import os
+import sys
 from collections.abc import Iterable
 from typing import Any
 
 import bpy
 
-from haarvol.scene.cache import cache_folder, cache_on_save, remove_entries, unused_entries
+from haarvol.scene.cache import cache_folder, cache_on_save, entry_bytes, remove_entries, superseded, unused_entries
 
 from . import props
+from .state import STATE
 from .targets.objects import level_dir
 
 
@@ -42,7 +46,7 @@ def all_roots() -> list[Any]:
 
 def folders(context: Any = None) -> set[str]:
     """Every cache folder in use: the current one, the shared one and each root's."""
-    roots = {props.get(o, "cache") for o in all_roots() if props.get(o, "cache")}
+    roots = {props.get_path(o, "cache") for o in all_roots() if props.get(o, "cache")}
     return {cache_root(context), shared_cache(context)} | roots
 
 
@@ -53,35 +57,59 @@ def files_in_use() -> set[str]:
         target = props.find_target(root)
         if target is not None:
             used |= target.files_in_use(root)
-        store = props.get(root, "store")
+        store = props.get_path(root, "store")
         if store and "://" not in store:
-            used.add(os.path.abspath(store))
+            used.add(store)
     return used
 
 
-def clear(cache_folders: Iterable[str], keep_in_use: bool = True) -> tuple[int, int]:
-    """Delete level files and encoded stores in ``cache_folders`` (those the open scene
-    uses stay, unless ``keep_in_use`` is False); returns (entries, bytes) removed."""
+def remove_superseded(shown_before: set[str]) -> list[str]:
+    """A level replaced the one that showed ``shown_before``: delete those of its files
+    that this process wrote, no saved .blend holds and no root of the open file uses;
+    the paths deleted."""
+    gone = superseded(shown_before, files_in_use(), STATE.written)
+    for path in gone:
+        if os.path.isfile(path):
+            os.remove(path)
+        STATE.written.discard(path)
+    return gone
+
+
+def to_clear(cache_folders: Iterable[str], keep_in_use: bool = True) -> list[tuple[str, int]]:
+    """The level files and encoded stores in ``cache_folders`` that Clear Cache deletes
+    (those the open file uses stay, unless ``keep_in_use`` is False), with their bytes."""
     used = files_in_use() if keep_in_use else set()
-    removed = size = 0
-    for folder in cache_folders:
-        count, freed = remove_entries(unused_entries(folder, used))
-        removed, size = removed + count, size + freed
-    return removed, size
+    return [(path, entry_bytes(path)) for folder in sorted(set(cache_folders)) for path in unused_entries(folder, used)]
+
+
+def clear(entries: list[tuple[str, int]]) -> tuple[int, int]:
+    """Delete what :func:`to_clear` found; returns (entries, bytes) removed."""
+    return remove_entries(path for path, _ in entries)
 
 
 def before_save(blend: str) -> None:
     """A .blend is about to be saved at ``blend``: a root whose cache is the temporary one
-    takes a cache beside it (or the preferences' one), and each root's target puts the
-    files it shows in its levels folder."""
+    takes a cache beside it (or the preferences' one), each root's target puts the files
+    it shows in its levels folder, and the root's paths become relative to ``blend``
+    where they lie below its folder."""
     chosen = chosen_cache()
     for root in all_roots():
         try:
-            moved = cache_on_save(props.get(root, "cache") or "", blend, chosen)
+            moved = cache_on_save(props.get_path(root, "cache"), blend, chosen)
             if moved is not None:
                 props.put(root, "cache", moved)
             target = props.find_target(root)
             if target is not None:
                 target.save_files(root, level_dir(root))
         except (OSError, RuntimeError) as exc:
-            print(f"HaarVol: could not save the level files of {root.name}: {exc}")
+            print(f"HaarVol: could not save the level files of {root.name}: {exc}", file=sys.stderr)
+        props.rebase_paths(root, bpy.data.filepath, blend)
+
+
+def after_save(blend: str) -> None:
+    """A .blend was saved at ``blend``: the files it shows belong to it now (never deleted
+    as superseded), and the roots' paths are relative to the open file again (``blend``
+    differs from it after Save Copy)."""
+    for root in all_roots():
+        props.rebase_paths(root, blend, bpy.data.filepath)
+    STATE.written -= files_in_use()

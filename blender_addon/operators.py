@@ -16,6 +16,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, StringProperty
 
 from haarvol.errors import HaarvolError
+from haarvol.scene.cache import removal_lines
 from haarvol.scene.levels import GoalKind
 
 from . import cache, props, session
@@ -117,12 +118,12 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
             source = _source_path(self.source or settings.source)
             target = target_for(settings.target)
             root = props.active_root(context)
-            if root is None or root[props.ROOT] != source or self.new_object:
+            if root is None or props.get_path(root, "source") != source or self.new_object:
                 root = bpy.data.objects.new(os.path.basename(source.rstrip("/\\")).split(".")[0] or "HaarVol", None)
                 root.empty_display_type = "PLAIN_AXES"
                 context.scene.collection.objects.link(root)
                 created = root.name
-                root[props.ROOT] = source
+                props.put_path(root, "source", source)
                 props.put(root, "level", -1)
                 props.put(root, "size", float(settings.size))
             if props.get(root, "target") not in (None, target.kind):
@@ -137,10 +138,10 @@ class HAARVOL_OT_load_preview(_Streaming, bpy.types.Operator):
                     props.drop(root, key)
             props.put(root, "auto", settings.level_mode == props.LevelMode.AUTO)
             if self.cache_dir:
-                props.put(root, "cache", bpy.path.abspath(self.cache_dir))
-                props.put(root, "store_cache", bpy.path.abspath(self.cache_dir))
+                props.put_path(root, "cache", bpy.path.abspath(self.cache_dir))
+                props.put_path(root, "store_cache", bpy.path.abspath(self.cache_dir))
             elif not props.get(root, "cache"):
-                props.put(root, "cache", cache.cache_root(context))
+                props.put_path(root, "cache", cache.cache_root(context))
             for obj in context.scene.objects:
                 obj.select_set(False)
             root.select_set(True)
@@ -237,21 +238,34 @@ class HAARVOL_OT_show_facing(bpy.types.Operator):
 
 
 class HAARVOL_OT_clear_cache(bpy.types.Operator):
-    """Delete cached level files and encoded stores that the open scene does not use"""
+    """Delete cached level files and encoded stores that the open scene does not use (a dialog lists them first)"""
 
     bl_idname = "haarvol.clear_cache"
     bl_label = "Clear Cache"
 
     keep_in_use: BoolProperty(name="Keep files in use", default=True)  # type: ignore[valid-type]
 
+    def invoke(self, context: Any, event: Any) -> set[str]:
+        self._lines = removal_lines(cache.to_clear(cache.folders(context), self.keep_in_use))
+        result: set[str] = context.window_manager.invoke_props_dialog(self, width=480, title="Clear HaarVol Cache",
+                                                                      confirm_text="Delete")
+        return result
+
+    def draw(self, context: Any) -> None:
+        self.layout.prop(self, "keep_in_use")
+        column = self.layout.column(align=True)
+        for line in getattr(self, "_lines", []):
+            column.label(text=line)
+
     def execute(self, context: Any) -> set[str]:
         if session.running():
             return _error(self, "cancel the streaming first")
         try:
-            removed, size = cache.clear(cache.folders(context), self.keep_in_use)
+            entries = cache.to_clear(cache.folders(context), self.keep_in_use)
+            cache.clear(entries)
         except OSError as exc:
             return _error(self, str(exc))
-        self.report({"INFO"}, f"removed {removed} cache entries, {size / 1e6:.1f} MB")
+        self.report({"INFO"}, "removed " + "; ".join(removal_lines(entries)))
         return {"FINISHED"}
 
 

@@ -10,6 +10,7 @@ from haarvol.scene.limits import BLENDER_MEMORY_LIMIT
 from haarvol.scene.sources import SourceInfo
 
 from . import props, session
+from .renders import RENDERS
 from .state import NOT_INSPECTED, STATE
 from .targets.registry import REGISTRY
 from .targets.shading import ramp_node
@@ -97,6 +98,8 @@ class HAARVOL_PT_main(bpy.types.Panel):
             root_target = props.find_target(root)
             if root_target is not None:
                 root_target.draw_root(box, root)
+        if RENDERS.status:
+            layout.label(text=f"Rendering: {RENDERS.status}", icon="RENDER_STILL")
         layout.operator("haarvol.clear_cache", icon="TRASH")
 
 

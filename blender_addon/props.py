@@ -13,6 +13,7 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 from haarvol.errors import InvalidInputError
+from haarvol.scene.cache import blend_absolute, blend_relative
 from haarvol.scene.limits import MAX_GRID_AXIS, default_memory_budget
 
 from .state import STATE
@@ -25,6 +26,7 @@ ADDON_ID = __package__  # "blender_addon" from a checkout, "bl_ext.<repo>.haarvo
 # the root object's custom properties: everything needed to reopen a .blend and go on
 ROOT = "haarvol_source"           # marks a root: the path or URL the user opened
 KEYS = {
+    "source": ROOT,
     "store": "haarvol_store",          # the store read (the source, or its encoded copy in the cache)
     "level": "haarvol_level",          # level shown now (-1: none yet)
     "levels": "haarvol_levels",
@@ -46,6 +48,8 @@ KEYS = {
     "error": "haarvol_error",          # the last stream's error (the panel shows it)
 }
 SETTING = "haarvol_{}"                 # a target's own setting NAME on the root
+# paths saved as ``//...`` where they lie below the .blend's folder: a moved project still works
+PATH_KEYS = ("source", "store", "cache", "store_cache")
 
 
 class LevelMode(enum.StrEnum):
@@ -117,6 +121,31 @@ def put(root: Any, key: str, value: Any) -> None:
 def drop(root: Any, key: str) -> None:
     if KEYS[key] in root.keys():
         del root[KEYS[key]]
+
+
+def blend_path(path: str) -> str:
+    """``path`` relative to the open .blend (``//...``) when it lies below its folder, else absolute."""
+    return blend_relative(path, bpy.data.filepath)
+
+
+def put_path(root: Any, key: str, path: str) -> None:
+    """Store a path (one of ``PATH_KEYS``) as :func:`blend_path` gives it."""
+    put(root, key, blend_path(path))
+
+
+def get_path(root: Any, key: str) -> str:
+    """A stored path, absolute (a URL as it is); empty when not set."""
+    value = get(root, key)
+    return blend_absolute(str(value), bpy.data.filepath) if value else ""
+
+
+def rebase_paths(root: Any, old_blend: str, new_blend: str) -> None:
+    """Make the root's stored paths, relative to ``old_blend``, relative to ``new_blend``
+    (the .blend is saved elsewhere)."""
+    for key in PATH_KEYS:
+        value = get(root, key)
+        if value:
+            put(root, key, blend_relative(blend_absolute(str(value), old_blend), new_blend))
 
 
 def preset_of(root: Any) -> Preset:

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import enum
 import math
+import sys
 import threading
 import time
 import traceback
@@ -46,7 +47,7 @@ from haarvol.stream.refine import HaarStore, Refinement
 from haarvol.stream.requests import LevelResult
 
 from . import props
-from .cache import shared_cache
+from .cache import remove_superseded, shared_cache
 from .state import STATE
 from .targets.objects import frame_to_world, remove_root
 from .units import Unit, UnitKind
@@ -116,8 +117,11 @@ class Session:
     _seen: LevelResult | None = None                              # the refinement's level last handed over
     _units: list[Unit] = field(default_factory=list)
     _unit_level: int = -1
+    _unit_files: list[str] = field(default_factory=list)          # the level's plan writes these
+    _shown_before: set[str] = field(default_factory=set)          # the files shown when its plan was made
     _committing: bool = False
     _threads: bool = True
+    _told: str = ""                                               # the progress line last written to stderr
 
     # -- state ------------------------------------------------------------------
 
@@ -180,12 +184,30 @@ class Session:
         try:
             while self.running:
                 # a commit begun goes on to its end: see the module's docstring
-                if not self._unit() or (time.perf_counter() - began >= seconds and not self._committing):
+                more = self._unit()
+                self._tell()
+                if not more or (time.perf_counter() - began >= seconds and not self._committing):
                     break
         except Exception as exc:  # noqa: BLE001 - every error reaches the user as a message
             self._fail(exc)
+        self._tell()
         self.slices.append(time.perf_counter() - began)
         return self.running
+
+    def _tell(self) -> None:
+        """Write the progress to stderr when it moved on: each tenth of an encode, each
+        level in the scene, the end (a script's or ``blender -b``'s output shows the work).
+        Called from the encoding thread too: it reads fields only."""
+        if self.state is SessionState.ENCODING:
+            self._say(f"encoding into the cache: {int(self.progress * 10) * 10}%")
+        elif not self.running:
+            self._say(self.status() if self.state is not SessionState.DONE else f"done at level {self.level_shown}")
+
+    def _say(self, line: str) -> None:
+        if line != self._told:
+            self._told = line
+            print(f"HaarVol {self.root_name}: {line} ({time.perf_counter() - self.started:.2f} s)", file=sys.stderr,
+                  flush=True)
 
     def _unit(self) -> bool:
         """One unit of work; False when waiting on a worker thread (end the slice)."""
@@ -207,15 +229,16 @@ class Session:
         return True
 
     def _start_encode(self, root: Any, threads: bool) -> None:
-        source = str(props.get(root, "store") or root[props.ROOT])
+        source = props.get_path(root, "store") or props.get_path(root, "source")
         if is_store(source):
             self._open(root, source)
             return
         self.state = SessionState.ENCODING
-        cache = props.get(root, "store_cache") or shared_cache()   # here: bpy is for the main thread only
+        cache = props.get_path(root, "store_cache") or shared_cache()   # here: bpy is for the main thread only
 
-        def progress(done: int, total: int) -> None:
+        def progress(done: int, total: int) -> None:   # in the worker thread: touches no bpy
             self.progress = done / max(1, total)
+            self._tell()
 
         def work() -> None:
             try:
@@ -237,7 +260,7 @@ class Session:
         result = self._encode_result.pop()
         if isinstance(result, BaseException):
             raise result
-        props.put(root, "store", result)
+        props.put_path(root, "store", result)
         self._open(root, result)
         return True
 
@@ -245,7 +268,7 @@ class Session:
         store = STATE.store(url)
         self.state = SessionState.REFINING
         fresh = props.get(root, "levels") is None
-        props.put(root, "store", url)
+        props.put_path(root, "store", url)
         props.put(root, "levels", int(store.levels))
         props.put(root, "shape", [int(n) for n in store.shape[:3]])
         props.put(root, "spacing", [float(s) for s in store.spacing])
@@ -333,6 +356,8 @@ class Session:
                 self._units = ([Unit(fn, UnitKind.EXPORT) for fn in plan.prepare] +
                                [Unit(fn, UnitKind.LOAD) for fn in plan.commit])
                 self._unit_level = result.level
+                self._unit_files = list(plan.files)
+                self._shown_before = props.target_of(root).files_in_use(root)
         if report.done and not self._units:
             self.state = SessionState.DONE
             self._drop()
@@ -351,12 +376,16 @@ class Session:
         return True
 
     def _committed(self, root: Any, timing: LevelTiming) -> None:
-        """The last commit unit of a level ran: the root shows that level now."""
+        """The last commit unit of a level ran: the root shows that level now, and the
+        level files it replaced go (:func:`.cache.remove_superseded`)."""
         self._committing = False
+        STATE.written.update(self._unit_files)
+        remove_superseded(self._shown_before)
         timing.committed_at = time.perf_counter() - self.started
         if self.first_commit is None:
             self.first_commit = timing.committed_at
         self.level_shown = self._unit_level
+        self._say(f"level {self.level_shown} in the scene")
         props.put(root, "level", int(self._unit_level))
         props.drop(root, "error")
         if self.level_goal is not None and self.level_shown <= self.level_goal:

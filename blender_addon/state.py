@@ -36,6 +36,9 @@ class AddonState:
         self.sessions: dict[str, Stream] = {}
         self.stores: dict[str, HaarStore] = {}
         self.sources: dict[str, SourceInfo | str] = {}     # the source's info, or why it could not be read
+        # level files this process wrote that no saved .blend holds: only these are ever
+        # deleted when superseded (a file found on disk may be another .blend's)
+        self.written: set[str] = set()
 
     def store(self, url: str) -> HaarStore:
         """The store at ``url``, opened once (its chunk cache serves every session)."""
@@ -75,6 +78,7 @@ class AddonState:
         self.cancel_all()
         self.sessions.clear()
         self.stores.clear()
+        self.written.clear()
 
 
 STATE = AddonState()

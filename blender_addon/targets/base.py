@@ -35,10 +35,13 @@ class TargetKind(enum.StrEnum):
 @dataclass
 class LevelPlan:
     """The units of showing one level: ``prepare`` first (no Blender data), then
-    ``commit`` (the scene update, main thread, never split across timer calls)."""
+    ``commit`` (the scene update, main thread, never split across timer calls); ``files``:
+    the absolute paths of the files ``prepare`` writes (the session deletes them once a
+    later level replaced them and nothing uses them)."""
 
     prepare: list[Callable[[], None]] = field(default_factory=list)
     commit: list[Callable[[], None]] = field(default_factory=list)
+    files: list[str] = field(default_factory=list)   # what ``prepare`` writes: removed once superseded
 
 
 class Target(abc.ABC):

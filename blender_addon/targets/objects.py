@@ -69,18 +69,6 @@ def remove_root(root: Any) -> None:
 
 def level_dir(root: Any) -> str:
     """The root's folder of level files (made if missing)."""
-    folder = os.path.join(props.get(root, "cache"), "levels")
+    folder = os.path.join(props.get_path(root, "cache"), "levels")
     os.makedirs(folder, exist_ok=True)
     return folder
-
-
-def blend_path(path: str) -> str:
-    """``path`` relative to the .blend (``//...``) when it lies beside it, else absolute."""
-    if bpy.data.filepath:
-        base = os.path.dirname(os.path.abspath(bpy.data.filepath))
-        try:
-            if os.path.commonpath([base, os.path.abspath(path)]) == base:
-                return str(bpy.path.relpath(path))
-        except ValueError:  # another drive
-            pass
-    return os.path.abspath(path)

@@ -289,7 +289,7 @@ def save_images(root: Any, folder: str | None = None) -> list[str]:
     folder = folder or level_dir(root)
     os.makedirs(folder, exist_ok=True)
     roi = props.get(root, "roi") or []
-    key = region_key(props.get(root, "store", ""), roi[0::2], roi[1::2], props.setting(root, "planes", 0))
+    key = region_key(props.get_path(root, "store"), roi[0::2], roi[1::2], props.setting(root, "planes", 0))
     images = []
     for obj in children(root, PART):
         for slot in obj.material_slots:

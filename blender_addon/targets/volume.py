@@ -41,7 +41,7 @@ from haarvol.stream.requests import LevelResult
 
 from .. import props
 from .base import LevelPlan, Target, TargetKind
-from .objects import attach, blend_path, children, level_dir, remove_object
+from .objects import attach, children, level_dir, remove_object
 from .shading import math_node, named_node, new_material, opacity_unit, tf_group, tf_node, transfer_function
 
 PART = "volume"
@@ -150,6 +150,7 @@ def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
                       source=store.url, levels=store.levels)
 
         level_plan.prepare.append(write)
+        level_plan.files.append(os.path.abspath(path))
     return level_plan
 
 
@@ -170,7 +171,7 @@ def commit_level(root: Any, pending: Pending, tf: Any) -> None:
             vol = bpy.data.volumes.new(name)
             obj = bpy.data.objects.new(name, vol)
             attach(root, obj, PART)
-        vol.filepath = blend_path(path)       # a new file: Blender loads it afresh
+        vol.filepath = props.blend_path(path)       # a new file: Blender loads it afresh
         if not vol.grids.load():
             raise RuntimeError(f"Blender could not load {path}: {vol.grids.error_message}")
         if mat.name not in [m.name for m in vol.materials if m is not None]:

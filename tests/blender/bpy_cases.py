@@ -563,6 +563,7 @@ def case_clear_cache(work: Path, store: str) -> dict:
     assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", cache_dir=str(cache)) == {"FINISHED"}
     root = bpy.context.view_layer.objects.active
     bpy.ops.haarvol.refine_one(mode="WAIT")
+    (cache / "levels" / "left_by_another_scene_0003.vdb").write_bytes(bytes(2_000_000))
     files_before = sorted(p.name for p in (cache / "levels").iterdir())
     in_use = [os.path.basename(bpy.path.abspath(c.data.filepath)) for c in root.children]
     assert bpy.ops.haarvol.clear_cache() == {"FINISHED"}
@@ -971,6 +972,56 @@ def case_shared_cache(work: Path, source: str) -> dict:
                      "levels_in": root["haarvol_cache"]})
     return {"scenes": seen}
 
+
+def case_project_paths(work: Path, store: str) -> dict:
+    """A project folder (store, .blend, cache): superseded level files go as levels
+    replace them, except those a saved .blend shows; the folder is moved, reopened and
+    refined on."""
+    import shutil
+
+    import haarvol
+
+    m = fresh()
+    project = work / "project"
+    project.mkdir()
+    shutil.copytree(store, project / "scan.zarr")
+    assert bpy.ops.wm.save_as_mainfile(filepath=str(project / "scene.blend")) == {"FINISHED"}
+    root = load(m, str(project / "scan.zarr"), "VOLUME")
+    name = root.name
+    levels = project / "scene_haarvol_cache" / "levels"
+    seen = {"preview": sorted(p.name for p in levels.iterdir())}
+    assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+    seen["level 1"] = sorted(p.name for p in levels.iterdir())
+    assert bpy.ops.wm.save_mainfile() == {"FINISHED"}
+    saved = {k: root[k] for k in ("haarvol_source", "haarvol_store", "haarvol_cache")}
+    assert bpy.ops.haarvol.refine_one(mode="WAIT") == {"FINISHED"}
+    seen["level 0, unsaved"] = sorted(p.name for p in levels.iterdir())
+    fresh()
+    moved = work / "moved"
+    shutil.move(project, moved)
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "scene.blend"))
+    root = bpy.data.objects[name]
+    out = {"files": seen, "saved": saved, "reopened_level": int(root["haarvol_level"]),
+           "reopened_grid": [c.data.grids.load() for c in m["targets.objects"].children(root, "volume")]}
+    out["refined"] = sorted(bpy.ops.haarvol.refine_one(mode="WAIT"))
+    obj = m["targets.objects"].children(root, "volume")[0]
+    out["level_after"] = int(root["haarvol_level"])
+    out["file_after"] = grid_of(obj)["file"]
+    data, _ = vdb_values(obj)
+    out["max_abs"] = float(np.abs(data - above_air(haarvol.open(str(moved / "scan.zarr")).read(0), obj)).max())
+    return out
+
+def case_progress_lines(work: Path, source: str) -> dict:
+    """Encode a volume file into the cache, refine to level 0 and render: the test reads
+    this process's stderr."""
+    m = fresh()
+    root = load(m, source, "VOLUME")
+    assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+    scene = bpy.context.scene
+    m["headless"].frame_camera(scene, [root])
+    m["headless"].setup_render(scene, size=32, samples=2)
+    m["headless"].render(scene, str(work / "render.png"))
+    return {"level": int(root["haarvol_level"]), "name": root.name, "levels": int(root["haarvol_levels"])}
 
 
 def main() -> int:

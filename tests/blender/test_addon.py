@@ -207,10 +207,13 @@ def test_the_stack_facing_the_view_is_shown(bpy_case, aniso) -> None:
 
 
 def test_clear_cache_keeps_the_files_in_use(bpy_case, aniso) -> None:
-    out = bpy_case("clear_cache", store=aniso.url)
+    out = bpy_case("clear_cache", store=aniso.url, _console=True)
+    # the preview's file went when level 1 replaced it; a file no open scene uses is left
     assert len(out["before"]) == 2 and set(out["in_use"]) < set(out["before"])
     assert out["after"] == out["in_use"]
     assert out["after_all"] == []
+    # the report says what went: how much, and the entries by name
+    assert "removed 1 cache entries, 2.0 MB; levels/left_by_another_scene_0003.vdb  2.00 MB" in out["_stdout"]
 
 
 def test_store_levels_match_what_the_cases_compare_against(aniso) -> None:

@@ -72,3 +72,16 @@ def test_a_missing_source_fails_with_its_name(tmp_path: Path) -> None:
     result = run_script(tmp_path, str(tmp_path / "nothing.nii"))
     assert result.returncode == 1
     assert "nothing.nii: no such file" in result.stderr and "Traceback" not in result.stderr
+
+
+def test_long_work_reports_its_progress_on_stderr(bpy_case, aniso) -> None:
+    out = bpy_case("progress_lines", source=aniso.source, _console=True)
+    lines = [line for line in out["_stderr"].splitlines() if line.startswith("HaarVol")]
+    name = out["name"]
+    encoding = [line for line in lines if line.startswith(f"HaarVol {name}: encoding into the cache: ")]
+    assert encoding and encoding[-1].split(": ")[2].startswith("100%"), lines
+    shown = [int(line.split(": level ")[1].split(" ")[0]) for line in lines if f"HaarVol {name}: level " in line]
+    assert shown == list(range(out["levels"], -1, -1)), lines                 # each level as it reaches the scene
+    assert any(line.startswith(f"HaarVol {name}: done at level 0 (") for line in lines), lines
+    assert lines[-2].startswith("HaarVol render: render started")
+    assert lines[-1].startswith("HaarVol render: render done")

@@ -37,3 +37,18 @@ def test_two_scenes_in_different_folders_share_one_store(bpy_case, tmp_path: Pat
     assert a["store"] == b["store"] and a["stamp"] == b["stamp"]      # encoded once, for both
     assert a["levels_in"] != b["levels_in"]                           # each scene's level files its own
     assert "blender-user" in a["store"]                               # the user's folder, not beside a .blend
+
+
+def test_superseded_level_files_go_and_a_moved_project_still_refines(bpy_case, aniso) -> None:
+    out = bpy_case("project_paths", store=aniso.url)
+    files = out["files"]
+    assert len(files["preview"]) == 1 and len(files["level 1"]) == 1          # the preview's file went
+    assert files["preview"] != files["level 1"]
+    # the saved .blend shows level 1: its file stays when level 0 replaces it unsaved
+    assert len(files["level 0, unsaved"]) == 2 and set(files["level 1"]) < set(files["level 0, unsaved"])
+    assert out["saved"] == {"haarvol_source": "//scan.zarr", "haarvol_store": "//scan.zarr",
+                            "haarvol_cache": "//scene_haarvol_cache"}
+    assert out["reopened_level"] == 1 and out["reopened_grid"] == [True]
+    assert out["refined"] == ["FINISHED"] and out["level_after"] == 0
+    assert "/moved/scene_haarvol_cache/levels/" in out["file_after"]
+    assert out["max_abs"] == 0.0
