@@ -108,13 +108,14 @@ class CoefCodec(Codec):
         if data.dtype.kind not in "iu":
             raise InvalidInputError(f"{CODEC_NAME} codes integer or float chunks, not {data.dtype}")
         coder, dims, signed = _require_coder(), _as_3d(data.shape), data.dtype.kind == "i"
-        predictor, coded = coder.encode_rans(data, dims, data.dtype.itemsize, signed)
+        predictor, rans = coder.encode_rans(data, dims, data.dtype.itemsize, signed)
+        coded: bytes = bytes(rans)
         version = CHUNK_VERSION
         if data.size <= _SMALL_CHUNK:  # the rANS tables' few hundred bytes can outweigh what they save
             _, old = coder.encode(data, dims, data.dtype.itemsize, signed, self.rate_fast, self.rate_slow,
-                                              predictor)
+                                  predictor)
             if len(old) < len(coded):
-                version, coded = 1, old
+                version, coded = 1, bytes(old)
         if len(coded) + 1 >= len(raw):  # incompressible (e.g. full-range noise): stored as it is
             return bytes([CHUNK_VERSION, METHOD_RAW]) + raw
         return bytes([version, METHOD_CODED, predictor]) + coded
