@@ -1,6 +1,9 @@
 """Section 4: out-of-core encoding: peak resident memory and throughput of encoding a
 source several times larger than the memory budget, serially and on a 2-worker Dask
-LocalCluster, each run in a fresh child process so that its peak is its own."""
+LocalCluster; then the encoder's scaling (1 and 2 cores of brick threads in one process,
+1 and 2 Dask worker processes) on a CT-like int16 volume at the default budget, against
+compressing that store's coefficients on all cores. Each encode runs in a fresh child
+process, so that its peak is its own."""
 
 from __future__ import annotations
 
@@ -8,16 +11,20 @@ import json
 import math
 import os
 import resource
+import shutil
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from haarvol.bench.ceilings import COMPRESS_ALL
-from haarvol.bench.data import SAMPLE_VOLS, write_ct_vols
-from haarvol.bench.machine import child_figures
+import numpy as np
+
+from haarvol.bench.ceilings import COMPRESS_ALL, _compressing, store_chunks
+from haarvol.bench.data import SAMPLE_VOLS, phantom_hu, write_ct_vols
+from haarvol.bench.machine import Load, child_figures, usable_cpus
 from haarvol.bench.report import CEILING, Context, Section, Table, optional, save_plot
 from haarvol.io.sources.vol import open_vol
+from haarvol.store.chunks import decode_stored_chunk
 
 __all__ = ["run", "peak_kib"]
 
@@ -45,9 +52,14 @@ def _warm_worker() -> int:
     return peak_kib()
 
 
-def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
-    """One encode, in this (fresh) process: the figures as a dict for JSON."""
+def child(source: str, store: str, budget: int, workers: int, cores: int = 0) -> dict[str, Any]:
+    """One encode, in this (fresh) process: the figures as a dict for JSON. ``workers``:
+    on a LocalCluster of that many processes; ``cores`` > 0: this process (its brick and
+    codec threads) pinned to that many CPUs first."""
     import logging
+
+    if cores:
+        os.sched_setaffinity(0, sorted(os.sched_getaffinity(0))[:cores])
 
     import numcodecs  # noqa: F401 - imported before the baseline, as the encode needs them
     import zarr  # noqa: F401
@@ -82,9 +94,81 @@ def child(source: str, store: str, budget: int, workers: int) -> dict[str, Any]:
     return out
 
 
-def run_child(source: Path, store: Path, budget: int, workers: int) -> dict[str, Any]:
+def run_child(source: Path, store: Path, budget: int, workers: int, cores: int = 0) -> dict[str, Any]:
     return child_figures([sys.executable, "-m", __name__, "--child", str(source), str(store), str(budget),
-                          str(workers)], "out-of-core")
+                          str(workers), str(cores)], "out-of-core")
+
+
+def write_ct_int16(path: Path, n: int, *, noise_hu: float = 10.0, seed: int = 20240607) -> None:
+    """A CT-like int16 ``.npy`` of ``n``³ in HU: the phantom plus Gaussian noise, painted
+    64 x-columns at a time into a memory map."""
+    out = np.lib.format.open_memmap(path, mode="w+", dtype=np.int16, shape=(n, n, n))  # type: ignore[no-untyped-call]  # untyped in numpy 1.26
+    for x0 in range(0, n, 64):
+        hu = phantom_hu(n, x0, min(n, x0 + 64)).astype(np.float32)
+        hu += np.random.default_rng([seed, x0]).standard_normal(hu.shape, dtype=np.float32) * noise_hu
+        out[:, :, x0 : x0 + 64] = np.rint(hu).astype(np.int16)
+    out.flush()
+    del out
+
+
+def ceiling_of(store: Path, cores: int) -> tuple[float, int]:
+    """Seconds to compress ``store``'s coefficient chunks with its codec on ``cores``
+    threads (best of 3, the ceilings section's measure) and their bytes."""
+    arrays = [decode_stored_chunk(raw, info, key) for key, info, raw in store_chunks(store)]
+    compress = _compressing(arrays, cores)
+    best = math.inf
+    for _ in range(3):
+        t0 = time.perf_counter()
+        compress()
+        best = min(best, time.perf_counter() - t0)
+    return best, sum(a.nbytes for a in arrays)
+
+
+def scaling(ctx: Context, section: Section) -> None:
+    """The encode's scaling table: brick threads on 1 and 2 cores, Dask on 1 and 2 worker
+    processes, each against the ceiling measured on its store in this run."""
+    edge = 192 if ctx.quick else 512
+    source = ctx.work / f"ct_int16_{edge}.npy"
+    write_ct_int16(source, edge)
+    size = edge**3 * 2
+    cores = usable_cpus()
+    has_dask = optional("distributed") is not None
+    load = Load()
+    t0 = time.perf_counter()
+    table = Table(["encoder", "workers", "seconds", "MB/s", "peak RSS MiB", "stored bytes", "÷ ceiling"])
+    rows = [("threads (in-process, the default)", 1, 0, 1), ("threads (in-process, the default)", cores, 0, cores),
+            ("Dask LocalCluster processes", 1, 1, 0), ("Dask LocalCluster processes", 2, 2, 0)]
+    ceiling = None
+    stores = [ctx.work / f"scaling-{i}.zarr" for i in range(len(rows))]
+    try:
+        for (label, count, workers, pinned), store in zip(rows, stores):
+            if workers and not has_dask:
+                table.add(label, count, "dask[distributed] not installed", None, None, None, "")
+                continue
+            ctx.log(f"[4] scaling: {label}, {count}")
+            r = run_child(source, store, 0, workers, pinned)  # budget 0: the default
+            if ceiling is None:
+                ceiling = ceiling_of(store, cores)
+            table.add(label, count, r["seconds"], size / r["seconds"] / 1e6, r["peak_kib"] / 1024,
+                      r["stored_bytes"], f"{ceiling[0] / r['seconds']:.3g}×")
+    finally:
+        source.unlink()
+        for store in stores:
+            shutil.rmtree(store, ignore_errors=True)
+    table.ratio("seconds", "threads (in-process, the default)")
+    elapsed = time.perf_counter() - t0
+    section.table(
+        f"Encode scaling: CT-like {edge}³ int16", table,
+        f"The phantom in HU plus Gaussian noise (σ 10 HU), {size:,} bytes as `.npy`, default budget and settings "
+        f"(`haarvol.encode(source, store)`). *threads*: one process, its brick threads and codec threads on 1 "
+        f"or {cores} CPUs (`sched_setaffinity` in the child before the encode); *Dask*: `scheduler=` a LocalCluster "
+        "of N single-threaded worker processes started outside the timing. *÷ ceiling*: the time to compress this "
+        f"store's {ceiling[1] if ceiling else 0:,} coefficient bytes with its codec on all {cores} cores "
+        f"({ceiling[0] if ceiling else math.nan:.3f} s, best of 3, in this run) ÷ the encode's time. "
+        "In-process threads are the default because Dask's workers each pay for their own process "
+        "(imports, a reopened source, the results pickled back) and each encodes one brick at a time, while "
+        "the threads share one page cache and overlap the transform of one brick with another's compression.\n"
+        + load.line(elapsed))
 
 
 def run(ctx: Context) -> Section:
@@ -170,12 +254,13 @@ def run(ctx: Context) -> Section:
 
     save_plot(ctx, section, "bench-outofcore.png", draw, panels=2,
               title="Encoding a source larger than the budget: memory added and throughput")
+    scaling(ctx, section)
     return section
 
 
 if __name__ == "__main__":
     if sys.argv[1:2] == ["--child"]:
-        source, store, budget, workers = sys.argv[2:6]
-        print(json.dumps(child(source, store, int(budget), int(workers))), flush=True)
+        source, store, budget, workers, cores = sys.argv[2:7]
+        print(json.dumps(child(source, store, int(budget), int(workers), int(cores))), flush=True)
         os._exit(0)   # the Dask cluster's threads are closed; skip interpreter teardown
-    sys.exit(f"usage: python -m {__name__} --child SOURCE STORE BUDGET WORKERS")
+    sys.exit(f"usage: python -m {__name__} --child SOURCE STORE BUDGET WORKERS CORES")

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import itertools
 import warnings
+from collections import deque
 from collections.abc import Callable, Sequence
-from concurrent.futures import Future, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ThreadPoolExecutor, wait
 from typing import Any
 
 import numpy as np
@@ -42,74 +43,95 @@ def reopen_source(source: str, budget: int, options: tuple[tuple[str, str | int]
 
 
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]],
-                  done: Callable[[BrickResult], None] | None = None) -> list[BrickResult]:
+                  done: Callable[[BrickResult], None] | None = None, in_flight: int = 1) -> list[BrickResult]:
     """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest;
     ``done(result)`` after each brick's journal entry.
 
-    A brick's chunks are compressed and written on the process's worker threads while the
-    next brick is read and transformed (codecs release the GIL), and its error figures are
-    computed meanwhile; its journal entry follows once they are synced."""
-    meta = job.meta
+    Up to ``in_flight`` bricks are transformed at once on threads (the transform, the
+    figures pass and the histogram release the GIL), each read here in brick order; their
+    chunks are compressed and written on the process's worker threads (codecs release the
+    GIL too). Bricks are journalled and returned in brick order once their chunks are
+    synced, so the store does not depend on ``in_flight``."""
     files = open_byte_store(job.store)
     source = reopen_source(job.source, job.budget // 4, job.reader_options)
     pool = worker_pool(default_threads())
+    in_flight = max(1, in_flight)
+    bricks = ThreadPoolExecutor(in_flight, thread_name_prefix="haarvol-brick")
     results = []
-    channel_axis = -1 if meta.channels > 1 else None
-    pending: tuple[BrickResult, list[Future[None]], tuple[int, ...]] | None = None  # written, not yet journalled
-    writes: list[Future[None]] = []
+    running: deque[tuple[Future[tuple[BrickResult, list[Future[None]]]], tuple[int, ...]]] = deque()
     try:
         for lo, hi in boxes:
-            data = source.read_box(lo, hi)
-            coded, positions, bits = data, np.empty(0, np.int64), np.empty(0, np.uint64)
-            if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
-                coded, positions, bits = meta.quantizer.quantize(data)
-                meta.quantizer.check_exceptions(positions.size, data.size, f"{job.source} brick at {lo}")
-            p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis,
-                     allow_excess=True)
-            dec = decompose(coded, p)
-            result = BrickResult(lo)
-            result.values = ValueStatsAccumulator(data.dtype)
-            result.values.add(data, lo)  # the brick's own voxels: read_box stops at the volume's edge
-            result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
-            # every level's approximation: for the error figures, and what predicts its details
-            approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
-            predict = predicts(meta.codec.predict, meta.mode)
-            pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
-            for level, bands in enumerate(dec.details, start=1):
-                approx = to_work_domain(approximations[level], p) if predict else None
-                for name, band in bands.items():
-                    if approx is not None:  # the brick is one share of every level: clamped at its edges
-                        band = band - prediction(approx, (0, 0, 0), name, (0, 0, 0), band.shape[:3],
-                                                 meta.brick >> level, approx.shape[:3], band.dtype)
-                    pieces.append((level, name, band))
-            writes = []
-            for level, key, band in pieces:
-                fine = job.fine[-1] if key is None else job.fine[level - 1]
-                if not fine:
-                    result.coarse[(level, key)] = np.ascontiguousarray(_stored(meta, key, band))
-                elif band.size:
-                    writes.append(pool.submit(_write_fine, files, meta, level, key, lo, band))
-            # against the source: a lossy store reports its true error, level 0 included
-            result.partials = levels_error_sums(
-                data, [_reconstruct(meta.quantizer, coded_level, level, positions, bits)
-                       for level, coded_level in enumerate(approximations)], range(meta.levels + 1))
-            if pending is not None:
-                results.append(_journal(files, job, *pending, done))
-            pending, writes = (result, writes, hi), []
-        if pending is not None:
-            results.append(_journal(files, job, *pending, done))
-            pending = None
+            # at most in_flight bricks transforming, and one more whose chunks are still being written
+            while len(running) > in_flight:
+                results.append(_journal(files, job, *running.popleft(), done))
+            if len(running) == in_flight:
+                wait([brick for brick, _ in running], return_when=FIRST_COMPLETED)
+            data = source.read_box(lo, hi)  # here: a source is read by one thread at a time
+            running.append((bricks.submit(_encode_brick, job, files, pool, lo, data), hi))
+            del data
+        while running:
+            results.append(_journal(files, job, *running.popleft(), done))
     finally:
-        # nothing of this call may still be writing once it returns or raises
-        wait([*writes, *(pending[1] if pending else [])])
+        # nothing of this call may still be transforming or writing once it returns or raises
+        for brick, _ in running:
+            if not brick.cancel() and brick.exception() is None:
+                wait(brick.result()[1])
+        bricks.shutdown(wait=True)
         source.close()
     return results
 
 
-def _journal(files: ByteStore, job: EncodeJob, result: BrickResult, writes: list[Future[None]],
+def _encode_brick(job: EncodeJob, files: ByteStore, pool: Executor, lo: tuple[int, ...], data: NDArray[Any]
+                  ) -> tuple[BrickResult, list[Future[None]]]:
+    """Transform one brick (its source voxels ``data`` at ``lo``): submit its fine chunks'
+    writes to ``pool``, return its result and those writes. On any thread."""
+    meta = job.meta
+    channel_axis = -1 if meta.channels > 1 else None
+    coded, positions, bits = data, np.empty(0, np.int64), np.empty(0, np.uint64)
+    if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
+        coded, positions, bits = meta.quantizer.quantize(data)
+        meta.quantizer.check_exceptions(positions.size, data.size, f"{job.source} brick at {lo}")
+    p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis, allow_excess=True)
+    dec = decompose(coded, p)
+    result = BrickResult(lo)
+    result.values = ValueStatsAccumulator(data.dtype)
+    result.values.add(data, lo)  # the brick's own voxels: read_box stops at the volume's edge
+    result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
+    # every level's approximation: for the error figures, and what predicts its details
+    approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
+    predict = predicts(meta.codec.predict, meta.mode)
+    pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
+    for level, bands in enumerate(dec.details, start=1):
+        approx = to_work_domain(approximations[level], p) if predict else None
+        for name, band in bands.items():
+            if approx is not None:  # the brick is one share of every level: clamped at its edges
+                band = band - prediction(approx, (0, 0, 0), name, (0, 0, 0), band.shape[:3],
+                                         meta.brick >> level, approx.shape[:3], band.dtype)
+            pieces.append((level, name, band))
+    writes = []
+    try:
+        for level, key, band in pieces:
+            fine = job.fine[-1] if key is None else job.fine[level - 1]
+            if not fine:
+                result.coarse[(level, key)] = np.ascontiguousarray(_stored(meta, key, band))
+            elif band.size:
+                writes.append(pool.submit(_write_fine, files, meta, level, key, lo, band))
+        # against the source: a lossy store reports its true error, level 0 included
+        result.partials = levels_error_sums(
+            data, [_reconstruct(meta.quantizer, coded_level, level, positions, bits)
+                   for level, coded_level in enumerate(approximations)], range(meta.levels + 1))
+    except BaseException:
+        wait(writes)  # a failed brick leaves no write behind
+        raise
+    return result, writes
+
+
+def _journal(files: ByteStore, job: EncodeJob, brick: Future[tuple[BrickResult, list[Future[None]]]],
              hi: tuple[int, ...], done: Callable[[BrickResult], None] | None) -> BrickResult:
-    """Record a brick in the journal once its chunks are written and synced: a brick
-    missing from the journal is encoded again by a resume, its chunks rewritten."""
+    """Record a brick in the journal once it is encoded and its chunks are written and
+    synced: a brick missing from the journal is encoded again by a resume, its chunks rewritten."""
+    result, writes = brick.result()  # a failed brick raises here
+    wait(writes)  # all of them, before a failed one raises
     for write in writes:
         write.result()  # a failed write raises here
     files.sync(brick_chunk_keys(job.meta, job.fine, result.lo, hi))

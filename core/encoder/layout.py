@@ -53,6 +53,12 @@ def choose_brick(levels: int, voxel_bytes: int, budget: int, chunk: int | None =
     return brick
 
 
+def bricks_in_flight(brick: int, voxel_bytes: int, budget: int, threads: int) -> int:
+    """Bricks one process transforms at once: one per thread, as many as the budget holds
+    (each brick's working set as :func:`choose_brick` counts it), at least one."""
+    return max(1, min(threads, (budget - budget // 4) // (brick**3 * voxel_bytes * 8)))
+
+
 def brick_boxes(spatial: Sequence[int], brick: int) -> list[tuple[tuple[int, ...], tuple[int, ...]]]:
     """The bricks' ``(lo, hi)`` spatial boxes in C order."""
     ranges = [range(0, n, brick) for n in spatial]

@@ -39,6 +39,7 @@ from haarvol.encoder.layout import (
     JOURNAL,
     MIN_FINE_CHUNK,
     brick_boxes,
+    bricks_in_flight,
     choose_brick,
     coarse_arrays,
     default_levels,
@@ -47,7 +48,9 @@ from haarvol.encoder.skeleton import array_document, create_skeleton, group_docu
 from haarvol.errors import InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
 from haarvol.store.bytes import ByteStore, open_byte_store
+from haarvol.store.chunks import default_threads
 from haarvol.store.exceptions import EXCEPTION_CHUNK, EXCEPTIONS_PATH
+from haarvol.store.manifest import seal
 from haarvol.store.meta import LevelInfo, StoreMeta, array_path
 from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.geometry import geometry_of
@@ -166,6 +169,7 @@ def encode(
     # whose resume encodes every brick again (still right, only slower), never a
     # complete store with a journal in it
     files.remove_tree(JOURNAL)
+    final = seal(files, final)
     files.put("zarr.json", group_document(final))  # the commit point
     return final
 
@@ -198,7 +202,9 @@ def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]
             finished += 1
             if progress:
                 progress(finished, len(boxes))
-        return encode_bricks(job, boxes, journalled)
+        in_flight = bricks_in_flight(job.meta.brick, job.meta.dtype.itemsize * job.meta.channels, job.budget,
+                                     default_threads())
+        return encode_bricks(job, boxes, journalled, in_flight)
     _require_dask()
     from dask.distributed import Client, LocalCluster, as_completed
     groups = [boxes[i : i + 4] for i in range(0, len(boxes), 4)]

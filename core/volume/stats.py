@@ -135,6 +135,29 @@ def _histogram_offset(dtype: np.dtype[Any]) -> int | None:
     return None
 
 
+def _histogram_kernel() -> Any:
+    """The compiled histogram (:mod:`haarvol.volume._histogram`), or None where it is not built."""
+    try:
+        import haarvol.volume._histogram as histogram
+    except ImportError:  # pragma: no cover - where no compiler was available
+        return None
+    return histogram
+
+
+def _numpy_bincount(data: NDArray[Any], dtype: np.dtype[Any], counts: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Add the histogram of ``data`` (of the histogram dtype ``dtype``) to ``counts``, in numpy."""
+    flat = data.reshape(-1)
+    unsigned = np.dtype(f"u{dtype.itemsize}")
+    for start in range(0, flat.size, _SLAB):
+        piece = np.ascontiguousarray(flat[start:start + _SLAB], dtype)
+        if dtype.kind == "b":
+            piece = piece.view(np.uint8)
+        elif dtype.kind == "i":  # flip the sign bit: -2**(b-1) -> 0, ..., 2**(b-1) - 1 -> 2**b - 1
+            piece = piece.view(unsigned) ^ unsigned.type(len(counts) >> 1)
+        counts += np.bincount(piece, minlength=len(counts))
+    return counts
+
+
 class ValueStatsAccumulator:
     """Value statistics of one dtype's blocks (see the module docstring), mergeable;
     its state is plain numpy arrays (:meth:`to_arrays`, :meth:`from_arrays`)."""
@@ -184,20 +207,16 @@ class ValueStatsAccumulator:
         self.maximum = high if self.maximum is None else max(self.maximum, high)
 
     def _bincount(self, data: NDArray[Any]) -> NDArray[np.int64]:
-        """The histogram of ``data``, in slabs of :data:`_SLAB` values: ``np.bincount``
-        copies its input to int64, which for a whole brick would be 8 times its size."""
+        """The histogram of ``data``: counted in place by the compiled pass where it is
+        built, else in slabs of :data:`_SLAB` values (``np.bincount`` copies its input to
+        int64, which for a whole brick would be 8 times its size); the same counts."""
         assert self.histogram is not None
         counts = np.zeros(len(self.histogram), np.int64)
-        flat = data.reshape(-1)
-        unsigned = np.dtype(f"u{self.dtype.itemsize}")
-        for start in range(0, flat.size, _SLAB):
-            piece = np.ascontiguousarray(flat[start:start + _SLAB], self.dtype)
-            if self.dtype.kind == "b":
-                piece = piece.view(np.uint8)
-            elif self.dtype.kind == "i":  # flip the sign bit: -2**(b-1) -> 0, ..., 2**(b-1) - 1 -> 2**b - 1
-                piece = piece.view(unsigned) ^ unsigned.type(len(counts) >> 1)
-            counts += np.bincount(piece, minlength=len(counts))
-        return counts
+        kernel = _histogram_kernel()
+        if kernel is not None and self.dtype.kind != "b":
+            kernel.add_counts(np.ascontiguousarray(data, self.dtype), counts)
+            return counts
+        return _numpy_bincount(data, self.dtype, counts)
 
     def _join(self, values: NDArray[np.float64], weight: int) -> None:
         """Append ``values`` of ``weight`` to the sample (decimating the finer of the two to

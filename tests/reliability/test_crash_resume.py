@@ -134,7 +134,9 @@ def start_and_kill(store: Path, delay: float | None, *extra: str,
             return False
         os.killpg(process.pid, signal.SIGKILL)
         process.wait(timeout=RUN_TIMEOUT)
-        assert process.returncode == -signal.SIGKILL
+        if process.returncode == 0:  # it finished between the last poll and the kill: not killed
+            return False
+        assert process.returncode == -signal.SIGKILL, process.stderr.read().decode()
         return True
     finally:
         with contextlib.suppress(ProcessLookupError):
