@@ -175,6 +175,28 @@ class ByteStore:
         finally:
             connection.close()
 
+    def tail(self, key: str, length: int) -> tuple[int, bytes] | None:
+        """The size of ``key`` and its last ``length`` bytes (all of it if shorter), or None
+        if missing: a stat and one positioned read of a file, a size query and a ranged read
+        of an object (the encoder's seal reads every chunk's checksum trailer so)."""
+        self._refuse_http("seal")
+        if self._fs is not None:
+            try:
+                size = int(self._fs.size(self.path(key)))
+                data: bytes = self._fs.cat_file(self.path(key), start=max(0, size - length))
+            except FileNotFoundError:
+                return None
+            return size, data
+        try:
+            fd = os.open(self.path(key), os.O_RDONLY)
+        except FileNotFoundError:
+            return None
+        try:
+            size = os.fstat(fd).st_size
+            return size, os.pread(fd, length, max(0, size - length))
+        finally:
+            os.close(fd)
+
     def path(self, key: str = "") -> str:
         return f"{self.root.rstrip('/')}/{key}" if key else self.root
 

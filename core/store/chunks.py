@@ -1,7 +1,10 @@
 """Reading a store: its metadata documents, parsed and checked, and its chunks, each
 fetched, its crc32c verified and decoded by the codec its array's ``zarr.json`` names
-(:func:`read_chunk`, the one way every reader of chunks goes), through an LRU cache
-(:class:`ChunkReader`)."""
+(:func:`read_chunk`), through an LRU cache (:class:`ChunkReader`, the one way every reader
+of a store's chunks goes). In a sealed store the reader also checks each array's
+``zarr.json`` against the root's hash and each chunk against its manifest before decoding
+it (:mod:`haarvol.store.manifest`); a chunk that fails makes it read the root again, to
+tell a store replaced while reading from a damaged one."""
 
 from __future__ import annotations
 
@@ -20,20 +23,21 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.codecs.base import unzigzag_in_place
-from haarvol.errors import FormatError, InvalidInputError
+from haarvol.errors import FormatError, HaarvolError, InvalidInputError
 from haarvol.store.bytes import ByteStore
 from haarvol.store.checksum import crc32c
+from haarvol.store.manifest import ENTRY, EXCEPTIONS_PATH, Manifest, chunk_key, document_hash
 from haarvol.store.meta import ArrayMeta, StoreMeta, array_path
 
 MAX_METADATA_BYTES = 1 << 20  # a store's zarr.json documents are a few kB
 
 
-def parse_json(raw: bytes, where: str) -> Any:
-    """A metadata document; FormatError for anything that is not modest, valid JSON (a
-    FormatError makes a remote fetch retry, in case the body was damaged in transit)."""
-    if len(raw) > MAX_METADATA_BYTES:
-        raise FormatError(f"{where}: {len(raw)} bytes, more than the {MAX_METADATA_BYTES} a metadata "
-                          "document may hold")
+def parse_json(raw: bytes, where: str, limit: int = MAX_METADATA_BYTES) -> Any:
+    """A metadata document; FormatError for anything that is not modest (at most ``limit``
+    bytes), valid JSON (a FormatError makes a remote fetch retry, in case the body was
+    damaged in transit)."""
+    if len(raw) > limit:
+        raise FormatError(f"{where}: {len(raw)} bytes, more than the {limit} a metadata document may hold")
     try:
         return json.loads(raw)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -42,14 +46,14 @@ def parse_json(raw: bytes, where: str) -> Any:
         raise FormatError(f"{where}: not valid JSON: {type(exc).__name__}: {exc}") from None
 
 
-def read_array_meta(store: ByteStore, path: str) -> ArrayMeta:
-    """The array ``path``'s metadata, fetched, parsed and checked; a FormatError naming
-    the file for anything else."""
+def read_array_document(store: ByteStore, path: str, limit: int = MAX_METADATA_BYTES) -> tuple[bytes, Any]:
+    """The array ``path``'s ``zarr.json``: its bytes and the parsed document; a FormatError
+    naming the file if it is missing or not modest, valid JSON."""
     where = f"{store.url}/{path}/zarr.json"
-    found = store.get_checked(f"{path}/zarr.json", lambda raw: parse_json(raw, where))
+    found = store.get_checked(f"{path}/zarr.json", lambda raw: parse_json(raw, where, limit))
     if found is None:
         raise FormatError(f"{where}: missing (the array {path} is not in the store)")
-    return ArrayMeta.from_document(found[1], where)
+    return found
 
 
 def read_group_meta(store: ByteStore) -> StoreMeta:
@@ -92,6 +96,17 @@ def worker_pool(threads: int) -> ThreadPoolExecutor:
 ChunkId = tuple[int, str | None, tuple[int, ...]]  # (level, subband or None for the approximation, chunk index)
 
 
+@dataclass(frozen=True)
+class _Array:
+    """An array's checked metadata and, in a sealed store, its manifest or why the
+    ``zarr.json`` does not match the root (raised at the first chunk, so that a malformed
+    field is named by its own check first)."""
+
+    info: ArrayMeta
+    manifest: Manifest | None
+    refusal: FormatError | None = None
+
+
 class ChunkReader:
     """Decoded chunks of a store's arrays, through an LRU cache bounded in bytes.
 
@@ -113,7 +128,7 @@ class ChunkReader:
         self._cached = 0
         self.peak_cached = 0  # the most bytes held after an insertion: <= max(cache_bytes, one chunk)
         self._lock = threading.Lock()
-        self._arrays: dict[str, ArrayMeta] = {}
+        self._arrays: dict[str, _Array] = {}
 
     @property
     def fetch_threads(self) -> int:
@@ -122,20 +137,106 @@ class ChunkReader:
 
     def array_meta(self, path: str) -> ArrayMeta:
         """The metadata of the array ``path``, checked against the group's; fetched once."""
+        return self._array(path).info
+
+    def manifest(self, path: str) -> Manifest | None:
+        """The manifest of the array ``path`` in a sealed store, its ``zarr.json`` checked
+        against the root's hash; None in a store written before manifests."""
+        array = self._array(path)
+        if array.refusal is not None:
+            raise self._replaced_or(array.refusal)
+        return array.manifest
+
+    def _array(self, path: str) -> _Array:
         with self._lock:
             known = self._arrays.get(path)
         if known is not None:
             return known
-        where = f"{self.store.url}/{path}/zarr.json"
-        info = read_array_meta(self.store, path)
-        level, key = _level_key(path)
-        if info.chunks != tuple(self.meta.chunk_shape(level, key)):
-            raise FormatError(f"{where}: field chunk_shape {list(info.chunks)} differs from the group's "
-                              f"chunks {list(self.meta.chunk_shape(level, key))}")
-        _check_array_against_group(self.meta, level, key, info, where)
+        try:
+            found = self._fetch_array(path)
+        except FormatError as exc:
+            raise self._replaced_or(exc) from None
         with self._lock:
-            self._arrays[path] = info
-        return info
+            self._arrays[path] = found
+        return found
+
+    def _fetch_array(self, path: str) -> _Array:
+        where = f"{self.store.url}/{path}/zarr.json"
+        raw, document = read_array_document(self.store, path, self._document_limit(path))
+        info = ArrayMeta.from_document(document, where)
+        if path != EXCEPTIONS_PATH:  # whose shape the reader of the exceptions checks
+            level, key = _level_key(path)
+            if info.chunks != tuple(self.meta.chunk_shape(level, key)):
+                raise FormatError(f"{where}: field chunk_shape {list(info.chunks)} differs from the group's "
+                                  f"chunks {list(self.meta.chunk_shape(level, key))}")
+            _check_array_against_group(self.meta, level, key, info, where)
+        generation = self.meta.generation
+        if generation is None:
+            return _Array(info, None)
+        expected, computed = self.meta.manifest_hash(path), document_hash(raw)
+        if computed != expected:
+            return _Array(info, None, FormatError(f"{where}: hash {computed}, the root of generation {generation} "
+                                                  f"records {expected}: changed, replaced or from another store"))
+        return _Array(info, Manifest.from_document(document, info, path, generation, where))
+
+    def _document_limit(self, path: str) -> int:
+        """The most bytes the array ``path``'s ``zarr.json`` may hold: a metadata document's
+        and its manifest's (base64, for the chunks the group's metadata implies)."""
+        if path == EXCEPTIONS_PATH:
+            chunks = 0 if self.meta.quantizer is None else self.meta.quantizer.exceptions  # at most one per chunk
+        else:
+            level, key = _level_key(path)
+            shape = self.meta.plan.approx_shape(level) if key is None else self.meta.plan.subband_shapes(level)[key]
+            chunks = 1
+            for n, c in zip(shape, self.meta.chunk_shape(level, key)):
+                chunks *= -(-n // c)
+        return MAX_METADATA_BYTES + 2 * ENTRY.itemsize * chunks
+
+    def read_chunk(self, path: str, index: tuple[int, ...]) -> tuple[bytes, NDArray[Any]] | None:
+        """The stored bytes and whole decoded chunk ``index`` of the array ``path``, checked
+        against its manifest in a sealed store, then its crc32c, then decoded; None if the
+        store has no such chunk."""
+        info, manifest = self.array_meta(path), self.manifest(path)
+        key_name = chunk_key(path, index)
+        where = f"{self.store.url}/{key_name}"
+
+        def check(raw: bytes) -> NDArray[Any]:
+            # damage first (torn or flipped bytes), then identity (intact bytes at the wrong key), then decoding
+            body = checked_body(raw, where)
+            if manifest is not None:
+                manifest.check(index, raw, where)
+            return info.codec.decode_chunk(body, info.chunks, info.dtype, where)
+
+        try:
+            return self.store.get_checked(key_name, check)
+        except FormatError as exc:
+            raise self._replaced_or(exc) from None
+
+    def require_chunk(self, path: str, index: tuple[int, ...]) -> tuple[bytes, NDArray[Any]]:
+        """:meth:`read_chunk` where a missing chunk is damage (in a reader; ``verify`` counts them)."""
+        found = self.read_chunk(path, index)
+        if found is None:
+            error = FormatError(f"{self.store.url}/{chunk_key(path, index)}: chunk missing (the store is damaged "
+                                "or incomplete)")
+            raise self._replaced_or(error)
+        return found
+
+    def _replaced_or(self, error: FormatError) -> FormatError:
+        """``error``, or, if the root now names another generation than the one opened, the
+        error that the store was replaced while reading."""
+        opened = self.meta.generation
+        if opened is None:
+            return error
+        try:
+            now: str | None = read_group_meta(self.store).generation
+        except HaarvolError as exc:  # the new store's root is being written, or the store is gone
+            now, why = None, f"no sealed root now: {exc}"
+        else:
+            why = f"generation {now} now" if now is not None else "an unsealed store now (an encode is running)"
+        if now == opened:
+            return error
+        return FormatError(f"{self.store.url}: the store was replaced while reading (generation {opened} opened, "
+                           f"{why}); open it again. First failure: {error}")
 
     def chunk(self, level: int, key: str | None, index: tuple[int, ...]) -> NDArray[Any]:
         """The decoded chunk ``index`` of an array, cropped to the array's bounds (read-only:
@@ -182,8 +283,8 @@ class ChunkReader:
         chunk_shape, shape = info.chunks, info.shape
         if len(index) != len(shape) or any(not 0 <= i < -(-n // c) for i, n, c in zip(index, shape, chunk_shape)):
             raise InvalidInputError(f"{path}: chunk {index} is outside the chunk grid")
-        key_name = f"{path}/c/" + "/".join(str(i) for i in index)
-        raw, decoded = require_chunk(self.store, key_name, info)
+        key_name = chunk_key(path, index)
+        raw, decoded = self.require_chunk(path, index)
         crop = tuple(slice(0, min(c, n - i * c)) for i, n, c in zip(index, shape, chunk_shape))
         data = decoded if decoded.shape == tuple(s.stop for s in crop) else decoded[crop].copy()  # an edge chunk
         if info.zigzag:
@@ -292,13 +393,19 @@ def decode_stored_chunk(raw: bytes, info: ArrayMeta, where: str) -> NDArray[Any]
     ``info`` hold, its crc32c verified; a :class:`FormatError` naming ``where`` for a
     corrupt chunk. The check :func:`read_chunk` gives the byte store, which fetches
     again when it fails."""
+    return info.codec.decode_chunk(checked_body(raw, where), info.chunks, info.dtype, where)
+
+
+def checked_body(raw: bytes, where: str) -> bytes:
+    """The body of the stored chunk ``raw``, its crc32c trailer verified; a
+    :class:`FormatError` naming ``where`` for a corrupt chunk."""
     if len(raw) < 4:
         raise FormatError(f"{where}: chunk of {len(raw)} bytes is too short to hold its checksum")
     body, stored = raw[:-4], int.from_bytes(raw[-4:], "little")
     computed = crc32c(body)
     if computed != stored:
         raise FormatError(f"{where}: corrupt chunk: stored crc32c {stored:#010x}, computed {computed:#010x}")
-    return info.codec.decode_chunk(body, info.chunks, info.dtype, where)
+    return body
 
 
 def read_chunk(store: ByteStore, key: str, info: ArrayMeta) -> tuple[bytes, NDArray[Any]] | None:
@@ -306,11 +413,3 @@ def read_chunk(store: ByteStore, key: str, info: ArrayMeta) -> tuple[bytes, NDAr
     ``key`` of an array, fetched again while they fail to verify; None if the store has no
     such chunk."""
     return store.get_checked(key, lambda raw: decode_stored_chunk(raw, info, f"{store.url}/{key}"))
-
-
-def require_chunk(store: ByteStore, key: str, info: ArrayMeta) -> tuple[bytes, NDArray[Any]]:
-    """:func:`read_chunk` where a missing chunk is damage (in a reader; ``verify`` counts them)."""
-    found = read_chunk(store, key, info)
-    if found is None:
-        raise FormatError(f"{store.url}/{key}: chunk missing (the store is damaged or incomplete)")
-    return found

@@ -13,12 +13,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from haarvol.errors import FormatError
-from haarvol.store.chunks import ChunkReader, read_array_meta, require_chunk
+from haarvol.store.chunks import ChunkReader
+from haarvol.store.manifest import EXCEPTIONS_PATH
 
 __all__ = ["EXCEPTIONS_PATH", "EXCEPTION_CHUNK", "apply_exceptions", "read_exceptions", "volume_positions"]
-
-
-EXCEPTIONS_PATH = "exceptions"
 
 
 EXCEPTION_CHUNK = 1 << 16  # exceptions per chunk of the exceptions array
@@ -39,14 +37,14 @@ def read_exceptions(reader: ChunkReader, count: int) -> tuple[NDArray[Any], NDAr
         return np.empty(0, np.uint64), np.empty(0, np.uint64)
     store = reader.store
     where = f"{store.url}/{EXCEPTIONS_PATH}/zarr.json"
-    info = read_array_meta(store, EXCEPTIONS_PATH)
+    info = reader.array_meta(EXCEPTIONS_PATH)
     if info.shape != (2, count) or info.dtype != np.dtype("<u8") or info.chunks[0] != 2:
         raise FormatError(f"{where}: expected a uint64 array of shape [2, {count}] in chunks of two rows, found "
                           f"{info.dtype} {list(info.shape)} chunks {list(info.chunks)}")
     out = np.empty((2, count), np.uint64)
     width = info.chunks[1]
     for i in range(-(-count // width)):
-        body, decoded = require_chunk(store, f"{EXCEPTIONS_PATH}/c/0/{i}", info)
+        body, decoded = reader.require_chunk(EXCEPTIONS_PATH, (0, i))
         out[:, i * width : (i + 1) * width] = decoded[:, : min(width, count - i * width)]
         reader.stats.chunks_read += 1
         reader.stats.bytes_fetched += len(body)

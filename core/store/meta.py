@@ -11,12 +11,19 @@ level's scale, translation (axis-aligned frames) and full affine; a reader ignor
 
 ``values`` (:class:`~haarvol.volume.stats.ValueStats`) and ``modality``
 (:class:`~haarvol.volume.stats.Modality`) are what the encoder found in the source, for
-``auto`` transfer presets; a store written before them reads both as None."""
+``auto`` transfer presets; a store written before them reads both as None.
+
+A sealed store (``docs/FORMAT.md``, "Integrity: manifests and generations") adds
+``generation``, ``manifests`` (each array's ``zarr.json`` hash) and ``root_checksum``
+(:func:`canonical_hash` of the attribute without it), checked by :meth:`StoreMeta.from_attrs`
+after the fields; a store written before them reads with ``generation`` None."""
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -32,6 +39,8 @@ FORMAT_VERSION = 1
 
 
 ATTRIBUTE = "haarvol"
+# the fields of a sealed store's integrity, all present or all absent
+INTEGRITY_FIELDS = ("generation", "manifests", "root_checksum")
 # the default of StoreMeta.geometry, replaced by the unknown frame of the store's spacing
 _NO_GEOMETRY = Geometry.from_spacing((1.0, 1.0, 1.0), source_frame="(not given)")
 
@@ -94,6 +103,12 @@ class StoreMeta:
     geometry: Geometry = _NO_GEOMETRY  # the world frame; not given: the unknown frame of ``spacing``
     values: ValueStats | None = None  # the source's value statistics; None: written before they were recorded
     modality: Modality | None = None  # CT, MR or unknown, and why; None as for ``values``
+    generation: str | None = None  # the sealed content's id; None: not sealed (incomplete, or written before)
+    manifests: tuple[tuple[str, str], ...] = ()  # (array path, hash of its zarr.json) of a sealed store
+
+    def manifest_hash(self, path: str) -> str | None:
+        """The hash the root records for the array ``path``'s ``zarr.json``; None if unsealed or unknown."""
+        return dict(self.manifests).get(path)
 
     @property
     def plan(self) -> Plan:
@@ -118,7 +133,7 @@ class StoreMeta:
         recorded = {} if self.values is None else {"values": self.values.to_dict()}
         if self.modality is not None:
             recorded["modality"] = self.modality.to_dict()
-        return {
+        attrs = {
             "format_version": self.format_version,
             "source": self.source,
             "shape": list(self.shape),
@@ -139,6 +154,10 @@ class StoreMeta:
             **lossy,
             **recorded,
         }
+        if self.generation is not None:
+            attrs.update(generation=self.generation, manifests=dict(self.manifests))
+            attrs["root_checksum"] = canonical_hash(attrs)
+        return attrs
 
     def _level_transforms(self, level: int) -> dict[str, Any]:
         """Level ``level``'s OME-NGFF-style transforms of its array axes (z, y, x[, c]):
@@ -170,7 +189,7 @@ class StoreMeta:
             raise FormatError(f"{where}: field format_version: store format {version} is newer than this "
                               f"haarvol reads ({FORMAT_VERSION}); upgrade haarvol")
         try:
-            return cls(
+            meta = cls(
                 shape=_int_tuple(data["shape"], "shape"),
                 dtype=_dtype(data["dtype"], "dtype"),
                 channels=_int(data["channels"], "channels"),
@@ -191,6 +210,8 @@ class StoreMeta:
                 values=ValueStats.from_dict(data["values"]) if "values" in data else None,
                 modality=Modality.from_dict(data["modality"]) if "modality" in data else None,
             )
+            integrity = _integrity(data)  # after every field's and rule's own check: those name the field
+            return replace(meta, **integrity) if integrity else meta
         except KeyError as exc:
             raise FormatError(f"{where}: field {exc.args[0]} is missing") from None
         except (TypeError, ValueError) as exc:
@@ -280,6 +301,33 @@ class ArrayMeta:
         except (AttributeError, TypeError, ValueError, KeyError, IndexError, OverflowError) as exc:
             # a field missing or of the wrong JSON type (null, a number for an object, Infinity for a length)
             raise FormatError(f"{where}: malformed array metadata: {type(exc).__name__}: {exc}") from None
+
+
+def canonical_hash(data: dict[str, Any]) -> str:
+    """``sha256:`` and the hex digest of ``data``'s canonical JSON (sorted keys, no spaces,
+    shortest float forms, UTF-8): what was written and what is parsed back hash alike."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=True)
+    return "sha256:" + hashlib.sha256(text.encode()).hexdigest()
+
+
+def _integrity(data: dict[str, Any]) -> dict[str, Any]:
+    """The generation and manifest hashes of a sealed root, its checksum verified (after the
+    other fields: a malformed field is named, a well-formed but changed one fails here)."""
+    present = [name for name in INTEGRITY_FIELDS if name in data]
+    if not present:
+        return {}
+    if len(present) != len(INTEGRITY_FIELDS):
+        missing = [name for name in INTEGRITY_FIELDS if name not in data]
+        raise FormatError(f"field {missing[0]}: missing from a sealed root (it has {', '.join(present)})")
+    stored, generation, manifests = data["root_checksum"], data["generation"], data["manifests"]
+    computed = canonical_hash({name: value for name, value in data.items() if name != "root_checksum"})
+    if stored != computed:
+        raise FormatError(f"the root zarr.json fails its checksum: expected {stored}, computed {computed}")
+    if not isinstance(generation, str) or not generation:
+        raise FormatError(f"field generation: expected a string, found {generation!r}")
+    if not isinstance(manifests, dict) or not all(isinstance(v, str) for v in manifests.values()):
+        raise FormatError(f"field manifests: expected an object of hash strings, found {manifests!r}")
+    return {"generation": generation, "manifests": tuple(sorted(manifests.items()))}
 
 
 def _bool(value: Any, name: str) -> bool:

@@ -1,8 +1,10 @@
 """``haarvol verify``: check a store end to end and say what is damaged.
 
-Every array's ``zarr.json`` is checked against the group metadata, every chunk is
-fetched, checksummed and decoded (through the reader's own decoding, one chunk at a
-time, so memory stays at one chunk whatever the store's size), and ``level_info`` is
+The root's checksum is checked when it is parsed; every array's ``zarr.json`` is checked
+against the group metadata and, in a sealed store, against the root's hash of it; every
+chunk is fetched, checked against its array's manifest, checksummed and decoded (through
+the reader's own decoding, one chunk at a time, so memory stays at one chunk whatever the
+store's size), and ``level_info`` is
 checked against the plan and against the bytes actually stored per level.
 """
 
@@ -15,10 +17,13 @@ from typing import Any
 
 from haarvol.errors import FormatError, HaarvolError
 from haarvol.store.bytes import open_byte_store
-from haarvol.store.chunks import ChunkReader, read_chunk, read_group_meta
+from haarvol.store.chunks import ChunkReader, read_group_meta
 from haarvol.store.exceptions import EXCEPTIONS_PATH, read_exceptions
+from haarvol.store.manifest import chunk_key
 from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
+
+NOT_CHECKABLE = "not checkable for identity (written before manifests: swapped or replaced chunks go unseen)"
 
 __all__ = ["Problem", "VerifyReport", "verify"]
 
@@ -34,7 +39,9 @@ class Problem:
 @dataclass(frozen=True)
 class VerifyReport:
     """What :func:`verify` found. ``status``: ``ok``, ``damaged`` (any problem) or
-    ``incomplete`` (no problem, but the store says its encode did not finish)."""
+    ``incomplete`` (no problem, but the store says its encode did not finish).
+    ``identity``: ``checked`` (a sealed store: every chunk against its manifest),
+    :data:`NOT_CHECKABLE` (a complete store without manifests) or ``unsealed`` (incomplete)."""
 
     url: str
     complete: bool
@@ -44,6 +51,7 @@ class VerifyReport:
     chunks_checked: int = 0   # present, checksum and decoded size verified
     chunks_missing: int = 0   # damage in a complete store, expected in an incomplete one
     bytes_checked: int = 0
+    identity: str = "unsealed"
 
     @property
     def ok(self) -> bool:
@@ -85,7 +93,8 @@ def verify(url: str, *, retries: int = 3, timeout: float = 10.0) -> VerifyReport
     if meta.complete:
         _check_level_info(meta, level_bytes, problems)
         _check_exceptions(reader, meta, problems, counts)
-    return VerifyReport(store.url, meta.complete, tuple(problems), **counts)
+    identity = "checked" if meta.generation is not None else NOT_CHECKABLE if meta.complete else "unsealed"
+    return VerifyReport(store.url, meta.complete, tuple(problems), **counts, identity=identity)
 
 
 def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | None, problems: list[Problem],
@@ -95,6 +104,7 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     try:
         info = reader.array_meta(path)  # parsed, checked, compared with the group's chunks, shape, dtype
         _check_codecs(reader, meta, key, path, info.codecs)
+        reader.manifest(path)  # in a sealed store: the zarr.json is the one the root records
     except HaarvolError as exc:
         problems.append(Problem(f"{path}/zarr.json", str(exc)))
         return None
@@ -102,19 +112,19 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
     stored: int | None = 0
     grid = [range(-(-n // c)) for n, c in zip(info.shape, info.chunks)]
     for index in itertools.product(*grid):
-        chunk_key = f"{path}/c/" + "/".join(str(i) for i in index)
-        where = f"{reader.store.url}/{chunk_key}"
+        key_name = chunk_key(path, index)
         counts["chunks_expected"] += 1
         try:
-            found = read_chunk(reader.store, chunk_key, info)
+            found = reader.read_chunk(path, index)
         except HaarvolError as exc:
-            problems.append(Problem(chunk_key, str(exc)))
+            problems.append(Problem(key_name, str(exc)))
             stored = None
             continue
         if found is None:
             counts["chunks_missing"] += 1
             if meta.complete:
-                problems.append(Problem(chunk_key, f"{where}: chunk missing from a complete store"))
+                where = f"{reader.store.url}/{key_name}"
+                problems.append(Problem(key_name, f"{where}: chunk missing from a complete store"))
                 stored = None
             continue
         counts["chunks_checked"] += 1

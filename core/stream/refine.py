@@ -14,6 +14,7 @@ from __future__ import annotations
 import functools
 import math
 import time
+import warnings
 from collections import deque
 from collections.abc import Generator, Iterator, Sequence
 from typing import Any
@@ -21,7 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.errors import FormatError, InvalidInputError, LevelError
+from haarvol.errors import FormatError, HaarvolWarning, InvalidInputError, LevelError
 from haarvol.store.bytes import open_byte_store
 from haarvol.store.chunks import ChunkId, ChunkReader, chunk_overlap, read_group_meta, worker_pool
 from haarvol.store.exceptions import apply_exceptions, read_exceptions
@@ -49,6 +50,11 @@ class HaarStore:
         if not self.meta.complete:
             raise FormatError(f"{self.url}/zarr.json: field complete is false: the store is incomplete "
                               "(its encode did not finish)")
+        if self.meta.generation is None:
+            warnings.warn(HaarvolWarning(f"{self.url}: written before manifests (no generation in zarr.json): its "
+                                         "chunks are checked for damage but cannot be checked for identity "
+                                         "(a swapped or replaced chunk is not detected); encode it again to seal it"),
+                          stacklevel=2)
         self.reader = ChunkReader(self.bytes, self.meta, cache_bytes=cache_bytes, threads=threads)
         self.plan = self.meta.plan
         self._exceptions: tuple[NDArray[Any], NDArray[Any]] | None = None

@@ -167,7 +167,8 @@ def test_every_request_failing_is_a_clear_error_after_the_budget(store, kind: st
             assert elapsed < 3 * TIMEOUT + 0.15 + 2.0, elapsed
     finally:
         stop(server)
-    assert server.requests == (5 if kind == "wrong-bytes" else 3), server.requests  # 2 metadata + 3 tries
+    # wrong bytes: 2 metadata + 3 tries + the root read again (to tell a replaced store from a damaged one)
+    assert server.requests == (6 if kind == "wrong-bytes" else 3), server.requests
 
 
 def test_a_missing_key_is_not_retried(store) -> None:

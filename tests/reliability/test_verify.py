@@ -18,6 +18,7 @@ import pytest
 
 import haarvol
 from haarvol.cli import main
+from haarvol.store.meta import INTEGRITY_FIELDS, canonical_hash
 from haarvol.store.serve import serve_in_thread
 from haarvol.store.verify import Problem, VerifyReport
 
@@ -57,6 +58,13 @@ def edit_json(path: Path, change) -> None:
     path.write_text(json.dumps(document))
 
 
+def unseal(attrs: dict) -> dict:
+    """``attrs`` without the integrity fields, as an interrupted encode or an older haarvol leaves a root."""
+    for name in INTEGRITY_FIELDS:
+        del attrs[name]
+    return attrs
+
+
 def only_problem(report: VerifyReport) -> Problem:
     assert report.status == "damaged" and not report.ok, report
     assert len(report.problems) == 1, report.problems
@@ -79,7 +87,7 @@ def test_an_intact_store_is_ok(store) -> None:
     ("truncate", "corrupt chunk"),
     ("empty", "too short to hold its checksum"),
     ("missing", "chunk missing from a complete store"),
-    ("swap", "decoded chunk is"),
+    ("swap", "swapped, replaced or from another store"),
 ])
 def test_damaged_chunks_are_named(store, damage: str, message: str) -> None:
     file = store / CHUNK
@@ -140,7 +148,11 @@ def test_damaged_array_metadata_is_named(store, array: str, change, field: str) 
     (lambda a: a.__setitem__("shape", [40, 36]), "field shape"),
 ])
 def test_damaged_group_metadata_is_named(store, change, field: str) -> None:
-    edit_json(store / "zarr.json", lambda d: change(d["attributes"]["haarvol"]))
+    def change_and_reseal(attrs: dict) -> None:  # a consistent root checksum: verify's own checks still find it
+        change(attrs)
+        attrs["root_checksum"] = canonical_hash({k: v for k, v in attrs.items() if k != "root_checksum"})
+
+    edit_json(store / "zarr.json", lambda d: change_and_reseal(d["attributes"]["haarvol"]))
     problem = only_problem(haarvol.verify(str(store)))
     assert problem.key == "zarr.json" and field in problem.what, problem
     assert cli_here(str(store))[0] == 1
@@ -148,7 +160,7 @@ def test_damaged_group_metadata_is_named(store, change, field: str) -> None:
 
 def test_an_incomplete_store_reports_incomplete_not_damaged(store) -> None:
     """As an interrupted encode leaves it: complete=false, no level_info, chunks missing."""
-    edit_json(store / "zarr.json", lambda d: d["attributes"]["haarvol"].update(complete=False, level_info=[]))
+    edit_json(store / "zarr.json", lambda d: unseal(d["attributes"]["haarvol"]).update(complete=False, level_info=[]))
     removed = [store / CHUNK, store / "levels/1/ddd/c/0/0/0", store / "approx/c/0/0/0"]
     for file in removed:
         file.unlink()

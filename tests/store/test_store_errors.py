@@ -19,7 +19,7 @@ import haarvol
 from haarvol.codecs.base import unzigzag, zigzag
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.errors import FormatError, HaarvolError, InvalidInputError
-from haarvol.store.meta import ArrayMeta, LevelInfo, StoreMeta
+from haarvol.store.meta import INTEGRITY_FIELDS, ArrayMeta, LevelInfo, StoreMeta
 
 pytest.importorskip("zarr")
 
@@ -293,6 +293,11 @@ def test_a_chunk_with_a_valid_checksum_but_wrong_contents(store) -> None:
     path, _ = store
     target = path / "levels/1/aad/c/0/0/0"
     key = key_of(path, target)
+    # the decoder's own guards, behind the manifest's (tests/store/test_manifest.py): a root without it
+    root = json.loads((path / "zarr.json").read_text())
+    for name in INTEGRITY_FIELDS:
+        del root["attributes"]["haarvol"][name]
+    (path / "zarr.json").write_text(json.dumps(root))
     # the chunk of an array with a different chunk size: decodes to the wrong length
     target.write_bytes((path / "approx/c/0/0/0").read_bytes())
     with pytest.raises(FormatError, match=rf"{key}: decoded chunk is \d+ bytes, expected \d+"):
