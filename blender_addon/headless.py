@@ -56,11 +56,13 @@ def frame_camera(scene: Any, roots: Any, *, azimuth: float = 60.0, elevation: fl
     return camera
 
 
-def setup_render(scene: Any, *, size: int = 64, samples: int = 16,
+def setup_render(scene: Any, *, size: int = 512, samples: int = 12,
                  background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
     """Cycles on the CPU, no denoising, a plain background, the Standard view (values
     shown as they are, so the transfer function's colours are what one sees), the
-    classic ray-marched volumes (the unbiased default is far slower for the same picture)."""
+    classic ray-marched volumes (the unbiased default is far slower for the same picture).
+    The defaults, 512 pixels and 12 samples, render level 0 of the bundled sample in about
+    25 s on two CPU cores; no lights, as the materials are emissive."""
     scene.render.engine = "CYCLES"
     cycles = scene.cycles
     cycles.device = "CPU"

@@ -67,6 +67,8 @@ class HAARVOL_PT_main(bpy.types.Panel):
         col.prop(settings, "max_grid_axis")
 
         layout.prop(settings, "preset")
+        # the materials emit the ramp's colour and absorb by its opacity: a lamp changes nothing
+        layout.label(text="Emissive: needs no lights, lamps and world light change nothing", icon="LIGHT")
         root = props.active_root(context)
         if root is not None and props.get(root, "transfer"):
             layout.label(text=f"Shown with {props.get(root, 'transfer')}")

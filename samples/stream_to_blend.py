@@ -18,10 +18,15 @@ once into the cache folder first). It drives the HaarVol add-on's own streaming 
     --save scene.blend            save the scene (level files go to a cache beside it)
     --strip strip.png             with --all-levels: the renders side by side, coarsest left
 
-and ``--preset auto|mri|ct``, ``--size PIXELS`` (64), ``--samples N`` (16), ``--planes N``,
+and ``--preset auto|mri|ct``, ``--size PIXELS`` (512), ``--samples N`` (12), ``--planes N``,
 ``--stacks three|one``, ``--axis z|y|x``, ``--cache DIR``, ``--azimuth``/``--elevation``
 (degrees, as ``haarvol render``). Prints one line per level: time, bytes fetched, and
-the time split into fetch, reconstruct, export and Blender load.
+the time split into fetch, reconstruct, export and Blender load; a render prints Cycles'
+progress about once a second.
+
+The materials are emissive (the transfer function's colour is emitted, its opacity
+absorbs; nothing scatters), so the picture needs no lights: lamps and the world's light
+change nothing, the world's colour is only the background.
 """
 
 from __future__ import annotations
@@ -37,7 +42,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def parse(argv: list[str]) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="stream_to_blend.py", description=__doc__.split("\n\n")[0])
+    paragraphs = __doc__.split("\n\n")
+    parser = argparse.ArgumentParser(prog="stream_to_blend.py", description=paragraphs[0], epilog=paragraphs[-1])
     parser.add_argument("source", help="a haarvol store (folder or URL) or a volume file")
     parser.add_argument("--target", choices=("volume", "planes", "both"), default="volume")
     group = parser.add_mutually_exclusive_group()
@@ -49,8 +55,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                         help="with --all-levels and --render: also the level renders side by side, coarsest "
                              "left (with --target both: STRIP-volume.png and STRIP-planes.png)")
     parser.add_argument("--preset", choices=("auto", "mri", "ct"), default="auto")
-    parser.add_argument("--size", type=int, default=64, help="render width and height in pixels")
-    parser.add_argument("--samples", type=int, default=16)
+    parser.add_argument("--size", type=int, default=512, help="render width and height in pixels (default 512)")
+    parser.add_argument("--samples", type=int, default=12,
+                        help="Cycles samples per pixel (default 12: a level-0 render of the bundled sample at 512 "
+                             "pixels takes about 25 s on two CPU cores)")
     parser.add_argument("--planes", type=int, default=0, help="planes per stack (0: one per slice)")
     parser.add_argument("--stacks", choices=("three", "one"), default="three")
     parser.add_argument("--axis", choices=("z", "y", "x"), default="z")

@@ -1024,6 +1024,15 @@ def case_progress_lines(work: Path, source: str) -> dict:
     return {"level": int(root["haarvol_level"]), "name": root.name, "levels": int(root["haarvol_levels"])}
 
 
+def case_render_defaults(work: Path) -> dict:
+    """What ``headless.setup_render`` sets with its defaults."""
+    m = fresh()
+    scene = bpy.context.scene
+    m["headless"].setup_render(scene)
+    return {"size": [scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage],
+            "samples": scene.cycles.samples, "lights": [o.name for o in scene.objects if o.type == "LIGHT"]}
+
+
 def main() -> int:
     case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
     try:

@@ -230,6 +230,7 @@ def test_the_panel_draws_every_state(bpy_case, aniso) -> None:
     operators = lambda log: [name for kind, name in log if kind == "operator"]  # noqa: E731
     labels = lambda log: " | ".join(name for kind, name in log if kind == "label")  # noqa: E731
     assert "Choose a store" in labels(out["empty"])
+    assert "Emissive: needs no lights" in labels(out["empty"])     # lamps would change nothing
     for name in ("source", "target", "level_mode", "roi_object", "memory_budget_mib", "preset"):
         assert name in props(out["empty"])
     assert {"haarvol.load_preview", "haarvol.refine_one", "haarvol.refine_to_target", "haarvol.cancel",

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import subprocess
 import sys
@@ -66,6 +67,21 @@ def test_a_store_to_one_level_with_one_render(tmp_path: Path, aniso) -> None:
 def test_bad_arguments_exit_with_a_message(tmp_path: Path, arguments, message) -> None:
     result = run_script(tmp_path, *arguments)
     assert result.returncode == 2 and message in result.stderr
+
+
+def test_the_script_defaults_to_512_pixels_as_the_addon_and_says_the_materials_are_emissive(
+        tmp_path: Path, bpy_case) -> None:
+    spec = importlib.util.spec_from_file_location("stream_to_blend", SCRIPT)
+    assert spec is not None and spec.loader is not None
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    arguments = script.parse(["x"])
+    addon = bpy_case("render_defaults")
+    assert addon["size"] == [512, 512, 100] and addon["lights"] == []
+    assert (arguments.size, arguments.samples) == (512, addon["samples"])
+    result = run_script(tmp_path, "--help")
+    assert result.returncode == 0 and "The materials are emissive" in result.stdout
+    assert "(default 512)" in result.stdout and f"(default {addon['samples']}:" in result.stdout
 
 
 def test_a_missing_source_fails_with_its_name(tmp_path: Path) -> None:
