@@ -14,6 +14,7 @@ __all__ = [
     "FormatError",
     "MissingDependencyError",
     "NetworkError",
+    "DiskFullError",
     "HaarvolWarning",
 ]
 
@@ -44,6 +45,11 @@ class MissingDependencyError(HaarvolError, ImportError):
 
 class NetworkError(HaarvolError, OSError):
     """A remote store could not be reached or answered with an error."""
+
+
+class DiskFullError(HaarvolError, OSError):
+    """A write found the disk or the quota full (ENOSPC, EDQUOT); the message names the
+    store, the space still needed and how to finish (``--resume``)."""
 
 
 class HaarvolWarning(UserWarning):

@@ -17,6 +17,7 @@ from haarvol.io import open_volume
 from haarvol.io.sources.writers import create_writer
 from haarvol.store.bytes import open_byte_store
 from haarvol.store.chunks import read_group_meta
+from haarvol.store.meta import INTEGRITY_FIELDS
 from haarvol.volume.phantom import shepp_logan
 from haarvol.volume.stats import value_stats
 
@@ -79,9 +80,10 @@ def test_the_bundled_sample_records_exact_uint8_percentiles(tmp_path: Path, caps
 
 
 def _drop_recorded(store: Path) -> None:
-    """Make ``store`` look written before values and modality were recorded."""
+    """Make ``store`` look written before values and modality were recorded (so before
+    manifests too, which came later)."""
     document = json.loads((store / "zarr.json").read_text())
-    for name in ("values", "modality"):
+    for name in ("values", "modality", *INTEGRITY_FIELDS):
         del document["attributes"]["haarvol"][name]
     (store / "zarr.json").write_text(json.dumps(document))
 
