@@ -1,7 +1,8 @@
 """Suite-wide policy: with HAARVOL_STRICT_SKIPS=1 (set by tests/run.sh, hence CI) a
 skip is a failure unless the test is marked ``gpu``; every other dependency is
 installed by the test command, so any other skip means a test silently did not run.
-Also the runner of memory-measuring scripts in a fresh process (:func:`fresh_process`)."""
+Also the runner of memory-measuring scripts in a fresh process (:func:`fresh_process`)
+and the editor of a store's root metadata (:func:`edit_root`)."""
 
 from __future__ import annotations
 
@@ -56,6 +57,29 @@ def fresh_process(tmp_path: Path) -> Callable[..., dict]:
         return json.loads(result.stdout.strip().splitlines()[-1])
 
     return run
+
+
+@pytest.fixture
+def edit_root() -> Callable[..., None]:
+    """``edit(store, change, sealed=True)``: apply ``change`` to the ``haarvol`` attributes
+    of the store's root ``zarr.json``. ``sealed``: the root checksum is computed again (a
+    root another writer made consistently, naming the same manifests); False: the
+    integrity fields are dropped (a store written before manifests)."""
+    from haarvol.store.meta import INTEGRITY_FIELDS, canonical_hash
+
+    def edit(store: Path, change: Callable[[dict], object], sealed: bool = True) -> None:
+        root = Path(store) / "zarr.json"
+        document = json.loads(root.read_text())
+        attrs = document["attributes"]["haarvol"]
+        change(attrs)
+        if not sealed:
+            for name in INTEGRITY_FIELDS:
+                attrs.pop(name, None)
+        elif "root_checksum" in attrs:
+            attrs["root_checksum"] = canonical_hash({k: v for k, v in attrs.items() if k != "root_checksum"})
+        root.write_text(json.dumps(document))
+
+    return edit
 
 
 @pytest.hookimpl(hookwrapper=True)

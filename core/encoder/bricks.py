@@ -91,7 +91,8 @@ def _encode_brick(job: EncodeJob, files: ByteStore, pool: Executor, lo: tuple[in
     if meta.quantizer is not None:  # lossy: the lossless transform codes the indices
         coded, positions, bits = meta.quantizer.quantize(data)
         meta.quantizer.check_exceptions(positions.size, data.size, f"{job.source} brick at {lo}")
-    p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis, allow_excess=True)
+    p = plan(coded.shape, meta.levels, coded.dtype, mode=meta.mode, channel_axis=channel_axis, allow_excess=True,
+             span=meta.detail_span)
     dec = decompose(coded, p)
     result = BrickResult(lo)
     result.values = ValueStatsAccumulator(data.dtype)

@@ -64,7 +64,7 @@ def unpack_brick(data: bytes, lo: tuple[int, ...], meta: StoreMeta, coarse_keys:
 
 
 _RESUMED_FIELDS = ("format_version", "source", "shape", "dtype", "channels", "spacing", "levels", "mode",
-                   "approx_dtype", "detail_dtype", "codec", "brick", "chunks", "quantizer", "geometry")
+                   "approx_dtype", "detail_dtype", "detail_span", "codec", "brick", "chunks", "quantizer", "geometry")
 
 
 def prepare_resume(files: ByteStore, job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]]

@@ -51,8 +51,9 @@ from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.chunks import default_threads
 from haarvol.store.exceptions import EXCEPTION_CHUNK, EXCEPTIONS_PATH
 from haarvol.store.manifest import seal
-from haarvol.store.meta import LevelInfo, StoreMeta, array_path
-from haarvol.transform.plan import MODES, Mode, Plan, plan
+from haarvol.store.meta import NARROW_DETAILS_VERSION, LevelInfo, StoreMeta, array_path
+from haarvol.transform.plan import MODES, Mode, Plan, narrows, plan
+from haarvol.transform.prediction import predicts
 from haarvol.volume.geometry import geometry_of
 from haarvol.volume.paged import default_budget
 from haarvol.volume.stats import ValueStats, ValueStatsAccumulator, guess_modality
@@ -108,10 +109,11 @@ def encode(
         quantizer = _quantizer(str(source), options, dtype, max_error, budget)
     if quantizer is not None and mode != "lossless":
         raise InvalidInputError(f"max_error needs mode 'lossless' (the transform of the indices), not {mode!r}")
+    span = None if quantizer is not None else _detail_span(str(source), options, dtype, mode, codec, budget)
     spatial = shape[:3]
     levels = default_levels(spatial) if levels is None else levels
     full = plan(shape, levels, dtype if quantizer is None else quantizer.index_dtype, mode=mode,
-                channel_axis=-1 if channels > 1 else None)
+                channel_axis=-1 if channels > 1 else None, span=span)
     voxel_bytes = dtype.itemsize * channels
     brick = choose_brick(levels, voxel_bytes, budget, chunk)
     channel_chunk = (1,) if channels > 1 else ()
@@ -124,7 +126,8 @@ def encode(
                       + channel_chunk)
     try:
         meta = StoreMeta(shape, dtype, channels, spacing, levels, mode, full.approx_dtype, full.detail_dtype, codec,
-                         brick, tuple(chunks), quantizer=quantizer, geometry=geometry,
+                         brick, tuple(chunks), quantizer=quantizer, geometry=geometry, detail_span=span,
+                         format_version=1 if span is None else NARROW_DETAILS_VERSION,
                          source=str(source) + "".join(f" ({name}={value})" for name, value in options))
     except InvalidInputError as exc:  # what the source says breaks a rule of the format (a spacing <= 0...)
         raise InvalidInputError(f"{source}: {exc}") from None
@@ -174,20 +177,40 @@ def encode(
     return final
 
 
-def _quantizer(source: str, options: tuple[tuple[str, str | int], ...], dtype: np.dtype[Any], max_error: float,
-               budget: int) -> Quantizer | None:
-    """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
-    the source's value range, which costs one extra read of the source."""
+def _source_range(source: str, options: tuple[tuple[str, str | int], ...], budget: int) -> tuple[float, float]:
+    """The least and greatest value of the source over all channels: one extra read of it,
+    in file order (``haarvol.volume.ops.value_range``)."""
     from haarvol.volume.ops import value_range
 
-    if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
-        return None
     src = reopen_source(source, budget // 4, options)
     try:
         found = value_range(src, budget=budget // 4)
     finally:
         src.close()
-    return Quantizer.for_source(dtype, max_error, (min(found.minimum), max(found.maximum)))
+    return min(found.minimum), max(found.maximum)
+
+
+def _quantizer(source: str, options: tuple[tuple[str, str | int], ...], dtype: np.dtype[Any], max_error: float,
+               budget: int) -> Quantizer | None:
+    """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
+    the source's value range, which costs one extra read of the source."""
+    if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
+        return None
+    return Quantizer.for_source(dtype, max_error, _source_range(source, options, budget))
+
+
+def _detail_span(source: str, options: tuple[tuple[str, str | int], ...], dtype: np.dtype[Any], mode: Mode,
+                 codec: Codec, budget: int) -> int | None:
+    """The source's value span where it narrows the detail dtype (a 12-bit CT in int16:
+    half the coefficient bytes to compress and to decompress), else None. Costs one extra
+    read of a 16- or 32-bit integer source; never for a codec that predicts details (its
+    residuals are not bounded by the span)."""
+    n_axes = 3
+    if predicts(codec.predict, mode) or not narrows(dtype, mode, n_axes, 0):
+        return None
+    low, high = _source_range(source, options, budget)
+    span = int(high) - int(low)
+    return span if narrows(dtype, mode, n_axes, span) else None
 
 
 def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]], workers: int | None,

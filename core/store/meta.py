@@ -35,7 +35,10 @@ from haarvol.transform.plan import MODES, Mode, Plan, plan
 from haarvol.volume.geometry import Geometry
 from haarvol.volume.stats import Modality, ValueStats
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # the newest this haarvol reads and writes
+# the version of a store whose details are narrowed by a value span (``detail_span``): a
+# version-1 reader would plan the default detail type and misread them; other stores stay 1
+NARROW_DETAILS_VERSION = 2
 
 
 ATTRIBUTE = "haarvol"
@@ -98,13 +101,16 @@ class StoreMeta:
     level_info: tuple[LevelInfo, ...] = ()  # coarsest first
     complete: bool = False
     source: str = ""
-    format_version: int = FORMAT_VERSION
+    format_version: int = 1  # NARROW_DETAILS_VERSION where detail_span is set; else 1, which every reader reads
     quantizer: ValueTransform | None = None  # error-bounded lossy store: the coefficients code its indices
     geometry: Geometry = _NO_GEOMETRY  # the world frame; not given: the unknown frame of ``spacing``
     values: ValueStats | None = None  # the source's value statistics; None: written before they were recorded
     modality: Modality | None = None  # CT, MR or unknown, and why; None as for ``values``
     generation: str | None = None  # the sealed content's id; None: not sealed (incomplete, or written before)
     manifests: tuple[tuple[str, str], ...] = ()  # (array path, hash of its zarr.json) of a sealed store
+    # the width of the interval the coded values lie in, when it narrows the detail dtype
+    # (haarvol.transform.plan.coefficient_dtypes); None: the dtype's own width
+    detail_span: int | None = None
 
     def manifest_hash(self, path: str) -> str | None:
         """The hash the root records for the array ``path``'s ``zarr.json``; None if unsealed or unknown."""
@@ -114,7 +120,7 @@ class StoreMeta:
     def plan(self) -> Plan:
         coded = self.dtype if self.quantizer is None else self.quantizer.index_dtype
         return plan(self.shape, self.levels, coded, mode=self.mode,
-                    channel_axis=-1 if self.channels > 1 else None)
+                    channel_axis=-1 if self.channels > 1 else None, span=self.detail_span)
 
     @property
     def spatial_shape(self) -> tuple[int, int, int]:
@@ -154,6 +160,8 @@ class StoreMeta:
             **lossy,
             **recorded,
         }
+        if self.detail_span is not None:
+            attrs["detail_span"] = self.detail_span
         if self.generation is not None:
             attrs.update(generation=self.generation, manifests=dict(self.manifests))
             attrs["root_checksum"] = canonical_hash(attrs)
@@ -209,6 +217,7 @@ class StoreMeta:
                 geometry=Geometry.from_dict(data["geometry"], "field geometry") if "geometry" in data else _NO_GEOMETRY,
                 values=ValueStats.from_dict(data["values"]) if "values" in data else None,
                 modality=Modality.from_dict(data["modality"]) if "modality" in data else None,
+                detail_span=_int(data["detail_span"], "detail_span") if "detail_span" in data else None,
             )
             integrity = _integrity(data)  # after every field's and rule's own check: those name the field
             return replace(meta, **integrity) if integrity else meta
@@ -236,6 +245,9 @@ class StoreMeta:
         if q is not None and (q.source_dtype != self.dtype.newbyteorder("=") or self.mode != "lossless"):
             raise InvalidInputError(f"field quantizer: source dtype {q.source_dtype} in {self.mode} mode; "
                                     f"expected the store's dtype {self.dtype} in lossless mode")
+        if self.detail_span is not None and (self.detail_span < 0 or self.format_version < NARROW_DETAILS_VERSION):
+            raise InvalidInputError(f"field detail_span: {self.detail_span} in a format {self.format_version} store; "
+                                    f"expected a non-negative width in format {NARROW_DETAILS_VERSION} or later")
         try:
             p = self.plan
         except (InvalidInputError, ValueError) as exc:

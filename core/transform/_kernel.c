@@ -77,6 +77,49 @@
 #undef UT
 #undef SFX
 
+/* The narrowed pairs (plan.coefficient_dtypes' span): details of values known to lie in a
+ * narrow interval keep the input's width; the lifting wraps in UT, so it inverts exactly
+ * even for a value outside that interval. */
+#define AT uint16_t
+#define DT int16_t
+#define UT uint16_t
+#define SFX _u16n
+#include "_kernel_body.h"
+#undef AT
+#undef DT
+#undef UT
+#undef SFX
+
+#define AT int16_t
+#define DT int16_t
+#define UT uint16_t
+#define SFX _i16n
+#include "_kernel_body.h"
+#undef AT
+#undef DT
+#undef UT
+#undef SFX
+
+#define AT uint32_t
+#define DT int32_t
+#define UT uint32_t
+#define SFX _u32n
+#include "_kernel_body.h"
+#undef AT
+#undef DT
+#undef UT
+#undef SFX
+
+#define AT int32_t
+#define DT int32_t
+#define UT uint32_t
+#define SFX _i32n
+#include "_kernel_body.h"
+#undef AT
+#undef DT
+#undef UT
+#undef SFX
+
 typedef int (*forward_fn)(const size_t[4], const void *, void *, void *const[7]);
 typedef int (*inverse_fn)(const size_t[4], const void *, const void *const[7], void *);
 
@@ -93,6 +136,10 @@ static const struct {
     {(forward_fn)forward_u32, (inverse_fn)inverse_u32, 4, 8},
     {(forward_fn)forward_i32, (inverse_fn)inverse_i32, 4, 8},
     {(forward_fn)forward_i64, (inverse_fn)inverse_i64, 8, 8},
+    {(forward_fn)forward_u16n, (inverse_fn)inverse_u16n, 2, 2},
+    {(forward_fn)forward_i16n, (inverse_fn)inverse_i16n, 2, 2},
+    {(forward_fn)forward_u32n, (inverse_fn)inverse_u32n, 4, 4},
+    {(forward_fn)forward_i32n, (inverse_fn)inverse_i32n, 4, 4},
 };
 #define N_KERNELS (sizeof(KERNELS) / sizeof(KERNELS[0]))
 

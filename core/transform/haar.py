@@ -238,6 +238,7 @@ def _canonical_shapes(p: Plan, level: int) -> dict[str, tuple[int, ...]]:
 _KERNEL_CODES = {
     ("u1", "i2"): 0, ("i1", "i2"): 1, ("u2", "i4"): 2, ("i2", "i4"): 3,
     ("u4", "i8"): 4, ("i4", "i8"): 5, ("i8", "i8"): 6,
+    ("u2", "i2"): 7, ("i2", "i2"): 8, ("u4", "i4"): 9, ("i4", "i4"): 10,  # narrowed by a known span
 }
 
 

@@ -29,7 +29,7 @@ from haarvol.errors import InvalidInputError, LevelError, UnsupportedDtypeError
 Mode = Literal["lossless", "average"]
 MODES: tuple[Mode, ...] = ("lossless", "average")
 
-__all__ = ["Mode", "MODES", "Plan", "plan", "max_levels", "coefficient_dtypes"]
+__all__ = ["Mode", "MODES", "Plan", "plan", "max_levels", "coefficient_dtypes", "narrows"]
 
 
 def _transformed_axes(ndim: int, channel_axis: int | None) -> tuple[int, ...]:
@@ -55,7 +55,8 @@ def max_levels(shape: Sequence[int], channel_axis: int | None = None) -> int:
     return max((shape[a] - 1).bit_length() for a in axes)  # exact ceil(log2 n), no floats
 
 
-def coefficient_dtypes(dtype: DTypeLike, mode: Mode, n_axes: int) -> tuple[np.dtype[Any], np.dtype[Any]]:
+def coefficient_dtypes(dtype: DTypeLike, mode: Mode, n_axes: int, span: int | None = None
+                       ) -> tuple[np.dtype[Any], np.dtype[Any]]:
     """The (approximation, detail) dtypes for input ``dtype`` in ``mode``.
 
     Lossless: the approximation keeps the input's integer type (a floor average never
@@ -65,6 +66,13 @@ def coefficient_dtypes(dtype: DTypeLike, mode: Mode, n_axes: int) -> tuple[np.dt
     integer that holds them. 64-bit inputs (and float64) cannot grow, so their bands use
     int64 with wrap-around (mod 2**64) lifting, which is still exactly invertible.
     Average: both are float64.
+
+    ``span`` (integer inputs of 16 or 32 bits, lossless): the values are known to lie in
+    an interval of that width (``max - min``), so every detail is at most
+    ``span * 2**(n_axes - 1)`` in magnitude (a difference of values is within
+    ``±span``, each further axis' difference of differences doubles it, its floor average
+    keeps it) and the detail type is the smallest signed integer as wide as the input or
+    wider that holds it, when narrower than the default: a 12-bit CT's details fit int16.
     """
     dt = _checked_dtype(dtype)
     if mode == "average":
@@ -78,10 +86,33 @@ def coefficient_dtypes(dtype: DTypeLike, mode: Mode, n_axes: int) -> tuple[np.dt
         approx = np.dtype(np.int64)
     else:
         approx = dt.newbyteorder("=")
+    detail: np.dtype[Any] = np.dtype(np.int64)
     for candidate in (np.int16, np.int32, np.int64):
         if np.iinfo(candidate).bits >= bits + n_axes:
-            return approx, np.dtype(candidate)
-    return approx, np.dtype(np.int64)
+            detail = np.dtype(candidate)
+            break
+    if span is not None and narrows(dt, mode, n_axes, span):
+        detail = _span_detail(dt, n_axes, span)
+    return approx, detail
+
+
+def narrows(dtype: DTypeLike, mode: Mode, n_axes: int, span: int) -> bool:
+    """Whether values of ``dtype`` within a ``span`` wide interval get a narrower detail
+    type than ``dtype`` alone (see :func:`coefficient_dtypes`)."""
+    dt = np.dtype(dtype)
+    if mode != "lossless" or dt.kind not in "iu" or dt.itemsize not in (2, 4) or span < 0:
+        return False
+    return _span_detail(dt, n_axes, span).itemsize < 2 * dt.itemsize
+
+
+def _span_detail(dtype: np.dtype[Any], n_axes: int, span: int) -> np.dtype[Any]:
+    """The smallest signed integer, at least as wide as ``dtype`` (the compiled kernel's
+    pairs), that holds details of values within ``span``."""
+    bound = int(span) << max(0, n_axes - 1)
+    for candidate in (np.int16, np.int32):
+        if np.dtype(candidate).itemsize >= dtype.itemsize and bound <= np.iinfo(candidate).max:
+            return np.dtype(candidate)
+    return np.dtype(np.int64)
 
 
 def _checked_dtype(dtype: DTypeLike) -> np.dtype[Any]:
@@ -155,11 +186,15 @@ def plan(
     mode: Mode = "lossless",
     channel_axis: int | None = None,
     allow_excess: bool = False,
+    span: int | None = None,
 ) -> Plan:
     """Plan a ``levels``-cycle decomposition of an array of ``shape`` and ``dtype``.
 
     ``allow_excess`` permits more cycles than ``max_levels`` (the extra ones change
     nothing): a brick at the edge of a volume is planned with the volume's levels.
+    ``span``: the width of the interval the values lie in, which may narrow the detail
+    type (:func:`coefficient_dtypes`); values outside it still invert exactly (the
+    lifting wraps around), but their coarse levels are then not averages.
     """
     shape = tuple(int(n) for n in shape)
     top = max_levels(shape, channel_axis)
@@ -169,6 +204,6 @@ def plan(
         raise LevelError(f"levels={levels} is outside 0..{top} for shape {shape}")
     axes = _transformed_axes(len(shape), channel_axis)
     dt = _checked_dtype(dtype)
-    approx_dt, detail_dt = coefficient_dtypes(dt, mode, len(axes))
+    approx_dt, detail_dt = coefficient_dtypes(dt, mode, len(axes), span)
     ch = None if channel_axis is None else channel_axis % len(shape)
     return Plan(shape, dt, int(levels), mode, ch, axes, approx_dt, detail_dt)

@@ -106,7 +106,7 @@ def copy_store(src: Path, dst: Path) -> Path:
     return dst
 
 
-def test_damaged_chunks_are_format_errors_naming_the_chunk(ct, tmp_path: Path) -> None:
+def test_damaged_chunks_are_format_errors_naming_the_chunk(ct, tmp_path: Path, edit_root) -> None:
     data, coef, _ = ct
     store = copy_store(coef, tmp_path / "damaged.zarr")
     target = store / "levels/1/aad/c/0/1/0"
@@ -119,13 +119,21 @@ def test_damaged_chunks_are_format_errors_naming_the_chunk(ct, tmp_path: Path) -
              (crc(good[:-4][: len(good) // 2]), f"corrupt {CODEC_NAME} chunk: the coded stream"),
              (crc(good[:-4] + b"\0\0"), "bytes after its last coefficient"),
              (crc(b"\x05" + good[1:-4]), "expected version 1 or 2, found 5")]
-    for damaged, message in cases:
-        target.write_bytes(damaged)
-        with pytest.raises(FormatError, match=rf"{key}: .*{message}"):
-            haarvol.open(str(store)).read(0)
-        # a request that needs no damaged chunk still reads exactly
-        np.testing.assert_array_equal(haarvol.open(str(store)).read(0, roi=((0, 16), (0, 16), (0, 16))),
-                                      data[:16, :16, :16])
+    for sealed in (True, False):
+        if not sealed:  # the codec's own checks, which the manifest's now precede in a sealed store
+            edit_root(store, lambda attrs: None, sealed=False)
+        for damaged, message in cases[:2] if sealed else cases:
+            target.write_bytes(damaged)
+            with pytest.raises(FormatError, match=rf"{key}: .*{message}"):
+                haarvol.open(str(store)).read(0)
+            # a request that needs no damaged chunk still reads exactly
+            np.testing.assert_array_equal(haarvol.open(str(store)).read(0, roi=((0, 16), (0, 16), (0, 16))),
+                                          data[:16, :16, :16])
+        if sealed:  # intact bytes that are not the encoded chunk: the manifest refuses them first
+            for damaged, _ in cases[2:]:
+                target.write_bytes(damaged)
+                with pytest.raises(FormatError, match=rf"{key}: .*the manifest of generation"):
+                    haarvol.open(str(store)).read(0)
     target.write_bytes(good)
     np.testing.assert_array_equal(haarvol.open(str(store)).read(0), data)
 

@@ -6,7 +6,6 @@ multichannel, over HTTP — returns exactly what the store without prediction re
 from __future__ import annotations
 
 import itertools
-import json
 from pathlib import Path
 
 import numpy as np
@@ -257,7 +256,7 @@ def test_a_corrupted_detail_chunk_is_a_format_error(tmp_path: Path, pair) -> Non
     store.read(0, roi=((0, 5), (0, 5), (0, 5)))  # the other bricks still read
 
 
-def test_codec_field_and_stores_without_it(tmp_path: Path) -> None:
+def test_codec_field_and_stores_without_it(tmp_path: Path, edit_root) -> None:
     assert CoefCodec.from_dict(PREDICT.to_dict()) == PREDICT and PREDICT.to_dict()["predict"] is True
     assert CoefCodec.from_dict({"name": CODEC_NAME, "rate_fast": 5, "rate_slow": 8}).predict is False
     with pytest.raises(InvalidInputError, match="predict"):
@@ -268,10 +267,7 @@ def test_codec_field_and_stores_without_it(tmp_path: Path) -> None:
     data = textured((20, 19, 18), np.uint8, 4)
     np.save(tmp_path / "v.npy", data)
     haarvol.encode(tmp_path / "v.npy", tmp_path / "old.zarr", levels=2, codec=PLAIN)
-    root = tmp_path / "old.zarr/zarr.json"
-    document = json.loads(root.read_text())
-    del document["attributes"]["haarvol"]["codec"]["predict"]
-    root.write_text(json.dumps(document))
+    edit_root(tmp_path / "old.zarr", lambda attrs: attrs["codec"].pop("predict"), sealed=False)
     old = haarvol.open(str(tmp_path / "old.zarr"))
     assert old.meta.codec.predict is False
     np.testing.assert_array_equal(old.read(0), data)

@@ -65,14 +65,13 @@ def test_an_mr_store_gets_its_recorded_percentiles_for_every_level(tmp_path: Pat
     assert {item.window for item in report.levels} == {expected}
 
 
-def test_a_store_without_statistics_takes_the_window_from_the_first_level_exported(tmp_path: Path, mr: str) -> None:
+def test_a_store_without_statistics_takes_the_window_from_the_first_level_exported(tmp_path: Path, mr: str,
+                                                                                  edit_root) -> None:
     import shutil
 
     old = tmp_path / "old.zarr"
     shutil.copytree(mr, old)
-    root = json.loads((old / "zarr.json").read_text())
-    del root["attributes"]["haarvol"]["values"], root["attributes"]["haarvol"]["modality"]
-    (old / "zarr.json").write_text(json.dumps(root))
+    edit_root(old, lambda attrs: [attrs.pop("values"), attrs.pop("modality")], sealed=False)
     store = haarvol.open(str(old))
     assert store.meta.values is None
     coarsest = store.read(store.levels)

@@ -171,15 +171,12 @@ def test_the_store_records_ngff_style_transforms(heads: dict[str, Path], stores:
 
 
 def test_a_store_written_before_geometry_reads_as_the_unknown_frame(stores: dict[str, Path],
-                                                                    tmp_path: Path) -> None:
+                                                                    tmp_path: Path, edit_root) -> None:
     import shutil
 
     old = tmp_path / "old.haar"
     shutil.copytree(stores["radio"], old)
-    document = json.loads((old / "zarr.json").read_text())
-    del document["attributes"]["haarvol"]["geometry"]
-    del document["attributes"]["haarvol"]["coordinateTransformations"]
-    (old / "zarr.json").write_text(json.dumps(document))
+    edit_root(old, lambda attrs: [attrs.pop("geometry"), attrs.pop("coordinateTransformations")], sealed=False)
     store = open_store(str(old))
     assert store.geometry == Geometry.from_spacing(store.spacing)
     out = tmp_path / "old.nii"

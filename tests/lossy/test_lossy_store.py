@@ -286,13 +286,7 @@ def test_cli_encode_info_stream_decode(tmp_path: Path) -> None:
     assert bad.returncode != 0 and "max_error" in bad.stderr and not (tmp_path / "nan.zarr").exists()
 
 
-def _tamper(store: Path, change) -> None:
-    document = json.loads((store / "zarr.json").read_text())
-    change(document["attributes"]["haarvol"])
-    (store / "zarr.json").write_text(json.dumps(document))
-
-
-def test_damaged_quantizer_metadata_is_a_format_error(tmp_path: Path) -> None:
+def test_damaged_quantizer_metadata_is_a_format_error(tmp_path: Path, edit_root) -> None:
     data = _float_specials()
     source = tmp_path / "f.npy"
     np.save(source, data)
@@ -302,11 +296,11 @@ def test_damaged_quantizer_metadata_is_a_format_error(tmp_path: Path) -> None:
     for change, match in [(lambda m: m["quantizer"].update(step=-1.0), "field quantizer"),
                           (lambda m: m["quantizer"].update(source_dtype="<f8"), "field quantizer"),
                           (lambda m: m["quantizer"].update(index_dtype="<i2"), "approx_dtype/detail_dtype")]:
-        _tamper(store, change)
+        edit_root(store, change)  # a consistent root: the field's own check refuses it
         with pytest.raises(FormatError, match=match):
             haarvol.open(str(store))
         (store / "zarr.json").write_text(original)
-    _tamper(store, lambda m: m["quantizer"].update(exceptions=m["quantizer"]["exceptions"] + 1))
+    edit_root(store, lambda m: m["quantizer"].update(exceptions=m["quantizer"]["exceptions"] + 1))
     with pytest.raises(FormatError, match="exceptions"):
         haarvol.open(str(store)).read()
 

@@ -3,7 +3,6 @@ choose the transfer function; a file's hint and values do where there is no stor
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -36,21 +35,17 @@ def test_auto_on_a_dicom_ct_store_and_its_series_picks_the_ct_window(gl, tmp_pat
     assert _window(capsys.readouterr().out)[1:] == (-160.0, 240.0)
 
 
-def test_an_old_store_falls_back_to_the_rendered_data(gl, tmp_path: Path, capsys) -> None:
+def test_an_old_store_falls_back_to_the_rendered_data(gl, tmp_path: Path, capsys, edit_root) -> None:
     store = tmp_path / "old.zarr"
     haarvol.encode("phantom:16", store, levels=1)
     recorded = haarvol.open(store).meta.values
     assert recorded is not None
-    document = json.loads((store / "zarr.json").read_text())
     mr = {"name": "MR", "reason": "test"}
-    document["attributes"]["haarvol"]["modality"] = mr   # recorded: MR over the recorded percentiles
-    (store / "zarr.json").write_text(json.dumps(document))
+    edit_root(store, lambda attrs: attrs.update(modality=mr))   # recorded: MR over the recorded percentiles
     assert main(["render", str(store), "--size", "16", "-o", str(tmp_path / "mr.png")]) == 0
     assert _window(capsys.readouterr().out) == ("auto: mri (MR: test)", recorded.percentile(0.5),
                                                 recorded.percentile(99.5))
-    for name in ("values", "modality"):
-        del document["attributes"]["haarvol"][name]
-    (store / "zarr.json").write_text(json.dumps(document))
+    edit_root(store, lambda attrs: [attrs.pop("values"), attrs.pop("modality")], sealed=False)
     assert main(["render", str(store), "--size", "16", "-o", str(tmp_path / "old.png")]) == 0
     name, low, high = _window(capsys.readouterr().out)
     assert name.startswith("auto: ct (CT: values look like Hounsfield units") and (low, high) == (-1000.0, 2000.0)

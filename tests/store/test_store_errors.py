@@ -63,7 +63,7 @@ def deleter(field):
 
 BAD_METADATA = [
     # (what, change, the text the message must hold)
-    ("future version", setter("format_version", 2), r"format_version.*newer.*upgrade"),
+    ("future version", setter("format_version", 3), r"format_version.*newer.*upgrade"),
     ("version a string", setter("format_version", "1"), "format_version"),
     ("version missing", deleter("format_version"), "format_version"),
     ("dtype not a dtype", setter("dtype", "not-a-dtype"), "field dtype"),
