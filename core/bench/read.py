@@ -285,8 +285,10 @@ def run(ctx: Context) -> Section:
             section.text(f"*{case.name}: the OS cache of this file could not be dropped here (no posix_fadvise, "
                          f"or `fincore` still found {m.resident or 0:.0%} resident), so only warm figures.*", "")
         section.table(f"{case.name}: what haarvol's cold reader read from the file (one pass, OS cache warm)",
-                      m.pages, "*read per byte delivered*: whole pages read per byte returned; above 1 the "
-                               "budget was too small to keep the pages a pattern revisits.")
+                      m.pages, "*read per byte delivered*: bytes read from the file per byte returned; 1 "
+                               "where a box is gathered run by run (a file larger than the budget), above 1 where "
+                               "whole pages are cached and the budget was too small to keep those a pattern "
+                               "revisits.")
         plots[case.name] = m.plot
 
     def draw(axes: list[Any]) -> None:

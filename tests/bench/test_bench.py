@@ -19,7 +19,7 @@ import pytest
 
 SECTIONS = ["1. Rate against distortion", "2. Speed against error", "3. The transform", "4. Out-of-core encoding",
             "5. Rendering", "6. Blender", "7. Coefficient coding", "8. Error-bounded lossy mode", "9. Paged access",
-            "10. Scene exports"]
+            "10. Scene exports", "11. Full resolution over HTTP"]
 PLOTS = ["bench-rate-distortion.png", "bench-speed-error.png", "bench-transform.png", "bench-outofcore.png",
          "bench-render.png", "bench-blender.png", "bench-codec.png", "bench-lossy.png", "bench-read.png",
          "bench-export.png"]
@@ -225,8 +225,9 @@ def test_paged_access_section_against_memmap(report: tuple[Path, str]) -> None:
     size = (Path(__file__).resolve().parents[2] / "samples" / "data" / "colin27_t1.vols").stat().st_size
     for pattern in ("x slabs", "whole volume"):   # contiguous: each page read once, the header's page too
         assert number(by_pattern[pattern]["MB read"]) == pytest.approx(size / 1e6, rel=1e-3), pattern
-    # a y slab touches every page and the budget holds about a quarter of them: pages are read again
-    assert number(by_pattern["y slabs"]["read per byte delivered"]) > 2
+    # a y slab touches every page, more than the budget holds: its boxes are gathered run by run
+    # from the file (only the bytes a box spans), so nothing is read twice
+    assert number(by_pattern["y slabs"]["read per byte delivered"]) == pytest.approx(1.0, abs=0.01)
 
 
 def test_scene_exports_section_reads_every_file_back(report: tuple[Path, str]) -> None:
