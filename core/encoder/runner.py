@@ -21,6 +21,10 @@ temporary name, is the commit point: no reader sees a level before all chunks ar
 
 from __future__ import annotations
 
+import errno
+import math
+import os
+import shutil
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -39,13 +43,14 @@ from haarvol.encoder.layout import (
     JOURNAL,
     MIN_FINE_CHUNK,
     brick_boxes,
+    brick_chunk_keys,
     bricks_in_flight,
     choose_brick,
     coarse_arrays,
     default_levels,
 )
 from haarvol.encoder.skeleton import array_document, create_skeleton, group_document, refuse_replacing
-from haarvol.errors import InvalidInputError, MissingDependencyError
+from haarvol.errors import DiskFullError, HaarvolError, InvalidInputError, MissingDependencyError
 from haarvol.metrics import ErrorSums
 from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.chunks import default_threads
@@ -138,13 +143,6 @@ def encode(
     if workers is not None or scheduler is not None:
         _require_dask()  # before anything is written: a missing backend leaves no store behind
     created = not (resume and files.exists())
-    if not created:
-        done = prepare_resume(files, job, boxes)
-    else:
-        if files.exists():
-            refuse_replacing(files, overwrite)
-        create_skeleton(files, meta, full)
-        done = {}
     finished = 0
 
     def count(done_units: int, total: int) -> None:
@@ -153,28 +151,79 @@ def encode(
         if progress is not None:
             progress(done_units, total)
 
-    try:
-        fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, count)
-    except BaseException:
-        if created and finished == 0:  # nothing of this encode to resume: leave nothing behind
-            files.remove_tree("")
-        raise
-    done.update((result.lo, result) for result in fresh)
-    results = [done[lo] for lo, _ in boxes]  # brick order, however the bricks ran
-    _write_coarse(files, meta, full, fine, results)
-    if quantizer is not None:
-        quantizer = _write_exceptions(files, meta, results)
-    values = _value_stats(results)
-    final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True,
-                    values=values, modality=guess_modality(hint, values))
-    files.sync_under([f"{array_path(level, key)}/c" for level, key in coarse_arrays(meta, fine)])
-    # the journal goes first: a kill from here to the commit leaves an incomplete store
-    # whose resume encodes every brick again (still right, only slower), never a
-    # complete store with a journal in it
-    files.remove_tree(JOURNAL)
-    final = seal(files, final)
-    files.put("zarr.json", group_document(final))  # the commit point
-    return final
+    try:  # every write of the encode: a full disk is one DiskFullError
+        if not created:
+            done = prepare_resume(files, job, boxes)
+        else:
+            if files.exists():
+                refuse_replacing(files, overwrite)
+            create_skeleton(files, meta, full)
+            done = {}
+        try:
+            fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, count)
+        except BaseException:
+            if created and finished == 0:  # nothing of this encode to resume: leave nothing behind
+                files.remove_tree("")
+            raise
+        done.update((result.lo, result) for result in fresh)
+        results = [done[lo] for lo, _ in boxes]  # brick order, however the bricks ran
+        _write_coarse(files, meta, full, fine, results)
+        if quantizer is not None:
+            quantizer = _write_exceptions(files, meta, results)
+        values = _value_stats(results)
+        final = replace(meta, quantizer=quantizer, level_info=_level_info(meta, full, results, files), complete=True,
+                        values=values, modality=guess_modality(hint, values))
+        files.sync_under([f"{array_path(level, key)}/c" for level, key in coarse_arrays(meta, fine)])
+        # the journal goes first: a kill from here to the commit leaves an incomplete store
+        # whose resume encodes every brick again (still right, only slower), never a
+        # complete store with a journal in it
+        files.remove_tree(JOURNAL)
+        final = seal(files, final)
+        files.put("zarr.json", group_document(final))  # the commit point
+        return final
+    except OSError as exc:
+        if exc.errno not in (errno.ENOSPC, errno.EDQUOT) or isinstance(exc, HaarvolError):
+            raise
+        raise _disk_full(files, meta, fine, boxes, exc) from exc
+
+
+def _disk_full(files: ByteStore, meta: StoreMeta, fine: tuple[bool, ...],
+               boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]], exc: OSError) -> DiskFullError:
+    """The error of an encode that found the disk full: the store, the space it still
+    needs, the space free there, and that ``--resume`` finishes it. The need is estimated
+    from the bricks' chunks still missing at the mean size of those in the store (which
+    bricks finished is not the measure: chunks run ahead of the journal), or is the
+    source's raw size where the store holds none (a remote store: not counted)."""
+    expected = sum(len(brick_chunk_keys(meta, fine, lo, hi)) for lo, hi in boxes)
+    count = size = 0
+    if files.local:
+        for folder, subfolders, names in os.walk(files.root):
+            subfolders[:] = [name for name in subfolders if name != JOURNAL]
+            for name in names:
+                if name != "zarr.json" and not name.endswith(".partial"):
+                    count += 1
+                    size += os.path.getsize(os.path.join(folder, name))
+    if count:
+        needed = max(64 << 10, round(size / count * (expected - count)))
+        how = (f"an estimate: {max(0, expected - count)} of the bricks' {expected} chunks are missing, the {count} "
+               f"written average {size / count:,.0f} bytes; at least 64 KiB")
+    else:
+        needed = math.prod(meta.shape) * meta.dtype.itemsize
+        how = "the source's raw size, an upper bound for a lossless store: no chunk is written yet"
+    free = ""
+    if files.local:
+        where = Path(files.root).absolute()
+        while not where.exists() and where != where.parent:
+            where = where.parent
+        try:
+            free = f"; {shutil.disk_usage(where).free:,} bytes are free there"
+        except OSError:
+            pass
+    error = DiskFullError(f"{files.url}: the disk is full ({exc.strerror or exc}): the store needs about "
+                          f"{needed:,} bytes more ({how}){free}; the chunks written are kept: free space and run "
+                          "the same command with --resume to finish the store")
+    error.errno = exc.errno  # still ENOSPC or EDQUOT to a caller that tests it
+    return error
 
 
 def _source_range(source: str, options: tuple[tuple[str, str | int], ...], budget: int) -> tuple[float, float]:

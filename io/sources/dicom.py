@@ -80,6 +80,7 @@ from numpy.typing import NDArray
 
 from haarvol.errors import FormatError, HaarvolWarning, InvalidInputError, MissingDependencyError
 from haarvol.io.sources.base import Format, checked_spacing, integer_dtype_for
+from haarvol.io.sources.dicom_deflate import is_deflated, read_deflated
 from haarvol.io.sources.dicom_exam import (
     Images,
     SeriesInfo,
@@ -200,6 +201,8 @@ class DicomSeries:
         try:
             # a path, not a dataset: pydicom then reads only the one frame it decodes
             stored = self._pixel_array(str(item.path), index=item.frame)
+        except FormatError as exc:  # haarvol's own checks before pydicom decodes: they name the file
+            raise FormatError(f"{self.name}: {exc}") from None
         except _DECODE_ERRORS as exc:
             raise FormatError(f"{self.name}: {item.label}: cannot decode pixel data: {exc}") from exc
         self.decoded += 1
@@ -224,7 +227,8 @@ def open_dicom_series(path: str | Path, series: str | int | None = None, *, budg
     ``budget`` (default :func:`~haarvol.volume.paged.default_budget`) bounds one frame."""
     pydicom = require_pydicom()
     path = Path(path)
-    images, skipped = scan_folder(path, pydicom)
+    budget = default_budget() if budget is None else budget
+    images, skipped = scan_folder(path, pydicom, budget)
     info, images, passed = choose_series(path, group_series(path, images), series, len(images))
     notes = [f"{other.label} ({len(other.files)} localizer files: {listed(other.files)})" for other in passed]
     localizers = [name for other in passed for name in other.files]
@@ -243,7 +247,7 @@ def open_dicom_series(path: str | Path, series: str | int | None = None, *, budg
     for syntax in {str(header.file_meta.get("TransferSyntaxUID", "")) for _, header in images}:
         _check_decoder(path, images, syntax, pydicom.pixels.get_decoder)
     for file, header in images:
-        _check_pixel_bytes(file_label(path, file), file, header, default_budget() if budget is None else budget)
+        _check_pixel_bytes(file_label(path, file), file, header, budget)
 
     slices, scouts = without_localizers(path, [item for file, header in images for item in _frames(path, file, header)])
     notes += [f"{item.label} ({why})" for item, why in scouts]
@@ -253,8 +257,67 @@ def open_dicom_series(path: str | Path, series: str | int | None = None, *, budg
     spacing, geometry = _world(path, ordered, dz)
     if notes:
         warnings.warn(HaarvolWarning(f"{path}: skipped localizer images: {'; '.join(notes)}"), stacklevel=2)
+    deflated = {str(file) for file, header in images if is_deflated(header)}
     return DicomSeries(str(path), ordered, positions, spacing, geometry, _output_dtype(ordered), info, skipped,
-                       localizers, pydicom.pixels.pixel_array)
+                       localizers, _pixel_reader(pydicom, deflated, budget))
+
+
+def _pixel_reader(pydicom: Any, deflated: set[str], budget: int) -> Callable[..., NDArray[Any]]:
+    """``read(path, index=frame)``: pydicom's decoder, after a bounded inflate for the
+    ``deflated`` files (:mod:`haarvol.io.sources.dicom_deflate`)."""
+
+    checked: set[str] = set()
+
+    def read(path: str, index: int | None = None) -> NDArray[Any]:
+        if path not in deflated:
+            if path not in checked:
+                _check_fragments(Path(path), pydicom)
+                checked.add(path)
+            found: NDArray[Any] = pydicom.pixels.pixel_array(path, index=index)
+            return found
+        dataset = read_deflated(Path(path), Path(path).name, budget, pydicom, pixels=True)
+        inflated: NDArray[Any] = pydicom.pixels.pixel_array(dataset, index=index)
+        return inflated
+
+    return read
+
+
+def _check_fragments(path: Path, pydicom: Any) -> None:
+    """Refuse encapsulated pixel data with a fragment longer than what the file holds after
+    it: pydicom reads a fragment with one ``read(length)``, which allocates ``length``
+    (up to 4 GiB) before it finds the file shorter. Reads the item headers only."""
+    size = path.stat().st_size
+    found: list[int] = []
+
+    def at_pixels(tag: Any, vr: Any, length: int) -> bool:
+        if int(tag) == 0x7FE00010:
+            found.append(length)
+            return True
+        return False
+
+    with open(path, "rb") as handle:
+        try:
+            pydicom.filereader.read_preamble(handle, False)
+            meta = pydicom.filereader._read_file_meta_info(handle)  # noqa: SLF001 - no public reader gives the offset
+            if str(meta.get("TransferSyntaxUID", "")) in _NATIVE_SYNTAXES:
+                return
+            # encapsulated syntaxes are explicit VR little endian (PS3.5 A.4)
+            pydicom.filereader.read_dataset(handle, False, True, stop_when=at_pixels)
+        except Exception:  # pydicom's decoder reports a malformed file itself, clearly
+            return
+        if not found or found[0] != 0xFFFFFFFF:  # no pixel data, or not encapsulated
+            return
+        handle.seek(12, 1)  # the pixel data element's tag, VR, reserved bytes and undefined length
+        while len(head := handle.read(8)) == 8:
+            tag = int.from_bytes(head[:2], "little") << 16 | int.from_bytes(head[2:4], "little")
+            length = int.from_bytes(head[4:], "little")
+            if tag != 0xFFFEE000:  # the sequence delimiter, or damage pydicom names
+                return
+            if length > size - handle.tell():
+                raise FormatError(f"{path.name}: a pixel data fragment at offset {handle.tell() - 8} declares "
+                                  f"{length} bytes; the file has {size - handle.tell()} after it (truncated or "
+                                  "damaged)")
+            handle.seek(length, 1)
 
 
 def _check_decoder(path: Path, images: Images, syntax: str, get_decoder: Any) -> None:
@@ -287,6 +350,10 @@ def _check_pixel_bytes(label: str, file: Path, header: Any, budget: int) -> None
     if str(header.file_meta.get("TransferSyntaxUID", "")) in _NATIVE_SYNTAXES and frames * frame_bytes > size:
         raise FormatError(f"{label}: {described} x {frames} frames declare {frames * frame_bytes} bytes of pixel "
                           f"data; the file has {size} bytes (a truncated file or wrong Rows/Columns)")
+    if is_deflated(header) and frames * frame_bytes > budget:
+        raise FormatError(f"{label}: {described} x {frames} frames declare {frames * frame_bytes} bytes of pixel "
+                          f"data, more than the memory budget of {budget} bytes; a deflated file is inflated whole "
+                          "to decode any frame of it")
     if frame_bytes > budget:
         raise FormatError(f"{label}: a frame of {described} is {frame_bytes} bytes, more than the memory budget of "
                           f"{budget} bytes; DICOM frames are decoded whole: give a budget of at least "

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from haarvol.errors import FormatError, InvalidInputError
+from haarvol.io.sources.dicom_deflate import is_deflated, read_deflated
 from haarvol.io.sources.dicom_slices import (
     DicomSlice,
     file_label,
@@ -21,6 +22,7 @@ from haarvol.io.sources.dicom_slices import (
     shown,
     stack_order,
 )
+from haarvol.volume.paged import default_budget
 
 
 @dataclass(frozen=True)
@@ -60,9 +62,12 @@ def list_series(path: str | Path) -> tuple[SeriesInfo, ...]:
     return tuple(info for info, _ in group_series(path, images))
 
 
-def scan_folder(path: Path, pydicom: Any) -> tuple[Images, list[str]]:
+def scan_folder(path: Path, pydicom: Any, budget: int | None = None) -> tuple[Images, list[str]]:
     """The image files in ``path`` (a folder, or one file) with their headers, and the
-    names of the files skipped as not DICOM or not images."""
+    names of the files skipped as not DICOM or not images. A deflated file's header is
+    inflated within ``budget`` (default :func:`~haarvol.volume.paged.default_budget`;
+    :mod:`haarvol.io.sources.dicom_deflate`); every header value is converted here, so
+    that a malformed one is an error naming its file, not a crash where it is used."""
     if path.is_dir():
         candidates = sorted(p for p in path.iterdir() if p.is_file())
     elif path.is_file():
@@ -73,14 +78,25 @@ def scan_folder(path: Path, pydicom: Any) -> tuple[Images, list[str]]:
     skipped: list[str] = []
     for file in candidates:
         try:
-            header = pydicom.dcmread(file, stop_before_pixels=True)
+            if is_deflated(pydicom.filereader.read_file_meta_info(file)):  # pydicom would inflate it unbounded
+                label = file_label(path, file)
+                header = read_deflated(file, label, default_budget() if budget is None else budget, pydicom,
+                                       pixels=False)
+            else:
+                header = pydicom.dcmread(file, stop_before_pixels=True)
+            for dataset in (header.file_meta, header):
+                dataset.walk(lambda dataset, element: None)
         except pydicom.errors.InvalidDicomError:
             if file == path:
                 raise FormatError(f"{path}: not a DICOM file (no 'DICM' prefix)") from None
             skipped.append(file.name)
             continue
+        except FormatError:
+            raise
         except Exception as exc:  # pydicom reports a corrupt header with many exception types
-            raise FormatError(f"{path}: {file.name}: unreadable DICOM header: {exc}") from exc
+            # the first line: pydicom's tag_in_exception appends a traceback to the message
+            reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+            raise FormatError(f"{path}: {file.name}: unreadable DICOM header: {reason}") from exc
         sop_class = header.file_meta.get("MediaStorageSOPClassUID") or header.get("SOPClassUID") or ""
         sop_name = str(getattr(sop_class, "name", ""))
         if "Rows" in header and "Columns" in header and sop_class != DICOMDIR_SOP_CLASS:

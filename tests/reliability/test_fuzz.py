@@ -413,9 +413,10 @@ def corpus_files() -> list[Path]:
 
 
 @pytest.mark.parametrize("file", corpus_files(), ids=lambda p: f"{p.parent.name}/{p.name}")
-def test_corpus_replays(file: Path, folder, store, hdr_seeds, http_checks, replay_server) -> None:
+def test_corpus_replays(file: Path, folder, store, hdr_seeds, http_checks, replay_server, fuzz_worker) -> None:
     """Each input that once made a parser crash, hang or over-allocate now gives a
-    HaarvolError or a correct result."""
+    HaarvolError or a correct result (the random fuzz's targets: in its worker process,
+    within its time and memory bounds)."""
     raw = file.read_bytes()
     target, _, key = file.parent.name.partition("@")
     key = key.replace("@", "/")
@@ -427,6 +428,9 @@ def test_corpus_replays(file: Path, folder, store, hdr_seeds, http_checks, repla
         meta_target(raw, key, *store)
     elif target == "http":
         http_target(raw, replay_server, key, *http_checks[key])
+    elif target in fuzz_worker.targets:
+        outcome, detail, _ = fuzz_worker.run(target, raw)
+        assert outcome in ("ok", "error"), f"{file}: {outcome}: {detail}"
     else:
         raise AssertionError(f"{file}: unknown target {target!r}")
 
