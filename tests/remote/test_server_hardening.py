@@ -232,13 +232,13 @@ def threads_of(port: int) -> list[threading.Thread]:
     return [thread for thread in threading.enumerate() if thread.name.startswith(f"127.0.0.1:{port} ")]
 
 
-def test_200_slow_sockets_neither_make_threads_nor_delay_a_normal_request(store) -> None:
+def test_500_slow_sockets_neither_make_threads_nor_delay_a_normal_request(store) -> None:
     server, port = served(store)
     slow: list[socket.socket] = []
     try:
         before = threading.active_count()
         assert len(threads_of(port)) == 32 + 1  # the workers and the reception
-        for i in range(200):
+        for i in range(500):
             sock = socket.create_connection(("127.0.0.1", port), timeout=5)
             if i % 2:  # half trickle a request that never ends, half send nothing
                 sock.sendall(b"GET /zarr.json HTTP/1.1\r\nHost: x\r\n")
@@ -253,9 +253,9 @@ def test_200_slow_sockets_neither_make_threads_nor_delay_a_normal_request(store)
             conn.close()
         elapsed = time.monotonic() - start
         assert response.status == 200 and response.body == (store / "zarr.json").read_bytes()  # type: ignore
-        assert elapsed < 1, f"a normal request took {elapsed:.2f} s beside 200 slow sockets"
+        assert elapsed < 1, f"a normal request took {elapsed:.2f} s beside 500 slow sockets"
         assert len(threads_of(port)) == 32 + 1 and threading.active_count() <= before, "the slow sockets made threads"
-        print(f"\nbeside 200 slow sockets: a normal request in {elapsed * 1000:.1f} ms, {len(threads_of(port))} "
+        print(f"\nbeside 500 slow sockets: a normal request in {elapsed * 1000:.1f} ms, {len(threads_of(port))} "
               "threads of the server")
     finally:
         for sock in slow:
