@@ -6,6 +6,11 @@ swapped in during a request can lead out), connections are scheduled by
 GET may ask for one byte range (``Range: bytes=a-b``, ``a-``, ``-n``): 206 with Content-Range;
 416 with ``Content-Range: bytes */size`` when it is malformed or starts past the end; several
 ranges, another unit, or an ``If-Range`` are answered with the whole file (200), as RFC 9110 allows.
+
+Under ``/ngff/`` it serves, instead of files, the store's OME-Zarr view (:mod:`haarvol.ngff`),
+computed on demand, with the same ranges. Every answer allows any origin to read it (CORS
+``Access-Control-Allow-Origin: *``: a viewer on another port), and a CORS preflight (an
+OPTIONS asking for GET or HEAD) is answered 204; any other OPTIONS is refused like a write.
 """
 
 from __future__ import annotations
@@ -18,23 +23,28 @@ import ipaddress
 import os
 import re
 import socket
+import socketserver
 import threading
 import urllib.parse
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, BinaryIO
 
-from haarvol.errors import InvalidInputError
+from haarvol.errors import HaarvolError, InvalidInputError
 from haarvol.store.confine import open_inside
 from haarvol.store.connections import DEFAULT_LIMITS, PooledHTTPServer, PooledRequestHandler, ServeLimits
 
 if TYPE_CHECKING:
     from _typeshed import WriteableBuffer
 
+    from haarvol.ngff.view import NgffView
+
 __all__ = ["StoreRequestHandler", "StoreServer", "StoreServer6", "ServeLimits", "make_server", "serve_in_thread",
            "server_url", "url_host", "is_loopback", "byte_range"]
 
 _SPAN = re.compile(r"(\d*)-(\d*)")
 _DIGITS = 18  # a bound of more digits exceeds any file's size
+NGFF_PREFIX = "ngff"  # /ngff/KEY: the store's OME-Zarr view (haarvol.ngff), not a file of the folder
 
 
 def byte_range(header: str, size: int) -> tuple[int, int] | None:
@@ -113,6 +123,8 @@ class StoreRequestHandler(PooledRequestHandler, http.server.SimpleHTTPRequestHan
 
     def send_head(self) -> BinaryIO | None:
         names = _names(self.path)
+        if names is not None and names[0] == NGFF_PREFIX:
+            return self._send_view_head("/".join(names[1:]))
         try:
             if names is None:
                 raise IsADirectoryError(errno.EISDIR, "the store's folder", self.path)
@@ -135,7 +147,12 @@ class StoreRequestHandler(PooledRequestHandler, http.server.SimpleHTTPRequestHan
 
     def _send_file_head(self, fd: int, found: os.stat_result, name: str) -> BinaryIO | None:
         """The head of a 200, 206 or 416 answer; the body (owning ``fd``) for the first two."""
-        size = found.st_size
+        span = self._send_range_head(found.st_size, self.guess_type(name), int(found.st_mtime))
+        return None if span is None else io.BufferedReader(_FileSlice(fd, *span, name), 1 << 16)
+
+    def _send_range_head(self, size: int, content_type: str, modified: int | None) -> tuple[int, int] | None:
+        """The head of a 200, 206 or 416 answer for a body of ``size`` bytes; the bytes
+        ``[start, stop)`` to send for the first two, None for a 416."""
         ranged = self.command == "GET" and "Range" in self.headers and "If-Range" not in self.headers
         try:
             span = byte_range(self.headers["Range"], size) if ranged else None
@@ -147,14 +164,51 @@ class StoreRequestHandler(PooledRequestHandler, http.server.SimpleHTTPRequestHan
             return None
         start, stop = span or (0, size)
         self.send_response(200 if span is None else 206)
-        self.send_header("Content-Type", self.guess_type(name))
+        self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(stop - start))
         if span is not None:
             self.send_header("Content-Range", f"bytes {start}-{stop - 1}/{size}")
         self.send_header("Accept-Ranges", "bytes")
-        self.send_header("Last-Modified", self.date_time_string(int(found.st_mtime)))
+        if modified is not None:
+            self.send_header("Last-Modified", self.date_time_string(modified))
         self.end_headers()
-        return io.BufferedReader(_FileSlice(fd, start, stop, name), 1 << 16)
+        return start, stop
+
+    def _send_view_head(self, key: str) -> BinaryIO | None:
+        """The head of an answer of the OME-Zarr view's ``key`` (``/ngff/KEY``); its body."""
+        server = self.server
+        assert isinstance(server, StoreServer)
+        try:
+            body = server.ngff_view().get(key) if key else None
+        except HaarvolError as exc:  # the store is incomplete or damaged: said in the log, not to the client
+            self.log_error("OME-Zarr view, %s: %s", key, exc)
+            server.forget_view()  # a store re-encoded in place is opened afresh by the next request
+            self.send_error(500, "the store's OME-Zarr view cannot be read (see the server's log)")
+            return None
+        if body is None:
+            self.send_error(404, "not found")
+            return None
+        kind = "application/json" if key.rpartition("/")[2] == "zarr.json" else "application/octet-stream"
+        span = self._send_range_head(len(body), kind, None)
+        return None if span is None else io.BytesIO(body[span[0] : span[1]])
+
+    def end_headers(self) -> None:
+        # every answer, errors included, may be read by a page of another origin (a viewer on another port)
+        self.send_header("Access-Control-Allow-Origin", "*")
+        self.send_header("Access-Control-Expose-Headers", "Content-Length, Content-Range, Accept-Ranges")
+        super().end_headers()
+
+    def do_OPTIONS(self) -> None:  # noqa: N802 - http.server's naming
+        """A CORS preflight of a GET or HEAD: 204 allowing them (and a Range header); any other OPTIONS: 405."""
+        if self.headers.get("Access-Control-Request-Method", "").upper() not in ("GET", "HEAD"):
+            self.send_error(405, "read-only")
+            return
+        self.send_response(204)
+        self.send_header("Access-Control-Allow-Methods", "GET, HEAD, OPTIONS")
+        self.send_header("Access-Control-Allow-Headers", "Range, If-Range, Content-Type")
+        self.send_header("Access-Control-Max-Age", "86400")
+        self.send_header("Content-Length", "0")
+        self.end_headers()
 
     def log_message(self, format: str, *args: object) -> None:  # noqa: A002 - the base class's name
         if getattr(self.server, "verbose", False):
@@ -167,9 +221,32 @@ class StoreRequestHandler(PooledRequestHandler, http.server.SimpleHTTPRequestHan
 
 
 class StoreServer(PooledHTTPServer):
-    """The server of one store; ``verbose`` logs every request to stderr."""
+    """The server of one store; ``verbose`` logs every request to stderr. ``root`` is the
+    store's folder, whose OME-Zarr view (:meth:`ngff_view`) is opened at its first request."""
 
     verbose = False
+    root = ""
+
+    def __init__(self, address: tuple[str, int], handler: Callable[..., socketserver.BaseRequestHandler],
+                 limits: ServeLimits = DEFAULT_LIMITS) -> None:
+        super().__init__(address, handler, limits)
+        self._view: NgffView | None = None
+        self._view_lock = threading.Lock()
+
+    def ngff_view(self) -> NgffView:
+        """The OME-Zarr view of the store (:mod:`haarvol.ngff`), opened once."""
+        from haarvol.ngff.view import NgffView
+        from haarvol.stream.refine import open_store
+
+        with self._view_lock:
+            if self._view is None:
+                self._view = NgffView(open_store(self.root))
+            return self._view
+
+    def forget_view(self) -> None:
+        """Let the view go: the next request opens the store again."""
+        with self._view_lock:
+            self._view = None
 
 
 class StoreServer6(StoreServer):
@@ -193,6 +270,7 @@ def make_server(store: str | Path, host: str = "127.0.0.1", port: int = 0, *, ve
         busy = " (another program serves on it: choose another --port)" if exc.errno == errno.EADDRINUSE else ""
         raise InvalidInputError(f"{where}: cannot serve there: {exc.strerror or exc}{busy}") from None
     server.verbose = verbose
+    server.root = str(root.resolve())
     return server
 
 
