@@ -25,6 +25,10 @@ from haarvol.errors import FormatError, InvalidInputError, MissingDependencyErro
 
 T = TypeVar("T")
 
+# requests in flight at once to one HTTP store, each on its own persistent connection: fetching is
+# I/O, so more than the cores (on loopback 8 reach what 16 do; docs/BENCHMARKS.md section 11)
+HTTP_CONNECTIONS = 8
+
 # what names a volume to read, not a store: neuroglancer's data-source prefixes, which haarvol.io's
 # OME-Zarr and precomputed readers take before a URL (``zarr://https://...``) or a folder
 VOLUME_URL_PREFIXES = ("zarr://", "precomputed://")
@@ -38,7 +42,9 @@ class ByteStore:
 
     ``http(s)://`` is fetched with :mod:`http.client` (a connect and read ``timeout`` in
     seconds, a whole-body deadline of ``4 * timeout``, the body checked against its
-    Content-Length); other URLs go through fsspec. A remote fetch that fails
+    Content-Length) over a pool of at most ``connections`` persistent (keep-alive)
+    connections, one request in flight on each: callers in more threads wait for a free
+    one; other URLs go through fsspec. A remote fetch that fails
     transiently (connection error, timeout, 5xx, short body, or a body that fails its
     check in :meth:`get_checked`) is retried up to ``retries`` times with exponential
     backoff from ``backoff`` seconds, capped at 2 s, with full jitter; then it is a
@@ -46,9 +52,12 @@ class ByteStore:
     missing key at once; other 4xx are errors at once.
     """
 
-    def __init__(self, url: str, *, retries: int = 3, timeout: float = 10.0, backoff: float = 0.05) -> None:
+    def __init__(self, url: str, *, retries: int = 3, timeout: float = 10.0, backoff: float = 0.05,
+                 connections: int = HTTP_CONNECTIONS) -> None:
         if isinstance(retries, bool) or not isinstance(retries, int) or retries < 0:
             raise InvalidInputError(f"retries must be a non-negative integer, got {retries!r}")
+        if isinstance(connections, bool) or not isinstance(connections, int) or connections < 1:
+            raise InvalidInputError(f"connections must be a positive integer, got {connections!r}")
         if not (isinstance(timeout, (int, float)) and 0 < timeout < math.inf):
             raise InvalidInputError(f"timeout must be a positive number of seconds, got {timeout!r}")
         if not (isinstance(backoff, (int, float)) and 0 <= backoff < math.inf):
@@ -62,16 +71,28 @@ class ByteStore:
         self.root = self.url  # the store's path on that filesystem, or its local folder
         self._local: Path | None = None
         self._http: urllib.parse.SplitResult | None = None
+        self.pool: HTTPPool | None = None  # an http(s) store's connections
         if url.startswith(("http://", "https://")):
             self._http = urllib.parse.urlsplit(self.url)
             if not self._http.hostname:
                 raise InvalidInputError(f"{url}: no host in the URL")
+            try:
+                self._http.port  # noqa: B018 - parsed now: a bad port is the caller's error, not the network's
+            except ValueError as exc:
+                raise InvalidInputError(f"{url}: {exc}") from None
+            self.pool = HTTPPool(self._http, self.timeout, connections)
         elif "://" in url and not url.startswith("file://"):
             try:
                 import fsspec
             except ImportError:
                 raise MissingDependencyError(f"{url}: remote stores need fsspec; pip install haarvol[io]") from None
-            self._fs, self.root = fsspec.core.url_to_fs(self.url)
+            try:
+                self._fs, self.root = fsspec.core.url_to_fs(self.url)
+            except ImportError as exc:  # fsspec knows the protocol; its backend (s3fs, gcsfs...) is missing
+                extra = "; pip install haarvol[s3]" if url.startswith(("s3://", "s3a://")) else ""
+                raise MissingDependencyError(f"{url}: {exc}{extra}") from None
+            except ValueError as exc:  # "Protocol not known"
+                raise InvalidInputError(f"{url}: not a store location fsspec knows: {exc}") from None
         else:
             self.root = self.url.removeprefix("file://")
             self._local = Path(self.root)
@@ -80,6 +101,19 @@ class ByteStore:
     def local(self) -> bool:
         """Whether the store is a local folder (reads there are cheap to run side by side)."""
         return self._local is not None
+
+    @property
+    def concurrency(self) -> int | None:
+        """Fetches worth running at once: an HTTP store's ``connections``, 1 for another
+        remote store (fsspec), None for a folder (bounded by the cores, not the store)."""
+        if self.pool is not None:
+            return self.pool.size
+        return None if self._local is not None else 1
+
+    def close(self) -> None:
+        """Close an HTTP store's idle connections (a later fetch opens new ones)."""
+        if self.pool is not None:
+            self.pool.close()
 
     def get(self, key: str) -> bytes | None:
         """The bytes of ``key``, or ``None`` if the store has no such key."""
@@ -138,42 +172,45 @@ class ByteStore:
         return data
 
     def _fetch_http(self, key: str) -> bytes | None:
-        parts = self._http
-        assert parts is not None and parts.hostname is not None  # an http(s) store; __init__ checked the host
+        pool, parts = self.pool, self._http
+        assert pool is not None and parts is not None  # an http(s) store
         path = urllib.parse.quote(f"{parts.path}/{key}")
-        connection_type = http.client.HTTPSConnection if parts.scheme == "https" else http.client.HTTPConnection
         deadline = time.monotonic() + 4 * self.timeout  # a server trickling bytes must not hold a read forever
-        try:
-            connection = connection_type(parts.hostname, parts.port, timeout=self.timeout)
-        except ValueError as exc:  # a bad port in the URL: not worth retrying
-            raise NetworkError(f"{self.url}/{key}: {exc}") from None
-        try:
-            connection.request("GET", path, headers={"Accept-Encoding": "identity"})
-            response = connection.getresponse()
-            if response.status == 404:
-                return None
-            if response.status >= 500:
-                raise _Transient() from NetworkError(f"HTTP {response.status} {response.reason}")
-            if response.status != 200:
-                raise _Refused(f"{self.url}/{key}: HTTP {response.status} {response.reason}")
-            declared = response.getheader("Content-Length")
-            body = bytearray()
-            while True:
-                if time.monotonic() > deadline:
-                    raise _Transient() from TimeoutError(f"body not received within {4 * self.timeout:g} s")
-                piece = response.read1(1 << 16)
-                if not piece:
-                    break
-                body += piece
-            if declared is not None and (not declared.strip().isdigit() or int(declared) != len(body)):
-                raise _Transient() from NetworkError(f"body of {len(body)} bytes, Content-Length {declared!r}")
-            return bytes(body)
-        except _Refused as exc:  # a NetworkError, hence an OSError: not to be retried as one
-            raise NetworkError(str(exc)) from None
-        except (OSError, http.client.HTTPException) as exc:  # refused, reset, timed out, truncated, malformed
-            raise _Transient() from exc
-        finally:
-            connection.close()
+        with pool.connection() as held:
+            try:
+                try:
+                    response = _ask(held.connection, path)
+                except _STALE:
+                    if not held.reused:
+                        raise
+                    # a kept-alive connection the server closed meanwhile (its idle timeout): not a
+                    # failure of this fetch; asked again at once on a new connection
+                    held.renew()
+                    response = _ask(held.connection, path)
+                if response.status == 404:
+                    return None
+                if response.status >= 500:
+                    raise _Transient() from NetworkError(f"HTTP {response.status} {response.reason}")
+                if response.status != 200:
+                    raise _Refused(f"{self.url}/{key}: HTTP {response.status} {response.reason}")
+                declared = response.getheader("Content-Length")
+                body = bytearray()
+                while True:
+                    if time.monotonic() > deadline:
+                        raise _Transient() from TimeoutError(f"body not received within {4 * self.timeout:g} s")
+                    piece = response.read1(1 << 16)
+                    if not piece:
+                        break
+                    body += piece
+                if declared is not None and (not declared.strip().isdigit() or int(declared) != len(body)):
+                    raise _Transient() from NetworkError(f"body of {len(body)} bytes, Content-Length {declared!r}")
+                response.close()  # read1 leaves a response of known length open at its end
+                held.keep = True  # the whole body read: the connection can carry the next request
+                return bytes(body)
+            except _Refused as exc:  # a NetworkError, hence an OSError: not to be retried as one
+                raise NetworkError(str(exc)) from None
+            except (OSError, http.client.HTTPException) as exc:  # refused, reset, timed out, truncated, malformed
+                raise _Transient() from exc
 
     def tail(self, key: str, length: int) -> tuple[int, bytes] | None:
         """The size of ``key`` and its last ``length`` bytes (all of it if shorter), or None
@@ -341,6 +378,78 @@ class ByteStore:
         return f"ByteStore({self.url!r})"
 
 
+# what a reused connection raises when the server closed it while it was idle
+_STALE = (http.client.RemoteDisconnected, ConnectionResetError, ConnectionAbortedError, BrokenPipeError)
+
+
+def _ask(connection: http.client.HTTPConnection, path: str) -> http.client.HTTPResponse:
+    connection.request("GET", path, headers={"Accept-Encoding": "identity"})
+    return connection.getresponse()
+
+
+class _Held:
+    """A connection lent by :class:`HTTPPool`: ``reused`` if it carried an earlier request;
+    ``keep`` set once its answer was read whole, so that it goes back to the pool."""
+
+    def __init__(self, pool: HTTPPool, connection: http.client.HTTPConnection, reused: bool) -> None:
+        self._pool, self.connection, self.reused, self.keep = pool, connection, reused, False
+
+    def renew(self) -> None:
+        """Replace the connection with a new one (the old one is closed)."""
+        self.connection.close()
+        self.connection, self.reused = self._pool.connect(), False
+
+
+class HTTPPool:
+    """Persistent connections to one HTTP(S) server: at most ``size`` requests in flight,
+    each on a connection of its own; a connection whose answer was read whole goes back for
+    the next request, any other is closed. Counts what the tests and the benchmark report:
+    connections opened, requests made, the most in flight at once."""
+
+    def __init__(self, parts: urllib.parse.SplitResult, timeout: float, size: int) -> None:
+        self.size = size
+        self._parts, self._timeout = parts, timeout
+        self._slots = threading.BoundedSemaphore(size)
+        self._lock = threading.Lock()
+        self._idle: list[http.client.HTTPConnection] = []
+        self.opened = self.requests = self.in_flight = self.peak_in_flight = 0
+
+    def connect(self) -> http.client.HTTPConnection:
+        """A new connection (not yet connected: it connects on its first request)."""
+        kind = http.client.HTTPSConnection if self._parts.scheme == "https" else http.client.HTTPConnection
+        assert self._parts.hostname is not None  # ByteStore checked the host
+        with self._lock:
+            self.opened += 1
+        return kind(self._parts.hostname, self._parts.port, timeout=self._timeout)
+
+    @contextmanager
+    def connection(self) -> Iterator[_Held]:
+        """A connection for one request, waiting while ``size`` are in flight."""
+        with self._slots:
+            with self._lock:
+                idle = self._idle.pop() if self._idle else None
+                self.requests += 1
+                self.in_flight += 1
+                self.peak_in_flight = max(self.peak_in_flight, self.in_flight)
+            held = _Held(self, self.connect() if idle is None else idle, idle is not None)
+            try:
+                yield held
+            finally:
+                with self._lock:
+                    self.in_flight -= 1
+                    if held.keep:
+                        self._idle.append(held.connection)
+                if not held.keep:
+                    held.connection.close()
+
+    def close(self) -> None:
+        """Close the idle connections."""
+        with self._lock:
+            idle, self._idle = self._idle, []
+        for connection in idle:
+            connection.close()
+
+
 class _Transient(Exception):
     """One fetch failed in a way worth retrying; the cause is in ``__cause__``."""
 
@@ -349,8 +458,9 @@ class _Refused(Exception):
     """The server answered with an error that retrying will not change (403, 416, ...)."""
 
 
-def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0) -> ByteStore:
-    return ByteStore(str(url), retries=retries, timeout=timeout)
+def open_byte_store(url: str | Path, *, retries: int = 3, timeout: float = 10.0,
+                    connections: int = HTTP_CONNECTIONS) -> ByteStore:
+    return ByteStore(str(url), retries=retries, timeout=timeout, connections=connections)
 
 
 def _fsync(path: str) -> None:

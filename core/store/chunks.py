@@ -14,7 +14,7 @@ import json
 import os
 import threading
 from collections import OrderedDict, deque
-from collections.abc import Generator, Iterator, Sequence
+from collections.abc import Generator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,6 +30,7 @@ from haarvol.store.manifest import ENTRY, EXCEPTIONS_PATH, Manifest, chunk_key, 
 from haarvol.store.meta import ArrayMeta, StoreMeta, array_path
 
 MAX_METADATA_BYTES = 1 << 20  # a store's zarr.json documents are a few kB
+REMOTE_WINDOW = 2  # chunks asked for ahead from a remote store, per fetch thread (docs/BENCHMARKS.md section 11)
 
 
 def parse_json(raw: bytes, where: str, limit: int = MAX_METADATA_BYTES) -> Any:
@@ -93,6 +94,14 @@ def worker_pool(threads: int) -> ThreadPoolExecutor:
     return ThreadPoolExecutor(threads, thread_name_prefix="haarvol")
 
 
+@functools.cache
+def fetch_pool(threads: int) -> ThreadPoolExecutor:
+    """One process-wide pool per thread count for fetching a remote store's chunks (and
+    decoding them): apart from :func:`worker_pool`, so that an inverse cycle's slab never
+    queues behind fetches running ahead."""
+    return ThreadPoolExecutor(threads, thread_name_prefix="haarvol-fetch")
+
+
 ChunkId = tuple[int, str | None, tuple[int, ...]]  # (level, subband or None for the approximation, chunk index)
 
 
@@ -111,9 +120,10 @@ class ChunkReader:
     """Decoded chunks of a store's arrays, through an LRU cache bounded in bytes.
 
     ``threads`` (default: the cores) decode chunks of a local store in parallel (Blosc,
-    zstd, the range coder and the crc32c release the GIL); a remote store is fetched one
-    chunk at a time. Either way the chunks, the statistics and the cache see the chunks in
-    the order they were asked for, so results do not depend on ``threads``."""
+    zstd, the range coder and the crc32c release the GIL); an HTTP store is fetched (and
+    decoded) by as many threads as it has connections, another remote store one chunk at
+    a time (:attr:`fetch_threads`). Either way the chunks, the statistics and the cache see
+    the chunks in the order they were asked for, so results do not depend on either."""
 
     def __init__(self, store: ByteStore, meta: StoreMeta, *, cache_bytes: int = 256 << 20,
                  threads: int | None = None) -> None:
@@ -129,11 +139,12 @@ class ChunkReader:
         self.peak_cached = 0  # the most bytes held after an insertion: <= max(cache_bytes, one chunk)
         self._lock = threading.Lock()
         self._arrays: dict[str, _Array] = {}
-
-    @property
-    def fetch_threads(self) -> int:
-        """Threads fetching and decoding at once: ``threads`` locally, 1 from a remote store."""
-        return self.threads if self.store.local else 1
+        self._array_locks: dict[str, threading.Lock] = {}  # one fetch of a zarr.json, however many threads ask
+        # fetching is I/O: a remote store gets as many threads as it takes requests at once
+        concurrency = store.concurrency
+        self.fetch_threads = self.threads if concurrency is None else concurrency
+        """Chunks fetched and decoded at once, ahead of the one asked for: ``threads`` locally,
+        an HTTP store's connections, 1 from another remote store; 1 fetches one at a time."""
 
     def array_meta(self, path: str) -> ArrayMeta:
         """The metadata of the array ``path``, checked against the group's; fetched once."""
@@ -150,14 +161,20 @@ class ChunkReader:
     def _array(self, path: str) -> _Array:
         with self._lock:
             known = self._arrays.get(path)
+            fetching = self._array_locks.setdefault(path, threading.Lock())
         if known is not None:
             return known
-        try:
-            found = self._fetch_array(path)
-        except FormatError as exc:
-            raise self._replaced_or(exc) from None
-        with self._lock:
-            self._arrays[path] = found
+        with fetching:
+            with self._lock:
+                known = self._arrays.get(path)
+            if known is not None:  # another thread fetched it meanwhile
+                return known
+            try:
+                found = self._fetch_array(path)
+            except FormatError as exc:
+                raise self._replaced_or(exc) from None
+            with self._lock:
+                self._arrays[path] = found
         return found
 
     def _fetch_array(self, path: str) -> _Array:
@@ -243,21 +260,25 @@ class ChunkReader:
         the cache shares it)."""
         return self._take(self._find(level, key, index))
 
-    def chunks(self, wanted: Sequence[ChunkId]) -> Iterator[NDArray[Any]]:
+    def chunks(self, wanted: Sequence[ChunkId]) -> Generator[NDArray[Any], None, None]:
         """:meth:`chunk` of each of ``wanted``, in order, with up to :attr:`fetch_threads`
-        chunks fetched and decoded ahead by the worker pool; closing the iterator early
-        cancels what has not started and waits for what has."""
+        chunks fetched and decoded at once by a worker pool, as many again queued behind
+        them from a remote store; closing the iterator early cancels what has not started
+        and waits for what has."""
         threads = self.fetch_threads
         if threads == 1 or len(wanted) < 2:
             for level, key, index in wanted:
                 yield self.chunk(level, key, index)
             return
-        pool = worker_pool(threads)
+        pool = worker_pool(threads) if self.store.local else fetch_pool(threads)
+        # remote: twice as many asked for as fetched at once, so that the link stays busy
+        # while the caller works on the chunks it took (each fetched chunk waits decoded)
+        window = threads if self.store.local else REMOTE_WINDOW * threads
         ahead: deque[Future[_Found]] = deque()
         queue = iter(wanted)
         try:
             while True:
-                while len(ahead) < threads:
+                while len(ahead) < window:
                     item = next(queue, None)
                     if item is None:
                         break

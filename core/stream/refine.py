@@ -6,6 +6,8 @@ then each level's detail chunks, and undoes one cycle at a time on the region's 
 only, reusing the previous level. ``step()`` does one bounded unit of work (one chunk,
 or one slab of one inverse cycle) so that a UI timer can drive it; iterating yields a
 :class:`LevelResult` per level. Stopping at any point leaves the reader consistent.
+From a remote store the finer levels' chunks are fetched ahead, in the order of the rows
+they fill, while the rows above them are reconstructed; never before the preview is in hand.
 """
 
 
@@ -17,7 +19,7 @@ import time
 import warnings
 from collections import deque
 from collections.abc import Generator, Iterator, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,6 +35,10 @@ from haarvol.transform.haar import from_work_domain, inverse_cycle_block
 from haarvol.transform.plan import subband_keys
 from haarvol.transform.prediction import prediction, predicts
 from haarvol.volume.geometry import Geometry
+
+if TYPE_CHECKING:
+    from haarvol.ngff.zarr_store import NgffStore
+    from haarvol.stream.levels import LevelArray
 
 _SLAB_VOXELS = 1 << 21  # voxels of output per inverse step: a few MB, tens of milliseconds
 
@@ -153,15 +159,49 @@ class HaarStore:
         assert last, "a refinement yields at least its coarsest level"
         return last[0].data
 
+    def level(self, level: int) -> LevelArray:
+        """Level ``level`` as a lazy array (shape, dtype, basic slicing that reads only the
+        chunks a slice needs): :class:`haarvol.stream.levels.LevelArray`."""
+        from haarvol.stream.levels import LevelArray
+
+        return LevelArray(self, level, reopened_level)
+
+    def to_dask(self, level: int = 0) -> Any:
+        """Level ``level`` as a ``dask.array.Array`` chunked as the store's chunks of that
+        level (needs haarvol[dask])."""
+        return self.level(level).to_dask()
+
+    def ngff(self, *, chunk: int = 64, cache_bytes: int = 64 << 20) -> NgffStore:
+        """The store's OME-Zarr view (:mod:`haarvol.ngff`) as a read-only zarr-python ``Store``
+        (a :class:`haarvol.ngff.zarr_store.NgffStore`): ``zarr.open_group(store.ngff(), mode="r")``."""
+        from haarvol.ngff.view import NgffView
+        from haarvol.ngff.zarr_store import NgffStore
+
+        return NgffStore(NgffView(self, chunk=chunk, cache_bytes=cache_bytes))
+
 
 def open_store(url: str, *, cache_bytes: int = 256 << 20, retries: int = 3, timeout: float = 10.0,
                threads: int | None = None) -> HaarStore:
     """Open a store; metadata is read now, voxels only when refined. A remote fetch is
     retried ``retries`` times after a transient failure; ``timeout`` (seconds) bounds
     connecting and each read. ``threads`` (default: the CPU cores) decode chunks of a
-    local store and undo inverse cycles side by side; the results are the same for any
-    number."""
+    local store and undo inverse cycles side by side; an ``http(s)://`` store is fetched
+    ``haarvol.store.bytes.HTTP_CONNECTIONS`` chunks at once over persistent connections, the
+    finer levels' ahead of their inverse cycles (``store.reader.fetch_threads = 1``: one at a
+    time). The results are the same for any number."""
     return HaarStore(str(url), cache_bytes=cache_bytes, retries=retries, timeout=timeout, threads=threads)
+
+
+@functools.lru_cache(maxsize=16)
+def _shared_store(url: str, options: tuple[int, int, float, int]) -> HaarStore:
+    """A store opened once per process for the level arrays unpickled there."""
+    cache_bytes, retries, timeout, threads = options
+    return open_store(url, cache_bytes=cache_bytes, retries=retries, timeout=timeout, threads=threads)
+
+
+def reopened_level(url: str, options: tuple[int, int, float, int], level: int) -> LevelArray:
+    """A pickled :class:`~haarvol.stream.levels.LevelArray` again, in this process."""
+    return _shared_store(url, options).level(level)
 
 
 class Refinement:
@@ -257,32 +297,48 @@ class Refinement:
         step = max(2, (_SLAB_VOXELS // plane) // 2 * 2)
         return [(s, min(s + step, z1)) for s in range(z0, z1, step)]
 
-    def _fetch(self, level: int, keys: Sequence[str | None]) -> Generator[None, None, dict[str | None, _Pieces]]:
-        """Fetch the chunks of the held block's boxes of ``keys`` (the approximation: None)
-        at ``level``, in order, several decoded ahead on a local store; yield after each
-        chunk; return each box as its chunks (details outside the needed box are 0)."""
+    def _plan_fetch(self, level: int, keys: Sequence[str | None], *, by_rows: bool = False) -> _Fetch:
+        """The chunks of the held block's boxes of ``keys`` (the approximation: None) at
+        ``level`` and where each goes (details outside the needed box are 0): key by key,
+        or, ``by_rows``, by the first box row each fills (so that inverse slabs can start
+        while the rows below them are still being fetched)."""
         reader = self.store.reader
-        boxes: dict[str | None, _Pieces] = {}
-        wanted: list[ChunkId] = []
-        places: list[tuple[_Pieces, tuple[int, ...], tuple[int, ...], tuple[int, ...], int]] = []
+        plan = _Fetch()
         channels = () if self._channels is None else (len(self._channels),)
         for key in keys:
             held_lo, held_hi = self._box_parts(level, key)
             need_lo, need_hi = self._box_parts(level, key, self._held if key is None else self._needed)
             dtype = self.store.meta.approx_dtype if key is None else self.store.meta.detail_dtype
-            box = boxes[key] = _Pieces(tuple(b - a for a, b in zip(held_lo, held_hi)) + channels, dtype)
+            box = plan.boxes[key] = _Pieces(tuple(b - a for a, b in zip(held_lo, held_hi)) + channels, dtype)
             offset = tuple(n - a for n, a in zip(need_lo, held_lo))
+            depth = self.store.meta.chunk_shape(level, key)[0]
             for column, (lo, hi) in enumerate(self._channel_boxes(need_lo, need_hi)):
                 for index in reader.chunk_indices(level, key, lo, hi):
-                    wanted.append((level, key, index))
-                    places.append((box, lo, hi, offset, column))
-        for (_, key, index), (box, lo, hi, offset, column), data in zip(wanted, places, reader.chunks(wanted)):
+                    plan.wanted.append((level, key, index))
+                    plan.places.append((box, lo, hi, offset, column))
+                    plan.starts.append(max(lo[0], index[0] * depth) - lo[0] + offset[0])
+        if by_rows:
+            order = sorted(range(len(plan.wanted)), key=plan.starts.__getitem__)  # stable: key order within a row
+            plan.wanted = [plan.wanted[i] for i in order]
+            plan.places = [plan.places[i] for i in order]
+            plan.starts = [plan.starts[i] for i in order]
+        return plan
+
+    def _fetch(self, plan: _Fetch, chunks: Iterator[NDArray[Any]], rows: float = math.inf
+               ) -> Generator[None, None, None]:
+        """Take ``plan``'s next chunks from ``chunks`` (which yields them in its order, the
+        next ones fetched ahead) into its boxes, up to the first that starts at box row
+        ``rows`` or below (all by default); yield after each chunk."""
+        channels = self._channels is not None
+        while plan.taken < len(plan.wanted) and plan.starts[plan.taken] < rows:
+            (level, key, index), (box, lo, hi, offset, column) = plan.wanted[plan.taken], plan.places[plan.taken]
+            data = next(chunks)
             dst, src = chunk_overlap(lo, hi, index, self.store.meta.chunk_shape(level, key), data.shape)
             where = tuple(slice(d.start + o, d.stop + o) for d, o in zip(dst, offset))
             box.add(where + ((slice(column, column + 1),) if channels else ()), data[src])
+            plan.taken += 1
             self._done_units += 1
             yield None
-        return boxes
 
     def _result(self, level: int, block: NDArray[Any]) -> LevelResult:
         stats = self.store.reader.stats
@@ -300,12 +356,34 @@ class Refinement:
                            self.store.level_info(level))
 
     def _run(self) -> Generator[LevelResult | None, None, None]:
-        meta = self.store.meta
-        approx = (yield from self._fetch(meta.levels, (None,)))[None]
+        meta, reader = self.store.meta, self.store.reader
+        plan = self._plan_fetch(meta.levels, (None,))
+        yield from self._fetch(plan, reader.chunks(plan.wanted))  # alone: nothing competes with the preview
+        approx = plan.boxes[None]
         block = approx.rows(0, approx.shape[0], fresh=True)  # the result's own array, not the cache's
         yield self._result(meta.levels, block)
-        for level in range(meta.levels, self.request.level, -1):
-            details = yield from self._fetch(level, subband_keys(3))
+        levels = range(meta.levels, self.request.level, -1)
+        # The chunks by rows (the same order from a folder and a URL). From a remote store, one
+        # stream of every finer level's chunks: the next ones are fetched (reader.fetch_threads
+        # ahead) while the slabs that do not need them are reconstructed, and the next level's
+        # while this one's last slabs are. From a folder, fetching is decoding, on the cores the
+        # inverse cycles use: a level's chunks, then its slabs.
+        plans = [self._plan_fetch(level, subband_keys(3), by_rows=True) for level in levels]
+        stream = None if self.store.bytes.local else reader.chunks([w for p in plans for w in p.wanted])
+        try:
+            yield from self._refine(levels, plans, block, stream)
+        finally:  # a stopped refinement waits for the fetches it started
+            if stream is not None:
+                stream.close()
+
+    def _refine(self, levels: range, plans: list[_Fetch], block: NDArray[Any],
+                stream: Generator[NDArray[Any], None, None] | None) -> Generator[LevelResult | None, None, None]:
+        reader = self.store.reader
+        for level, plan in zip(levels, plans):
+            chunks = reader.chunks(plan.wanted) if stream is None else stream
+            if stream is None:
+                yield from self._fetch(plan, chunks)
+            details = plan.boxes
             lo, hi = self._held[level]
             parent_shape = self.store.level_shape(level - 1)[:3]
             out_hi = tuple(min(2 * h, n) for h, n in zip(hi, parent_shape))
@@ -313,11 +391,14 @@ class Refinement:
             channels = block.shape[3:]
             parent = np.empty(tuple(b - a for a, b in zip(out_lo, out_hi)) + channels, block.dtype)
             for s, e in self._slabs(level):
+                # the chunks of the box rows this slab reads (a parent row r reads detail row r // 2)
+                yield from self._fetch(plan, chunks, (e - out_lo[0] + 1) // 2)
                 self._undo_slab(level, block, details, s - out_lo[0], e - out_lo[0], parent)
                 for box in details.values():  # rows behind the slab are needed no more
                     box.release((e - out_lo[0] + 1) // 2)
                 self._done_units += 1
                 yield None
+            yield from self._fetch(plan, chunks)  # any below the last slab's rows: the stream stays in step
             want_lo, want_hi = self._held[level - 1]
             crop = tuple(slice(w - o, w - o + (b - w)) for w, b, o in zip(want_lo, want_hi, out_lo))
             block = parent[crop]
@@ -359,6 +440,12 @@ class Refinement:
         return {key: v + prediction(approx, approx_lo, key, (lo[0] + row,) + lo[1:], v.shape[:3],
                                     meta.brick >> level, extent, v.dtype) for key, v in residuals.items()}
 
+    def close(self) -> None:
+        """Stop here: wait for the chunks being fetched ahead and let them go (garbage
+        collection does the same for a refinement dropped unfinished, later)."""
+        self._work.close()
+        self._finished = True
+
     def step(self) -> StepReport:
         """Do one unit of work (one chunk fetched, or one slab of one inverse cycle)."""
         if not self._finished:
@@ -383,6 +470,19 @@ class Refinement:
             if self._finished:
                 return
             self.step()
+
+
+class _Fetch:
+    """The chunks of one level's boxes, in order (:meth:`Refinement._plan_fetch`): each
+    chunk's id and where it goes (its box, the box's needed part, its offset in the box,
+    its channel's column, its first row in the box)."""
+
+    def __init__(self) -> None:
+        self.boxes: dict[str | None, _Pieces] = {}
+        self.wanted: list[ChunkId] = []
+        self.places: list[tuple[_Pieces, tuple[int, ...], tuple[int, ...], tuple[int, ...], int]] = []
+        self.starts: list[int] = []  # the first box row each chunk fills
+        self.taken = 0  # chunks placed so far
 
 
 class _Pieces:
