@@ -1,11 +1,13 @@
 """Runs the sections in order, prints each as it finishes and writes the report (and
 its plots, beside it) atomically at the end.
 
-Eleven sections (:data:`SECTIONS`), on the Colin27 MRI sample and a 512³ CT phantom
+Fifteen sections (:data:`SECTIONS`), on the Colin27 MRI sample and a 512³ CT phantom
 (tiny versions with ``quick``) and, for the codecs, more samples: the ceilings (first:
 later sections divide by them), rate against distortion, speed against error, the
 transform, out-of-core encoding, rendering, Blender, coefficient coding
-(``haarvol-coef``), the error-bounded lossy mode, paged access and scene exports.
+(``haarvol-coef``), the error-bounded lossy mode, paged access, scene exports, full
+resolution over HTTP, the OME-Zarr view, the integrity checks' cost and a source past
+4 GiB.
 Every comparison is measured in the same run and shown as absolute figures and as
 ratios; plots are PNGs beside the report.
 Heavy backends (matplotlib, imagecodecs, PyWavelets, moderngl, bpy, dask) load lazily.
@@ -33,7 +35,8 @@ __all__ = ["SECTIONS", "DEFAULT_REPORT", "run"]
 # section key -> module of haarvol.bench with a run(ctx) -> Section, in report order
 SECTIONS = {"ceilings": "ceilings", "rate": "rate", "speed": "speed", "transform": "transform",
             "outofcore": "outofcore", "render": "render", "blender": "blender", "codec": "codec", "lossy": "lossy",
-            "read": "read", "export": "export"}
+            "read": "read", "export": "export", "http": "http", "ngff": "ngff",
+            "integrity": "integrity", "scale": "scale"}
 CEILINGS_NOTE = (
     "A `÷ ceiling` column gives each row's throughput as a multiple of the ceiling it names. Section 0 measures, "
     "on each volume's own bytes, the plain steps every operation is made of: a memory copy, `numpy.load` and a "

@@ -29,5 +29,5 @@ def add_bench(commands: Commands) -> None:
                             "shipped report is docs/BENCHMARKS.md")
     bench.add_argument("--only", nargs="+", default=None, metavar="SECTION",
                        help="run only these sections: ceilings rate speed transform outofcore render blender codec "
-                            "lossy read export")
+                            "lossy read export http ngff integrity scale")
     bench.set_defaults(run=_bench)

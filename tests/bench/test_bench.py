@@ -19,7 +19,8 @@ import pytest
 
 SECTIONS = ["1. Rate against distortion", "2. Speed against error", "3. The transform", "4. Out-of-core encoding",
             "5. Rendering", "6. Blender", "7. Coefficient coding", "8. Error-bounded lossy mode", "9. Paged access",
-            "10. Scene exports", "11. Full resolution over HTTP"]
+            "10. Scene exports", "11. Full resolution over HTTP", "12. The OME-Zarr view over HTTP",
+            "13. Integrity checks in read time", "14. Scale: a real scan tiled past 4 GiB"]
 PLOTS = ["bench-rate-distortion.png", "bench-speed-error.png", "bench-transform.png", "bench-outofcore.png",
          "bench-render.png", "bench-blender.png", "bench-codec.png", "bench-lossy.png", "bench-read.png",
          "bench-export.png"]
@@ -248,3 +249,18 @@ def test_scene_exports_section_reads_every_file_back(report: tuple[Path, str]) -
                 active = number(row["active voxels"])
                 assert 0 < active <= voxels
                 assert number(row["% active"]) == pytest.approx(100 * active / voxels, rel=1e-3)
+
+
+def test_scale_section_sizes_and_times(report: tuple[Path, str]) -> None:
+    body = section(report[1], SECTIONS[13])
+    found = {heading: (header, rows) for heading, header, rows in headed_tables(body)}
+    assert list(found) == ["Sizes", "Times"], list(found)
+    sizes = {row[0].split(" (")[0]: number(row[1]) for row in found["Sizes"][1]}
+    raw = sizes["raw int16"]
+    assert raw == 256 * 256 * 512 * 2   # the quick source: 64 MiB of int16
+    assert 0 < sizes["haarvol store"] < sizes["zstd level 1, whole file"] < raw, sizes  # lossless, below zstd
+    times = {row[0].split(" (")[0]: number(row[1]) for row in found["Times"][1]}
+    assert set(times) == {"encode", "first preview, folder", "full resolution, folder", "first preview, loopback HTTP",
+                          "full resolution, loopback HTTP"}, times
+    assert all(t is not None and t > 0 for t in times.values()), times
+    assert times["first preview, folder"] < times["full resolution, folder"]

@@ -122,7 +122,7 @@ def test_every_flipped_byte_of_a_chunk_is_found(store) -> None:
 
 @pytest.mark.parametrize("array, change, field", [
     ("levels/2/add", lambda d: d.__setitem__("data_type", "int32"), "data_type"),
-    ("levels/2/add", lambda d: d.__setitem__("data_type", "uint16"), "data_type"),
+    ("levels/2/add", lambda d: d.__setitem__("data_type", "uint32"), "data_type"),  # the int16 source: uint16 stored
     ("levels/1/ddd", lambda d: d.__setitem__("shape", [20, 18, 18]), "shape"),
     ("approx", lambda d: d["chunk_grid"]["configuration"].__setitem__("chunk_shape", [5, 5, 4]), "chunk_shape"),
     ("levels/1/aad", lambda d: d["attributes"].__setitem__("zigzag", False), "zigzag"),
