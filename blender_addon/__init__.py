@@ -8,7 +8,7 @@ from typing import Any
 import bpy
 from bpy.app.handlers import persistent
 
-from . import cache, follow, operators, panel, props, session, views
+from . import cache, follow, operators, panel, props, session, vdb_worker, views
 from .renders import RENDERS
 from .targets.planes import PlanesTarget
 from .targets.registry import REGISTRY
@@ -80,6 +80,7 @@ def register() -> None:
 
 def unregister() -> None:
     session.clear()
+    vdb_worker.stop()
     for handlers, function in _HANDLERS:
         while function in handlers:
             handlers.remove(function)

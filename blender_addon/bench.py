@@ -14,7 +14,21 @@ from typing import Any
 import addon_utils  # importable once the package's ``import bpy`` put Blender's modules on the path
 import bpy
 
-from . import session
+from . import session, vdb_worker
+
+
+def slice_kinds(runs: list[Any]) -> dict[str, float]:
+    """The longest timer call of each kind: ``swap`` (a level's commit), ``stage`` (Blender
+    data built off to the side), ``export`` (a .vdb write or texture packing ended in it),
+    ``refine`` (refinement steps, polls of the encoding or of a write)."""
+    longest: dict[str, float] = {}
+    for run in runs:
+        for seconds, work in zip(run.slices, run.tick_work):
+            kinds = {kind for kind, _ in work}
+            kind = next((k for k, unit in (("swap", "load"), ("stage", "stage"), ("export", "export"))
+                         if unit in kinds), "refine")
+            longest[kind] = max(longest.get(kind, 0.0), seconds)
+    return longest
 
 
 def measure(store: str, target: str, cache: str) -> dict[str, Any]:
@@ -40,13 +54,14 @@ def measure(store: str, target: str, cache: str) -> dict[str, Any]:
     assert run is not None, f"no session for {root.name}"
     drive()
     preview = time.perf_counter() - began
+    runs = [run]
     assert run.state is session.SessionState.DONE, (run.state, run.error)
     preview_level = int(root["haarvol_level"])
     levels = {}
 
     def record(level: int, t: Any, offset: float) -> None:
         levels[level] = {"in_scene": t.committed_at + offset, "fetch": t.fetch, "reconstruct": t.reconstruct,
-                         "export": t.export, "load": t.load, "bytes": t.bytes_fetched}
+                         "export": t.export, "stage": t.stage, "load": t.load, "bytes": t.bytes_fetched}
 
     record(preview_level, run.timings[preview_level], 0.0)
     assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
@@ -54,12 +69,16 @@ def measure(store: str, target: str, cache: str) -> dict[str, Any]:
     assert run is not None, f"no session for {root.name}"
     refine_began = time.perf_counter()
     drive()
+    runs.append(run)
     assert run.state is session.SessionState.DONE, (run.state, run.error)
     for level, t in run.timings.items():
         if t.committed_at and level != preview_level:
             record(level, t, refine_began - began)   # in the scene at: since Load Preview was called
     return {"preview": preview, "preview_level": preview_level, "levels": levels,
             "final_level": int(root["haarvol_level"]), "warning": run.warning, "longest_slice": max(slices),
+            "slices": len(slices), "slice_kinds": slice_kinds(runs),
+            "writer": ("worker process" if vdb_worker.LAST_PID not in (0, os.getpid()) else
+                       "Blender's process" if vdb_worker.LAST_PID else "none"),
             "bpy": bpy.app.version_string}
 
 

@@ -1,6 +1,6 @@
 """Build the HaarVol extension zip, without a Blender binary.
 
-    python blender_addon/build.py [--output-dir dist] [--no-network]
+    python blender_addon/build.py [--output-dir dist] [--no-network] [--wheels-from DIR]
 
 Run it with the Python of the Blender it is for (3.11 for Blender 4.2 to 5.0, 3.13 for
 5.1 and later; the bpy module of that Python provides Blender's own extension builder):
@@ -15,6 +15,10 @@ Run it with the Python of the Blender it is for (3.11 for Blender 4.2 to 5.0, 3.
    checked-in manifest lists the Python 3.11 / Linux set);
 3. ``blender_ext.py build`` (``bpy/5.x/scripts/addons_core/bl_pkg/cli/`` in the bpy
    wheel) validates the manifest and writes ``haarvol-VERSION-pyXY-PLATFORM.zip``.
+
+``--wheels-from DIR`` skips step 1 and bundles the wheels a former build left in ``DIR``:
+one set serves every Blender of one Python (4.2, 4.5 and 5.0 on 3.11), each zipped by
+that release's own builder.
 
 Install the zip in Blender (Edit > Preferences > Get Extensions > Install from Disk),
 or with ``blender --command extension install-file -r user_default ZIP``, or from
@@ -135,8 +139,21 @@ def manifest_for(text: str, wheels: list[Path]) -> str:
     return text
 
 
-def build(output_dir: Path, no_network: bool = False, wheel_dir: Path = WHEELS) -> Path:
-    wheels = build_wheels(no_network, wheel_dir)
+def built_wheels(folder: Path) -> list[Path]:
+    """The wheels a former :func:`build_wheels` left in ``folder`` (numpy never among them)."""
+    wheels = [w for w in sorted(folder.glob("*.whl"))
+              if re.split(r"-", w.name)[0].lower().replace("_", "-") not in NOT_BUNDLED - {"haarvol"}]
+    if not any(w.name.startswith("haarvol-") for w in wheels):
+        raise SystemExit(f"build.py: {folder} holds no haarvol wheel (build it there with --wheel-dir first)")
+    return wheels
+
+
+def build(output_dir: Path, no_network: bool = False, wheel_dir: Path = WHEELS, wheels_from: Path | None = None
+          ) -> Path:
+    """The zip in ``output_dir``: wheels built into ``wheel_dir``, or those in ``wheels_from``
+    as they are (one set for every Blender of this Python: each release's own extension
+    builder then validates and zips it, without pip)."""
+    wheels = built_wheels(wheels_from) if wheels_from is not None else build_wheels(no_network, wheel_dir)
     manifest = (HERE / "blender_manifest.toml").read_text()
     found = re.search(r'(?m)^version\s*=\s*"([^"]+)"', manifest)
     if found is None:
@@ -175,8 +192,11 @@ def main(argv: list[str] | None = None) -> int:
                         "(blender_addon/wheels/)")
     parser.add_argument("--no-network", action="store_true",
                         help="build from pip's cache and --find-links only (pip --no-index)")
+    parser.add_argument("--wheels-from", type=Path, default=None,
+                        help="bundle the wheels a former build left in this folder instead of running pip")
     args = parser.parse_args(argv)
-    build(args.output_dir.resolve(), args.no_network, args.wheel_dir.resolve())
+    build(args.output_dir.resolve(), args.no_network, args.wheel_dir.resolve(),
+          args.wheels_from.resolve() if args.wheels_from is not None else None)
     return 0
 
 

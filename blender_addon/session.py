@@ -4,9 +4,12 @@ A :class:`Session` takes one root object from where it is to a goal level: it en
 volume file into the cache first when needed, opens the store, asks for the region at
 the goal level (:meth:`haarvol.stream.refine.HaarStore.request`) and refines coarse to fine
 with ``Refinement.step()``; each level finer than the one shown becomes the units of
-its target's :class:`.targets.base.LevelPlan` (file writes, texture packing, then the
-commit). :meth:`tick`
-does units until a time slice (~50 ms) is used up, so the viewport stays interactive.
+its target's :class:`.targets.base.LevelPlan` (file writes and texture packing, then the
+level's Blender data staged off to the side in bounded pieces, then the swap).
+:meth:`tick` does units until a time slice (~50 ms) is used up, or until the next unit,
+as long as the last one, would overrun it, so the viewport stays interactive. Each
+tick's length and the work of each unit it ran (pixels, voxels) are recorded
+(:attr:`Session.slices`, :attr:`Session.tick_work`).
 
 In the UI a ``bpy.app.timers`` callback, :func:`timer_tick`, ticks every running
 session; scripts and tests call :func:`run` (the same ticks, back to back) or
@@ -15,9 +18,10 @@ stops after the unit under way; the scene keeps the last level committed. An err
 ends the session with a message (shown in the panel and status bar, and reported by
 the operator watching the session) and leaves the scene at the last level committed.
 
-A level's scene update (its ``LOAD`` units) always runs to its end within one tick, so
-nothing from outside (a cancel, the deletion of the object, opening another .blend:
-all run between timer calls) ever meets half a level. Deleting the object ends its
+A level's scene update (its ``LOAD`` units, a swap of what was staged) always runs to its
+end within one tick, so nothing from outside (a cancel, the deletion of the object,
+opening another .blend: all run between timer calls) ever meets half a level; what was
+staged for a level abandoned before its swap is removed (the plan's ``discard``). Deleting the object ends its
 session quietly; loading a file ends every session (:func:`clear`, from ``load_pre``).
 The timer unregisters itself once no session runs.
 """
@@ -30,7 +34,7 @@ import sys
 import threading
 import time
 import traceback
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -58,6 +62,7 @@ SLICE_SECONDS = 0.05
 
 class SessionState(enum.StrEnum):
     STARTING = "starting"
+    OPENING = "opening"          # the store opened and its coarsest level read once, in a worker thread
     ENCODING = "encoding"        # a volume file into the cache, in a worker thread
     REFINING = "refining"
     DONE = "done"
@@ -65,7 +70,7 @@ class SessionState(enum.StrEnum):
     FAILED = "failed"
 
 
-RUNNING = frozenset({SessionState.STARTING, SessionState.ENCODING, SessionState.REFINING})
+RUNNING = frozenset({SessionState.STARTING, SessionState.OPENING, SessionState.ENCODING, SessionState.REFINING})
 
 
 @dataclass
@@ -74,7 +79,8 @@ class LevelTiming:
     fetch: float = 0.0           # step()s that read chunks
     reconstruct: float = 0.0     # step()s that ran an inverse cycle
     export: float = 0.0          # the plan's prepare units (.vdb writes, texture packing)
-    load: float = 0.0            # its commit units (the scene update)
+    stage: float = 0.0           # its stage units (Blender data built off to the side)
+    load: float = 0.0            # its commit units (the swap into the scene)
     bytes_fetched: int = 0
     committed_at: float = 0.0    # seconds since the session started
 
@@ -108,6 +114,7 @@ class Session:
     bytes_fetched: int = 0
     started: float = field(default_factory=time.perf_counter)
     slices: list[float] = field(default_factory=list)             # seconds of each tick
+    tick_work: list[list[tuple[str, int]]] = field(default_factory=list)   # per tick: (unit kind, work) done
     timings: dict[int, LevelTiming] = field(default_factory=dict)
     first_commit: float | None = None                             # seconds from start to the first level in the scene
     _encode_thread: threading.Thread | None = None
@@ -116,6 +123,7 @@ class Session:
     _results: Iterator[LevelResult] | None = None
     _seen: LevelResult | None = None                              # the refinement's level last handed over
     _units: list[Unit] = field(default_factory=list)
+    _discard: list[Callable[[], None]] = field(default_factory=list)   # removes the level staged, if abandoned
     _unit_level: int = -1
     _unit_files: list[str] = field(default_factory=list)          # the level's plan writes these
     _shown_before: set[str] = field(default_factory=set)          # the files shown when its plan was made
@@ -140,6 +148,8 @@ class Session:
             return f"cancelled at level {self.level_shown}"
         if self.state is SessionState.ENCODING:
             return f"encoding into the cache: {self.progress * 100:.0f}%"
+        if self.state is SessionState.OPENING:
+            return "opening the store"
         goal = "" if self.level_goal is None else f" -> {self.level_goal}"
         return (f"level {self.level_shown if self.level_shown >= 0 else '-'}{goal}, {self.progress * 100:.0f}%, "
                 f"{self.bytes_fetched / 1e6:.2f} MB")
@@ -155,6 +165,12 @@ class Session:
     def _drop(self) -> None:
         self._refinement = self._results = self._seen = None
         self._units = []
+        discard, self._discard = self._discard, []
+        for fn in discard:     # what a level abandoned before its swap had staged
+            try:
+                fn()
+            except Exception:  # noqa: BLE001 - cleaning up must not hide why the session ended
+                traceback.print_exc()
 
     def _fail(self, exc: BaseException) -> None:
         """End with ``exc`` as the message. A user's error (a bad file, a damaged store: a
@@ -181,12 +197,16 @@ class Session:
         poll, so one slice is never a whole file write."""
         began = time.perf_counter()
         self._threads = threads
+        self.tick_work.append([])
         try:
             while self.running:
                 # a commit begun goes on to its end: see the module's docstring
+                unit_began = time.perf_counter()
                 more = self._unit()
                 self._tell()
-                if not more or (time.perf_counter() - began >= seconds and not self._committing):
+                now = time.perf_counter()
+                # stop when the slice is used up, or when a next unit as long as this one would overrun it
+                if not more or (now - began + (now - unit_began) >= seconds and not self._committing):
                     break
         except Exception as exc:  # noqa: BLE001 - every error reaches the user as a message
             self._fail(exc)
@@ -220,7 +240,7 @@ class Session:
             return False
         if self.state is SessionState.STARTING:
             self._start_encode(root, self._threads)
-        elif self.state is SessionState.ENCODING:
+        elif self.state in (SessionState.ENCODING, SessionState.OPENING):
             return self._poll_encode(root)
         elif self._units:
             return self._run_unit(root)
@@ -230,21 +250,31 @@ class Session:
 
     def _start_encode(self, root: Any, threads: bool) -> None:
         source = props.get_path(root, "store") or props.get_path(root, "source")
-        if is_store(source):
+        self.level_shown = int(props.get(root, "level", -1))
+        if source in STATE.stores:      # opened and read by an earlier session: nothing to wait for
             self._open(root, source)
             return
-        self.state = SessionState.ENCODING
         cache = props.get_path(root, "store_cache") or shared_cache()   # here: bpy is for the main thread only
 
         def progress(done: int, total: int) -> None:   # in the worker thread: touches no bpy
             self.progress = done / max(1, total)
             self._tell()
 
+        def warm(url: str) -> str:
+            # the first read of a process imports its decoders and starts zarr's I/O (0.3-0.9 s
+            # measured): done here, off the main thread, it is no timer call's
+            store = STATE.store(url)
+            store.read(int(store.levels))
+            return url
+
         def work() -> None:
             try:
-                self._encode_result.append(ensure_store(source, cache, progress=progress))
+                url = source if is_store(source) else ensure_store(source, cache, progress=progress)
+                self._encode_result.append(warm(url))
             except BaseException as exc:  # noqa: BLE001 - handed to the main thread
                 self._encode_result.append(exc)
+
+        self.state = SessionState.OPENING if is_store(source) else SessionState.ENCODING
 
         if threads:
             self._encode_thread = threading.Thread(target=work, name="haarvol-encode", daemon=True)
@@ -353,8 +383,10 @@ class Session:
                 if not plan.commit:
                     raise HaarvolError(f"target {props.get(root, 'target')}: its plan of level {result.level} "
                                        "commits nothing to the scene")
-                self._units = ([Unit(fn, UnitKind.EXPORT) for fn in plan.prepare] +
-                               [Unit(fn, UnitKind.LOAD) for fn in plan.commit])
+                self._units = ([Unit(fn, UnitKind.EXPORT, getattr(fn, "work", 0)) for fn in plan.prepare] +
+                               [Unit(fn, UnitKind.STAGE, getattr(fn, "work", 0)) for fn in plan.stage] +
+                               [Unit(fn, UnitKind.LOAD, getattr(fn, "work", 0)) for fn in plan.commit])
+                self._discard = list(plan.discard)
                 self._unit_level = result.level
                 self._unit_files = list(plan.files)
                 self._shown_before = props.target_of(root).files_in_use(root)
@@ -367,6 +399,8 @@ class Session:
         if not unit(self._threads):
             return False
         self._units.pop(0)
+        if self.tick_work:
+            self.tick_work[-1].append((unit.kind.value, unit.work))
         timing = self.timings.setdefault(self._unit_level, LevelTiming(self._unit_level))
         setattr(timing, unit.kind.value, getattr(timing, unit.kind.value) + unit.seconds)
         if unit.kind is UnitKind.LOAD:
@@ -379,6 +413,7 @@ class Session:
         """The last commit unit of a level ran: the root shows that level now, and the
         level files it replaced go (:func:`.cache.remove_superseded`)."""
         self._committing = False
+        self._discard = []      # swapped in: what was staged is the scene's now
         STATE.written.update(self._unit_files)
         remove_superseded(self._shown_before)
         timing.committed_at = time.perf_counter() - self.started

@@ -12,15 +12,18 @@ class UnitKind(enum.StrEnum):
     """What a unit does; the value names the timing it adds to (:class:`..session.LevelTiming`)."""
 
     EXPORT = "export"    # files, textures: no Blender data touched, so it may run in a worker thread
-    LOAD = "load"        # changes the scene: main thread
+    STAGE = "stage"      # Blender data no object shows yet (main thread, bounded, one per slice at most)
+    LOAD = "load"        # changes the scene: main thread, the level's swap
 
 
 class Unit:
     """One piece of showing a level. Once the first ``LOAD`` unit of a level has run, the
-    level's remaining load units always run, so a cancel never leaves half a level."""
+    level's remaining load units always run, so a cancel never leaves half a level.
+    ``work``: what the unit handles (pixels, voxels; 0 unknown), for the session's record
+    of the work each timer call did."""
 
-    def __init__(self, fn: Callable[[], None], kind: UnitKind) -> None:
-        self.fn, self.kind = fn, kind
+    def __init__(self, fn: Callable[[], None], kind: UnitKind, work: int = 0) -> None:
+        self.fn, self.kind, self.work = fn, kind, int(work)
         self.thread: threading.Thread | None = None
         self.error: BaseException | None = None
         self.started = 0.0

@@ -6,10 +6,13 @@ ever call these hooks, through the registry (:mod:`.registry`); adding a target 
 class and one :func:`.registry.register_target` call, from this package or from outside.
 
 The work of showing a level is a :class:`LevelPlan`: ``prepare`` callables that touch no
-Blender data (file writes, texture packing: the session may run them in a worker thread)
-and ``commit`` callables that change the scene on the main thread. A level's commits
-always run to their end within one timer call, so a cancelled or failed level leaves
-the previous one in place, whole.
+Blender data (file writes, texture packing: the session may run them in a worker thread),
+``stage`` callables that build the level's Blender data off to the side (images, meshes,
+volumes no object uses yet; main thread, each bounded so that a timer call stays within
+its ~50 ms slice) and ``commit`` callables that swap the staged data in (cheap: pointers,
+names). A level's commits always run to their end within one timer call, so a cancelled
+or failed level leaves the previous one in place, whole; ``discard`` removes what was
+staged when a level is abandoned before its commit.
 """
 
 from __future__ import annotations
@@ -32,16 +35,32 @@ class TargetKind(enum.StrEnum):
     PLANES = "PLANES"
 
 
+class Step:
+    """A callable unit of a plan with the size of its work (``work``: pixels or voxels it
+    handles), which the session records per timer call. Plans may list plain callables
+    too (work unknown)."""
+
+    def __init__(self, fn: Callable[[], None], work: int = 0) -> None:
+        self.fn, self.work = fn, int(work)
+
+    def __call__(self) -> None:
+        self.fn()
+
+
 @dataclass
 class LevelPlan:
-    """The units of showing one level: ``prepare`` first (no Blender data), then
-    ``commit`` (the scene update, main thread, never split across timer calls); ``files``:
-    the absolute paths of the files ``prepare`` writes (the session deletes them once a
-    later level replaced them and nothing uses them)."""
+    """The units of showing one level: ``prepare`` first (no Blender data), ``stage``
+    (Blender data no object shows yet, main thread, one bounded piece per unit), then
+    ``commit`` (the swap, main thread, never split across timer calls); ``discard``: run
+    instead of the commit when the level is abandoned after staging began (removes what
+    ``stage`` made); ``files``: the absolute paths of the files ``prepare`` writes (the
+    session deletes them once a later level replaced them and nothing uses them)."""
 
     prepare: list[Callable[[], None]] = field(default_factory=list)
     commit: list[Callable[[], None]] = field(default_factory=list)
     files: list[str] = field(default_factory=list)   # what ``prepare`` writes: removed once superseded
+    stage: list[Callable[[], None]] = field(default_factory=list)
+    discard: list[Callable[[], None]] = field(default_factory=list)
 
 
 class Target(abc.ABC):

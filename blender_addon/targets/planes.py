@@ -3,7 +3,12 @@
 Each plane is a quad through the centres of one slice of the level, textured with that
 slice; a stack's slices share texture atlases (:func:`haarvol.scene.stacks.atlas_pages`, one
 image per page, padded so linear filtering never bleeds), so a level is a few images
-updated in place (``pixels.foreach_set``) rather than hundreds. The images hold the raw
+rather than hundreds. A level is packed in a worker thread, then staged off to the side
+in bounded units (per page: a new image, then its ``pixels.foreach_set``, pages being at
+most :data:`PAGE_SIDE` pixels a side whatever the level's size; its material; per stack
+a mesh), and then swapped in at once: the stacks' objects get the new
+meshes, the materials the new images, and the old ones go (the old and new level are
+both in memory for that while). The images hold the raw
 values (float, Non-Color); the material applies the transfer function: the colour
 ramp's opacity per voxel, corrected for the plane spacing
 (``1 - (1 - alpha) ** (step / unit)``), mixes a Transparent BSDF with an Emission of the
@@ -21,6 +26,7 @@ to the cache as OpenEXR (float, exact) under names used once (:func:`save_images
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import os
 from dataclasses import dataclass, field
@@ -31,7 +37,7 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, IntProperty
 
-from haarvol.scene.limits import MAX_PLANES, planes_bytes, transparent_bounces
+from haarvol.scene.limits import MAX_PLANES, MAX_TEXTURE_SIDE, planes_bytes, transparent_bounces
 from haarvol.scene.names import region_key
 from haarvol.scene.shading import plane_opacity_exponent
 from haarvol.scene.stacks import AtlasPage, StackLayout, atlas_pages, atlas_pixels, facing_axis, stack_layout
@@ -39,7 +45,7 @@ from haarvol.stream.refine import HaarStore
 from haarvol.stream.requests import LevelResult
 
 from .. import props
-from .base import LevelPlan, Target, TargetKind
+from .base import LevelPlan, Step, Target, TargetKind
 from .objects import attach, children, frame_to_world, level_dir, remove_object
 from .shading import math_node, named_node, new_material, opacity_unit, tf_group, tf_node, transfer_function
 
@@ -47,6 +53,12 @@ PART = "planes"
 AXIS_KEY = "haarvol_axis"      # on each stack's object: the axis its planes cross
 AXIS_NAMES = {0: "Z", 1: "Y", 2: "X"}
 AXIS_OF = {name: axis for axis, name in AXIS_NAMES.items()}
+# the largest side of an atlas page: a page is made in one stage unit and filled in the next,
+# each about 15-40 ns a pixel here (images.new fills the buffer, foreach_set copies it in), so
+# 1024^2 (1 M pixels, 16 MB) keeps a unit well inside the ~50 ms slice; a slice larger than that
+# gets a page of its own
+PAGE_SIDE = 1024
+STAGED = ".staged"             # the name suffix of images and meshes not swapped in yet
 
 
 class Stacks(enum.StrEnum):
@@ -74,20 +86,28 @@ class StackPending:
     axis: int
     layout: StackLayout
     pages: list[AtlasPage]
-    pixels: list[np.ndarray] = field(default_factory=list)
+    pixels: list[np.ndarray | None] = field(default_factory=list)   # per page, until staged
+    images: list[Any] = field(default_factory=list)                  # staged, one per page
+    materials: list[Any] = field(default_factory=list)               # one per page
+    mesh: Any = None                                                 # staged
+    swapped: bool = False
 
 
 @dataclass
 class Pending:
     level: int
     stacks: list[StackPending] = field(default_factory=list)
+    group: Any = None                                                # the transfer function's node group
+    made: list[Any] = field(default_factory=list)                    # materials staging made
 
 
-def material(root: Any, tf: Any, axis: int, page: int, image: Any, exponent: float) -> Any:
+def material(root: Any, group: Any, axis: int, page: int) -> tuple[Any, bool]:
+    """The material of a stack's page (made if missing: then True), running the transfer
+    function ``group``; its image and exponent are set by :func:`show_page`."""
     name = f"HaarVol Planes.{root.name}.{AXIS_NAMES[axis]}.p{page:02d}"
-    group = tf_group(root, tf)
     mat = bpy.data.materials.get(name)
-    if mat is None or mat.node_tree is None or "Exponent" not in mat.node_tree.nodes:
+    made = mat is None or mat.node_tree is None or "Exponent" not in mat.node_tree.nodes
+    if made:
         mat = new_material(name)
         nodes, links = mat.node_tree.nodes, mat.node_tree.links
         out = nodes.new("ShaderNodeOutputMaterial")
@@ -124,9 +144,13 @@ def material(root: Any, tf: Any, axis: int, page: int, image: Any, exponent: flo
         if hasattr(mat, "surface_render_method"):
             mat.surface_render_method = "DITHERED"   # EEVEE: order-independent, right for a stack
         mat.use_backface_culling = False
+    return mat, made
+
+
+def show_page(mat: Any, image: Any, exponent: float) -> None:
+    """Point a page's material at its image and the stack's plane spacing."""
     mat.node_tree.nodes["Slices"].image = image
     mat.node_tree.nodes["Exponent"].outputs[0].default_value = exponent
-    return mat
 
 
 def plane_count(root: Any, n: int) -> int | None:
@@ -138,37 +162,82 @@ def plane_count(root: Any, n: int) -> int | None:
     return wanted
 
 
+def page_side(tile_w: int, tile_h: int) -> int:
+    """The page side for slices of ``tile_w x tile_h``: :data:`PAGE_SIDE`, or one padded
+    slice when that is larger (never above the GPU limit: :func:`atlas_pages` says so)."""
+    return min(MAX_TEXTURE_SIDE, max(PAGE_SIDE, tile_w + 2, tile_h + 2))
+
+
+def stack_pages(layout: StackLayout, shape: tuple[int, ...]) -> list[AtlasPage]:
+    """The atlas pages of a stack through a level block of ``shape`` (z, y, x)."""
+    tile_w, tile_h = shape[layout.u_axis], shape[layout.v_axis]
+    return atlas_pages(len(layout.indices), tile_w, tile_h, page_side(tile_w, tile_h))
+
+
 def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
-    """The atlas pixels of each stack (numpy), then one commit per stack and the level's bookkeeping."""
+    """Per stack: its atlas pixels (numpy, prepare); per page, stage units that make its
+    image, fill it and ready its material, then one for the stack's mesh; then one swap
+    per stack and the level's bookkeeping."""
     tf = transfer_function(root, result.data, store.meta)
     pending = Pending(result.level)
     data = result.data if result.data.ndim == 3 else result.data[..., 0]
-    level_plan = LevelPlan()
-    for axis in stack_axes(root):
-        def build(axis: int = axis) -> None:
-            layout = stack_layout(axis, data.shape, store.spacing, result.level, result.lo,
-                                  plane_count(root, data.shape[axis]))
-            tile_w, tile_h = data.shape[layout.u_axis], data.shape[layout.v_axis]
-            pages = atlas_pages(len(layout.indices), tile_w, tile_h)
-            stack = StackPending(axis, layout, pages, [atlas_pixels(data, layout, page) for page in pages])
-            pending.stacks.append(stack)
+    level_plan = LevelPlan(discard=[lambda: discard(pending)])
 
-        level_plan.prepare.append(build)
-    # one commit per stack (each a few hundred ms for a large level), then the level's bookkeeping
+    def stage_group() -> None:      # once a level: it sets the ramp, which every material re-reads
+        pending.group = tf_group(root, tf)
+
+    level_plan.stage.append(stage_group)
     for axis in stack_axes(root):
-        level_plan.commit.append(partial(commit_stack, root, pending, tf, axis))
+        layout = stack_layout(axis, data.shape, store.spacing, result.level, result.lo,
+                              plane_count(root, data.shape[axis]))
+        stack = StackPending(axis, layout, stack_pages(layout, data.shape))
+        pending.stacks.append(stack)
+
+        def build(stack: StackPending = stack) -> None:
+            stack.pixels = [atlas_pixels(data, stack.layout, page) for page in stack.pages]
+
+        level_plan.prepare.append(Step(build, sum(page.width * page.height for page in stack.pages)))
+        for p, page in enumerate(stack.pages):
+            pixels = page.width * page.height
+            level_plan.stage.append(Step(partial(stage_image, root, stack, p), pixels))
+            level_plan.stage.append(Step(partial(fill_image, pending, stack, p), pixels))
+            level_plan.stage.append(partial(stage_material, root, pending, stack, p))
+        level_plan.stage.append(Step(partial(stage_mesh, root, stack), 4 * len(layout.indices)))
+        level_plan.commit.append(partial(commit_stack, root, pending, axis))
     level_plan.commit.append(lambda: finish_level(root, pending))
     return level_plan
 
 
-def _image(name: str, width: int, height: int) -> Any:
-    image = bpy.data.images.get(name)
-    if image is None:
-        image = bpy.data.images.new(name, width, height, alpha=True, float_buffer=True)
-        image.colorspace_settings.name = "Non-Color"
-    elif tuple(image.size) != (width, height):
-        image.scale(width, height)
-    return image
+def stage_image(root: Any, stack: StackPending, p: int) -> None:
+    """Page ``p`` of a stack as a new image that nothing shows yet (its pixels: :func:`fill_image`)."""
+    if len(stack.images) != p:
+        raise RuntimeError(f"page {p} of stack {AXIS_NAMES[stack.axis]} staged out of order")
+    page = stack.pages[p]
+    image = bpy.data.images.new(f"{root.name}.planes.{AXIS_NAMES[stack.axis]}.p{p:02d}{STAGED}", page.width,
+                                page.height, alpha=True, float_buffer=True)
+    stack.images.append(image)       # first: a discard removes it whatever fails below
+    image.colorspace_settings.name = "Non-Color"
+
+
+def fill_image(pending: Pending, stack: StackPending, p: int) -> None:
+    """The packed pixels of page ``p`` into its staged image."""
+    pixels, image = stack.pixels[p], stack.images[p]
+    if pixels is None:
+        raise RuntimeError(f"page {p} of stack {AXIS_NAMES[stack.axis]} was filled already")
+    image.pixels.foreach_set(pixels.ravel())
+    image.update()
+    image["haarvol_level"] = int(pending.level)
+    image["haarvol_saved"] = ""          # these pixels are not on disk yet
+    stack.pixels[p] = None               # in the image now
+
+
+def stage_material(root: Any, pending: Pending, stack: StackPending, p: int) -> None:
+    """The material of page ``p`` (made now if this is a page index no level had; the
+    shown level's materials are only re-pointed by the swap)."""
+    mat, made = material(root, pending.group, stack.axis, p)
+    if made:
+        pending.made.append(mat)
+    stack.materials.append(mat)
 
 
 def _mesh_data(stack: StackPending) -> tuple[np.ndarray, list[tuple[int, int, int, int]], np.ndarray, np.ndarray]:
@@ -194,47 +263,78 @@ def _mesh_data(stack: StackPending) -> tuple[np.ndarray, list[tuple[int, int, in
     return verts.reshape(-1, 3), faces, uvs.reshape(-1, 2), material_index
 
 
-def commit_stack(root: Any, pending: Pending, tf: Any, axis: int) -> None:
-    """Show the level on the stack along ``axis``: its images in place, its quads."""
+def stage_mesh(root: Any, stack: StackPending) -> None:
+    """The stack's quads as a new mesh that no object uses yet (its materials come with the swap)."""
+    mesh = bpy.data.meshes.new(f"{root.name}.planes.{AXIS_NAMES[stack.axis]}{STAGED}")
+    stack.mesh = mesh
+    verts, faces, uvs, material_index = _mesh_data(stack)
+    mesh.from_pydata(verts.tolist(), [], faces)
+    uv = mesh.uv_layers.new(name="UVMap")
+    uv.data.foreach_set("uv", uvs.astype(np.float32).ravel())
+    mesh.polygons.foreach_set("material_index", material_index)
+    for mat in stack.materials:
+        mesh.materials.append(mat)
+    mesh.update()
+
+
+def commit_stack(root: Any, pending: Pending, axis: int) -> None:
+    """Swap the staged level in on the stack along ``axis``: the object gets the new mesh,
+    the materials the new images; the old mesh and images go. Pointers and names only."""
     existing = {str(o[AXIS_KEY]): o for o in children(root, PART)}
     for stack in [s for s in pending.stacks if s.axis == axis]:
         name = AXIS_NAMES[stack.axis]
+        base = f"{root.name}.planes.{name}"
+        if stack.mesh is None or len(stack.images) != len(stack.pages):
+            raise RuntimeError(f"stack {name} of level {pending.level} was not staged whole")
         exponent = plane_opacity_exponent(stack.layout.step, opacity_unit(root))
-        materials = []
-        for p, (page, pixels) in enumerate(zip(stack.pages, stack.pixels)):
-            image = _image(f"{root.name}.planes.{name}.p{p:02d}", page.width, page.height)
-            image.pixels.foreach_set(pixels.ravel())
-            image.update()
-            image["haarvol_level"] = int(pending.level)
-            image["haarvol_saved"] = ""          # these pixels are not on disk yet
-            materials.append(material(root, tf, stack.axis, p, image, exponent))
+        mesh = stack.mesh
+        for p, (image, mat) in enumerate(zip(stack.images, stack.materials)):
+            old = bpy.data.images.get(f"{base}.p{p:02d}")
+            show_page(mat, image, exponent)
+            if old is not None and old != image:
+                bpy.data.images.remove(old)
+            image.name = f"{base}.p{p:02d}"
         obj = existing.get(name)
         if obj is None:
-            mesh = bpy.data.meshes.new(f"{root.name}.planes.{name}")
-            obj = bpy.data.objects.new(f"{root.name}.planes.{name}", mesh)
+            obj = bpy.data.objects.new(base, mesh)
             attach(root, obj, PART)
             obj[AXIS_KEY] = name
-        mesh = obj.data
-        verts, faces, uvs, material_index = _mesh_data(stack)
-        mesh.clear_geometry()
-        mesh.from_pydata(verts.tolist(), [], faces)
-        uv = mesh.uv_layers.new(name="UVMap")
-        uv.data.foreach_set("uv", uvs.astype(np.float32).ravel())
-        mesh.materials.clear()
-        for mat in materials:
-            mesh.materials.append(mat)
-        mesh.polygons.foreach_set("material_index", material_index)
-        mesh.update()
+        else:
+            old_mesh = obj.data
+            obj.data = mesh
+            if old_mesh is not None and old_mesh != mesh and old_mesh.users == 0:
+                bpy.data.meshes.remove(old_mesh)
+        mesh.name = base
+        stack.swapped = True
         obj["haarvol_planes_step"] = float(stack.layout.step)
         obj["haarvol_planes"] = len(stack.layout.indices)
         obj["haarvol_level"] = int(pending.level)
         # images of pages no longer used by this stack
-        for extra in range(len(stack.pages), 64):
-            image = bpy.data.images.get(f"{root.name}.planes.{name}.p{extra:02d}")
+        for extra in range(len(stack.pages), 1000):
+            image = bpy.data.images.get(f"{base}.p{extra:02d}")
             if image is None:
                 break
             bpy.data.images.remove(image)
-        stack.pixels = []  # in the images now
+
+
+def discard(pending: Pending) -> None:
+    """Remove what was staged for stacks never swapped in (the level was abandoned)."""
+    for stack in pending.stacks:
+        stack.pixels = []
+        if stack.swapped:
+            continue
+        for image in stack.images:
+            with contextlib.suppress(ReferenceError):       # gone with a file loaded meanwhile
+                bpy.data.images.remove(image)
+        if stack.mesh is not None:
+            with contextlib.suppress(ReferenceError):
+                bpy.data.meshes.remove(stack.mesh)
+        stack.images, stack.mesh = [], None
+    if not any(stack.swapped for stack in pending.stacks):
+        for mat in pending.made:            # materials of page indices no level had before
+            with contextlib.suppress(ReferenceError):
+                bpy.data.materials.remove(mat)
+    pending.made = []
 
 
 def finish_level(root: Any, pending: Pending) -> None:

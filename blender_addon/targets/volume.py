@@ -11,6 +11,12 @@ Blender never reloads a file rewritten in place. A level longer than the grid li
 an axis is split into bricks (:func:`haarvol.scene.limits.split_bricks`), one volume object
 each, all with the same transform, so they line up exactly.
 
+Off the main thread (the UI's export thread) each brick is written by the worker
+process of :mod:`..vdb_worker`, since openvdb holds the GIL while it writes; scripts and
+``mode='WAIT'`` write here. Each brick's file is then staged as a new volume
+datablock that no object uses yet (its grids' metadata loaded: one unit per brick), and
+the commit swaps them onto the volume objects at once.
+
 The material is a Principled Volume driven by the grid through the transfer function:
 the grid value plus ``air`` (the node ``Air``) is the data value; a grid value of 0 (the
 background) gets no density whatever the ramp says. Emission and absorption only (no
@@ -23,28 +29,33 @@ compositing, so that a Cycles render is the same picture as the plane stacks.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import threading
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Any
 
 import bpy
 import numpy as np
 
-from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number, write_vdb
+from haarvol.errors import MissingDependencyError
+from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number
 from haarvol.scene.limits import GRID_VOXEL_BYTES, split_bricks
 from haarvol.scene.names import level_file_stem, region_key
 from haarvol.scene.shading import grid_air
 from haarvol.stream.refine import HaarStore
 from haarvol.stream.requests import LevelResult
 
-from .. import props
-from .base import LevelPlan, Target, TargetKind
+from .. import props, vdb_worker
+from .base import LevelPlan, Step, Target, TargetKind
 from .objects import attach, children, level_dir, remove_object
 from .shading import math_node, named_node, new_material, opacity_unit, tf_group, tf_node, transfer_function
 
 PART = "volume"
+STAGED = ".staged"             # the name suffix of volume datablocks not swapped in yet
 
 
 @dataclass
@@ -53,6 +64,10 @@ class Pending:
     air: float
     paths: list[str] = field(default_factory=list)
     boxes: list[tuple[tuple[int, ...], tuple[int, ...]]] = field(default_factory=list)
+    volumes: list[Any] = field(default_factory=list)      # staged, one per brick
+    material: Any = None                                  # staged: its transfer function set
+    swapped: bool = False
+    writers: list[int] = field(default_factory=list)      # the process id of each write
 
 
 def material(root: Any, tf: Any, air: float) -> Any:
@@ -119,13 +134,13 @@ def store_identity(store: HaarStore) -> str:
 
 
 def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
-    """One file write per brick, then the commit. Files of this level, region and air
-    written before are reused as they are."""
+    """One file write per brick, one stage unit per brick, then the swap. Files of this
+    level, region and air written before are reused as they are."""
     tf = transfer_function(root, result.data, store.meta)
     values = store.meta.values
     minimum = values.minimum if values is not None and values.minimum is not None else float(result.data.min())
     air = grid_air(tf, result.data.dtype, minimum)
-    load_openvdb()  # here, on the main thread: finding Blender's bundled module calls bpy
+    openvdb_module()  # here, on the main thread: finding Blender's bundled module calls bpy
     lo = tuple(int(v) for v in result.lo)
     hi = tuple(a + n for a, n in zip(lo, result.data.shape[:3]))
     max_axis = int(props.get(root, "max_axis", 2048))
@@ -135,48 +150,101 @@ def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     folder = level_dir(root)
     number = sequence_number(store.levels, result.level)
     pending = Pending(result.level, air)
-    level_plan = LevelPlan(commit=[lambda: commit_level(root, pending, tf)])
+    level_plan = LevelPlan(commit=[lambda: commit_level(root, pending)], discard=[lambda: discard(pending)])
+
+    def stage_material() -> None:    # the ramp and the material's nodes: tens of ms, not in the swap
+        shown = bpy.data.materials.get(f"HaarVol Volume.{root.name}")
+        nodes = shown.node_tree.nodes if shown is not None and shown.node_tree is not None else {}
+        # the shown level keeps its own air until the swap
+        pending.material = material(root, tf, nodes["Air"].outputs[0].default_value if "Air" in nodes else air)
+
+    level_plan.stage.append(stage_material)
     for b, (blo, bhi) in enumerate(bricks):
         path = os.path.join(folder, level_file_name(level_file_stem(root.name, key, b, len(bricks)), number))
         pending.paths.append(path)
         pending.boxes.append((blo, bhi))
+        voxels = int(np.prod([b_ - a for a, b_ in zip(blo, bhi)]))
+        level_plan.stage.append(Step(partial(stage_brick, root, pending, b), voxels))
         if os.path.exists(path):
             continue
         block = tuple(slice(a - o, b_ - o) for a, b_, o in zip(blo, bhi, lo))
 
         def write(path: str = path, block: tuple[slice, ...] = block, blo: tuple[int, ...] = blo) -> None:
-            grid = np.maximum(result.data[block] - np.float64(air), 0.0).astype(np.float32)
-            write_vdb(path, grid, spacing=store.spacing, level=result.level, lo=blo,
-                      source=store.url, levels=store.levels)
+            if threading.current_thread() is threading.main_thread():
+                writer = vdb_worker.write_here
+            else:   # the UI's export thread: openvdb would hold the GIL, and so the UI, for the whole write
+                writer = vdb_worker.write
+            pending.writers.append(writer(path, result.data[block], air, spacing=store.spacing, level=result.level,
+                                          lo=blo, source=store.url, levels=store.levels))
 
-        level_plan.prepare.append(write)
+        level_plan.prepare.append(Step(write, voxels))
         level_plan.files.append(os.path.abspath(path))
     return level_plan
 
 
-def commit_level(root: Any, pending: Pending, tf: Any) -> None:
-    """Point the root's volume objects (one per brick) at the level's files."""
-    mat = material(root, tf, pending.air)
+def openvdb_module() -> Any:
+    """The openvdb module, or an error that says which Blender has one: the ``bpy`` wheels
+    before 4.4 (the 4.2 LTS) bundle no Python module for OpenVDB, and Blender exposes its
+    own from 4.4 on (``bpy.utils.expose_bundled_modules``)."""
+    try:
+        return load_openvdb()
+    except MissingDependencyError as exc:
+        if bpy.app.version >= (4, 4, 0):
+            raise
+        raise MissingDependencyError(
+            f"the volume target writes OpenVDB files, and Blender {bpy.app.version_string} has no openvdb Python "
+            "module (Blender bundles one from 4.4 on): use the plane target, or put an openvdb build on sys.path"
+        ) from exc
+
+
+def brick_name(root: Any, b: int, bricks: int) -> str:
+    return f"{root.name}.volume" + (f".b{b:03d}" if bricks > 1 else "")
+
+
+def stage_brick(root: Any, pending: Pending, b: int) -> None:
+    """Brick ``b``'s file as a new volume datablock that no object uses yet."""
+    path = pending.paths[b]
+    vol = bpy.data.volumes.new(brick_name(root, b, len(pending.paths)) + STAGED)
+    pending.volumes.append(vol)      # first: a discard removes it whatever fails below
+    vol.filepath = props.blend_path(path)       # a new file: Blender loads it afresh
+    if not vol.grids.load():
+        raise RuntimeError(f"Blender could not load {path}: {vol.grids.error_message}")
+
+
+def discard(pending: Pending) -> None:
+    """Remove the volumes staged for a level never swapped in."""
+    if not pending.swapped:
+        for vol in pending.volumes:
+            with contextlib.suppress(ReferenceError):       # gone with a file loaded meanwhile
+                bpy.data.volumes.remove(vol)
+    pending.volumes = []
+
+
+def commit_level(root: Any, pending: Pending) -> None:
+    """Swap the staged volumes (one per brick) onto the root's volume objects; the old
+    volume datablocks go. Pointers and names only."""
+    if len(pending.volumes) != len(pending.paths):
+        raise RuntimeError(f"level {pending.level}: {len(pending.volumes)} of {len(pending.paths)} bricks staged")
+    mat = pending.material
+    mat.node_tree.nodes["Air"].outputs[0].default_value = pending.air
     objects = children(root, PART)
-    many = len(pending.paths) > 1
     for extra in objects[len(pending.paths):]:
         remove_object(extra)
     objects = objects[:len(pending.paths)]
-    for b, path in enumerate(pending.paths):
-        name = f"{root.name}.volume" + (f".b{b:03d}" if many else "")
+    pending.swapped = True
+    for b, vol in enumerate(pending.volumes):
+        name = brick_name(root, b, len(pending.paths))
+        vol.materials.append(mat)
         if b < len(objects):
             obj = objects[b]
-            vol = obj.data
+            old = obj.data
+            obj.data = vol
+            if old is not None and old != vol and old.users == 0:
+                bpy.data.volumes.remove(old)
         else:
-            vol = bpy.data.volumes.new(name)
             obj = bpy.data.objects.new(name, vol)
             attach(root, obj, PART)
-        vol.filepath = props.blend_path(path)       # a new file: Blender loads it afresh
-        if not vol.grids.load():
-            raise RuntimeError(f"Blender could not load {path}: {vol.grids.error_message}")
-        if mat.name not in [m.name for m in vol.materials if m is not None]:
-            vol.materials.clear()
-            vol.materials.append(mat)
+        vol.name = name
         obj["haarvol_brick"] = [int(v) for v in pending.boxes[b][0] + pending.boxes[b][1]]
         obj["haarvol_air"] = pending.air       # its grid holds max(value - air, 0)
 

@@ -1,7 +1,8 @@
 """Section 6: the Blender add-on's streaming, timed as its UI runs it (the bpy module,
-no display): time to the first volume in the scene, and each level's time split into
-fetch, reconstruct, export and Blender load. Each run is a fresh child process running
-``blender_addon/bench.py`` (core/ never imports bpy)."""
+no display): time to the first volume in the scene, each level's time split into fetch,
+reconstruct, export, staging and the swap into the scene, and the longest timer call
+(the UI's slice) per target and per kind of work. Each run is a fresh child process
+running ``blender_addon/bench.py`` (core/ never imports bpy)."""
 
 from __future__ import annotations
 
@@ -41,11 +42,17 @@ def run(ctx: Context) -> Section:
         "`bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene at*: seconds "
         "from calling Load Preview until the level was in the scene. Per level: *fetch* and *reconstruct* are "
         "`Refinement.step()` calls that read chunks or ran an inverse cycle, *export* the .vdb writes (volume "
-        "target) or texture packing (plane stacks) in a worker thread, *Blender load* the main-thread commit. "
-        "The longest timer slice is how long the UI could not respond. Level files go to a fresh cache folder "
-        "per run; the plane target keeps to the add-on's default memory budget.",
+        "target: in the add-on's writer process, openvdb holding the GIL there) or texture packing (plane "
+        "stacks, a worker thread), *stage* the main-thread units that build the level's Blender data off to the "
+        "side (a plane page's image made, then filled, at most 1024² pixels each; a volume's datablock), "
+        "*swap* the one timer call that puts the staged level in the scene. The longest timer slice is how long "
+        "the UI could not respond; the last table gives it per kind of call (*refine*: refinement steps and "
+        "polls of a write). Level files go to a fresh cache folder per run; the plane target keeps to the "
+        "add-on's default memory budget.",
         "")
     plot: dict[str, dict[str, Any]] = {}
+    kinds = ("refine", "export", "stage", "swap")
+    longest = Table(["volume, target", "longest slice ms", *(f"{k} ms" for k in kinds), ".vdb writer", "bpy"])
     for volume in ctx.volumes:
         store = ctx.store(volume)
         for target in ("VOLUME", "PLANES"):
@@ -53,17 +60,25 @@ def run(ctx: Context) -> Section:
             r = run_child(store, target)
             label = f"L{r['preview_level']} (preview)"
             table = Table(["level", "in the scene at s", "MB fetched", "fetch ms", "reconstruct ms", "export ms",
-                           "Blender load ms"])
+                           "stage ms", "swap ms"])
             for level, t in sorted(r["levels"].items(), key=lambda kv: -int(kv[0])):
                 name = label if int(level) == r["preview_level"] else f"L{level}"
                 table.add(name, t["in_scene"], t["bytes"] / 1e6, t["fetch"] * 1e3, t["reconstruct"] * 1e3,
-                          t["export"] * 1e3, t["load"] * 1e3)
+                          t["export"] * 1e3, t["stage"] * 1e3, t["load"] * 1e3)
             table.ratio("in the scene at s", label)
             note = (f"First volume in the scene after **{r['preview'] * 1e3:.0f} ms**; finest level reached: "
                     f"{r['final_level']}; longest timer slice {r['longest_slice'] * 1e3:.0f} ms; bpy {r['bpy']}."
                     + (f" Budget: {r['warning']}." if r["warning"] else ""))
             section.table(f"{volume.name}, {target.lower()} target", table, note)
             plot[f"{volume.name.split(' (')[0]}, {target.lower()}"] = r
+            by_kind = r["slice_kinds"]
+            longest.add(f"{volume.name}, {target.lower()}", r["longest_slice"] * 1e3,
+                        *(by_kind[k] * 1e3 if k in by_kind else "-" for k in kinds),
+                        r["writer"] if target == "VOLUME" else "-", r["bpy"])
+    section.table("Longest UI slice (one timer call) per target and kind of call", longest,
+                  "The add-on's budget is about 50 ms a call: staging is bounded by the page size, the swap "
+                  "moves pointers only, and a .vdb write runs in another process. On a shared machine a call "
+                  "also waits for a core: compare with the same table on an idle one.")
 
     def draw(axes: list[Any]) -> None:
         ax = axes[0]
@@ -72,8 +87,8 @@ def run(ctx: Context) -> Section:
         for case, r in plot.items():
             for level, t in sorted(r["levels"].items(), key=lambda kv: -int(kv[0])):
                 bottom = 0.0
-                for part, colour in zip(("fetch", "reconstruct", "export", "load"),
-                                        ("tab:blue", "tab:green", "tab:orange", "tab:red")):
+                for part, colour in zip(("fetch", "reconstruct", "export", "stage", "load"),
+                                        ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:red")):
                     ax.bar(x, t[part] * 1e3, 0.8, bottom=bottom, color=colour, label=part if x == 0 else None)
                     bottom += t[part] * 1e3
                 names.append(f"{case}\nL{level}")
@@ -89,6 +104,6 @@ def run(ctx: Context) -> Section:
         ax.legend(fontsize=7)
 
     save_plot(ctx, section, "bench-blender.png", draw, panels=1,
-              title="Blender: each level's time, fetch / reconstruct / export / load")
+              title="Blender: each level's time, fetch / reconstruct / export / stage / swap")
     return section
 

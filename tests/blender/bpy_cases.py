@@ -43,7 +43,8 @@ def fresh(enable: bool = True):
 
     return {name: importlib.import_module(f"{ADDON}.{name}")
             for name in ("session", "state", "props", "operators", "headless", "views", "follow", "targets.objects",
-                         "targets.shading", "targets.registry", "targets.base", "targets.volume", "targets.planes")}
+                         "targets.shading", "targets.registry", "targets.base", "targets.volume", "targets.planes",
+                         "vdb_worker")}
 
 
 def load(m, source: str, target: str = "VOLUME", **settings) -> object:
@@ -183,7 +184,9 @@ def case_planes_levels(work: Path, store: str) -> dict:
         for obj in m["targets.objects"].children(root, "planes"):
             axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
             layout = stack_layout(axis, data.shape, opened.spacing, level)
-            pages = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis])
+            # the add-on's page side: at most PAGE_SIDE, so one stage unit is one bounded image
+            pages = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis],
+                                m["targets.planes"].page_side(data.shape[layout.u_axis], data.shape[layout.v_axis]))
             worst = 0.0
             changed = False
             for p, page in enumerate(pages):
@@ -393,7 +396,8 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
     return out
 
 
-def case_install_zip(work: Path, zip_path: str, store: str, fresh_process: bool = False) -> dict:
+def case_install_zip(work: Path, zip_path: str, store: str, fresh_process: bool = False,
+                     target: str = "VOLUME") -> dict:
     import addon_utils
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
@@ -419,7 +423,7 @@ def case_install_zip(work: Path, zip_path: str, store: str, fresh_process: bool 
         except KeyError:
             pass
     out["operators"] = ops
-    bpy.context.scene.haarvol.target = "VOLUME"
+    bpy.context.scene.haarvol.target = target
     out["load"] = sorted(bpy.ops.haarvol.load_preview(source=store, mode="WAIT", new_object=True))
     root = bpy.context.view_layer.objects.active
     out["level"] = int(root["haarvol_level"])
@@ -1033,6 +1037,129 @@ def case_render_defaults(work: Path) -> dict:
             "samples": scene.cycles.samples, "lights": [o.name for o in scene.objects if o.type == "LIGHT"]}
 
 
+def case_volume_or_reason(work: Path, store: str) -> dict:
+    """Load Preview with the volume target: the level shown, or the one-line error (the
+    bpy wheels before 4.4 bundle no openvdb module) and what stayed in the scene."""
+    fresh()
+    bpy.context.scene.haarvol.target = "VOLUME"
+    out = {"version": list(bpy.app.version), "message": "", "level": None}
+    try:
+        assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", new_object=True) == {"FINISHED"}
+        out["level"] = int(bpy.context.view_layer.objects.active["haarvol_level"])
+        out["children"] = [c.type for c in bpy.context.view_layer.objects.active.children]
+    except RuntimeError as exc:     # bpy raises the operator's error report
+        out["message"] = str(exc)
+    out["objects"] = sorted(o.name for o in bpy.data.objects)
+    return out
+
+
+def staged_blocks() -> dict:
+    """The datablocks the add-on staged and no object shows yet (their names end in ``.staged``)."""
+    return {kind: sorted(b.name for b in getattr(bpy.data, kind) if ".staged" in b.name)
+            for kind in ("images", "meshes", "volumes")}
+
+
+def case_ui_slices(work: Path, store: str, target: str, page_side: int = 0, cancel_in_stage: bool = False) -> dict:
+    """Load Preview then Refine to Target with ``mode='TIMER'``, the timer callback driven
+    by hand with one unit per call (``SLICE_SECONDS = 0``): what each call did (the
+    session's ``tick_work``), what the scene showed just before each level's swap and just
+    after, the processes that wrote the .vdb files. ``page_side``: the plane target's page
+    limit, small so that a small store has several pages per stack. ``cancel_in_stage``:
+    cancel after the first stage unit of the first level below the preview."""
+    import haarvol
+
+    m = fresh()
+    session, planes = m["session"], m["targets.planes"]
+    if page_side:
+        planes.PAGE_SIDE = page_side
+    session.SLICE_SECONDS = 0.0
+    scene = bpy.context.scene
+    scene.haarvol.target = target
+    opened = haarvol.open(store)
+    swaps: list[dict] = []
+    states: list[str] = []
+
+    def shown(root) -> dict:
+        part = "volume" if target == "VOLUME" else "planes"
+        objects = m["targets.objects"].children(root, part)
+        return {"levels": sorted({int(o.get("haarvol_level", root.get("haarvol_level", -1))) for o in objects}),
+                "data": sorted(o.data.name for o in objects)}
+
+    def drive(run) -> None:
+        for _ in range(100000):
+            before = None
+            if run._units and all(u.kind == "load" for u in run._units):   # the next call is the swap
+                before = {"shown": shown(root), "staged": staged_blocks(), "level": run._unit_level,
+                          "staged_pixels_max_abs": staged_pixels_error(run._unit_level)}
+            states.append(str(run.state))
+            again = session.timer_tick()
+            if before is not None:
+                swaps.append({"before": before, "after": shown(root), "staged_after": staged_blocks(),
+                              "work": run.tick_work[-1]})
+            if again is None:
+                break
+            if cancel_in_stage and run.level_shown >= 0 and run.tick_work[-1] and \
+                    run.tick_work[-1][-1][0] == "stage" and run._units and any(staged_blocks().values()):
+                return
+        else:
+            raise AssertionError("the session never ended")
+
+    def staged_pixels_error(level: int) -> float:
+        """Staged plane images against the level's atlas pages (0: each holds its page exactly)."""
+        if target != "PLANES":
+            return 0.0
+        from haarvol.scene.stacks import atlas_pixels, stack_layout
+
+        data = opened.read(level)
+        worst = 0.0
+        for axis in (0, 1, 2):
+            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            for p, page in enumerate(planes.stack_pages(layout, data.shape)):
+                image = bpy.data.images[f"{root.name}.planes.{planes.AXIS_NAMES[axis]}.p{p:02d}.staged"]
+                pixels = np.empty(image.size[0] * image.size[1] * 4, np.float32)
+                image.pixels.foreach_get(pixels)
+                want = atlas_pixels(data, layout, page).ravel()
+                worst = max(worst, float(np.abs(pixels - want).max()) if pixels.size == want.size else 1e9)
+        return worst
+
+    assert bpy.ops.haarvol.load_preview(source=store, mode="TIMER", new_object=True) == {"FINISHED"}
+    root = bpy.context.view_layer.objects.active
+    run = session.get(root.name)
+    drive(run)
+    assert run.state == "done", (run.state, run.error)
+    first = run
+    out_first = {"preview_states": sorted(set(states)), "preview_thread": first._encode_thread is not None}
+    states.clear()
+    assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
+    run = session.get(root.name)
+    drive(run)
+    vdb_worker = m["vdb_worker"]
+    out = {"os_pid": os.getpid(), "writer_pid": vdb_worker.LAST_PID, "swaps": swaps,
+           "ticks": first.tick_work + run.tick_work, "longest_slice": max(first.slices + run.slices),
+           "levels": int(root["haarvol_levels"]), "pages": {}, **out_first,
+           "refine_states": sorted(set(states)), "refine_thread": run._encode_thread is not None}
+    out["writer_alive"] = bool(vdb_worker._child is not None and vdb_worker._child.poll() is None)
+    if cancel_in_stage:
+        out["staged_before_cancel"] = staged_blocks()
+        out["state_before"] = run.state
+        assert bpy.ops.haarvol.cancel() == {"FINISHED"}
+        out["state"] = run.state
+    out["staged_at_end"] = staged_blocks()
+    level = int(root["haarvol_level"])
+    out["shown_level"] = level
+    out.update(shown_against_store(m, root, store, target, level))
+    if target == "PLANES":
+        data = opened.read(level)
+        from haarvol.scene.stacks import stack_layout
+
+        for axis in (0, 1, 2):
+            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            out["pages"][planes.AXIS_NAMES[axis]] = [[p.width, p.height] for p in planes.stack_pages(layout,
+                                                                                                     data.shape)]
+    out["page_side"] = planes.PAGE_SIDE
+    return out
+
+
 def main() -> int:
     case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
     try:
@@ -1050,4 +1177,5 @@ def main() -> int:
 
 if __name__ == "__main__":
     main()
+
 

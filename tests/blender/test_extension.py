@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import importlib.metadata
+import os
 import re
 import subprocess
 import sys
@@ -14,13 +16,21 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[2]
 ADDON = REPO / "blender_addon"
+# the bpy wheels before 4.4 (the 4.2 LTS) bundle no openvdb module: the installed zip streams
+# through the plane target there (tests/blender/test_lts.py checks the volume target's message)
+BPY = tuple(int(v) for v in importlib.metadata.version("bpy").split(".")[:2])
+TARGET = "VOLUME" if BPY >= (4, 4) else "PLANES"
 
 
 @pytest.fixture(scope="module")
 def extension_zip(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("extension")
-    result = subprocess.run([sys.executable, str(ADDON / "build.py"), "--output-dir", str(out / "dist"),
-                             "--wheel-dir", str(out / "wheels")], capture_output=True, text=True, timeout=600)
+    # HAARVOL_EXTENSION_WHEELS: wheels built once for this Python (tests/run.sh's LTS step), so
+    # that each Blender release's own extension builder makes its zip without pip
+    wheels = os.environ.get("HAARVOL_EXTENSION_WHEELS")
+    reuse = ["--wheels-from", wheels] if wheels else ["--wheel-dir", str(out / "wheels")]
+    result = subprocess.run([sys.executable, str(ADDON / "build.py"), "--output-dir", str(out / "dist"), *reuse],
+                            capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-4000:]
     (zip_path,) = (out / "dist").glob("haarvol-*.zip")
     return zip_path
@@ -68,15 +78,16 @@ def test_imports_inside_the_extension_are_relative() -> None:
 
 def test_the_zip_installs_and_registers_from_the_extension(bpy_case, extension_zip, aniso, tmp_path) -> None:
     user = tmp_path / "user"
-    out = bpy_case("install_zip", zip_path=str(extension_zip), store=aniso.url, _user=str(user))
+    out = bpy_case("install_zip", zip_path=str(extension_zip), store=aniso.url, _user=str(user), target=TARGET)
     assert out["module"] == "bl_ext.user_default.haarvol" and out["enabled"]
     assert out["panel"] and out["panel_module"].startswith("bl_ext.user_default.haarvol")
     assert not out["blender_addon_loaded"]              # nothing came from the checkout
     assert "extensions" in out["haarvol_file"]          # haarvol came from the bundled wheel
     assert out["operators"] == ["load_preview", "refine_one", "refine_to_target", "cancel", "clear_cache",
                                 "inspect"]
-    assert out["load"] == ["FINISHED"] and out["level"] == aniso.levels and out["children"] == ["VOLUME"]
+    assert out["load"] == ["FINISHED"] and out["level"] == aniso.levels
+    assert out["children"] == (["VOLUME"] if TARGET == "VOLUME" else ["MESH"] * 3)
     # a new Blender process enables the installed extension again
     again = bpy_case("install_zip", zip_path=str(extension_zip), store=aniso.url, _user=str(user),
-                     fresh_process=True)
+                     fresh_process=True, target=TARGET)
     assert again["enabled"] and again["panel"] and again["level"] == aniso.levels
