@@ -78,16 +78,24 @@ typedef struct {
     int oom;
 } Encoder;
 
+/* Grow *buf (of *cap bytes) to hold at least need bytes, doubling; -1 when out of memory
+ * (the buffer is then unchanged). Shared by the range coder's and the rANS bit writers. */
+static int grow_buffer(uint8_t **buf, size_t *cap, size_t need) {
+    if (need <= *cap)
+        return 0;
+    size_t grown_cap = need * 2 + 64;
+    uint8_t *grown = realloc(*buf, grown_cap);
+    if (!grown)
+        return -1;
+    *buf = grown;
+    *cap = grown_cap;
+    return 0;
+}
+
 static void enc_put(Encoder *e, uint8_t byte) {
-    if (e->pos == e->cap) {
-        size_t cap = e->cap * 2 + 64;
-        uint8_t *grown = realloc(e->out, cap);
-        if (!grown) {
-            e->oom = 1;
-            return;
-        }
-        e->out = grown;
-        e->cap = cap;
+    if (grow_buffer(&e->out, &e->cap, e->pos + 1) < 0) {
+        e->oom = 1;
+        return;
     }
     e->out[e->pos++] = byte;
 }
@@ -528,16 +536,8 @@ typedef struct {
 } BitWriter;
 
 static void bw_reserve(BitWriter *w, size_t extra) {
-    if (w->pos + extra <= w->cap || w->oom)
-        return;
-    size_t cap = (w->pos + extra) * 2 + 64;
-    uint8_t *grown = realloc(w->buf, cap);
-    if (!grown) {
+    if (!w->oom && grow_buffer(&w->buf, &w->cap, w->pos + extra) < 0)
         w->oom = 1;
-        return;
-    }
-    w->buf = grown;
-    w->cap = cap;
 }
 
 /* n <= 56 bits of v, least significant first */
