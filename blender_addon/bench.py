@@ -14,7 +14,7 @@ from typing import Any
 import addon_utils  # importable once the package's ``import bpy`` put Blender's modules on the path
 import bpy
 
-from . import session, vdb_worker
+from . import headless, session, vdb_worker
 
 
 def slice_kinds(runs: list[Any]) -> dict[str, float]:
@@ -31,9 +31,10 @@ def slice_kinds(runs: list[Any]) -> dict[str, float]:
     return longest
 
 
-def measure(store: str, target: str, cache: str) -> dict[str, Any]:
+def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, Any]:
     """One Load Preview then Refine to Target, inside this (bpy) process; the add-on's
-    timer callback is called back to back, as Blender's event loop would."""
+    timer callback is called back to back, as Blender's event loop would; then a Cycles
+    render of the finest level with the headless defaults but ``render_size`` pixels."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     addon_utils.enable(__package__, default_set=True)
     bpy.context.scene.haarvol.target = target
@@ -74,7 +75,14 @@ def measure(store: str, target: str, cache: str) -> dict[str, Any]:
     for level, t in run.timings.items():
         if t.committed_at and level != preview_level:
             record(level, t, refine_began - began)   # in the scene at: since Load Preview was called
+    scene = bpy.context.scene
+    headless.frame_camera(scene, root)
+    headless.setup_render(scene, size=render_size)
+    rendered = time.perf_counter()
+    headless.render(scene, os.path.join(cache, "render.png"), only=root)
+    render_seconds = time.perf_counter() - rendered
     return {"preview": preview, "preview_level": preview_level, "levels": levels,
+            "render": {"seconds": render_seconds, "size": render_size, "samples": scene.cycles.samples},
             "final_level": int(root["haarvol_level"]), "warning": run.warning, "longest_slice": max(slices),
             "slices": len(slices), "slice_kinds": slice_kinds(runs),
             "writer": ("worker process" if vdb_worker.LAST_PID not in (0, os.getpid()) else
@@ -83,7 +91,7 @@ def measure(store: str, target: str, cache: str) -> dict[str, Any]:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 4:
-        sys.exit(f"usage: python -m {__package__}.bench STORE TARGET CACHE")
-    print(json.dumps(measure(*sys.argv[1:4])), flush=True)
+    if len(sys.argv) != 5:
+        sys.exit(f"usage: python -m {__package__}.bench STORE TARGET CACHE RENDER_SIZE")
+    print(json.dumps(measure(*sys.argv[1:4], int(sys.argv[4]))), flush=True)
     os._exit(0)   # bpy's own teardown is slow and may print; the result is out

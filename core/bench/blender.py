@@ -21,11 +21,12 @@ __all__ = ["run"]
 REPO = Path(__file__).resolve().parents[2]   # blender_addon/ sits beside core/ in the source tree
 
 
-def run_child(store: Path, target: str) -> dict[str, Any]:
+def run_child(store: Path, target: str, render_size: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory(prefix="haarvol-bench-blender-") as cache:
         path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
         env = dict(os.environ, BLENDER_USER_RESOURCES=os.path.join(cache, "user"), PYTHONPATH=path)
-        return child_figures([sys.executable, "-m", "blender_addon.bench", str(store), target, cache], "Blender", env)
+        return child_figures([sys.executable, "-m", "blender_addon.bench", str(store), target, cache,
+                              str(render_size)], "Blender", env)
 
 
 def run(ctx: Context) -> Section:
@@ -52,12 +53,14 @@ def run(ctx: Context) -> Section:
         "")
     plot: dict[str, dict[str, Any]] = {}
     kinds = ("refine", "export", "stage", "swap")
-    longest = Table(["volume, target", "longest slice ms", *(f"{k} ms" for k in kinds), ".vdb writer", "bpy"])
+    longest = Table(["volume, target", "longest slice ms", *(f"{k} ms" for k in kinds), ".vdb writer",
+                     "render of the finest level s", "bpy"])
+    render_size = 32 if ctx.quick else 512   # the headless default; quick: a thumbnail
     for volume in ctx.volumes:
         store = ctx.store(volume)
         for target in ("VOLUME", "PLANES"):
             ctx.log(f"[6] {volume.name} {target}")
-            r = run_child(store, target)
+            r = run_child(store, target, render_size)
             label = f"L{r['preview_level']} (preview)"
             table = Table(["level", "in the scene at s", "MB fetched", "fetch ms", "reconstruct ms", "export ms",
                            "stage ms", "swap ms"])
@@ -74,11 +77,14 @@ def run(ctx: Context) -> Section:
             by_kind = r["slice_kinds"]
             longest.add(f"{volume.name}, {target.lower()}", r["longest_slice"] * 1e3,
                         *(by_kind[k] * 1e3 if k in by_kind else "-" for k in kinds),
-                        r["writer"] if target == "VOLUME" else "-", r["bpy"])
+                        r["writer"] if target == "VOLUME" else "-", r["render"]["seconds"], r["bpy"])
     section.table("Longest UI slice (one timer call) per target and kind of call", longest,
                   "The add-on's budget is about 50 ms a call: staging is bounded by the page size, the swap "
                   "moves pointers only, and a .vdb write runs in another process. On a shared machine a call "
-                  "also waits for a core: compare with the same table on an idle one.")
+                  "also waits for a core: compare with the same table on an idle one. *Render*: Cycles on the "
+                  f"CPU with the headless defaults (`blender_addon.headless.setup_render`: {render_size} px, "
+                  "12 samples, the classic ray-marched volumes), of the finest level the run reached, camera "
+                  "framed on the volume as `samples/stream_to_blend.py` does.")
 
     def draw(axes: list[Any]) -> None:
         ax = axes[0]

@@ -264,3 +264,14 @@ def test_scale_section_sizes_and_times(report: tuple[Path, str]) -> None:
                           "full resolution, loopback HTTP"}, times
     assert all(t is not None and t > 0 for t in times.values()), times
     assert times["first preview, folder"] < times["full resolution, folder"]
+
+
+def test_blender_section_reports_the_longest_slice_and_a_render_per_target(report: tuple[Path, str]) -> None:
+    body = section(report[1], SECTIONS[5])
+    (heading, header, rows), = [t for t in headed_tables(body) if t[0].startswith("Longest UI slice")]
+    by_case = {row[0]: dict(zip(header, row)) for row in rows}
+    assert len(by_case) == 4 and {case.rsplit(", ", 1)[1] for case in by_case} == {"volume", "planes"}, by_case
+    for case, row in by_case.items():
+        assert number(row["longest slice ms"]) > 0 and number(row["render of the finest level s"]) > 0, (case, row)
+        if case.endswith("volume"):
+            assert row[".vdb writer"] == "worker process", row   # the write never holds Blender's GIL
