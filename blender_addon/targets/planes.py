@@ -113,7 +113,7 @@ def material(root: Any, group: Any, axis: int, page: int) -> tuple[Any, bool]:
         out = nodes.new("ShaderNodeOutputMaterial")
         out.location = (900, 0)
         tex = named_node(nodes, "ShaderNodeTexImage", "Slices", (-700, 0))
-        tex.interpolation = "Linear"
+        tex.interpolation = "Cubic"   # linear steps showed as terraces at coarse levels
         tex.extension = "EXTEND"
         split = nodes.new("ShaderNodeSeparateColor")
         split.location = (-450, 0)

@@ -81,6 +81,9 @@ def material(root: Any, tf: Any, air: float) -> Any:
         mat.node_tree.nodes["Air"].outputs[0].default_value = air
         return mat
     mat = new_material(name)
+    # tricubic sampling: a coarse level's linear terraces showed as rings on a smooth surface
+    # (a CT phantom's skin at level 3, 768 px); the render time barely changes
+    mat.cycles.volume_interpolation = "CUBIC"
     nodes, links = mat.node_tree.nodes, mat.node_tree.links
     out = nodes.new("ShaderNodeOutputMaterial")
     out.location = (900, 0)

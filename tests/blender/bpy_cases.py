@@ -920,6 +920,9 @@ def case_air_coverage(work: Path, store: str, size: int = 64, samples: int = 8) 
         luminance = box @ np.array([0.2126, 0.7152, 0.0722])
         out[target] = {"coverage": float((luminance > 0.02).mean()), "box_pixels": int(luminance.size),
                        "mean": float(image.mean())}
+        if target == "PLANES":
+            out["image_interpolation"] = sorted({node.interpolation for mat in bpy.data.materials if mat.node_tree
+                                                 for node in mat.node_tree.nodes if node.type == "TEX_IMAGE"})
         if target == "VOLUME":
             obj = m["targets.objects"].children(root, "volume")[0]
             openvdb = load_openvdb()
@@ -928,6 +931,7 @@ def case_air_coverage(work: Path, store: str, size: int = 64, samples: int = 8) 
             tf = m["targets.shading"].transfer_function(root)
             air = float(obj["haarvol_air"])
             mat = obj.data.materials[0]
+            out["volume_interpolation"] = mat.cycles.volume_interpolation
             out["grid"] = {"background": float(grid.background), "active": int(grid.activeVoxelCount()),
                            "above_air": int((level > air).sum()), "voxels": int(level.size),
                            "air": air, "material_air": float(mat.node_tree.nodes["Air"].outputs[0].default_value),

@@ -30,6 +30,8 @@ def test_a_ct_renders_without_a_box_in_the_volume_target(bpy_case, aniso) -> Non
     assert grid["material_air"] == grid["air"] and grid["alpha_at_air"] == 0.0 < grid["alpha_above_air"]
     assert grid["minimum"] < grid["air"]                   # ... the phantom has air around it
     assert grid["active"] == grid["above_air"] < grid["voxels"]   # and air voxels are inactive
+    # both targets sample smoothly: linear terraces of a coarse level showed as rings
+    assert out["volume_interpolation"] == "CUBIC" and out["image_interpolation"] == ["Cubic"], out
     volume, planes = out["VOLUME"]["coverage"], out["PLANES"]["coverage"]
     assert 0.05 < planes < 0.95                            # the head, not the box
     assert abs(volume - planes) <= COVERAGE_BOUND, out
