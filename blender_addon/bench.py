@@ -93,5 +93,6 @@ def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, 
 if __name__ == "__main__":
     if len(sys.argv) != 5:
         sys.exit(f"usage: python -m {__package__}.bench STORE TARGET CACHE RENDER_SIZE")
-    print(json.dumps(measure(*sys.argv[1:4], int(sys.argv[4]))), flush=True)
+    store, target, cache, size = sys.argv[1:5]
+    print(json.dumps(measure(store, target, cache, int(size))), flush=True)
     os._exit(0)   # bpy's own teardown is slow and may print; the result is out
