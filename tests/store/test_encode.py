@@ -32,6 +32,7 @@ from haarvol.codecs.base import unzigzag
 from haarvol.errors import HaarvolError, InvalidInputError, LevelError
 from haarvol.io.sources.vol import create_vol
 from haarvol.metrics import error_stats, expand
+from haarvol.transform.haar import decompose
 from haarvol.volume.phantom import shepp_logan
 
 zarr = pytest.importorskip("zarr")
@@ -177,7 +178,10 @@ def chunk_files(store: Path, path: str, shape: tuple[int, ...], chunks: tuple[in
 
 def check_store(store: Path, data: np.ndarray, levels: int, meta, *, mode: str = "lossless") -> dict:
     """The whole comparison of one store with the reference; returns its arrays."""
-    dec = haarvol.forward(data, levels, mode=mode, channel_axis=channel_axis(data))
+    # the reference planned as the store was: a source of a narrow value span stores narrower details
+    plan = haarvol.plan(data.shape, levels, data.dtype, mode=mode, channel_axis=channel_axis(data),
+                        span=meta.detail_span)
+    dec = decompose(data, plan)
     assert meta.levels == levels and meta.shape == data.shape and meta.dtype == data.dtype
     assert meta.channels == (data.shape[3] if data.ndim == 4 else 1) and meta.complete
 
