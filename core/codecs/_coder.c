@@ -255,6 +255,20 @@ ALWAYS_INLINE uint64_t predict(const void *buf, size_t i, const size_t pos[3], c
     return 0;
 }
 
+/* A row whose residuals are all zero: each value is its prediction (zero padding and
+ * background without prediction: the common case, a memset). Shared by both decoders. */
+ALWAYS_INLINE size_t decode_zero_row(void *buf, size_t i, size_t pos[3], size_t nx, const Geometry *g, int pred,
+                                     int itemsize, int is_signed) {
+    if (pred == 0) {
+        memset((uint8_t *)buf + i * (size_t)itemsize, 0, nx * (size_t)itemsize);
+        return i + nx;
+    }
+    for (pos[0] = 0; pos[0] < nx; pos[0]++, i++)
+        store(buf, i, itemsize, predict(buf, i, pos, g, pred, itemsize, is_signed));
+    return i;
+}
+
+
 /* Causal neighbourhood state: saturated residual magnitudes and signs of the current
  * and previous slice, padded by a zero row above and below and a zero column each side. */
 typedef struct {
@@ -403,13 +417,7 @@ ALWAYS_INLINE int decode_loop(Decoder *d, void *buf, size_t nz, size_t ny, size_
                 size_t j = (pos[1] + 1) * pl.stride + 1;
                 memset(cur + j, 0, nx * sizeof(uint32_t));
                 memset(scur + j, 0, nx);
-                if (pred == 0) { /* zero padding and background: the common case */
-                    memset((uint8_t *)buf + i * (size_t)itemsize, 0, nx * (size_t)itemsize);
-                    i += nx;
-                } else {
-                    for (pos[0] = 0; pos[0] < nx; pos[0]++, i++)
-                        store(buf, i, itemsize, predict(buf, i, pos, &g, pred, itemsize, is_signed));
-                }
+                i = decode_zero_row(buf, i, pos, nx, &g, pred, itemsize, is_signed);
                 continue;
             }
             for (pos[0] = 0; pos[0] < nx; pos[0]++, i++) {
@@ -690,13 +698,7 @@ ALWAYS_INLINE int decode2_loop(RansDecoder *d, BitReader *br, const Tables *t, v
             zero_row = flag;
             if (zero_row) {
                 memset(cur + j0, 0, nx * sizeof(uint32_t));
-                if (pred == 0) {
-                    memset((uint8_t *)buf + i * (size_t)itemsize, 0, nx * (size_t)itemsize);
-                    i += nx;
-                } else {
-                    for (pos[0] = 0; pos[0] < nx; pos[0]++, i++)
-                        store(buf, i, itemsize, predict(buf, i, pos, &g, pred, itemsize, is_signed));
-                }
+                i = decode_zero_row(buf, i, pos, nx, &g, pred, itemsize, is_signed);
                 continue;
             }
             row_base(base, cur, prev, j0, nx, pl.stride);
