@@ -70,7 +70,9 @@ from the per-frame, then the shared functional groups, then the top-level attrib
 
 from __future__ import annotations
 
+import struct
 import warnings
+import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -114,7 +116,10 @@ __all__ = ["DicomSeries", "SeriesInfo", "open_dicom_series", "list_series", "FOR
 
 
 # what pydicom raises from a decoder on bad or unsupported pixel data
-_DECODE_ERRORS = (ValueError, TypeError, AttributeError, KeyError, IndexError, RuntimeError, OSError, EOFError)
+# what pydicom's decoders raise on malformed pixel data (struct.error: a truncated offset
+# table, found by the random fuzz; zlib.error: a damaged deflate stream)
+_DECODE_ERRORS = (ValueError, TypeError, AttributeError, KeyError, IndexError, RuntimeError, OSError, EOFError,
+                  struct.error, zlib.error)
 
 
 # the transfer syntaxes whose pixel data is stored as it is: Implicit VR, Explicit VR little and big endian

@@ -184,8 +184,11 @@ def test_tiff_pages_that_declare_more_than_the_file_can_hold_are_refused(tmp_pat
 
     path = tmp_path / "bomb.tif"
     path.write_bytes(hand_made_tiff(40000, 40000, zlib.compress(bytes(40000 * 16), 9), rows_per_strip=16))
-    with pytest.raises(FormatError, match=r"bomb\.tif: 1 pages of 40000x40000 pixels, 1 channels of uint8 "
-                                          r"\(1600000000 bytes each, compression zip\) need at least 1550388 bytes"):
+    # haarvol's own check; a newer OpenImageIO (Python 3.13's wheel) refuses the header itself first
+    with pytest.raises(FormatError, match=r"bomb\.tif: (1 pages of 40000x40000 pixels, 1 channels of uint8 "
+                                          r"\(1600000000 bytes each, compression zip\) need at least 1550388 bytes"
+                                          r"|not a readable TIFF: tiff header claims a \d+ MB image from a \d+ byte "
+                                          r"file)"):
         open_tiff_stack(path)
     path.write_bytes(hand_made_tiff(1000, 1000, bytes(1000), compression=1, rows_per_strip=1000))
     with pytest.raises(FormatError, match=r"compression none\) need at least 1000000 bytes of file, the file has"):
