@@ -310,7 +310,13 @@ def _check_fragments(path: Path, pydicom: Any) -> None:
             pydicom.filereader.read_dataset(handle, False, True, stop_when=at_pixels)
         except Exception:  # pydicom's decoder reports a malformed file itself, clearly
             return
-        if not found or found[0] != 0xFFFFFFFF:  # no pixel data, or not encapsulated
+        if not found:
+            return
+        if found[0] != 0xFFFFFFFF:  # a defined length: pydicom may still read it as fragments, so bound it too
+            after = size - handle.tell() - 12
+            if found[0] > after:
+                raise FormatError(f"{path.name}: the pixel data at offset {handle.tell()} declares {found[0]} bytes; "
+                                  f"the file has {after} after it (truncated or damaged)")
             return
         handle.seek(12, 1)  # the pixel data element's tag, VR, reserved bytes and undefined length
         while len(head := handle.read(8)) == 8:
