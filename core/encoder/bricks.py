@@ -23,6 +23,7 @@ from haarvol.store.bytes import ByteStore, open_byte_store
 from haarvol.store.checksum import crc32c
 from haarvol.store.chunks import default_threads, worker_pool
 from haarvol.store.exceptions import volume_positions
+from haarvol.store.manifest import chunk_key as array_chunk_key
 from haarvol.store.meta import StoreMeta
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
@@ -176,7 +177,7 @@ def write_array(files: ByteStore, codec: Codec, path: str, whole: NDArray[Any], 
         if part.shape != chunks:  # an edge chunk: full-size, its padding the fill value
             chunk = np.zeros(chunks, whole.dtype)
             chunk[tuple(slice(0, n) for n in part.shape)] = part
-        key = f"{path}/c/" + "/".join(str(s // c) for s, c in zip(start, chunks))
+        key = array_chunk_key(path, [s // c for s, c in zip(start, chunks)])
         writes.append(worker_pool(default_threads()).submit(_write_chunk, files, codec, key,
                                                               np.ascontiguousarray(chunk)))
     for write in writes:

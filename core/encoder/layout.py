@@ -7,6 +7,7 @@ import math
 from collections.abc import Sequence
 
 from haarvol.errors import InvalidInputError
+from haarvol.store.manifest import chunk_key as array_chunk_key
 from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import max_levels, plan, subband_keys
 
@@ -91,7 +92,7 @@ def brick_chunk_keys(meta: StoreMeta, fine: Sequence[bool], lo: Sequence[int], h
 
 def chunk_key(level: int, key: str | None, index: Sequence[int]) -> str:
     """The store key of chunk ``index`` of the approximation (``key=None``) or a subband."""
-    return f"{array_path(level, key)}/c/" + "/".join(map(str, index))
+    return array_chunk_key(array_path(level, key), index)
 
 
 JOURNAL = ".haarvol-encode"  # inside the store while it is incomplete; not a zarr node

@@ -19,7 +19,7 @@ from haarvol.errors import FormatError, HaarvolError
 from haarvol.store.bytes import open_byte_store
 from haarvol.store.chunks import ChunkReader, read_group_meta
 from haarvol.store.exceptions import EXCEPTIONS_PATH, read_exceptions
-from haarvol.store.manifest import chunk_key
+from haarvol.store.manifest import chunk_key, grid_of
 from haarvol.store.meta import StoreMeta, array_path
 from haarvol.transform.plan import subband_keys
 
@@ -110,7 +110,7 @@ def _check_array(reader: ChunkReader, meta: StoreMeta, level: int, key: str | No
         return None
     counts["arrays_checked"] += 1
     stored: int | None = 0
-    grid = [range(-(-n // c)) for n, c in zip(info.shape, info.chunks)]
+    grid = [range(n) for n in grid_of(info)]
     for index in itertools.product(*grid):
         key_name = chunk_key(path, index)
         counts["chunks_expected"] += 1
