@@ -99,8 +99,10 @@ def _encode_brick(job: EncodeJob, files: ByteStore, pool: Executor, lo: tuple[in
     result.values = ValueStatsAccumulator(data.dtype)
     result.values.add(data, lo)  # the brick's own voxels: read_box stops at the volume's edge
     result.exceptions = np.stack([volume_positions(positions, data.shape, lo, meta.shape), bits])
-    # every level's approximation: for the error figures, and what predicts its details
-    approximations = [inverse(dec, level) for level in range(meta.levels + 1)]
+    # every level's approximation: for the error figures, and what predicts its details;
+    # the lossless transform's level 0 is ``coded`` itself (exact, tested), so it is not rebuilt
+    approximations = [coded if meta.mode == "lossless" else inverse(dec, 0)]
+    approximations += [inverse(dec, level) for level in range(1, meta.levels + 1)]
     predict = predicts(meta.codec.predict, meta.mode)
     pieces: list[tuple[int, str | None, NDArray[Any]]] = [(meta.levels, None, dec.approx)]
     for level, bands in enumerate(dec.details, start=1):

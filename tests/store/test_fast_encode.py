@@ -48,6 +48,22 @@ def test_compiled_figures_equal_the_numpy_ones_bit_for_bit(dtype: str, shape: tu
     assert compiled[1].max_abs > 0 and compiled[1].count == data.size
 
 
+@pytest.mark.parametrize("levels", [[3, 1], [5], [0, 2, 2], [6, 0]])
+def test_compiled_figures_of_any_levels_in_any_order_equal_the_numpy_ones(levels: list[int]) -> None:
+    """Levels skipped, repeated or out of order, approximations larger than they need be,
+    and level 0 given as the reference itself (no error) or as another array."""
+    rng = np.random.default_rng(sum(levels) + len(levels))
+    data = rng.integers(-32768, 32767, (45, 38, 29, 2), endpoint=True).astype(np.int16)
+    approximations = []
+    for level in levels:
+        covers = [-(-n // (1 << level)) + 1 for n in data.shape[:3]]
+        approximations.append(data if level == 0 and len(levels) == 3 else
+                              rng.integers(-32768, 32767, (*covers, 2), endpoint=True).astype(np.int16))
+    compiled = levels_error_sums(data, approximations, levels)
+    assert compiled == [_slab_error_sums(data, a, k) for a, k in zip(approximations, levels)]
+    assert all(f.max_abs > 0 for f, a in zip(compiled, approximations) if a is not data)
+
+
 def test_compiled_figures_of_large_errors_add_slab_sums_in_numpy_order() -> None:
     # squares beyond 2**53: the double sum rounds, so the slab order must be numpy's
     data = (65535 - np.arange(64 * 128 * 128) % 7).astype(np.uint16).reshape(64, 128, 128)
