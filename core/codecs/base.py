@@ -35,6 +35,18 @@ def zigzag(detail: NDArray[Any]) -> NDArray[Any]:
     return mapped
 
 
+def zigzag_as(detail: NDArray[Any], stored: np.dtype[Any]) -> NDArray[Any]:
+    """:func:`zigzag` of ``detail`` cast to the unsigned ``stored`` dtype (truncating as
+    numpy's unsafe cast does: exact for narrowed details), C-contiguous: in one pass of
+    the C kernel where it is built."""
+    kernel = compiled_kernel()
+    if kernel is None or not detail.flags.c_contiguous or not detail.dtype.isnative or not stored.isnative:
+        return np.ascontiguousarray(zigzag(detail), stored)
+    out = np.empty(detail.shape, stored)
+    kernel.zigzag(detail, detail.dtype.itemsize, out, stored.itemsize)
+    return out
+
+
 def unzigzag(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDArray[Any]:
     """The inverse of :func:`zigzag`."""
     signed = stored.view(detail_dtype)
@@ -54,9 +66,16 @@ def unzigzag_in_place(stored: NDArray[Any], detail_dtype: np.dtype[Any]) -> NDAr
     return detail
 
 
+def little_endian(chunk: NDArray[Any]) -> NDArray[Any]:
+    """``chunk`` C-contiguous and little-endian (the byte order of every store): itself
+    where it already is."""
+    ordered: NDArray[Any] = np.ascontiguousarray(chunk).astype(chunk.dtype.newbyteorder("<"), copy=False)
+    return ordered
+
+
 def little_endian_bytes(chunk: NDArray[Any]) -> bytes:
-    """The values of ``chunk`` in C order, little-endian (the byte order of every store)."""
-    return np.ascontiguousarray(chunk).astype(chunk.dtype.newbyteorder("<"), copy=False).tobytes()
+    """The values of ``chunk`` in C order, little-endian."""
+    return little_endian(chunk).tobytes()
 
 
 def array_from_bytes(raw: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str,

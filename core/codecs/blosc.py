@@ -9,7 +9,7 @@ from typing import Any, ClassVar, Literal, get_args
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import Codec, little_endian_bytes, to_native_in_place
+from haarvol.codecs.base import Codec, little_endian, to_native_in_place
 from haarvol.codecs.registry import register_codec
 from haarvol.errors import FormatError, InvalidInputError
 
@@ -48,7 +48,7 @@ class StoreCodec(Codec):
 
         blosc = numcodecs.Blosc(cname=self.cname, clevel=self.clevel, shuffle=_SHUFFLES.index(self.shuffle),
                                 typesize=chunk.dtype.itemsize)
-        return bytes(blosc.encode(little_endian_bytes(chunk)))
+        return bytes(blosc.encode(little_endian(chunk)))  # from the array's buffer: no copy to bytes first
 
     def decode_chunk(self, body: bytes, shape: tuple[int, ...], dtype: np.dtype[Any], where: str) -> NDArray[Any]:
         """Decompressed straight into the returned array (no copy of the values on the way)."""

@@ -4,6 +4,7 @@ entries, return their coarse coefficients and error sums (serially or on a Dask 
 from __future__ import annotations
 
 import itertools
+import math
 import warnings
 from collections import deque
 from collections.abc import Callable, Sequence
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from haarvol.codecs.base import Codec, ValueTransform, zigzag
+from haarvol.codecs.base import Codec, ValueTransform, zigzag, zigzag_as
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import journal_key, pack_brick
 from haarvol.encoder.layout import brick_chunk_keys, chunk_key
@@ -28,7 +29,7 @@ from haarvol.store.meta import StoreMeta
 from haarvol.transform.haar import decompose, inverse, to_work_domain
 from haarvol.transform.plan import plan
 from haarvol.transform.prediction import prediction, predicts
-from haarvol.volume.source import VolumeSource
+from haarvol.volume.source import VolumeSource, read_box_into
 from haarvol.volume.stats import ValueStatsAccumulator
 
 
@@ -60,6 +61,11 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
     bricks = ThreadPoolExecutor(in_flight, thread_name_prefix="haarvol-brick")
     results = []
     running: deque[tuple[Future[tuple[BrickResult, list[Future[None]]]], tuple[int, ...]]] = deque()
+    # the voxels of bricks being transformed: each buffer is read into again once its
+    # brick's transform is done (nothing of a brick's result refers to its voxels)
+    buffers: dict[Future[tuple[BrickResult, list[Future[None]]]], NDArray[Any]] = {}
+    spare: list[NDArray[Any]] = []
+    capacity = math.prod(min(job.meta.brick, n) for n in source.shape[:3]) * math.prod(source.shape[3:])
     try:
         for lo, hi in boxes:
             # at most in_flight bricks transforming, and one more whose chunks are still being written
@@ -67,8 +73,15 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
                 results.append(_journal(files, job, *running.popleft(), done))
             if len(running) == in_flight:
                 wait([brick for brick, _ in running], return_when=FIRST_COMPLETED)
-            data = source.read_box(lo, hi)  # here: a source is read by one thread at a time
-            running.append((bricks.submit(_encode_brick, job, files, pool, lo, data), hi))
+            for brick in [brick for brick in buffers if brick.done()]:
+                spare.append(buffers.pop(brick))
+            shape = tuple(b - a for a, b in zip(lo, hi)) + source.shape[3:]
+            flat = spare.pop() if spare else np.empty(capacity, source.dtype)
+            # here: a source is read by one thread at a time
+            data = read_box_into(source, lo, hi, flat[: math.prod(shape)].reshape(shape))
+            brick = bricks.submit(_encode_brick, job, files, pool, lo, data)
+            buffers[brick] = flat
+            running.append((brick, hi))
             del data
         while running:
             results.append(_journal(files, job, *running.popleft(), done))
@@ -145,9 +158,14 @@ def _journal(files: ByteStore, job: EncodeJob, brick: Future[tuple[BrickResult, 
     return result
 
 
+def _zigzagged(meta: StoreMeta, key: str | None) -> bool:
+    """Whether the array of band ``key`` holds zigzag-mapped details (where the codec says)."""
+    return key is not None and meta.codec.zigzag and meta.mode == "lossless"
+
+
 def _stored(meta: StoreMeta, key: str | None, band: NDArray[Any]) -> NDArray[Any]:
-    """A band's coefficients as its array stores them (zigzag-mapped details, where the codec says)."""
-    return band if key is None or not meta.codec.zigzag or meta.mode != "lossless" else zigzag(band)
+    """A band's coefficients as its array stores them."""
+    return zigzag(band) if _zigzagged(meta, key) else band
 
 
 def _write_fine(files: ByteStore, meta: StoreMeta, level: int, key: str | None, lo: Sequence[int],
@@ -155,14 +173,15 @@ def _write_fine(files: ByteStore, meta: StoreMeta, level: int, key: str | None, 
     """Write a brick's share ``band`` of a fine array (on a worker thread): exactly one
     chunk per channel, full-size as zarr's regular grid stores it (an edge chunk's padding
     is the fill value, 0)."""
-    stored = _stored(meta, key, band)
     edge = meta.chunk_shape(level, key)
     index = tuple((a >> level) // c for a, c in zip(lo, edge[:3]))
     dtype = meta.stored_dtype(key)
+    mapped = _zigzagged(meta, key)
     for channel in range(meta.channels) if meta.channels > 1 else [None]:
-        values = stored if channel is None else stored[..., channel : channel + 1]
+        values = band if channel is None else band[..., channel : channel + 1]
+        values = zigzag_as(values, dtype) if mapped else np.ascontiguousarray(values, dtype)
         if values.shape == edge:
-            chunk = np.ascontiguousarray(values, dtype)
+            chunk = values
         else:
             chunk = np.zeros(edge, dtype)
             chunk[tuple(slice(0, n) for n in values.shape)] = values

@@ -306,6 +306,62 @@ static PyObject *unzigzag(PyObject *self, PyObject *args)
 }
 #undef UNZIGZAG
 
+/* The store's zigzag map of signed detail coefficients of `width_in` bytes into unsigned
+ * values of `width_out` bytes, from one C-contiguous buffer into another: s -> (s << 1) ^
+ * (s >> (bits - 1)), truncated to `width_out` bytes as numpy's unsafe cast truncates (exact
+ * for narrowed details, whose values fit the narrower width; haarvol.codecs.base.zigzag
+ * then astype is the numpy reference). One pass where numpy takes four. */
+#define ZIGZAG(TI, TU, TO)                                                             \
+    do {                                                                             \
+        const TI *s = (const TI *)src.buf;                                           \
+        TO *d = (TO *)dst.buf;                                                       \
+        for (size_t i = 0; i < n; i++)                                               \
+            d[i] = (TO)(TU)((TU)((TU)s[i] << 1) ^ (TU)(s[i] >> (sizeof(TI) * 8 - 1)));  \
+    } while (0)
+#define ZIGZAG_TO(TI, TU)                                                              \
+    do {                                                                             \
+        switch (width_out) {                                                         \
+        case 1: ZIGZAG(TI, TU, uint8_t); break;                                      \
+        case 2: ZIGZAG(TI, TU, uint16_t); break;                                     \
+        case 4: ZIGZAG(TI, TU, uint32_t); break;                                     \
+        default: ZIGZAG(TI, TU, uint64_t); break;                                    \
+        }                                                                            \
+    } while (0)
+
+static PyObject *zigzag(PyObject *self, PyObject *args)
+{
+    Py_buffer src, dst;
+    int width_in, width_out;
+    (void)self;
+    if (!PyArg_ParseTuple(args, "y*iw*i", &src, &width_in, &dst, &width_out))
+        return NULL;
+    if ((width_in != 1 && width_in != 2 && width_in != 4 && width_in != 8)
+        || (width_out != 1 && width_out != 2 && width_out != 4 && width_out != 8)
+        || src.len % width_in || dst.len % width_out || src.len / width_in != dst.len / width_out) {
+        PyErr_Format(PyExc_ValueError, "zigzag: %zd bytes of width %d do not fill %zd bytes of width %d",
+                     src.len, width_in, dst.len, width_out);
+        PyBuffer_Release(&src);
+        PyBuffer_Release(&dst);
+        return NULL;
+    }
+    {
+        const size_t n = (size_t)src.len / (size_t)width_in;
+        Py_BEGIN_ALLOW_THREADS
+        switch (width_in) {
+        case 1: ZIGZAG_TO(int8_t, uint8_t); break;
+        case 2: ZIGZAG_TO(int16_t, uint16_t); break;
+        case 4: ZIGZAG_TO(int32_t, uint32_t); break;
+        default: ZIGZAG_TO(int64_t, uint64_t); break;
+        }
+        Py_END_ALLOW_THREADS
+    }
+    PyBuffer_Release(&src);
+    PyBuffer_Release(&dst);
+    Py_RETURN_NONE;
+}
+#undef ZIGZAG_TO
+#undef ZIGZAG
+
 static PyMethodDef METHODS[] = {
     {"forward_cycle", forward_cycle, METH_VARARGS,
      "forward_cycle(code, (Z, Y, X, C), src, approx, details7): one lossless cycle."},
@@ -313,6 +369,8 @@ static PyMethodDef METHODS[] = {
      "inverse_cycle(code, (Z, Y, X, C), approx, details7, dst): undo one lossless cycle."},
     {"unzigzag", unzigzag, METH_VARARGS,
      "unzigzag(buffer, width): undo the zigzag map in place on a C-contiguous buffer of width-byte values."},
+    {"zigzag", zigzag, METH_VARARGS,
+     "zigzag(src, width_in, dst, width_out): the zigzag map of signed values into unsigned ones of another width."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -266,12 +266,23 @@ class RawVolume:
         out = raw.transpose(order)
         return out if self.channels > 1 else out[..., 0]
 
-    def _read_file_box(self, start: list[int], stop: list[int]) -> NDArray[Any]:
+    def read_box_into(self, start: Sequence[int], stop: Sequence[int], out: NDArray[Any]) -> NDArray[Any]:
+        """:meth:`read_box` into ``out`` where the file holds the box as it is returned
+        ((z, y, x) order, the source's dtype, nothing to decode), else a new array."""
+        lay = self.layout
+        if lay.axes != (0, 1, 2) or self._decode is not None or lay.dtype != self.dtype:
+            return self.read_box(start, stop)
+        counts = [b - a for a, b in zip(start, stop)]
+        self._read_file_box(list(start[:3]), list(stop[:3]), out.reshape(counts + [lay.samples]))
+        return out
+
+    def _read_file_box(self, start: list[int], stop: list[int], out: NDArray[Any] | None = None) -> NDArray[Any]:
         lay = self.layout
         _, s1, s2 = lay.file_shape
         vb = lay.voxel_bytes
         counts = [stop[i] - start[i] for i in range(3)]
-        out = np.empty(counts + [lay.samples], lay.dtype)
+        if out is None:
+            out = np.empty(counts + [lay.samples], lay.dtype)
         offset = lay.offset + ((start[0] * s1 + start[1]) * s2 + start[2]) * vb
         self.paged.gather(offset, (counts[0], counts[1], counts[2] * vb), (s1 * s2 * vb, s2 * vb), out)
         return out
@@ -337,8 +348,22 @@ class ArraySource:
     def read_box(self, start: Sequence[int], stop: Sequence[int]) -> NDArray[Any]:
         return np.asarray(self.array[tuple(slice(a, b) for a, b in zip(start, stop))])
 
+    def read_box_into(self, start: Sequence[int], stop: Sequence[int], out: NDArray[Any]) -> NDArray[Any]:
+        np.copyto(out, self.array[tuple(slice(a, b) for a, b in zip(start, stop))])
+        return out
+
     def close(self) -> None:
         pass
+
+
+def read_box_into(source: VolumeSource, start: Sequence[int], stop: Sequence[int], out: NDArray[Any]
+                  ) -> NDArray[Any]:
+    """``source.read_box(start, stop)``, into ``out`` (C-contiguous, the box's shape and the
+    source's dtype) where the source can read into a given array (``read_box_into``), else a
+    new array. Reusing ``out`` spares the kernel zeroing fresh pages for every box, which
+    cost a bulk reader more than the copy itself (docs/BENCHMARKS.md, section 4)."""
+    reader = getattr(source, "read_box_into", None)
+    return source.read_box(start, stop) if reader is None else reader(start, stop, out)
 
 
 def iter_slabs(shape: Sequence[int], axis: int, max_bytes: int, voxel_bytes: int

@@ -44,6 +44,12 @@ class NpySource:
             raise InvalidInputError(f"{self.name}: the .npy source is closed")
         return np.array(self._array[tuple(slice(a, b) for a, b in zip(start, stop))])
 
+    def read_box_into(self, start: Sequence[int], stop: Sequence[int], out: NDArray[Any]) -> NDArray[Any]:
+        if self._array is None:
+            raise InvalidInputError(f"{self.name}: the .npy source is closed")
+        np.copyto(out, self._array[tuple(slice(a, b) for a, b in zip(start, stop))])
+        return out
+
     def close(self) -> None:
         self._array = None  # the last reference: the map and its file descriptor go with it
 

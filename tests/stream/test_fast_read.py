@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 import haarvol
-from haarvol.codecs.base import unzigzag, unzigzag_in_place, zigzag
+from haarvol.codecs.base import unzigzag, unzigzag_in_place, zigzag, zigzag_as
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.coef import CoefCodec
 from haarvol.errors import FormatError, InvalidInputError
@@ -171,6 +171,25 @@ def test_numpy_unzigzag_in_place_equals_the_kernel(monkeypatch) -> None:
     assert fallback.tobytes() == compiled.tobytes() == values.tobytes()
 
 
+@pytest.mark.parametrize("stored", ["u1", "u2", "u4", "u8"])
+@pytest.mark.parametrize("detail", ["i1", "i2", "i4", "i8"])
+def test_c_zigzag_into_any_width_equals_numpy_zigzag_then_cast(detail: str, stored: str, monkeypatch) -> None:
+    """The encoder's one-pass map of details into their stored width: narrowing truncates
+    as numpy's cast does, widening zero-extends the mapped value."""
+    info = np.iinfo(detail)
+    values = np.concatenate([np.array([0, -1, 1, info.min, info.max, info.min + 1, info.max - 1], detail),
+                             np.random.default_rng(3).integers(info.min, info.max, 4991, dtype=detail, endpoint=True)])
+    values = values.reshape(6, 7, 119)
+    reference = np.ascontiguousarray(zigzag(values), stored)
+    assert compiled_kernel() is not None, "the compiled kernel is built in the test environment"
+    compiled = zigzag_as(values, np.dtype(stored))
+    assert compiled.dtype == np.dtype(stored) and compiled.flags.c_contiguous
+    assert compiled.tobytes() == reference.tobytes()
+    assert zigzag_as(values[:, ::-1], np.dtype(stored)).tobytes() == reference[:, ::-1].tobytes()  # strided: numpy
+    monkeypatch.setenv("HAARVOL_KERNEL", "numpy")
+    assert zigzag_as(values, np.dtype(stored)).tobytes() == reference.tobytes()
+
+
 def test_the_kernel_refuses_partial_values() -> None:
     kernel = compiled_kernel()
     assert kernel is not None
@@ -178,6 +197,8 @@ def test_the_kernel_refuses_partial_values() -> None:
         kernel.unzigzag(np.zeros(3, np.uint8), 2)
     with pytest.raises(ValueError, match="whole values"):
         kernel.unzigzag(np.zeros(4, np.uint8), 3)
+    with pytest.raises(ValueError, match="do not fill"):
+        kernel.zigzag(np.zeros(3, np.int16), 2, np.zeros(4, np.uint16), 2)
 
 
 @pytest.mark.parametrize("dtype", ["u1", "i2", "u2", "i4", "f4"])
