@@ -32,14 +32,18 @@ def slice_kinds(runs: list[Any]) -> dict[str, float]:
 
 
 def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, Any]:
-    """One Load Preview then Refine to Target, inside this (bpy) process; the add-on's
-    timer callback is called back to back, as Blender's event loop would; then a Cycles
-    render of the finest level with the headless defaults but ``render_size`` pixels."""
+    """One Load Preview, then Refine to Target one level at a time down to 0, inside this
+    (bpy) process; the add-on's timer callback is called back to back, as Blender's event
+    loop would; after each level, a Cycles render of it with the headless defaults but
+    ``render_size`` pixels (render time is left out of the "in the scene at" times)."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     addon_utils.enable(__package__, default_set=True)
-    bpy.context.scene.haarvol.target = target
+    scene = bpy.context.scene
+    scene.haarvol.target = target
     began = time.perf_counter()
     slices = []
+    rendering = {"total": 0.0}
+    renders: dict[int, float] = {}
 
     def drive() -> None:
         while True:
@@ -48,6 +52,14 @@ def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, 
             slices.append(time.perf_counter() - t0)
             if again is None:
                 return
+
+    def render(level: int) -> None:
+        headless.frame_camera(scene, root)
+        headless.setup_render(scene, size=render_size)
+        t0 = time.perf_counter()
+        headless.render(scene, os.path.join(cache, f"render-{level}.png"), only=root)
+        renders[level] = time.perf_counter() - t0
+        rendering["total"] += renders[level]
 
     assert bpy.ops.haarvol.load_preview(source=store, mode="TIMER", cache_dir=cache) == {"FINISHED"}
     root = bpy.context.view_layer.objects.active
@@ -65,24 +77,22 @@ def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, 
                          "export": t.export, "stage": t.stage, "load": t.load, "bytes": t.bytes_fetched}
 
     record(preview_level, run.timings[preview_level], 0.0)
-    assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
-    run = session.get(root.name)
-    assert run is not None, f"no session for {root.name}"
-    refine_began = time.perf_counter()
-    drive()
-    runs.append(run)
-    assert run.state is session.SessionState.DONE, (run.state, run.error)
-    for level, t in run.timings.items():
-        if t.committed_at and level != preview_level:
-            record(level, t, refine_began - began)   # in the scene at: since Load Preview was called
-    scene = bpy.context.scene
-    headless.frame_camera(scene, root)
-    headless.setup_render(scene, size=render_size)
-    rendered = time.perf_counter()
-    headless.render(scene, os.path.join(cache, "render.png"), only=root)
-    render_seconds = time.perf_counter() - rendered
+    render(preview_level)
+    for goal in range(preview_level - 1, -1, -1):
+        scene.haarvol.target_level = goal
+        assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
+        run = session.get(root.name)
+        assert run is not None, f"no session for {root.name}"
+        refine_began = time.perf_counter()
+        drive()
+        runs.append(run)
+        assert run.state is session.SessionState.DONE, (run.state, run.error)
+        for level, t in run.timings.items():
+            if t.committed_at and level not in levels:  # in the scene at: since Load Preview, renders left out
+                record(level, t, refine_began - began - rendering["total"])
+        render(int(root["haarvol_level"]))
     return {"preview": preview, "preview_level": preview_level, "levels": levels,
-            "render": {"seconds": render_seconds, "size": render_size, "samples": scene.cycles.samples},
+            "render": {"seconds": renders, "size": render_size, "samples": scene.cycles.samples},
             "final_level": int(root["haarvol_level"]), "warning": run.warning, "longest_slice": max(slices),
             "slices": len(slices), "slice_kinds": slice_kinds(runs),
             "writer": ("worker process" if vdb_worker.LAST_PID not in (0, os.getpid()) else

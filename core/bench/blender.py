@@ -39,7 +39,7 @@ def run(ctx: Context) -> Section:
         return section
     section.text(
         "The add-on in a fresh bpy process per run (Blender as a Python module, no display, factory settings): "
-        "*Load Preview* then *Refine to Target* (level 0), both with `mode='TIMER'`, the add-on's "
+        "*Load Preview* then *Refine to Target* one level at a time down to level 0, all with `mode='TIMER'`, the add-on's "
         "`bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene at*: seconds "
         "from calling Load Preview until the level was in the scene. Per level: *fetch* and *reconstruct* are "
         "`Refinement.step()` calls that read chunks or ran an inverse cycle, *export* the .vdb writes (volume "
@@ -48,13 +48,15 @@ def run(ctx: Context) -> Section:
         "side (a plane page's image made, then filled, at most 1024² pixels each; a volume's datablock), "
         "*swap* the one timer call that puts the staged level in the scene. The longest timer slice is how long "
         "the UI could not respond; the last table gives it per kind of call (*refine*: refinement steps and "
-        "polls of a write). Level files go to a fresh cache folder per run; the plane target keeps to the "
+        "polls of a write). *Render s*: a Cycles render of that level once it is in the scene, with the headless "
+        "defaults (the time spent rendering is left out of *in the scene at*). Level files go to a fresh cache "
+        "folder per run; the plane target keeps to the "
         "add-on's default memory budget.",
         "")
     plot: dict[str, dict[str, Any]] = {}
     kinds = ("refine", "export", "stage", "swap")
     longest = Table(["volume, target", "longest slice ms", *(f"{k} ms" for k in kinds), ".vdb writer",
-                     "render of the finest level s", "bpy"])
+                     "render of level 0 s", "bpy"])
     render_size = 32 if ctx.quick else 512   # the headless default; quick: a thumbnail
     for volume in ctx.volumes:
         store = ctx.store(volume)
@@ -63,11 +65,12 @@ def run(ctx: Context) -> Section:
             r = run_child(store, target, render_size)
             label = f"L{r['preview_level']} (preview)"
             table = Table(["level", "in the scene at s", "MB fetched", "fetch ms", "reconstruct ms", "export ms",
-                           "stage ms", "swap ms"])
+                           "stage ms", "swap ms", "render s"])
+            renders = r["render"]["seconds"]
             for level, t in sorted(r["levels"].items(), key=lambda kv: -int(kv[0])):
                 name = label if int(level) == r["preview_level"] else f"L{level}"
                 table.add(name, t["in_scene"], t["bytes"] / 1e6, t["fetch"] * 1e3, t["reconstruct"] * 1e3,
-                          t["export"] * 1e3, t["stage"] * 1e3, t["load"] * 1e3)
+                          t["export"] * 1e3, t["stage"] * 1e3, t["load"] * 1e3, renders.get(level, "-"))
             table.ratio("in the scene at s", label)
             note = (f"First volume in the scene after **{r['preview'] * 1e3:.0f} ms**; finest level reached: "
                     f"{r['final_level']}; longest timer slice {r['longest_slice'] * 1e3:.0f} ms; bpy {r['bpy']}."
@@ -77,14 +80,14 @@ def run(ctx: Context) -> Section:
             by_kind = r["slice_kinds"]
             longest.add(f"{volume.name}, {target.lower()}", r["longest_slice"] * 1e3,
                         *(by_kind[k] * 1e3 if k in by_kind else "-" for k in kinds),
-                        r["writer"] if target == "VOLUME" else "-", r["render"]["seconds"], r["bpy"])
+                        r["writer"] if target == "VOLUME" else "-", renders.get("0", "-"), r["bpy"])
     section.table("Longest UI slice (one timer call) per target and kind of call", longest,
                   "The add-on's budget is about 50 ms a call: staging is bounded by the page size, the swap "
                   "moves pointers only, and a .vdb write runs in another process. On a shared machine a call "
                   "also waits for a core: compare with the same table on an idle one. *Render*: Cycles on the "
                   f"CPU with the headless defaults (`blender_addon.headless.setup_render`: {render_size} px, "
-                  "12 samples, the classic ray-marched volumes), of the finest level the run reached, camera "
-                  "framed on the volume as `samples/stream_to_blend.py` does.")
+                  "12 samples, the classic ray-marched volumes), of level 0, camera framed on the volume as "
+                  "`samples/stream_to_blend.py` does; each level's render is in its target's table.")
 
     def draw(axes: list[Any]) -> None:
         ax = axes[0]

@@ -272,6 +272,10 @@ def test_blender_section_reports_the_longest_slice_and_a_render_per_target(repor
     by_case = {row[0]: dict(zip(header, row)) for row in rows}
     assert len(by_case) == 4 and {case.rsplit(", ", 1)[1] for case in by_case} == {"volume", "planes"}, by_case
     for case, row in by_case.items():
-        assert number(row["longest slice ms"]) > 0 and number(row["render of the finest level s"]) > 0, (case, row)
+        assert number(row["longest slice ms"]) > 0 and number(row["render of level 0 s"]) > 0, (case, row)
         if case.endswith("volume"):
             assert row[".vdb writer"] == "worker process", row   # the write never holds Blender's GIL
+    for heading, header, rows in headed_tables(body):
+        if heading.endswith((" target", "target")) and "render s" in header:
+            renders = [number(dict(zip(header, row))["render s"]) for row in rows]
+            assert all(r is not None and r > 0 for r in renders), (heading, rows)  # every level rendered
