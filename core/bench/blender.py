@@ -39,9 +39,9 @@ def run(ctx: Context) -> Section:
         return section
     section.text(
         "The add-on in a fresh bpy process per run (Blender as a Python module, no display, factory settings): "
-        "*Load Preview* then *Refine to Target* one level at a time down to level 0, all with `mode='TIMER'`, the add-on's "
-        "`bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene at*: seconds "
-        "from calling Load Preview until the level was in the scene. Per level: *fetch* and *reconstruct* are "
+        "*Load Preview* then *Refine to Target* one level at a time down to level 0, all with `mode='TIMER'`, "
+        "the add-on's `bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene "
+        "at*: seconds from calling Load Preview until the level was in the scene. Per level: *fetch* and *reconstruct* are "
         "`Refinement.step()` calls that read chunks or ran an inverse cycle, *export* the .vdb writes (volume "
         "target: in the add-on's writer process, openvdb holding the GIL there) or texture packing (plane "
         "stacks, a worker thread), *stage* the main-thread units that build the level's Blender data off to the "

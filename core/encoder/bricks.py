@@ -45,9 +45,11 @@ def reopen_source(source: str, budget: int, options: tuple[tuple[str, str | int]
 
 
 def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]],
-                  done: Callable[[BrickResult], None] | None = None, in_flight: int = 1) -> list[BrickResult]:
+                  done: Callable[[BrickResult], None] | None = None, in_flight: int = 1,
+                  source: VolumeSource | None = None) -> list[BrickResult]:
     """Encode ``boxes`` of ``job.source``: write their fine chunks, return the rest;
-    ``done(result)`` after each brick's journal entry.
+    ``done(result)`` after each brick's journal entry. ``source``: the source already open
+    in this process (left open), else it is opened here (on a Dask worker).
 
     Up to ``in_flight`` bricks are transformed at once on threads (the transform, the
     figures pass and the histogram release the GIL), each read here in brick order; their
@@ -55,7 +57,9 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
     GIL too). Bricks are journalled and returned in brick order once their chunks are
     synced, so the store does not depend on ``in_flight``."""
     files = open_byte_store(job.store)
-    source = reopen_source(job.source, job.budget // 4, job.reader_options)
+    opened = source is None
+    if source is None:
+        source = reopen_source(job.source, job.budget // 4, job.reader_options)
     pool = worker_pool(default_threads())
     in_flight = max(1, in_flight)
     bricks = ThreadPoolExecutor(in_flight, thread_name_prefix="haarvol-brick")
@@ -91,7 +95,8 @@ def encode_bricks(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[i
             if not brick.cancel() and brick.exception() is None:
                 wait(brick.result()[1])
         bricks.shutdown(wait=True)
-        source.close()
+        if opened:
+            source.close()
     return results
 
 

@@ -35,7 +35,7 @@ import numpy as np
 from haarvol.codecs.base import Codec, ValueTransform
 from haarvol.codecs.blosc import StoreCodec
 from haarvol.codecs.quantize import Quantizer
-from haarvol.encoder.bricks import encode_bricks, reopen_source, write_array
+from haarvol.encoder.bricks import encode_bricks, write_array
 from haarvol.encoder.job import BrickResult, EncodeJob
 from haarvol.encoder.journal import prepare_resume
 from haarvol.encoder.layout import (
@@ -61,6 +61,7 @@ from haarvol.transform.plan import MODES, Mode, Plan, narrows, plan
 from haarvol.transform.prediction import predicts
 from haarvol.volume.geometry import geometry_of
 from haarvol.volume.paged import default_budget
+from haarvol.volume.source import VolumeSource
 from haarvol.volume.stats import ValueStats, ValueStatsAccumulator, guess_modality
 
 
@@ -102,19 +103,31 @@ def encode(
     budget = budget or default_budget()
     store = str(store)
     options = tuple(sorted((reader_options or {}).items()))
+    # opened once for the whole in-process encode (a .nii.gz inflates its stream to index it
+    # on every open, and the range pass leaves its pages cached for the bricks)
     src = open_source(source, budget=budget // 4, **dict(options))
     try:
-        shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, src.spacing
-        geometry = geometry_of(src)
-        hint: str | None = getattr(src, "modality_hint", None)  # optional: DICOM and NIfTI sources give one
+        return _encode_source(src, str(source), store, options, budget, levels=levels, mode=mode, chunk=chunk,
+                              codec=codec, workers=workers, scheduler=scheduler, overwrite=overwrite,
+                              resume=resume, max_error=max_error, progress=progress)
     finally:
         src.close()
+
+
+def _encode_source(src: VolumeSource, source: str, store: str, options: tuple[tuple[str, str | int], ...],
+                   budget: int, *, levels: int | None, mode: Mode, chunk: int | None, codec: Codec,
+                   workers: int | None, scheduler: str | None, overwrite: bool, resume: bool,
+                   max_error: float | None, progress: Callable[[int, int], None] | None) -> StoreMeta:
+    """:func:`encode` of the opened source ``src`` (at path ``source``)."""
+    shape, dtype, channels, spacing = tuple(src.shape), np.dtype(src.dtype), src.channels, src.spacing
+    geometry = geometry_of(src)
+    hint: str | None = getattr(src, "modality_hint", None)  # optional: DICOM and NIfTI sources give one
     quantizer: ValueTransform | None = None  # the lossy mode's map of values to the indices coded
     if max_error is not None:
-        quantizer = _quantizer(str(source), options, dtype, max_error, budget)
+        quantizer = _quantizer(src, dtype, max_error, budget)
     if quantizer is not None and mode != "lossless":
         raise InvalidInputError(f"max_error needs mode 'lossless' (the transform of the indices), not {mode!r}")
-    span = None if quantizer is not None else _detail_span(str(source), options, dtype, mode, codec, budget)
+    span = None if quantizer is not None else _detail_span(src, dtype, mode, codec, budget)
     spatial = shape[:3]
     levels = default_levels(spatial) if levels is None else levels
     full = plan(shape, levels, dtype if quantizer is None else quantizer.index_dtype, mode=mode,
@@ -160,7 +173,7 @@ def encode(
             create_skeleton(files, meta, full)
             done = {}
         try:
-            fresh = _run(job, [box for box in boxes if box[0] not in done], workers, scheduler, count)
+            fresh = _run(job, src, [box for box in boxes if box[0] not in done], workers, scheduler, count)
         except BaseException:
             if created and finished == 0:  # nothing of this encode to resume: leave nothing behind
                 files.remove_tree("")
@@ -226,30 +239,24 @@ def _disk_full(files: ByteStore, meta: StoreMeta, fine: tuple[bool, ...],
     return error
 
 
-def _source_range(source: str, options: tuple[tuple[str, str | int], ...], budget: int) -> tuple[float, float]:
+def _source_range(src: VolumeSource, budget: int) -> tuple[float, float]:
     """The least and greatest value of the source over all channels: one extra read of it,
     in file order (``haarvol.volume.ops.value_range``)."""
     from haarvol.volume.ops import value_range
 
-    src = reopen_source(source, budget // 4, options)
-    try:
-        found = value_range(src, budget=budget // 4)
-    finally:
-        src.close()
+    found = value_range(src, budget=budget // 4)
     return min(found.minimum), max(found.maximum)
 
 
-def _quantizer(source: str, options: tuple[tuple[str, str | int], ...], dtype: np.dtype[Any], max_error: float,
-               budget: int) -> Quantizer | None:
+def _quantizer(src: VolumeSource, dtype: np.dtype[Any], max_error: float, budget: int) -> Quantizer | None:
     """The lossy mode's quantiser (``None``: lossless), its index dtype the narrowest for
     the source's value range, which costs one extra read of the source."""
     if Quantizer.for_source(dtype, max_error) is None:  # checks max_error first; below the resolution
         return None
-    return Quantizer.for_source(dtype, max_error, _source_range(source, options, budget))
+    return Quantizer.for_source(dtype, max_error, _source_range(src, budget))
 
 
-def _detail_span(source: str, options: tuple[tuple[str, str | int], ...], dtype: np.dtype[Any], mode: Mode,
-                 codec: Codec, budget: int) -> int | None:
+def _detail_span(src: VolumeSource, dtype: np.dtype[Any], mode: Mode, codec: Codec, budget: int) -> int | None:
     """The source's value span where it narrows the detail dtype (a 12-bit CT in int16:
     half the coefficient bytes to compress and to decompress), else None. Costs one extra
     read of a 16- or 32-bit integer source; never for a codec that predicts details (its
@@ -257,12 +264,13 @@ def _detail_span(source: str, options: tuple[tuple[str, str | int], ...], dtype:
     n_axes = 3
     if predicts(codec.predict, mode) or not narrows(dtype, mode, n_axes, 0):
         return None
-    low, high = _source_range(source, options, budget)
+    low, high = _source_range(src, budget)
     span = int(high) - int(low)
     return span if narrows(dtype, mode, n_axes, span) else None
 
 
-def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]], workers: int | None,
+def _run(job: EncodeJob, src: VolumeSource, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]],
+         workers: int | None,
          scheduler: str | None, progress: Callable[[int, int], None] | None) -> list[BrickResult]:
     if not boxes:  # a resume whose journal holds every brick
         return []
@@ -276,7 +284,7 @@ def _run(job: EncodeJob, boxes: Sequence[tuple[tuple[int, ...], tuple[int, ...]]
                 progress(finished, len(boxes))
         in_flight = bricks_in_flight(job.meta.brick, job.meta.dtype.itemsize * job.meta.channels, job.budget,
                                      default_threads())
-        return encode_bricks(job, boxes, journalled, in_flight)
+        return encode_bricks(job, boxes, journalled, in_flight, source=src)
     _require_dask()
     from dask.distributed import Client, LocalCluster, as_completed
     groups = [boxes[i : i + 4] for i in range(0, len(boxes), 4)]
