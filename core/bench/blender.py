@@ -39,19 +39,18 @@ def run(ctx: Context) -> Section:
         return section
     section.text(
         "The add-on in a fresh bpy process per run (Blender as a Python module, no display, factory settings): "
-        "*Load Preview* then *Refine to Target* one level at a time down to level 0, all with `mode='TIMER'`, "
-        "the add-on's `bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene "
-        "at*: seconds from calling Load Preview until the level was in the scene. Per level: *fetch* and *reconstruct* are "
-        "`Refinement.step()` calls that read chunks or ran an inverse cycle, *export* the .vdb writes (volume "
-        "target: in the add-on's writer process, openvdb holding the GIL there) or texture packing (plane "
-        "stacks, a worker thread), *stage* the main-thread units that build the level's Blender data off to the "
-        "side (a plane page's image made, then filled, at most 1024² pixels each; a volume's datablock), "
+        "*Load Preview* then *Refine to Target* one level at a time down to level 0, all with `mode='TIMER'`, the"
+        " add-on's `bpy.app.timers` callback called back to back as Blender's event loop would. *In the scene "
+        "at*: seconds from calling Load Preview until the level was in the scene. Per level: *fetch* and "
+        "*reconstruct* are `Refinement.step()` calls that read chunks or ran an inverse cycle, *export* the .vdb "
+        "writes (volume target: in the add-on's writer process, openvdb holding the GIL there) or texture packing"
+        " (plane stacks, a worker thread), *stage* the main-thread units that build the level's Blender data off "
+        "to the side (a plane page's image made, then filled, at most 1024² pixels each; a volume's datablock), "
         "*swap* the one timer call that puts the staged level in the scene. The longest timer slice is how long "
-        "the UI could not respond; the last table gives it per kind of call (*refine*: refinement steps and "
-        "polls of a write). *Render s*: a Cycles render of that level once it is in the scene, with the headless "
+        "the UI could not respond; the last table gives it per kind of call (*refine*: refinement steps and polls"
+        " of a write). *Render s*: a Cycles render of that level once it is in the scene, with the headless "
         "defaults (the time spent rendering is left out of *in the scene at*). Level files go to a fresh cache "
-        "folder per run; the plane target keeps to the "
-        "add-on's default memory budget.",
+        "folder per run; the plane target keeps to the add-on's default memory budget.",
         "")
     plot: dict[str, dict[str, Any]] = {}
     kinds = ("refine", "export", "stage", "swap")
