@@ -8,7 +8,8 @@ window and bit buffer, about 45 KiB) and the compressed offset to go on from. A 
 inflates from the nearest index point at or before it, or goes on from where the last read
 stopped (so reading in order inflates the stream once more, not once per read). The
 interval is chosen so that the index stays within ``index_budget`` bytes: a read costs at
-most ``interval`` bytes of inflation beyond what it returns.
+most ``interval`` bytes of inflation beyond what it returns. A stream whose declared size
+fits ``keep_budget`` is instead kept whole by that pass, and reads copy from it.
 
 The pass that builds the index also checks the stream: it is refused, with a
 :class:`FormatError` naming the file, as soon as it inflates past ``declared`` bytes (a
@@ -66,8 +67,12 @@ class GzipFile:
 
     writable = False
 
-    def __init__(self, path: str | Path, declared: int, index_budget: int) -> None:
+    def __init__(self, path: str | Path, declared: int, index_budget: int, keep_budget: int = 0) -> None:
         self.name = str(path)
+        # a stream that inflates to at most ``keep_budget`` bytes is kept whole by the pass
+        # that checks it, so that no read inflates it again (a .nii.gz is read at least twice
+        # by an encode: its value range, then its bricks)
+        self._kept: bytearray | None = bytearray(declared) if 0 < declared <= keep_budget else None
         if declared < 0 or index_budget < POINT_BYTES:
             raise InvalidInputError(f"{self.name}: declared size {declared} must be >= 0 and the index budget "
                                     f"{index_budget} at least {POINT_BYTES} bytes")
@@ -112,6 +117,9 @@ class GzipFile:
         wanted = max(0, min(len(buffer), self._size - offset))
         if offset < 0 or wanted == 0:
             return 0
+        if self._kept is not None:
+            buffer[:wanted] = memoryview(self._kept)[offset : offset + wanted]
+            return wanted
         with self._lock:
             cursor, self._cursor = self._cursor, None  # put back only after a read that succeeds
             at = bisect.bisect_right(self._starts, offset) - 1
@@ -141,12 +149,13 @@ class GzipFile:
             self._fd = -1
         self._points, self._starts = [], []
         self._cursor = None
+        self._kept = None
 
     def _index(self) -> int:
         """One pass over the stream: the index points and the inflated size (see the module docs)."""
         state = _State(0, 0)
         while True:
-            if not self._points or state.out >= self._starts[-1] + self.interval:
+            if not self._points or (self._kept is None and state.out >= self._starts[-1] + self.interval):
                 self._points.append(state.copy())
                 self._starts.append(state.out)
             before = state.pos - len(state.pending)
@@ -154,6 +163,8 @@ class GzipFile:
             piece = self._step(state, min(OUTPUT_STEP, self.declared + 1 - state.out))
             if piece is None:
                 return state.out
+            if self._kept is not None and state.out <= self.declared:
+                self._kept[state.out - len(piece) : state.out] = piece
             if state.out > self.declared:
                 raise FormatError(
                     f"{self.name}: the gzip stream inflates past the {self.declared} bytes its header declares: "

@@ -6,10 +6,11 @@ NIfTI stores x fastest, so the voxel bytes in C order are already haarvol's
 negative one by its size, as nibabel reads it: a flip lives in the affine, not in pixdim;
 a NaN or infinite one is refused). A ``.nii`` is
 read through the page cache (out-of-core); so is a ``.nii.gz``, through
-:class:`~haarvol.io.sources.gzipped.GzipFile`: inflated once when opened to build a seek
-index (a sixteenth of the budget; the page cache gets the rest), then in pieces from the
-nearest index point, never as a whole and never past the size its header declares
-(``vox_offset`` + voxel bytes: a stream that inflates further is refused as a gzip bomb).
+:class:`~haarvol.io.sources.gzipped.GzipFile`: inflated once when opened, which keeps the
+inflated bytes whole where they take at most half the budget, else builds a seek index (a
+sixteenth of the budget; the page cache gets the rest) to inflate from the nearest index
+point on each read; never past the size its header declares (``vox_offset`` + voxel
+bytes: a stream that inflates further is refused as a gzip bomb).
 Volumes with a fourth dimension longer than 1 are refused, and so are header numbers that
 cannot describe a file: a ``vox_offset`` that is NaN, infinite, not an integer, below 352
 dimensions that are not positive, and voxel bytes past the end of the file (or, for a
@@ -213,8 +214,10 @@ def open_nifti(path: str | Path, *, budget: int | None = None) -> NiftiVolume:
     if gzipped:
         header = parse_header(path, read_gzip_prefix(path, HEADER_BYTES))
         index_budget = max(POINT_BYTES, budget // _INDEX_SHARE)
-        file = GzipFile(path, header.offset + header.payload_bytes, index_budget)
-        budget = max(budget - index_budget, index_budget)
+        declared = header.offset + header.payload_bytes
+        # kept whole where it takes at most half the budget: the page cache keeps the rest
+        file = GzipFile(path, declared, index_budget, keep_budget=budget // 2)
+        budget = max(budget - (declared if declared <= budget // 2 else index_budget), index_budget)
     else:
         file = LocalFile(path)
         header = parse_header(path, file.read_at(0, HEADER_BYTES))

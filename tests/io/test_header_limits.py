@@ -77,18 +77,22 @@ def test_a_declared_size_the_gzip_cannot_inflate_to_is_refused_without_inflating
         open_nifti(path)
 
 
-def test_gzip_reads_are_exact_anywhere_across_members_and_padding(tmp_path: Path) -> None:
+@pytest.mark.parametrize("kept", [False, True], ids=["indexed", "kept whole"])
+def test_gzip_reads_are_exact_anywhere_across_members_and_padding(tmp_path: Path, kept: bool) -> None:
     """Random reads of a three-member stream (with zero padding between two members) give
-    exactly the bytes, from index points, from the cursor, backwards and forwards."""
+    exactly the bytes, from index points, from the cursor, backwards and forwards, or from
+    the inflated bytes kept whole where they fit the keep budget."""
     rng = np.random.default_rng(7)
     data = rng.integers(0, 256, 5 << 20, dtype=np.uint8).tobytes() + bytes(3 << 20)
     cut1, cut2 = 1_234_567, 6_000_001
     path = tmp_path / "three.gz"
     path.write_bytes(gzip.compress(data[:cut1]) + bytes(100) + gzip.compress(data[cut1:cut2], 1)
                      + gzip.compress(data[cut2:]))
-    file = GzipFile(path, len(data), 8 * POINT_BYTES)  # eight points: one every MiB
+    file = GzipFile(path, len(data), 8 * POINT_BYTES,  # eight points: one every MiB
+                    keep_budget=len(data) if kept else len(data) - 1)
     try:
-        assert file.size() == len(data) and file.interval == 1 << 20 and 4 <= file.index_points <= 9
+        assert file.size() == len(data) and file.interval == 1 << 20
+        assert file.index_points == 1 if kept else 4 <= file.index_points <= 9
         reads = [(0, 1), (len(data) - 1, 1), (cut1 - 5, 10), (cut2 - 3, 1 << 20), (len(data) - 100, 1000)]
         reads += [(int(o), int(n)) for o, n in zip(rng.integers(0, len(data), 40), rng.integers(1, 3 << 20, 40))]
         position = 0
@@ -104,7 +108,10 @@ def test_a_gzip_that_inflates_past_its_declared_size_is_refused_at_that_byte(tmp
     with pytest.raises(FormatError, match=r"over\.gz: the gzip stream inflates past the 999 bytes its header "
                                           r"declares: inflated byte 999 comes from the compressed bytes at offset"):
         GzipFile(path, 999, 1 << 16)
+    with pytest.raises(FormatError, match=r"inflates past the 999 bytes its header declares"):
+        GzipFile(path, 999, 1 << 16, keep_budget=1 << 20)  # kept whole: refused all the same
     assert GzipFile(path, 1000, 1 << 16).size() == 1000
+    assert GzipFile(path, 1000, 1 << 16, keep_budget=1000).read_at(990, 20) == bytes(10)
 
 
 @pytest.mark.parametrize("damage", ["truncated", "crc", "garbage"])
