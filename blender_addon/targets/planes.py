@@ -37,7 +37,14 @@ import bpy
 import numpy as np
 from bpy.props import EnumProperty, IntProperty
 
-from haarvol.scene.limits import MAX_PLANES, MAX_TEXTURE_SIDE, planes_bytes, transparent_bounces
+from haarvol.scene.limits import (
+    MAX_PLANES,
+    MAX_TEXTURE_SIDE,
+    MIN_PLANES,
+    default_planes,
+    planes_bytes,
+    transparent_bounces,
+)
 from haarvol.scene.names import region_key
 from haarvol.scene.shading import plane_opacity_exponent
 from haarvol.scene.stacks import AtlasPage, StackLayout, atlas_pages, atlas_pixels, facing_axis, stack_layout
@@ -154,12 +161,10 @@ def show_page(mat: Any, image: Any, exponent: float) -> None:
 
 
 def plane_count(root: Any, n: int) -> int | None:
-    """Planes per stack across ``n`` slices: the root's setting, else one per slice (at most
-    :data:`MAX_PLANES`); None: every slice."""
+    """Planes per stack across ``n`` slices: the root's setting, else
+    :func:`~haarvol.scene.limits.default_planes`; None: every slice."""
     wanted = int(props.setting(root, "planes", 0) or 0)
-    if wanted <= 0:
-        return None if n <= MAX_PLANES else MAX_PLANES
-    return wanted
+    return default_planes(n) if wanted <= 0 else wanted
 
 
 def page_side(tile_w: int, tile_h: int) -> int:
@@ -444,7 +449,8 @@ class PlanesTarget(Target):
         "stacks": EnumProperty(name="Stacks", items=STACKS, default=Stacks.THREE.value),
         "axis": EnumProperty(name="Axis", items=AXES, default=AXIS_NAMES[0]),
         "planes": IntProperty(name="Planes", default=0, min=0, soft_max=1024,
-                              description=f"Planes per stack; 0: one per slice of the level (at most {MAX_PLANES})"),
+                              description=f"Planes per stack; 0: one per slice of the level, at least {MIN_PLANES} "
+                                          f"(between slices, interpolated) and at most {MAX_PLANES}"),
     }
 
     def level_bytes(self, root: Any, block_shape: tuple[int, int, int]) -> int:

@@ -22,6 +22,11 @@ MAX_TEXTURE_SIDE = 16384        # pixels per side of one image a GPU viewport st
 MAX_PLANES = 512                # planes per stack by default (the largest level axis, at most this)
 
 
+# planes per stack at least, by default: a coarse level's few slices are interpolated
+# between (depth supersampling), so its planes no longer show as wood-grain rings
+MIN_PLANES = 128
+
+
 PLANE_PIXEL_BYTES = 16         # float RGBA images
 
 
@@ -60,14 +65,22 @@ def volume_bytes(lo: Sequence[int], hi: Sequence[int], level: int, level_shape: 
     return GRID_VOXEL_BYTES * math.prod(y - x for x, y in zip(a, b))
 
 
-def planes_bytes(block_shape: Sequence[int], axes: Sequence[int] = (0, 1, 2), max_planes: int = MAX_PLANES) -> int:
+def default_planes(n: int) -> int | None:
+    """Planes of a stack across ``n`` slices by default: one per slice (None), at least
+    :data:`MIN_PLANES` (between slices, interpolated) and at most :data:`MAX_PLANES`."""
+    if n < MIN_PLANES:
+        return MIN_PLANES
+    return None if n <= MAX_PLANES else MAX_PLANES
+
+
+def planes_bytes(block_shape: Sequence[int], axes: Sequence[int] = (0, 1, 2)) -> int:
     """Bytes of float RGBA textures for plane stacks along ``axes`` (0 z, 1 y, 2 x)
-    through a block of ``block_shape`` (z, y, x), one plane per slice up to ``max_planes``."""
+    through a block of ``block_shape`` (z, y, x), as many planes as :func:`default_planes`."""
     shape = [int(n) for n in block_shape[:3]]
     total = 0
     for axis in axes:
         others = [shape[i] for i in range(3) if i != axis]
-        total += min(shape[axis], max_planes) * (others[0] + 2) * (others[1] + 2)
+        total += (default_planes(shape[axis]) or shape[axis]) * (others[0] + 2) * (others[1] + 2)
     return total * PLANE_PIXEL_BYTES
 
 

@@ -30,7 +30,7 @@ class StackLayout:
     """Planes of a stack along haarvol axis ``axis`` through a level block."""
 
     axis: int                   # 0 z, 1 y, 2 x
-    indices: NDArray[np.integer[Any]]  # the block slice each plane shows
+    indices: NDArray[np.float64]  # the block slice each plane shows: between two, interpolated
     positions: NDArray[np.float64]     # frame coordinate of each plane along the axis (a voxel centre)
     step: float                 # frame distance between neighbouring planes
     u_axis: int                 # haarvol axis along the image's width
@@ -42,14 +42,16 @@ class StackLayout:
 def stack_layout(axis: int, block_shape: Sequence[int], spacing: Sequence[float], level: int,
                  lo: Sequence[int] = (0, 0, 0), planes: int | None = None) -> StackLayout:
     """Where the planes of a stack go: through the centres of the block's slices along
-    ``axis`` (all of them, or ``planes`` evenly chosen), each a quad over the cells of
-    the other two axes. The image width follows x (y for the x stack), its height z
-    (y for the z stack), so the quads' frame axes are x/y, x/z and y/z."""
+    ``axis`` (all of them, or ``planes`` evenly chosen), or, for more ``planes`` than
+    slices, evenly through the block's depth, each showing the slices linearly
+    interpolated at its depth (the first and last half spacing show the edge slices);
+    each plane a quad over the cells of the other two axes. The image width follows x (y
+    for the x stack), its height z (y for the z stack), so the quads' frame axes are
+    x/y, x/z and y/z."""
     if axis not in (0, 1, 2):
         raise InvalidInputError(f"axis must be 0 (z), 1 (y) or 2 (x), got {axis}")
     shape = [int(n) for n in block_shape[:3]]
     n = shape[axis]
-    indices = slice_indices(n, planes)
     scale = float(1 << level)
     s = [float(v) * scale for v in spacing]
     offset = [(scale - 1.0) / 2.0 * float(v) for v in spacing]
@@ -60,7 +62,13 @@ def stack_layout(axis: int, block_shape: Sequence[int], spacing: Sequence[float]
     def edge(ax: int) -> tuple[float, float]:
         return float(centre(ax, 0) - s[ax] / 2), float(centre(ax, shape[ax] - 1) + s[ax] / 2)
 
-    positions = centre(axis, indices)
+    if planes is not None and planes > n:
+        depths = (np.arange(planes) + 0.5) * n / planes - 0.5
+        indices = np.clip(depths, 0.0, n - 1.0)
+        positions = centre(axis, depths)
+    else:
+        indices = slice_indices(n, planes).astype(np.float64)
+        positions = centre(axis, indices)
     step = s[axis] * n / len(indices)
     u_axis, v_axis = {0: (2, 1), 1: (2, 0), 2: (1, 0)}[axis]
     return StackLayout(axis, indices, positions, float(step), u_axis, v_axis, edge(u_axis), edge(v_axis))
@@ -112,8 +120,12 @@ def atlas_pages(planes: int, tile_w: int, tile_h: int, max_side: int = MAX_TEXTU
 def slice_image(block: NDArray[Any], layout: StackLayout, plane: int) -> NDArray[Any]:
     """The ``(height, width)`` image of one plane: rows follow ``v_axis`` upward (row 0
     at the bottom, as Blender stores pixels), columns ``u_axis``."""
-    index = int(layout.indices[plane])
+    depth = float(layout.indices[plane])
+    index = int(np.floor(depth))
     taken = np.take(block, index, axis=layout.axis)          # the two remaining axes, in zyx order
+    weight = depth - index
+    if weight > 0:  # between two slices
+        taken = (1.0 - weight) * taken.astype(np.float32) + weight * np.take(block, index + 1, axis=layout.axis)
     remaining = [a for a in (0, 1, 2) if a != layout.axis]
     # taken's axes are (remaining[0], remaining[1]); rows must be v_axis, columns u_axis
     image: NDArray[Any] = taken if (remaining[0], remaining[1]) == (layout.v_axis, layout.u_axis) else taken.T

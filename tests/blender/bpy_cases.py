@@ -170,6 +170,7 @@ def case_volume_levels(work: Path, store: str, max_axis: int = 2048) -> dict:
 
 def case_planes_levels(work: Path, store: str) -> dict:
     import haarvol
+    from haarvol.scene.limits import default_planes
     from haarvol.scene.stacks import atlas_pages, atlas_pixels, stack_layout
 
     m = fresh()
@@ -183,7 +184,7 @@ def case_planes_levels(work: Path, store: str) -> dict:
         stacks = {}
         for obj in m["targets.objects"].children(root, "planes"):
             axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
-            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            layout = stack_layout(axis, data.shape, opened.spacing, level, planes=default_planes(data.shape[axis]))
             # the add-on's page side: at most PAGE_SIDE, so one stage unit is one bounded image
             pages = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis],
                                 m["targets.planes"].page_side(data.shape[layout.u_axis], data.shape[layout.v_axis]))
@@ -368,6 +369,7 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
         out["reopened_max_abs"] = float(np.abs(data - above_air(opened.read(level), obj)).max())
         out["file_beside_blend"] = os.path.commonpath([g["file"], str(work)]) == str(work)
     else:
+        from haarvol.scene.limits import default_planes
         from haarvol.scene.stacks import atlas_pages, atlas_pixels, stack_layout
 
         data = opened.read(level)
@@ -375,7 +377,7 @@ def case_save_reopen(work: Path, store: str, target: str) -> dict:
         files = []
         for obj in m["targets.objects"].children(root, "planes"):
             axis = {"Z": 0, "Y": 1, "X": 2}[obj["haarvol_axis"]]
-            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            layout = stack_layout(axis, data.shape, opened.spacing, level, planes=default_planes(data.shape[axis]))
             (page,) = atlas_pages(len(layout.indices), data.shape[layout.u_axis], data.shape[layout.v_axis])
             image = obj.data.materials[0].node_tree.nodes["Slices"].image
             files.append(bpy.path.abspath(image.filepath))
@@ -1112,12 +1114,13 @@ def case_ui_slices(work: Path, store: str, target: str, page_side: int = 0, canc
         """Staged plane images against the level's atlas pages (0: each holds its page exactly)."""
         if target != "PLANES":
             return 0.0
+        from haarvol.scene.limits import default_planes
         from haarvol.scene.stacks import atlas_pixels, stack_layout
 
         data = opened.read(level)
         worst = 0.0
         for axis in (0, 1, 2):
-            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            layout = stack_layout(axis, data.shape, opened.spacing, level, planes=default_planes(data.shape[axis]))
             for p, page in enumerate(planes.stack_pages(layout, data.shape)):
                 image = bpy.data.images[f"{root.name}.planes.{planes.AXIS_NAMES[axis]}.p{p:02d}.staged"]
                 pixels = np.empty(image.size[0] * image.size[1] * 4, np.float32)
@@ -1154,10 +1157,11 @@ def case_ui_slices(work: Path, store: str, target: str, page_side: int = 0, canc
     out.update(shown_against_store(m, root, store, target, level))
     if target == "PLANES":
         data = opened.read(level)
+        from haarvol.scene.limits import default_planes
         from haarvol.scene.stacks import stack_layout
 
         for axis in (0, 1, 2):
-            layout = stack_layout(axis, data.shape, opened.spacing, level)
+            layout = stack_layout(axis, data.shape, opened.spacing, level, planes=default_planes(data.shape[axis]))
             out["pages"][planes.AXIS_NAMES[axis]] = [[p.width, p.height] for p in planes.stack_pages(layout,
                                                                                                      data.shape)]
     out["page_side"] = planes.PAGE_SIDE

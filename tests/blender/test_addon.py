@@ -9,6 +9,7 @@ import pytest
 
 import haarvol
 from haarvol.scene.frames import level_box_xyz, volume_box_xyz
+from haarvol.scene.limits import default_planes
 
 
 def test_register_and_unregister_twice(bpy_case) -> None:
@@ -37,10 +38,11 @@ def test_load_preview_builds_the_objects(bpy_case, aniso, target) -> None:
         assert sorted(t for _, t, _ in children) == ["MESH"] * 3
         stacks = out["stacks"]
         shape = [n // (1 << aniso.levels) + (n % (1 << aniso.levels) > 0) for n in aniso.shape]
-        assert {axis: s["faces"] for axis, s in stacks.items()} == {"Z": shape[0], "Y": shape[1], "X": shape[2]}
+        planes = [default_planes(n) or n for n in shape]   # a coarse level's few slices: interpolated between
+        assert {axis: s["faces"] for axis, s in stacks.items()} == {"Z": planes[0], "Y": planes[1], "X": planes[2]}
         assert sum(not s["hidden"] for s in stacks.values()) == 1       # one stack faces the view
-        assert out["transparent_max_bounces"] >= max(shape) + 8
-        assert out["min_transparent_bounces"] >= max(shape) + 8
+        assert out["transparent_max_bounces"] >= max(planes) + 8
+        assert out["min_transparent_bounces"] >= max(planes) + 8
 
 
 def test_each_refinement_halves_the_voxels_and_loads_the_store_level(bpy_case, aniso) -> None:

@@ -20,8 +20,11 @@ from haarvol.scene.cameras import orbit_camera
 from haarvol.scene.frames import fit_scale, level_box_xyz, volume_box_xyz, xyz_to_zyx, zyx_to_xyz
 from haarvol.scene.limits import (
     BLENDER_MEMORY_LIMIT,
+    MAX_PLANES,
     MAX_TEXTURE_SIDE,
+    MIN_PLANES,
     default_memory_budget,
+    default_planes,
     planes_bytes,
     split_bricks,
     transparent_bounces,
@@ -107,8 +110,10 @@ def test_memory_picks_the_finest_level_that_fits() -> None:
     assert level_for_memory(lo, hi, 2, shapes, full) == 0
     assert level_for_memory(lo, hi, 2, shapes, full - 1) == 1
     assert level_for_memory(lo, hi, 2, shapes, 1) == 2
-    assert planes_bytes(SHAPE) == 16 * (20 * 30 * 38 + 28 * 22 * 38 + 36 * 22 * 30)
-    assert planes_bytes(SHAPE, axes=(0,)) == 16 * 20 * 30 * 38
+    # every axis of SHAPE is below MIN_PLANES: that many planes per stack
+    assert planes_bytes(SHAPE) == 16 * MIN_PLANES * (30 * 38 + 22 * 38 + 22 * 30)
+    assert planes_bytes(SHAPE, axes=(0,)) == 16 * MIN_PLANES * 30 * 38
+    assert planes_bytes((600, 200, 300), axes=(0, 1)) == 16 * (MAX_PLANES * 202 * 302 + 200 * 602 * 302)
 
 
 def test_viewport_and_camera_views() -> None:
@@ -204,6 +209,24 @@ def test_stack_planes_sit_on_voxel_centres_of_the_level() -> None:
     fewer = stack_layout(2, block, SPACING, 0, planes=6)
     assert list(fewer.indices) == [1, 4, 7, 10, 13, 16] and fewer.step == pytest.approx(3.0)
     assert (fewer.u_axis, fewer.v_axis) == (1, 0)
+
+
+def test_more_planes_than_slices_fill_the_depth_and_interpolate_between_slices() -> None:
+    """Depth supersampling: planes evenly through the block's cells, opacity step the
+    finer spacing, each image the slices linearly interpolated at its depth."""
+    data = np.arange(4 * 3 * 5, dtype=np.int16).reshape(4, 3, 5) * 7
+    layout = stack_layout(0, data.shape, SPACING, 0, planes=16)
+    assert len(layout.indices) == 16 and layout.step == pytest.approx(SPACING[0] * 4 / 16)
+    low, high = -0.5 * SPACING[0], 3.5 * SPACING[0]   # the cells of the 4 slices, in frame units
+    assert layout.positions == pytest.approx(low + (np.arange(16) + 0.5) * (high - low) / 16)
+    depths = (np.arange(16) + 0.5) / 4 - 0.5
+    assert list(layout.indices) == pytest.approx(list(np.clip(depths, 0, 3)))
+    for plane, depth in enumerate(np.clip(depths, 0, 3)):
+        i = min(int(depth), 2)
+        w = depth - i
+        expected = (1 - w) * data[i].astype(np.float64) + w * data[i + 1]
+        assert slice_image(data, layout, plane) == pytest.approx(expected, abs=1e-4), plane
+    assert default_planes(10) == MIN_PLANES and default_planes(300) is None and default_planes(900) == MAX_PLANES
 
 
 def test_atlas_pages_fit_and_pixels_keep_orientation() -> None:
