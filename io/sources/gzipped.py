@@ -71,8 +71,9 @@ class GzipFile:
         self.name = str(path)
         # a stream that inflates to at most ``keep_budget`` bytes is kept whole by the pass
         # that checks it, so that no read inflates it again (a .nii.gz is read at least twice
-        # by an encode: its value range, then its bricks)
-        self._kept: bytearray | None = bytearray(declared) if 0 < declared <= keep_budget else None
+        # by an encode: its value range, then its bricks); grown as it inflates, so a header
+        # that declares more than its stream holds never allocates the declared size
+        self._kept: bytearray | None = bytearray() if 0 < declared <= keep_budget else None
         if declared < 0 or index_budget < POINT_BYTES:
             raise InvalidInputError(f"{self.name}: declared size {declared} must be >= 0 and the index budget "
                                     f"{index_budget} at least {POINT_BYTES} bytes")
@@ -164,7 +165,7 @@ class GzipFile:
             if piece is None:
                 return state.out
             if self._kept is not None and state.out <= self.declared:
-                self._kept[state.out - len(piece) : state.out] = piece
+                self._kept += piece
             if state.out > self.declared:
                 raise FormatError(
                     f"{self.name}: the gzip stream inflates past the {self.declared} bytes its header declares: "
