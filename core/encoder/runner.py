@@ -156,14 +156,6 @@ def _encode_source(src: VolumeSource, source: str, store: str, options: tuple[tu
     if workers is not None or scheduler is not None:
         _require_dask()  # before anything is written: a missing backend leaves no store behind
     created = not (resume and files.exists())
-    finished = 0
-
-    def count(done_units: int, total: int) -> None:
-        nonlocal finished
-        finished = done_units
-        if progress is not None:
-            progress(done_units, total)
-
     try:  # every write of the encode: a full disk is one DiskFullError
         if not created:
             done = prepare_resume(files, job, boxes)
@@ -173,9 +165,9 @@ def _encode_source(src: VolumeSource, source: str, store: str, options: tuple[tu
             create_skeleton(files, meta, full)
             done = {}
         try:
-            fresh = _run(job, src, [box for box in boxes if box[0] not in done], workers, scheduler, count)
+            fresh = _run(job, src, [box for box in boxes if box[0] not in done], workers, scheduler, progress)
         except BaseException:
-            if created and finished == 0:  # nothing of this encode to resume: leave nothing behind
+            if created and files.is_empty(f"{JOURNAL}/bricks"):  # nothing to resume: leave nothing behind
                 files.remove_tree("")
             raise
         done.update((result.lo, result) for result in fresh)

@@ -241,12 +241,12 @@ class ByteStore:
         self._refuse_http("list")
         return self._fs.exists(self.path(key)) if self._fs is not None else os.path.exists(self.path(key))
 
-    def is_empty(self) -> bool:
-        """Whether the store's location is a folder with nothing in it (a link to one is not)."""
+    def is_empty(self, key: str = "") -> bool:
+        """Whether ``key`` (default the store's location) is a folder with nothing in it (a link to one is not)."""
         self._refuse_http("list")
         if self._fs is not None:
-            return bool(self._fs.isdir(self.root) and not self._fs.ls(self.root))
-        path = Path(self.root)
+            return bool(self._fs.isdir(self.path(key)) and not self._fs.ls(self.path(key)))
+        path = Path(self.path(key))
         return path.is_dir() and not path.is_symlink() and not any(path.iterdir())
 
     def make_dirs(self, key: str) -> None:

@@ -126,6 +126,10 @@ _DECODE_ERRORS = (ValueError, TypeError, AttributeError, KeyError, IndexError, R
 _NATIVE_SYNTAXES = ("1.2.840.10008.1.2", "1.2.840.10008.1.2.1", "1.2.840.10008.1.2.2")
 
 
+# the elements pydicom's pixel reader decodes, whichever comes first: float, double and integer pixel data
+_PIXEL_TAGS = (0x7FE00008, 0x7FE00009, 0x7FE00010)
+
+
 # DICOM's patient frame LPS+ to RAS+: X and Y change sign
 _LPS_TO_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 
@@ -290,38 +294,26 @@ def _pixel_reader(pydicom: Any, deflated: set[str], budget: int) -> Callable[...
 def _check_fragments(path: Path, pydicom: Any) -> None:
     """Refuse encapsulated pixel data with a fragment longer than what the file holds after
     it: pydicom reads a fragment with one ``read(length)``, which allocates ``length``
-    (up to 4 GiB) before it finds the file shorter. Reads the item headers only."""
+    (up to 4 GiB) before it finds the file shorter. Reads the item headers only, found as
+    pydicom's pixel reader finds them: the first pixel data element's header is 12 bytes
+    (8 for implicit VR) whatever its VR and length say, and fragments follow it."""
     size = path.stat().st_size
-    found: list[int] = []
-
-    def at_pixels(tag: Any, vr: Any, length: int) -> bool:
-        if int(tag) == 0x7FE00010:
-            found.append(length)
-            return True
-        return False
-
     with open(path, "rb") as handle:
         try:
-            pydicom.filereader.read_preamble(handle, False)
+            pydicom.filereader.read_preamble(handle, True)
             meta = pydicom.filereader._read_file_meta_info(handle)  # noqa: SLF001 - no public reader gives the offset
-            if str(meta.get("TransferSyntaxUID", "")) in _NATIVE_SYNTAXES:
+            syntax = pydicom.uid.UID(str(meta.get("TransferSyntaxUID", "")))
+            if not syntax or syntax in _NATIVE_SYNTAXES:
                 return
-            # encapsulated syntaxes are explicit VR little endian (PS3.5 A.4)
-            pydicom.filereader.read_dataset(handle, False, True, stop_when=at_pixels)
-        except Exception:  # pydicom's decoder reports a malformed file itself, clearly
+            pydicom.filereader.read_dataset(handle, syntax.is_implicit_VR, syntax.is_little_endian,
+                                            stop_when=lambda tag, vr, length: int(tag) in _PIXEL_TAGS)
+        except Exception:  # the same parse fails in pydicom's reader, which names the damage
             return
-        if not found:
-            return
-        if found[0] != 0xFFFFFFFF:  # a defined length: pydicom may still read it as fragments, so bound it too
-            after = size - handle.tell() - 12
-            if found[0] > after:
-                raise FormatError(f"{path.name}: the pixel data at offset {handle.tell()} declares {found[0]} bytes; "
-                                  f"the file has {after} after it (truncated or damaged)")
-            return
-        handle.seek(12, 1)  # the pixel data element's tag, VR, reserved bytes and undefined length
+        order = "little" if syntax.is_little_endian else "big"
+        handle.seek(8 if syntax.is_implicit_VR else 12, 1)
         while len(head := handle.read(8)) == 8:
-            tag = int.from_bytes(head[:2], "little") << 16 | int.from_bytes(head[2:4], "little")
-            length = int.from_bytes(head[4:], "little")
+            tag = int.from_bytes(head[:2], order) << 16 | int.from_bytes(head[2:4], order)
+            length = int.from_bytes(head[4:], order)
             if tag != 0xFFFEE000:  # the sequence delimiter, or damage pydicom names
                 return
             if length > size - handle.tell():

@@ -146,7 +146,8 @@ def test_ctrl_c_during_encode_exits_130_with_the_resume_hint(tmp_path: Path) -> 
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60
     bricks = target / ".haarvol-encode" / "bricks"
-    while not (bricks.is_dir() and any(bricks.iterdir())):  # a brick is journaled: there is work to resume
+    # a brick is journaled (its entry renamed into place, not a temporary): there is work to resume
+    while not (bricks.is_dir() and any(not p.name.startswith(".") for p in bricks.iterdir())):
         assert child.poll() is None and time.monotonic() < deadline, child.communicate()
         time.sleep(0.01)
     child.send_signal(signal.SIGINT)
@@ -160,7 +161,9 @@ def test_ctrl_c_during_encode_exits_130_with_the_resume_hint(tmp_path: Path) -> 
     server = subprocess.Popen([exe, "serve", str(target), "--port", "0"], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True)
     assert server.stdout is not None
-    assert "serving" in server.stdout.readline()
+    if "serving" not in server.stdout.readline():
+        server.kill()
+        pytest.fail(f"serve did not start: {server.communicate()}")
     server.send_signal(signal.SIGINT)
     _, served = server.communicate(timeout=30)
     assert "is incomplete" in served and "--resume" in served and "Traceback" not in served, served
