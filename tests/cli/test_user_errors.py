@@ -140,7 +140,7 @@ def test_a_broken_pipe_is_quiet(store: Path) -> None:
 def test_ctrl_c_during_encode_exits_130_with_the_resume_hint(tmp_path: Path) -> None:
     exe = shutil.which("haarvol", path=str(Path(sys.executable).parent))
     assert exe
-    np.save(tmp_path / "ct.npy", shepp_logan((192, 192, 192), noise_hu=10.0))
+    np.save(tmp_path / "ct.npy", shepp_logan((256, 256, 256), noise_hu=10.0))  # 512 bricks: seconds to interrupt
     target = tmp_path / "ct.zarr"
     child = subprocess.Popen([exe, "encode", str(tmp_path / "ct.npy"), str(target), "--chunk", "16"],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
