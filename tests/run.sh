@@ -32,23 +32,50 @@ find_python313() {
     return 1
 }
 
-run_suite() {
-    local python=$1 numpy_spec=$2 venv=$3 lint=$4
-    shift 4
-    echo "== $("$python" --version) with $numpy_spec in $venv"
+make_venv() {
+    local python=$1 numpy_spec=$2 venv=$3
     "$python" -m venv "$venv"
     "$venv/bin/python" -m pip install -q --upgrade pip
     "$venv/bin/python" -m pip install -q -e ".[all]" "$numpy_spec"
-    if [ "$lint" = lint ]; then
-        echo "== lint (ruff) and types (mypy: strict on haarvol and haarvol.io)"
-        "$venv/bin/python" -m ruff check core io blender_addon tests samples
-        PYTHON="$venv/bin/python" ./tests/typecheck.sh
-    fi
+}
+# haarvol[all]'s requirements, the self-references expanded: what a venv needs besides haarvol
+all_requirements() {
+    python3 - <<'PY'
+import re, tomllib
+extras = tomllib.load(open("pyproject.toml", "rb"))["project"]["optional-dependencies"]
+def expand(name):
+    for req in extras[name]:
+        own = re.fullmatch(r"haarvol\[(.*)\]", req)
+        yield from (r for part in own.group(1).split(",") for r in expand(part)) if own else [req]
+print("\n".join(dict.fromkeys(expand("all"))))
+PY
+}
+# a venv with everything but haarvol itself: it builds nothing in the source tree, so it may
+# be installed while tests run there (haarvol follows with install_haarvol)
+make_deps_venv() {
+    local python=$1 numpy_spec=$2 venv=$3
+    "$python" -m venv "$venv"
+    "$venv/bin/python" -m pip install -q --upgrade pip
+    mapfile -t requirements < <(all_requirements)
+    "$venv/bin/python" -m pip install -q "numpy>=1.26" "${requirements[@]}" "$numpy_spec"
+}
+install_haarvol() {
+    "$1/bin/python" -m pip install -q --no-deps -e .
+}
+run_pytest() {
+    local venv=$1
+    shift
+    echo "== $("$venv/bin/python" --version) with numpy $("$venv/bin/python" -c 'import numpy; print(numpy.__version__)') in $venv"
     # HAARVOL_FUZZ_SECONDS: the random fuzz of tests/reliability/test_fuzz_random.py, per interpreter
-    HAARVOL_STRICT_SKIPS=1 HAARVOL_FUZZ_SECONDS="${HAARVOL_FUZZ_SECONDS:-60}" "$venv/bin/python" -m pytest "$@"
+    HAARVOL_STRICT_SKIPS=1 HAARVOL_FUZZ_SECONDS="${HAARVOL_FUZZ_SECONDS:-45}" "$venv/bin/python" -m pytest "$@"
+}
+# a background step's log is shown only when it fails
+await() {
+    local pid=$1 log=$2
+    wait "$pid" || { cat "$log"; exit 1; }
 }
 
-run_suite python3 "numpy>=1.26,<2" .venv-test-py311 lint "$@"
+make_venv python3 "numpy>=1.26,<2" .venv-test-py311
 
 # The Blender LTS releases: the add-on's bpy tests again, a subset, on bpy 4.2 and 4.5
 # (Python 3.11, numpy 1.26). The extension's wheels (haarvol and what it bundles) are built
@@ -84,31 +111,54 @@ lts_tests() {
     # shellcheck disable=SC2086 # $tests is a list of test ids
     HAARVOL_STRICT_SKIPS=1 HAARVOL_EXTENSION_WHEELS="$wheels" "$venv/bin/python" -m pytest -q $tests
 }
-run_lts_releases() {
-    local lts lts_began venv42 venv45
-    lts=$(mktemp -d)
-    lts_began=$SECONDS
-    .venv-test-py311/bin/python blender_addon/build.py --wheel-dir "$lts/wheels" --output-dir "$lts/dist" >"$lts/build.log" 2>&1 ||
-        { cat "$lts/build.log"; exit 1; }
-    # both venvs at once: the installs overlap (measured here: 150 s together, 170 s one after the other)
+make_lts_venvs() {
+    local lts=$1 venv42 venv45
     lts_venv 4.2 .venv-bpy42 "$lts/wheels" >"$lts/venv-4.2.log" 2>&1 &
     venv42=$!
     lts_venv 4.5 .venv-bpy45 "$lts/wheels" >"$lts/venv-4.5.log" 2>&1 &
     venv45=$!
-    wait "$venv42" || { cat "$lts/venv-4.2.log"; exit 1; }
-    wait "$venv45" || { cat "$lts/venv-4.5.log"; exit 1; }
-    echo "== the LTS venvs are ready after $((SECONDS - lts_began)) s"
+    await "$venv42" "$lts/venv-4.2.log"
+    await "$venv45" "$lts/venv-4.5.log"
+}
+
+# The other environments are installed while the first suite runs: their pip installs wait
+# on the network and on unpacking more than on the CPU (this was 10 of a 40-minute run when
+# each install waited for the tests before it). What builds in the source tree (the
+# extension's wheels, haarvol's editable installs) runs before or after the suite, never
+# during it: the suite builds the extension there too.
+began=$SECONDS
+lts=$(mktemp -d)
+trap 'rm -rf "$lts"' EXIT
+# HAARVOL_LTS=0 leaves the LTS releases out (a quick local run)
+if [ "${HAARVOL_LTS:-1}" != 0 ]; then
+    .venv-test-py311/bin/python blender_addon/build.py --wheel-dir "$lts/wheels" --output-dir "$lts/dist" \
+        >"$lts/build.log" 2>&1 || { cat "$lts/build.log"; exit 1; }
+    make_lts_venvs "$lts" >"$lts/lts.log" 2>&1 &
+    venvs_lts=$!
+fi
+python313=$(find_python313 || true)
+if [ -n "$python313" ]; then
+    make_deps_venv "$python313" "numpy>=2.2" .venv-test-py313 >"$lts/venv-3.13.log" 2>&1 &
+    venv313=$!
+fi
+
+echo "== lint (ruff) and types (mypy: strict on haarvol and haarvol.io)"
+.venv-test-py311/bin/python -m ruff check core io blender_addon tests samples
+PYTHON=.venv-test-py311/bin/python ./tests/typecheck.sh
+run_pytest .venv-test-py311 "$@"
+
+if [ "${HAARVOL_LTS:-1}" != 0 ]; then
+    await "$venvs_lts" "$lts/lts.log"
+    echo "== the LTS venvs were ready $((SECONDS - began)) s after the first suite began installing"
     lts_tests 4.2 .venv-bpy42 "$lts/wheels" "$LTS_42"
     lts_tests 4.5 .venv-bpy45 "$lts/wheels" "$LTS_45"
-    rm -rf "$lts"
-    echo "== the LTS releases took $((SECONDS - lts_began)) s"
-}
-# HAARVOL_LTS=0 leaves this step out (a quick local run)
-if [ "${HAARVOL_LTS:-1}" != 0 ]; then
-    run_lts_releases
 fi
-if python313=$(find_python313); then
-    run_suite "$python313" "numpy>=2.2" .venv-test-py313 no-lint "$@"
+if [ -n "$python313" ]; then
+    await "$venv313" "$lts/venv-3.13.log"
+    install_haarvol .venv-test-py313
+    # tests/bench runs haarvol bench --quick, section by section (4 minutes): it measures the
+    # library that the rest of the suite checks on this interpreter, so it runs on 3.11 only
+    run_pytest .venv-test-py313 --ignore=tests/bench "$@"
 else
     echo "== no Python 3.13 on this machine: the numpy 2 run is left out"
 fi

@@ -75,7 +75,7 @@ import warnings
 import zlib
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -309,7 +309,7 @@ def _check_fragments(path: Path, pydicom: Any) -> None:
                                             stop_when=lambda tag, vr, length: int(tag) in _PIXEL_TAGS)
         except Exception:  # the same parse fails in pydicom's reader, which names the damage
             return
-        order = "little" if syntax.is_little_endian else "big"
+        order: Literal["little", "big"] = "little" if syntax.is_little_endian else "big"
         handle.seek(8 if syntax.is_implicit_VR else 12, 1)
         while len(head := handle.read(8)) == 8:
             tag = int.from_bytes(head[:2], order) << 16 | int.from_bytes(head[2:4], order)
