@@ -85,15 +85,17 @@ make_venv python3 "numpy>=1.26,<2" .venv-test-py311
 # editable install, it never shadows the haarvol wheel inside the installed extension). Each
 # release's own extension builder zips the wheels and the zip is installed
 # (HAARVOL_EXTENSION_WHEELS, tests/blender/test_extension.py).
-# The bpy 4.2 wheel has no openvdb module: there the volume target's tests are left out and
-# tests/blender/test_lts.py checks its one-line message instead.
+# The bpy 4.2 wheel has no openvdb module: there the volume target writes with haarvol's
+# numpy writer, and the tests that read .vdb files back with openvdb are left out (4.5 and
+# 5.x run them; tests/io/test_vdb_file.py checks the numpy writer against OpenVDB 12).
 LTS_COMMON="tests/blender/test_addon.py::test_register_and_unregister_twice
     tests/blender/test_addon.py::test_each_refinement_updates_the_plane_images
     tests/blender/test_lts.py tests/blender/test_extension.py"
 LTS_45="$LTS_COMMON tests/blender/test_addon.py::test_load_preview_builds_the_objects
     tests/blender/test_addon.py::test_each_refinement_halves_the_voxels_and_loads_the_store_level
     tests/blender/test_ui_slices.py"
-LTS_42="$LTS_COMMON tests/blender/test_addon.py::test_load_preview_builds_the_objects[PLANES]
+LTS_42="$LTS_COMMON tests/blender/test_addon.py::test_load_preview_builds_the_objects
+    tests/blender/test_addon.py::test_renders_are_not_empty_and_their_error_falls_level_by_level[VOLUME]
     tests/blender/test_ui_slices.py::test_plane_levels_are_staged_page_by_page_and_swapped_in_one_call
     tests/blender/test_ui_slices.py::test_a_cancel_while_staging_leaves_the_previous_level_whole_and_nothing_staged[PLANES]"
 lts_venv() {

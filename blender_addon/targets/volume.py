@@ -11,9 +11,11 @@ Blender never reloads a file rewritten in place. A level longer than the grid li
 an axis is split into bricks (:func:`haarvol.scene.limits.split_bricks`), one volume object
 each, all with the same transform, so they line up exactly.
 
-Off the main thread (the UI's export thread) each brick is written by the worker
-process of :mod:`..vdb_worker`, since openvdb holds the GIL while it writes; scripts and
-``mode='WAIT'`` write here. Each brick's file is then staged as a new volume
+The writer is Blender's openvdb module where it has one (4.4 and later), else haarvol's
+numpy writer (:mod:`haarvol.io.exports.vdb_file`: the same voxels, no tiles, no Blosc),
+so the 4.2 LTS streams volumes too. Off the main thread (the UI's export thread) each
+brick is written by the worker process of :mod:`..vdb_worker`, since openvdb holds the
+GIL while it writes; scripts and ``mode='WAIT'`` write here. Each brick's file is then staged as a new volume
 datablock that no object uses yet (its grids' metadata loaded: one unit per brick), and
 the commit swaps them onto the volume objects at once.
 
@@ -143,7 +145,7 @@ def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     values = store.meta.values
     minimum = values.minimum if values is not None and values.minimum is not None else float(result.data.min())
     air = grid_air(tf, result.data.dtype, minimum)
-    openvdb_module()  # here, on the main thread: finding Blender's bundled module calls bpy
+    expose_openvdb()  # here, on the main thread: finding Blender's bundled module calls bpy
     lo = tuple(int(v) for v in result.lo)
     hi = tuple(a + n for a, n in zip(lo, result.data.shape[:3]))
     max_axis = int(props.get(root, "max_axis", 2048))
@@ -185,19 +187,12 @@ def plan(root: Any, store: HaarStore, result: LevelResult) -> LevelPlan:
     return level_plan
 
 
-def openvdb_module() -> Any:
-    """The openvdb module, or an error that says which Blender has one: the ``bpy`` wheels
-    before 4.4 (the 4.2 LTS) bundle no Python module for OpenVDB, and Blender exposes its
-    own from 4.4 on (``bpy.utils.expose_bundled_modules``)."""
-    try:
-        return load_openvdb()
-    except MissingDependencyError as exc:
-        if bpy.app.version >= (4, 4, 0):
-            raise
-        raise MissingDependencyError(
-            f"the volume target writes OpenVDB files, and Blender {bpy.app.version_string} has no openvdb Python "
-            "module (Blender bundles one from 4.4 on): use the plane target, or put an openvdb build on sys.path"
-        ) from exc
+def expose_openvdb() -> None:
+    """Make the openvdb module importable if this Blender has one (the writer process gets
+    this process's ``sys.path``); without it (the ``bpy`` wheels before 4.4, the 4.2 LTS,
+    bundle none) the files are written by :mod:`haarvol.io.exports.vdb_file`, numpy alone."""
+    with contextlib.suppress(MissingDependencyError):
+        load_openvdb()
 
 
 def brick_name(root: Any, b: int, bricks: int) -> str:

@@ -52,6 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 from haarvol._version import __version__
 from haarvol.atomic import atomic_path
 from haarvol.errors import FormatError, InvalidInputError, MissingDependencyError, UnsupportedDtypeError
+from haarvol.io.exports.vdb_file import FloatGrid, MetaValue, write_float_grids
 from haarvol.io.exports.window import Window, checked_window, window_fraction
 from haarvol.scene.frames import as_geometry, level_box, level_transform
 from haarvol.volume.geometry import Geometry
@@ -225,6 +226,7 @@ def write_vdb(
     tolerance: float = 0.0,
     source: str = "",
     levels: int | None = None,
+    backend: str = "auto",
 ) -> VdbReport:
     """Write a ``(z, y, x[, c])`` level block as a ``.vdb`` (see the module docstring).
 
@@ -237,6 +239,10 @@ def write_vdb(
     without one the grid holds the values themselves (as float32). Voxels within ``tolerance`` of the
     background 0 (after the window) are left inactive, so they cost nothing; ``tolerance=0``
     keeps every nonzero value exactly. Written to a temporary name and renamed over ``path``.
+    ``backend``: ``"openvdb"`` (the openvdb module, :func:`load_openvdb`: uniform leaves
+    become tiles and the values are compressed), ``"numpy"``
+    (:mod:`haarvol.io.exports.vdb_file`: no module needed, the same voxels and metadata, one
+    leaf per occupied 8³ block), or ``"auto"``, the first of them that is installed.
     """
     started = time.perf_counter()
     path = Path(path)
@@ -256,11 +262,21 @@ def write_vdb(
     frame = as_geometry(geometry if geometry is not None else spacing if spacing is not None else (1.0, 1.0, 1.0))
     matrix = level_transform(frame, level, origin)
     placed = tuple(float(o) for o in (origin if origin is not None else frame.origin[::-1]))
-    openvdb = load_openvdb()
+    if backend not in ("auto", "openvdb", "numpy"):
+        raise InvalidInputError(f"{path}: backend must be 'auto', 'openvdb' or 'numpy', got {backend!r}")
+    openvdb = None
+    if backend != "numpy":
+        try:
+            openvdb = load_openvdb()
+        except MissingDependencyError:
+            if backend == "openvdb":
+                raise
     channels = array.shape[3] if array.ndim == 4 else 1
     names = grid_names(channels)
-    ijk = tuple(int(v) for v in lo)[::-1]
-    grids, ranges = [], []
+    z0, y0, x0 = (int(v) for v in lo)
+    ijk = (x0, y0, z0)
+    grids: list[Any] = []
+    ranges, active = [], []
     for c, name in enumerate(names):
         values = array if array.ndim == 3 else array[..., c]
         if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
@@ -275,14 +291,7 @@ def write_vdb(
             dense[np.abs(dense) <= np.float32(tolerance)] = 0.0
         # copyFromArray reads the raw buffer (strides are ignored): C-contiguous (x, y, z) only
         dense = np.ascontiguousarray(dense.transpose(2, 1, 0))
-        grid = openvdb.FloatGrid(0.0)
-        grid.copyFromArray(dense, ijk=ijk, tolerance=0.0)  # exact zeros become inactive background
-        del dense
-        grid.prune(0.0)  # merges uniform blocks into tiles; values stay exact
-        grid.name = name
-        grid.gridClass = openvdb.GridClass.FOG_VOLUME
-        grid.transform = openvdb.createLinearTransform(matrix.tolist())
-        for key, value in {
+        metadata: dict[str, MetaValue] = {
             "source": source,
             "haarvol_version": __version__,
             "haarvol_level": int(level),
@@ -296,22 +305,37 @@ def write_vdb(
             "value_min": v_min,
             "value_max": v_max,
             "haarvol_tolerance": float(tolerance),
-        }.items():
-            _set_meta(grid, key, value)
+        }
         if levels is not None:
-            _set_meta(grid, "haarvol_levels", int(levels))
+            metadata["haarvol_levels"] = int(levels)
         if window is not None:
-            _set_meta(grid, "haarvol_window", window)
+            metadata["haarvol_window"] = tuple(float(v) for v in window)
         if frame.frame != "unknown":  # the unknown frame writes what it always did
-            _set_meta(grid, "haarvol_geometry", json.dumps(frame.to_dict()))
+            metadata["haarvol_geometry"] = json.dumps(frame.to_dict())
+        if openvdb is None:
+            active.append(int(np.count_nonzero(dense)))
+            grids.append(FloatGrid(name, dense, ijk, matrix.tolist(), metadata))
+            continue
+        grid = openvdb.FloatGrid(0.0)
+        grid.copyFromArray(dense, ijk=ijk, tolerance=0.0)  # exact zeros become inactive background
+        del dense
+        grid.prune(0.0)  # merges uniform blocks into tiles; values stay exact
+        grid.name = name
+        grid.gridClass = openvdb.GridClass.FOG_VOLUME
+        grid.transform = openvdb.createLinearTransform(matrix.tolist())
+        for key, value in metadata.items():
+            _set_meta(grid, key, value)
+        active.append(int(grid.activeVoxelCount()))
         grids.append(grid)
-    with atomic_path(path) as temp:
-        try:
-            openvdb.write(str(temp), grids=grids)
-        except (OSError, RuntimeError, ValueError) as exc:
-            raise FormatError(f"{path}: writing the VDB failed: {exc}") from exc
-    active = tuple(int(g.activeVoxelCount()) for g in grids)
-    return VdbReport(path, int(level), tuple(names), sum(active), active, int(math.prod(array.shape[:3])),
+    if openvdb is None:
+        write_float_grids(path, grids)
+    else:
+        with atomic_path(path) as temp:
+            try:
+                openvdb.write(str(temp), grids=grids)
+            except (OSError, RuntimeError, ValueError) as exc:
+                raise FormatError(f"{path}: writing the VDB failed: {exc}") from exc
+    return VdbReport(path, int(level), tuple(names), sum(active), tuple(active), int(math.prod(array.shape[:3])),
                      path.stat().st_size, time.perf_counter() - started, tuple(ranges))
 
 

@@ -1044,17 +1044,35 @@ def case_render_defaults(work: Path) -> dict:
 
 
 def case_volume_or_reason(work: Path, store: str) -> dict:
-    """Load Preview with the volume target: the level shown, or the one-line error (the
-    bpy wheels before 4.4 bundle no openvdb module) and what stayed in the scene."""
+    """Load Preview with the volume target: the level shown and the grids Blender read
+    from its file, or the one-line error and what stayed in the scene; whether an openvdb
+    module was found (the bpy wheels before 4.4 bundle none: the numpy writer is used)."""
+    from haarvol.errors import MissingDependencyError
+    from haarvol.io.exports.openvdb import load_openvdb
+
     fresh()
     bpy.context.scene.haarvol.target = "VOLUME"
     out = {"version": list(bpy.app.version), "message": "", "level": None}
     try:
         assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", new_object=True) == {"FINISHED"}
-        out["level"] = int(bpy.context.view_layer.objects.active["haarvol_level"])
-        out["children"] = [c.type for c in bpy.context.view_layer.objects.active.children]
+        root = bpy.context.view_layer.objects.active
+        out["level"] = int(root["haarvol_level"])
+        out["children"] = [c.type for c in root.children]
+        obj = next(c for c in root.children if c.type == "VOLUME")
+        obj.data.grids.load()
+        out["grids"] = [grid.name for grid in obj.data.grids]
+        out["grid_error"] = obj.data.grids.error_message
+        # the evaluated object's box is the active voxels' box: Blender read the tree itself
+        evaluated = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+        corners = np.array([tuple(c) for c in evaluated.bound_box])
+        out["box_size"] = (corners.max(axis=0) - corners.min(axis=0)).tolist()
     except RuntimeError as exc:     # bpy raises the operator's error report
         out["message"] = str(exc)
+    try:
+        load_openvdb()
+        out["openvdb"] = True
+    except MissingDependencyError:
+        out["openvdb"] = False
     out["objects"] = sorted(o.name for o in bpy.data.objects)
     return out
 

@@ -274,3 +274,40 @@ def test_openvdb_is_found_in_the_documented_order(tmp_path: Path, run_python, op
     empty = _find(run_python, "", f"bpy_roots=[{str(tmp_path)!r}]")
     assert "no bundled openvdb for python3." in empty["error"]
     assert issubclass(MissingDependencyError, ImportError)
+
+
+@pytest.mark.parametrize("channels", [1, 4])
+def test_the_numpy_writer_gives_what_openvdb_gives(tmp_path: Path, openvdb, channels: int) -> None:
+    """backend='numpy' (no openvdb module: the 4.2 LTS) against backend='openvdb': the same
+    voxels bit for bit, active counts, transforms and metadata, read by the real OpenVDB."""
+    from haarvol.volume.geometry import Geometry
+
+    rng = np.random.default_rng(7)
+    data = rng.integers(-1100, 1600, size=(19, 23, 29, channels)[: 3 if channels == 1 else 4]).astype(np.int16)
+    data[:, :9] = -1100                                     # air below the window: inactive after it
+    geometry = Geometry(((0.0, 0.0, 0.5, 10.0), (0.0, -2.0, 0.0, -3.0), (1.5, 0.0, 0.0, 7.0), (0.0, 0.0, 0.0, 1.0)),
+                        "RAS", "test")
+    options = dict(geometry=geometry, level=1, lo=(2, 0, 5), window=(-1024.0, 1200.0), source="s", levels=3)
+    ours = write_vdb(tmp_path / "numpy.vdb", data, backend="numpy", **options)
+    theirs = write_vdb(tmp_path / "openvdb.vdb", data, backend="openvdb", **options)
+    assert ours.grids == theirs.grids and ours.active_per_grid == theirs.active_per_grid
+    assert 0 < ours.active_voxels < ours.dense_voxels * channels
+    mine, reference = read_vdb(ours.path), read_vdb(theirs.path)
+    for name in ours.grids:
+        a, b = mine[name], reference[name]
+        assert np.array_equal(a.data.view(np.uint32), b.data.view(np.uint32)), name
+        assert a.lo == b.lo and a.active_voxels == b.active_voxels and a.grid_class == b.grid_class
+        for index in [(0, 0, 0), (3, -1, 7), (28, 22, 18)]:
+            assert a.index_to_world(index) == pytest.approx(b.index_to_world(index), rel=1e-12, abs=1e-12)
+        assert sorted(a.metadata) == sorted(k for k in b.metadata if k != "file_delayed_load")
+        for key, value in b.metadata.items():
+            if key in ("file_compression", "file_delayed_load", "file_mem_bytes"):
+                continue                       # Blosc and tiles in openvdb's file, raw leaves in ours
+            if isinstance(value, float) or (isinstance(value, tuple) and isinstance(value[0], float)):
+                # the binding passes a float through a C float on its way in; ours is the double given
+                assert a.metadata[key] == pytest.approx(value, rel=1e-7), key
+            else:
+                assert a.metadata[key] == value, key
+    assert mine["density"].metadata["haarvol_window"] == (-1024.0, 1200.0)
+    with pytest.raises(InvalidInputError, match="backend"):
+        write_vdb(tmp_path / "x.vdb", data, backend="vdb")
