@@ -56,17 +56,32 @@ def frame_camera(scene: Any, roots: Any, *, azimuth: float = 60.0, elevation: fl
     return camera
 
 
-def setup_render(scene: Any, *, size: int = 512, samples: int = 12,
+# Cycles samples per pixel by target, for renders at 512 pixels of level 0 of the bundled
+# sample within about 30 s on two CPU cores (measured on an idle one: volume 23.5 s at 8,
+# 35 s at 12; planes 19 s at 4, 61 s at 12). Plane stacks are emission and transparency only,
+# each path through them exact, so samples only anti-alias: 4 against 12 is 53 dB PSNR;
+# the classic ray march of a volume object, 8 against 12, 61 dB
+SAMPLES = {"VOLUME": 8, "PLANES": 4}
+
+
+def default_samples(scene: Any) -> int:
+    """The samples the scene's roots need: the most that any root's target asks for
+    (:data:`SAMPLES`); a scene without roots gets the volume target's."""
+    wanted = [SAMPLES.get(str(props.get(root, "target", "VOLUME")), SAMPLES["VOLUME"]) for root in props.roots(scene)]
+    return max(wanted, default=SAMPLES["VOLUME"])
+
+
+def setup_render(scene: Any, *, size: int = 512, samples: int | None = None,
                  background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
     """Cycles on the CPU, no denoising, a plain background, the Standard view (values
     shown as they are, so the transfer function's colours are what one sees), the
     classic ray-marched volumes (the unbiased default is far slower for the same picture).
-    The defaults, 512 pixels and 12 samples, render level 0 of the bundled sample in about
-    25 s on two CPU cores; no lights, as the materials are emissive."""
+    The defaults, 512 pixels and :func:`default_samples`, render level 0 of the bundled
+    sample in 19-24 s on two CPU cores; no lights, as the materials are emissive."""
     scene.render.engine = "CYCLES"
     cycles = scene.cycles
     cycles.device = "CPU"
-    cycles.samples = samples
+    cycles.samples = default_samples(scene) if samples is None else samples
     cycles.use_denoising = False
     cycles.seed = 0
     if hasattr(cycles, "use_adaptive_sampling"):

@@ -18,7 +18,7 @@ once into the cache folder first). It drives the HaarVol add-on's own streaming 
     --save scene.blend            save the scene (level files go to a cache beside it)
     --strip strip.png             with --all-levels: the renders side by side, coarsest left
 
-and ``--preset auto|mri|ct``, ``--size PIXELS`` (512), ``--samples N`` (12), ``--planes N``,
+and ``--preset auto|mri|ct``, ``--size PIXELS`` (512), ``--samples N`` (8 volume, 4 planes), ``--planes N``,
 ``--stacks three|one``, ``--axis z|y|x``, ``--cache DIR``, ``--azimuth``/``--elevation``
 (degrees, as ``haarvol render``). Prints one line per level: time, bytes fetched, and
 the time split into fetch, reconstruct, export and Blender load; a render prints Cycles'
@@ -56,9 +56,10 @@ def parse(argv: list[str]) -> argparse.Namespace:
                              "left (with --target both: STRIP-volume.png and STRIP-planes.png)")
     parser.add_argument("--preset", choices=("auto", "mri", "ct"), default="auto")
     parser.add_argument("--size", type=int, default=512, help="render width and height in pixels (default 512)")
-    parser.add_argument("--samples", type=int, default=12,
-                        help="Cycles samples per pixel (default 12: a level-0 render of the bundled sample at 512 "
-                             "pixels takes about 25 s on two CPU cores)")
+    parser.add_argument("--samples", type=int, default=None,
+                        help="Cycles samples per pixel (default: 8 with a volume object, 4 with plane stacks only: "
+                             "a level-0 render of the bundled sample at 512 pixels then takes 19-24 s on two CPU "
+                             "cores)")
     parser.add_argument("--planes", type=int, default=0, help="planes per stack (0: one per slice)")
     parser.add_argument("--stacks", choices=("three", "one"), default="three")
     parser.add_argument("--axis", choices=("z", "y", "x"), default="z")

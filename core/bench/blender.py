@@ -85,7 +85,8 @@ def run(ctx: Context) -> Section:
                   "moves pointers only, and a .vdb write runs in another process. On a shared machine a call "
                   "also waits for a core: compare with the same table on an idle one. *Render*: Cycles on the "
                   f"CPU with the headless defaults (`blender_addon.headless.setup_render`: {render_size} px, "
-                  "12 samples, the classic ray-marched volumes), of level 0, camera framed on the volume as "
+                  "8 samples for a volume object and 4 for plane stacks, the classic ray-marched volumes), of "
+                  "level 0, camera framed on the volume as "
                   "`samples/stream_to_blend.py` does; each level's render is in its target's table.")
 
     def draw(axes: list[Any]) -> None:

@@ -1034,13 +1034,21 @@ def case_progress_lines(work: Path, source: str) -> dict:
     return {"level": int(root["haarvol_level"]), "name": root.name, "levels": int(root["haarvol_levels"])}
 
 
-def case_render_defaults(work: Path) -> dict:
-    """What ``headless.setup_render`` sets with its defaults."""
+def case_render_defaults(work: Path, store: str) -> dict:
+    """What ``headless.setup_render`` sets with its defaults: in an empty scene, with a
+    plane-stack root, then with a volume root beside it."""
     m = fresh()
     scene = bpy.context.scene
     m["headless"].setup_render(scene)
-    return {"size": [scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage],
-            "samples": scene.cycles.samples, "lights": [o.name for o in scene.objects if o.type == "LIGHT"]}
+    out = {"size": [scene.render.resolution_x, scene.render.resolution_y, scene.render.resolution_percentage],
+           "samples": {"none": scene.cycles.samples}, "lights": [o.name for o in scene.objects if o.type == "LIGHT"],
+           "table": m["headless"].SAMPLES}
+    for target in ("PLANES", "VOLUME"):
+        scene.haarvol.target = target
+        assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", new_object=True) == {"FINISHED"}
+        m["headless"].setup_render(scene)
+        out["samples"][target] = scene.cycles.samples
+    return out
 
 
 def case_volume_or_reason(work: Path, store: str) -> dict:

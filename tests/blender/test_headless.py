@@ -70,18 +70,23 @@ def test_bad_arguments_exit_with_a_message(tmp_path: Path, arguments, message) -
 
 
 def test_the_script_defaults_to_512_pixels_as_the_addon_and_says_the_materials_are_emissive(
-        tmp_path: Path, bpy_case) -> None:
+        tmp_path: Path, bpy_case, aniso) -> None:
     spec = importlib.util.spec_from_file_location("stream_to_blend", SCRIPT)
     assert spec is not None and spec.loader is not None
     script = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(script)
     arguments = script.parse(["x"])
-    addon = bpy_case("render_defaults")
+    addon = bpy_case("render_defaults", store=aniso.url)
     assert addon["size"] == [512, 512, 100] and addon["lights"] == []
-    assert (arguments.size, arguments.samples) == (512, addon["samples"])
+    # samples by target: plane stacks only anti-alias (fewer); a volume root beside them sets the scene's
+    assert addon["table"]["PLANES"] < addon["table"]["VOLUME"]
+    assert addon["samples"] == {"none": addon["table"]["VOLUME"], "PLANES": addon["table"]["PLANES"],
+                                "VOLUME": addon["table"]["VOLUME"]}
+    assert (arguments.size, arguments.samples) == (512, None)   # None: the add-on's default for the scene
     result = run_script(tmp_path, "--help")
     assert result.returncode == 0 and "The materials are emissive" in result.stdout
-    assert "(default 512)" in result.stdout and f"(default {addon['samples']}:" in result.stdout
+    words = " ".join(result.stdout.split())      # argparse wraps the help text
+    assert "(default 512)" in words and "(default: 8 with a volume object, 4 with plane stacks only" in words
 
 
 def test_a_missing_source_fails_with_its_name(tmp_path: Path) -> None:
