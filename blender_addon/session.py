@@ -205,8 +205,11 @@ class Session:
                 more = self._unit()
                 self._tell()
                 now = time.perf_counter()
-                # stop when the slice is used up, or when a next unit as long as this one would overrun it
-                if not more or (now - began + (now - unit_began) >= seconds and not self._committing):
+                # stop when the slice is used up, or when a next unit as long as this one would overrun
+                # it; a commit, whose length is not known ahead, begins a call of its own
+                starts_commit = not self._committing and bool(self._units) and self._units[0].kind is UnitKind.LOAD
+                if not more or starts_commit or (now - began + (now - unit_began) >= seconds
+                                                 and not self._committing):
                     break
         except Exception as exc:  # noqa: BLE001 - every error reaches the user as a message
             self._fail(exc)
