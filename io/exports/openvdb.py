@@ -29,6 +29,8 @@ The openvdb module is found, in order: an importable ``openvdb`` (or the older
 ``pyopenvdb``); inside Blender (``bpy`` imported), Blender's bundled one through
 ``bpy.utils.expose_bundled_modules()``; the bundled folder of an installed ``bpy`` wheel
 (``bpy/5.x/python/lib/python3.X/site-packages``), loaded without importing ``bpy``.
+Without any, :func:`write_vdb` writes with :mod:`haarvol.io.exports.vdb_file` (numpy
+only, the same voxels and metadata); :func:`read_vdb` needs the module.
 """
 
 from __future__ import annotations
