@@ -19,7 +19,6 @@ says so (it is this process's id).
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import subprocess
@@ -157,11 +156,9 @@ def _write_here(path: str, block: np.ndarray, air: float, options: dict[str, Any
 
 def serve(requests: IO[str], answers: IO[str]) -> None:
     """The child's loop: one JSON request a line, one JSON answer a line, until end of input."""
-    from haarvol.errors import MissingDependencyError
-    from haarvol.io.exports.openvdb import load_openvdb, write_vdb
+    from haarvol.io.exports.openvdb import optional_openvdb, write_vdb
 
-    with contextlib.suppress(MissingDependencyError):  # without one, write_vdb writes with numpy
-        load_openvdb()                           # before "ready": the first write pays nothing more
+    optional_openvdb()                           # before "ready": the first write pays nothing more
     answers.write(json.dumps({"ready": True, "pid": os.getpid()}) + "\n")
     answers.flush()
     for line in requests:

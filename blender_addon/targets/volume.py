@@ -43,8 +43,7 @@ from typing import Any
 import bpy
 import numpy as np
 
-from haarvol.errors import MissingDependencyError
-from haarvol.io.exports.openvdb import level_file_name, load_openvdb, sequence_number
+from haarvol.io.exports.openvdb import level_file_name, optional_openvdb, sequence_number
 from haarvol.scene.limits import GRID_VOXEL_BYTES, split_bricks
 from haarvol.scene.names import level_file_stem, region_key
 from haarvol.scene.shading import grid_air
@@ -191,8 +190,7 @@ def expose_openvdb() -> None:
     """Make the openvdb module importable if this Blender has one (the writer process gets
     this process's ``sys.path``); without it (the ``bpy`` wheels before 4.4, the 4.2 LTS,
     bundle none) the files are written by :mod:`haarvol.io.exports.vdb_file`, numpy alone."""
-    with contextlib.suppress(MissingDependencyError):
-        load_openvdb()
+    optional_openvdb()
 
 
 def brick_name(root: Any, b: int, bricks: int) -> str:

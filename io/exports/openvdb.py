@@ -46,7 +46,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -59,8 +59,8 @@ from haarvol.io.exports.window import Window, checked_window, window_fraction
 from haarvol.scene.frames import as_geometry, level_box, level_transform
 from haarvol.volume.geometry import Geometry
 
-__all__ = ["load_openvdb", "openvdb_origin", "grid_names", "level_transform", "level_box", "level_file_name",
-           "sequence_number", "write_vdb", "read_vdb", "VdbReport", "VdbGrid"]
+__all__ = ["load_openvdb", "optional_openvdb", "openvdb_origin", "grid_names", "level_transform", "level_box",
+           "level_file_name", "sequence_number", "write_vdb", "read_vdb", "VdbReport", "VdbGrid"]
 
 _INSTALL = ("no openvdb Python module found: install Blender as a module (pip install 'haarvol[blender]', i.e. "
             "bpy, which bundles openvdb; bpy 5.0 for Python 3.11, 5.3 for Python 3.13), or put an openvdb "
@@ -151,6 +151,15 @@ def load_openvdb(*, bpy_roots: Sequence[str | Path] | None = None) -> Any:
     raise MissingDependencyError(f"{_INSTALL} (tried: {'; '.join(tried)})")
 
 
+def optional_openvdb() -> Any | None:
+    """The openvdb module (:func:`load_openvdb`), or None where none is found: then
+    :func:`write_vdb` writes with :mod:`haarvol.io.exports.vdb_file`."""
+    try:
+        return load_openvdb()
+    except MissingDependencyError:
+        return None
+
+
 def openvdb_origin() -> str:
     """Where :func:`load_openvdb` found the module (empty before it has)."""
     return _origin
@@ -228,7 +237,7 @@ def write_vdb(
     tolerance: float = 0.0,
     source: str = "",
     levels: int | None = None,
-    backend: str = "auto",
+    backend: Literal["auto", "openvdb", "numpy"] = "auto",
 ) -> VdbReport:
     """Write a ``(z, y, x[, c])`` level block as a ``.vdb`` (see the module docstring).
 
@@ -266,19 +275,13 @@ def write_vdb(
     placed = tuple(float(o) for o in (origin if origin is not None else frame.origin[::-1]))
     if backend not in ("auto", "openvdb", "numpy"):
         raise InvalidInputError(f"{path}: backend must be 'auto', 'openvdb' or 'numpy', got {backend!r}")
-    openvdb = None
-    if backend != "numpy":
-        try:
-            openvdb = load_openvdb()
-        except MissingDependencyError:
-            if backend == "openvdb":
-                raise
+    openvdb = None if backend == "numpy" else load_openvdb() if backend == "openvdb" else optional_openvdb()
     channels = array.shape[3] if array.ndim == 4 else 1
     names = grid_names(channels)
     z0, y0, x0 = (int(v) for v in lo)
     ijk = (x0, y0, z0)
     grids: list[Any] = []
-    ranges, active = [], []
+    ranges: list[tuple[float, float]] = []
     for c, name in enumerate(names):
         values = array if array.ndim == 3 else array[..., c]
         if values.dtype.kind == "f" and not np.all(np.isfinite(values)):
@@ -315,7 +318,6 @@ def write_vdb(
         if frame.frame != "unknown":  # the unknown frame writes what it always did
             metadata["haarvol_geometry"] = json.dumps(frame.to_dict())
         if openvdb is None:
-            active.append(int(np.count_nonzero(dense)))
             grids.append(FloatGrid(name, dense, ijk, matrix.tolist(), metadata))
             continue
         grid = openvdb.FloatGrid(0.0)
@@ -327,17 +329,17 @@ def write_vdb(
         grid.transform = openvdb.createLinearTransform(matrix.tolist())
         for key, value in metadata.items():
             _set_meta(grid, key, value)
-        active.append(int(grid.activeVoxelCount()))
         grids.append(grid)
     if openvdb is None:
-        write_float_grids(path, grids)
+        active = write_float_grids(path, grids)
     else:
         with atomic_path(path) as temp:
             try:
                 openvdb.write(str(temp), grids=grids)
             except (OSError, RuntimeError, ValueError) as exc:
                 raise FormatError(f"{path}: writing the VDB failed: {exc}") from exc
-    return VdbReport(path, int(level), tuple(names), sum(active), tuple(active), int(math.prod(array.shape[:3])),
+        active = tuple(int(g.activeVoxelCount()) for g in grids)
+    return VdbReport(path, int(level), tuple(names), sum(active), active, int(math.prod(array.shape[:3])),
                      path.stat().st_size, time.perf_counter() - started, tuple(ranges))
 
 

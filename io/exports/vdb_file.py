@@ -106,8 +106,9 @@ class _Tree:
     bbox: tuple[tuple[int, int, int], tuple[int, int, int]]
 
 
-def write_float_grids(path: str | os.PathLike[str], grids: Sequence[FloatGrid]) -> None:
-    """Write ``grids`` to the ``.vdb`` file ``path`` (see the module docstring).
+def write_float_grids(path: str | os.PathLike[str], grids: Sequence[FloatGrid]) -> tuple[int, ...]:
+    """Write ``grids`` to the ``.vdb`` file ``path`` (see the module docstring); returns
+    each grid's active voxel count.
 
     Every grid is checked before anything is written; the file is written to a
     temporary name and renamed over ``path``, so a failure leaves ``path`` as it was.
@@ -119,8 +120,7 @@ def write_float_grids(path: str | os.PathLike[str], grids: Sequence[FloatGrid]) 
         _write_header(handle)
         handle.write(struct.pack("<I", 0))  # no file-level metadata
         handle.write(struct.pack("<i", len(checked)))
-        for grid, matrix, entries in checked:
-            _write_grid(handle, grid, matrix, entries)
+        return tuple(_write_grid(handle, grid, matrix, entries) for grid, matrix, entries in checked)
 
 
 def _checked(path: Path, grids: Sequence[FloatGrid]) -> list[tuple[FloatGrid, NDArray[np.float64], list[bytes]]]:
@@ -256,7 +256,7 @@ def _write_header(handle: BinaryIO) -> None:
     handle.write(str(uuid.uuid4()).upper().encode("ascii"))
 
 
-def _write_grid(handle: BinaryIO, grid: FloatGrid, matrix: NDArray[np.float64], entries: list[bytes]) -> None:
+def _write_grid(handle: BinaryIO, grid: FloatGrid, matrix: NDArray[np.float64], entries: list[bytes]) -> int:
     tree = _tree(grid.values, tuple(int(v) for v in grid.ijk))
     # GridDescriptor::writeHeader then writeStreamPos (grid, block and end offsets, patched below)
     handle.write(_string(grid.name.encode("utf-8")) + _string(_TREE_TYPE.encode("ascii")) + _string(b""))
@@ -296,6 +296,7 @@ def _write_grid(handle: BinaryIO, grid: FloatGrid, matrix: NDArray[np.float64], 
     handle.seek(offsets_at)
     handle.write(struct.pack("<qqq", grid_pos, block_pos, end_pos))
     handle.seek(end_pos)
+    return count
 
 
 def _entry_name(entry: bytes) -> bytes:

@@ -1055,8 +1055,7 @@ def case_volume_or_reason(work: Path, store: str) -> dict:
     """Load Preview with the volume target: the level shown and the grids Blender read
     from its file, or the one-line error and what stayed in the scene; whether an openvdb
     module was found (the bpy wheels before 4.4 bundle none: the numpy writer is used)."""
-    from haarvol.errors import MissingDependencyError
-    from haarvol.io.exports.openvdb import load_openvdb
+    from haarvol.io.exports.openvdb import optional_openvdb
 
     fresh()
     bpy.context.scene.haarvol.target = "VOLUME"
@@ -1076,11 +1075,7 @@ def case_volume_or_reason(work: Path, store: str) -> dict:
         out["box_size"] = (corners.max(axis=0) - corners.min(axis=0)).tolist()
     except RuntimeError as exc:     # bpy raises the operator's error report
         out["message"] = str(exc)
-    try:
-        load_openvdb()
-        out["openvdb"] = True
-    except MissingDependencyError:
-        out["openvdb"] = False
+    out["openvdb"] = optional_openvdb() is not None
     out["objects"] = sorted(o.name for o in bpy.data.objects)
     return out
 
