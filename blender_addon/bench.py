@@ -1,7 +1,9 @@
 """The Blender side of ``haarvol bench``'s Blender section, run in a child process by
-``haarvol.bench.blender`` (``python -m blender_addon.bench STORE TARGET CACHE``, with the
-repository on ``PYTHONPATH``): it prints one JSON line of timings. Benchmark tooling,
-not part of the extension (``build.py`` does not bundle it)."""
+``haarvol.bench.blender`` (``python -m blender_addon.bench STORE TARGET CACHE SIZE``, with
+the repository on ``PYTHONPATH``): it prints one JSON line of timings. ``python -m
+blender_addon.bench quality STORE CACHE SIZE`` prints the plane stacks' image error per
+level against the volume target (:func:`quality`). Benchmark tooling, not part of the
+extension (``build.py`` does not bundle it)."""
 
 from __future__ import annotations
 
@@ -13,8 +15,16 @@ from typing import Any
 
 import addon_utils  # importable once the package's ``import bpy`` put Blender's modules on the path
 import bpy
+import numpy as np
+
+from haarvol.render.sheet import image_error
+from haarvol.scene.levels import GoalKind
 
 from . import headless, session, vdb_worker
+
+# the volume target's ray march at this many samples is the reference the plane stacks are
+# measured against (its own noise is then far below the differences measured)
+REFERENCE_SAMPLES = 64
 
 
 def slice_kinds(runs: list[Any]) -> dict[str, float]:
@@ -100,9 +110,61 @@ def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, 
             "bpy": bpy.app.version_string}
 
 
+def level_renders(store: str, cache: str, size: int, target: str, samples: int | None,
+                  **settings: Any) -> dict[int, tuple[np.ndarray, float]]:
+    """Every level of ``store`` in ``target`` (the panel's ``settings`` besides), rendered
+    as it reaches the scene at ``size`` pixels with ``samples`` (None: the default): per
+    level the image and the render's seconds."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable(__package__, default_set=True)
+    scene = bpy.context.scene
+    scene.haarvol.target = target
+    for name, value in settings.items():
+        setattr(scene.haarvol, name, value)
+    assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", cache_dir=cache, new_object=True) == {"FINISHED"}
+    root = bpy.context.view_layer.objects.active
+    headless.setup_render(scene, size=size, samples=samples)
+    headless.frame_camera(scene, root)
+    images: dict[int, tuple[np.ndarray, float]] = {}
+
+    def render(level: int) -> None:
+        t0 = time.perf_counter()
+        image = headless.render(scene, os.path.join(cache, f"{target}-{level}.png"), only=root)
+        images[level] = image, time.perf_counter() - t0
+
+    render(int(root["haarvol_level"]))
+    run = headless.stream(root, session.Goal(GoalKind.LEVEL, 0), on_level=render)
+    assert run.state is session.SessionState.DONE, (run.state, run.error)
+    return images
+
+
+def quality(store: str, cache: str, size: int) -> dict[str, Any]:
+    """Per level: the plane stacks' image error (PSNR, SSIM) against the volume target at
+    :data:`REFERENCE_SAMPLES` samples (Cycles' ray march through the level's grid, no
+    planes in it), with and without jitter, at the default and at a few planes per stack,
+    and render seconds of each. Same camera, transfer function and level data throughout."""
+    reference = level_renders(store, cache, size, "VOLUME", REFERENCE_SAMPLES)
+    rows = []
+    for planes in (0, 32):
+        for jitter in (False, True):
+            for samples in ((None, 16) if jitter else (None,)):
+                images = level_renders(store, cache, size, "PLANES", samples, planes=planes, jitter=jitter)
+                for level, (image, seconds) in images.items():
+                    opaque = np.ones(image.shape[:2])     # image_error composites RGBA over black
+                    error = image_error(np.dstack([reference[level][0], opaque]), np.dstack([image, opaque]))
+                    rows.append({"level": level, "planes": planes, "jitter": jitter,
+                                 "samples": samples or headless.SAMPLES["PLANES"], "psnr": error.psnr,
+                                 "ssim": error.ssim, "seconds": seconds})
+    return {"size": size, "reference_samples": REFERENCE_SAMPLES, "rows": rows, "bpy": bpy.app.version_string}
+
+
 if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "quality":
+        print(json.dumps(quality(sys.argv[2], sys.argv[3], int(sys.argv[4]))), flush=True)
+        os._exit(0)
     if len(sys.argv) != 5:
-        sys.exit(f"usage: python -m {__package__}.bench STORE TARGET CACHE RENDER_SIZE")
+        sys.exit(f"usage: python -m {__package__}.bench STORE TARGET CACHE RENDER_SIZE\n"
+                 f"       python -m {__package__}.bench quality STORE CACHE RENDER_SIZE")
     store, target, cache, size = sys.argv[1:5]
     print(json.dumps(measure(store, target, cache, int(size))), flush=True)
     os._exit(0)   # bpy's own teardown is slow and may print; the result is out

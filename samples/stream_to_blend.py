@@ -19,7 +19,7 @@ once into the cache folder first). It drives the HaarVol add-on's own streaming 
     --strip strip.png             with --all-levels: the renders side by side, coarsest left
 
 and ``--preset auto|mri|ct``, ``--size PIXELS`` (512), ``--samples N`` (8 volume, 4 planes), ``--planes N``,
-``--stacks three|one``, ``--axis z|y|x``, ``--cache DIR``, ``--azimuth``/``--elevation``
+``--jitter``, ``--stacks three|one``, ``--axis z|y|x``, ``--cache DIR``, ``--azimuth``/``--elevation``
 (degrees, as ``haarvol render``). Prints one line per level: time, bytes fetched, and
 the time split into fetch, reconstruct, export and Blender load; a render prints Cycles'
 progress about once a second.
@@ -61,6 +61,9 @@ def parse(argv: list[str]) -> argparse.Namespace:
                              "a level-0 render of the bundled sample at 512 pixels then takes 19-24 s on two CPU "
                              "cores)")
     parser.add_argument("--planes", type=int, default=0, help="planes per stack (0: one per slice)")
+    parser.add_argument("--jitter", action="store_true",
+                        help="plane stacks: each sample at a random depth in its plane's slab (bands of few planes "
+                             "become noise; about twice the render time)")
     parser.add_argument("--stacks", choices=("three", "one"), default="three")
     parser.add_argument("--axis", choices=("z", "y", "x"), default="z")
     parser.add_argument("--cache", default=None, help="cache folder (default: beside --save, else temporary)")
@@ -138,11 +141,11 @@ def main(argv: list[str] | None = None) -> int:
     settings = scene.haarvol
     settings.preset = args.preset.upper()
     settings.planes = args.planes
+    settings.jitter = args.jitter
     settings.stacks = args.stacks.upper()
     settings.axis = args.axis.upper()
     targets = ["volume", "planes"] if args.target == "both" else [args.target]
     goal_level = 0 if args.level is None else args.level
-    headless.setup_render(scene, size=args.size, samples=args.samples)
     roots = {}
     status = 0
     for n, target in enumerate(targets):
@@ -164,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{target}: {root.name}, {props.get(root, 'levels')} levels, preview in the scene after "
               f"{time.perf_counter() - began:.2f} s")
 
+    headless.setup_render(scene, size=args.size, samples=args.samples)   # after the roots: their targets' samples
     strips: dict[str, list] = {}
 
     def render_level(target: str, level: int) -> None:
@@ -180,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         image = headless.render(scene, os.path.abspath(path), only=roots[target])
         strips.setdefault(target, []).append(image)
-        print(f"  rendered {path} ({time.perf_counter() - t0:.1f} s, mean {image.mean():.3f})")
+        print(f"  rendered {path} ({time.perf_counter() - t0:.1f} s, {scene.cycles.samples} samples, "
+              f"mean {image.mean():.3f})")
 
     for target, root in roots.items():
         levels = int(props.get(root, "levels"))

@@ -9,10 +9,12 @@ most :data:`PAGE_SIDE` pixels a side whatever the level's size; its material; pe
 a mesh), and then swapped in at once: the stacks' objects get the new
 meshes, the materials the new images, and the old ones go (the old and new level are
 both in memory for that while). The images hold the raw
-values (float, Non-Color); the material applies the transfer function: the colour
-ramp's opacity per voxel, corrected for the plane spacing
-(``1 - (1 - alpha) ** (step / unit)``), mixes a Transparent BSDF with an Emission of the
-ramp's colour: the over operator of the thesis' compositing.
+values (float, Non-Color): the plane in R, its neighbours in G and B, so that with the
+Jitter setting each render sample is read at a random depth within the plane's slab
+(:func:`material`: the bands of a few planes become noise that converges); the
+material applies the transfer function: the colour ramp's opacity per voxel, corrected
+for the plane spacing (``1 - (1 - alpha) ** (step / unit)``), mixes a Transparent BSDF
+with an Emission of the ramp's colour: the over operator of the thesis' compositing.
 
 With three stacks (one per axis), the one facing the view most is shown and the others
 hidden (:func:`set_facing`, from the active 3D view or the scene camera), as the thesis
@@ -35,7 +37,7 @@ from typing import Any
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, IntProperty
+from bpy.props import BoolProperty, EnumProperty, IntProperty
 
 from haarvol.scene.limits import (
     MAX_PLANES,
@@ -109,55 +111,191 @@ class Pending:
 
 
 def material(root: Any, group: Any, axis: int, page: int) -> tuple[Any, bool]:
-    """The material of a stack's page (made if missing: then True), running the transfer
-    function ``group``; its image and exponent are set by :func:`show_page`."""
+    """The material of a stack's page (made if missing or of the other kind than the root's
+    Jitter setting asks for: then True), running the transfer function ``group``; its
+    image, exponent and tile constants are set by :func:`show_page`.
+
+    With jitter each shading sample moves along its ray by a random depth offset within
+    the plane's slab, ``s * step`` with ``s`` uniform in [-0.5, 0.5) (white noise of the
+    window coordinate: new for every Cycles and EEVEE sample, so a render converges to the
+    slabs' average rather than showing the planes): the texture is read where the ray is
+    at that depth (the tile coordinate shifted by ``s * step`` times the ray's lateral
+    over its depth direction, clamped to the tile) and the plane's value mixed with the
+    next plane's (G) or the previous one's (B) by ``|s|``, as the moderngl renderer's
+    jitter does. The opacity correction is that of the plane spacing either way."""
+    jitter = bool(props.setting(root, "jitter", False))
     name = f"HaarVol Planes.{root.name}.{AXIS_NAMES[axis]}.p{page:02d}"
     mat = bpy.data.materials.get(name)
-    made = mat is None or mat.node_tree is None or "Exponent" not in mat.node_tree.nodes
+    made = (mat is None or mat.node_tree is None or "Exponent" not in mat.node_tree.nodes
+            or ("Jitter" in mat.node_tree.nodes) != jitter)
     if made:
         mat = new_material(name)
-        nodes, links = mat.node_tree.nodes, mat.node_tree.links
-        out = nodes.new("ShaderNodeOutputMaterial")
-        out.location = (900, 0)
-        tex = named_node(nodes, "ShaderNodeTexImage", "Slices", (-700, 0))
-        tex.interpolation = "Cubic"   # linear steps showed as terraces at coarse levels
-        tex.extension = "EXTEND"
-        split = nodes.new("ShaderNodeSeparateColor")
-        split.location = (-450, 0)
-        transfer = tf_node(nodes, group, (-250, 0))
-        exponent_node = named_node(nodes, "ShaderNodeValue", "Exponent", (-50, -250))
-        clear = math_node(nodes, "SUBTRACT", 1.0, location=(0, -50))          # 1 - alpha
-        power = math_node(nodes, "POWER", location=(200, -50))                # (1 - alpha) ** (step / unit)
-        opacity = math_node(nodes, "SUBTRACT", 1.0, location=(400, -50))      # the plane's opacity
-        opacity.name = opacity.label = "Plane opacity"
-        transparent = nodes.new("ShaderNodeBsdfTransparent")
-        transparent.location = (400, 150)
-        emission = nodes.new("ShaderNodeEmission")
-        emission.inputs["Strength"].default_value = 1.0
-        emission.location = (400, 300)
-        mix = nodes.new("ShaderNodeMixShader")
-        mix.location = (650, 100)
-        links.new(tex.outputs["Color"], split.inputs["Color"])
-        links.new(split.outputs["Red"], transfer.inputs["Value"])
-        links.new(transfer.outputs["Alpha"], clear.inputs[1])
-        links.new(clear.outputs[0], power.inputs[0])
-        links.new(exponent_node.outputs[0], power.inputs[1])
-        links.new(power.outputs[0], opacity.inputs[1])
-        links.new(opacity.outputs[0], mix.inputs["Fac"])
-        links.new(transparent.outputs[0], mix.inputs[1])
-        links.new(transfer.outputs["Color"], emission.inputs["Color"])
-        links.new(emission.outputs[0], mix.inputs[2])
-        links.new(mix.outputs[0], out.inputs["Surface"])
+        build_material(mat.node_tree, group, axis, jitter)
         if hasattr(mat, "surface_render_method"):
             mat.surface_render_method = "DITHERED"   # EEVEE: order-independent, right for a stack
         mat.use_backface_culling = False
     return mat, made
 
 
-def show_page(mat: Any, image: Any, exponent: float) -> None:
-    """Point a page's material at its image and the stack's plane spacing."""
-    mat.node_tree.nodes["Slices"].image = image
-    mat.node_tree.nodes["Exponent"].outputs[0].default_value = exponent
+def build_material(tree: Any, group: Any, axis: int, jitter: bool) -> None:
+    """The node tree of :func:`material`: the slices' texture, with ``jitter`` read at a
+    random depth (:func:`jitter_nodes`), classified and composited."""
+    nodes, links = tree.nodes, tree.links
+    tex = named_node(nodes, "ShaderNodeTexImage", "Slices", (700, -150))
+    tex.interpolation = "Cubic"   # linear steps showed as terraces at coarse levels
+    tex.extension = "EXTEND"
+    split = nodes.new("ShaderNodeSeparateColor")
+    split.location = (950, -150)
+    links.new(tex.outputs["Color"], split.inputs["Color"])
+    value = jitter_nodes(tree, axis, tex, split) if jitter else split.outputs["Red"]
+    # classification and the over operator, opacity corrected for the plane spacing
+    transfer = tf_node(nodes, group, (1550, -150))
+    links.new(value, transfer.inputs["Value"])
+    clear = math_node(nodes, "SUBTRACT", 1.0, location=(1750, -300))         # 1 - alpha
+    links.new(transfer.outputs["Alpha"], clear.inputs[1])
+    power = math_node(nodes, "POWER", location=(1950, -300))                 # (1 - alpha) ** (step / unit)
+    links.new(clear.outputs[0], power.inputs[0])
+    links.new(named_node(nodes, "ShaderNodeValue", "Exponent", (1750, -450)).outputs[0], power.inputs[1])
+    opacity = math_node(nodes, "SUBTRACT", 1.0, location=(2150, -300))       # the plane's opacity
+    opacity.name = opacity.label = "Plane opacity"
+    links.new(power.outputs[0], opacity.inputs[1])
+    transparent = nodes.new("ShaderNodeBsdfTransparent")
+    transparent.location = (2150, -100)
+    emission = nodes.new("ShaderNodeEmission")
+    emission.inputs["Strength"].default_value = 1.0
+    emission.location = (2150, 100)
+    links.new(transfer.outputs["Color"], emission.inputs["Color"])
+    mix = nodes.new("ShaderNodeMixShader")
+    mix.location = (2350, 0)
+    links.new(opacity.outputs[0], mix.inputs["Fac"])
+    links.new(transparent.outputs[0], mix.inputs[1])
+    links.new(emission.outputs[0], mix.inputs[2])
+    out = nodes.new("ShaderNodeOutputMaterial")
+    out.location = (2550, 0)
+    links.new(mix.outputs[0], out.inputs["Surface"])
+
+
+def jitter_nodes(tree: Any, axis: int, tex: Any, split: Any) -> Any:
+    """The nodes that make ``tex`` read at the sample's jittered depth (see :func:`material`;
+    the constants ``Jitter`` (the offset's scale, 1: a whole slab), ``Step``, ``UV per unit``,
+    ``Tiles per UV``, ``UV per tile``, ``Tile lo`` and ``Tile span`` are set by
+    :func:`show_page`); returns the socket of the value at that depth."""
+    nodes, links = tree.nodes, tree.links
+    ia, iu, iv = 2 - axis, *(2 - a for a in {0: (2, 1), 1: (2, 0), 2: (1, 0)}[axis])   # xyz indices
+
+    def vector(operation: str, name: str | None, location: tuple[float, float]) -> Any:
+        node = nodes.new("ShaderNodeVectorMath") if name is None else named_node(nodes, "ShaderNodeVectorMath",
+                                                                                  name, location)
+        node.operation = operation
+        node.location = location
+        return node
+
+    # s: the sample's depth offset in plane spacings, in [-0.5, 0.5), times Jitter
+    coords = nodes.new("ShaderNodeTexCoord")
+    coords.location = (-1900, 300)
+    noise = nodes.new("ShaderNodeTexWhiteNoise")
+    noise.noise_dimensions = "2D"
+    noise.location = (-1700, 300)
+    links.new(coords.outputs["Window"], noise.inputs["Vector"])
+    centred = math_node(nodes, "SUBTRACT", b=0.5, location=(-1500, 300))
+    links.new(noise.outputs["Value"], centred.inputs[0])
+    offset = math_node(nodes, "MULTIPLY", location=(-1300, 300))
+    links.new(centred.outputs[0], offset.inputs[0])
+    scale = named_node(nodes, "ShaderNodeValue", "Jitter", (-1500, 150))
+    scale.outputs[0].default_value = 1.0
+    links.new(scale.outputs[0], offset.inputs[1])
+    # the ray's lateral shift over a depth of s * step (object space is the frame):
+    # incoming * (s * step / incoming[axis]), whose sign cancels
+    geometry = nodes.new("ShaderNodeNewGeometry")
+    geometry.location = (-1900, 0)
+    to_object = nodes.new("ShaderNodeVectorTransform")
+    to_object.vector_type, to_object.convert_from, to_object.convert_to = "VECTOR", "WORLD", "OBJECT"
+    to_object.location = (-1700, 0)
+    links.new(geometry.outputs["Incoming"], to_object.inputs["Vector"])
+    incoming = nodes.new("ShaderNodeSeparateXYZ")
+    incoming.location = (-1500, 0)
+    links.new(to_object.outputs["Vector"], incoming.inputs["Vector"])
+    depth = math_node(nodes, "MULTIPLY", location=(-1300, 100))
+    links.new(offset.outputs[0], depth.inputs[0])
+    links.new(named_node(nodes, "ShaderNodeValue", "Step", (-1500, -150)).outputs[0], depth.inputs[1])
+    along = math_node(nodes, "DIVIDE", location=(-1100, 50))           # Blender's DIVIDE gives 0 over 0
+    links.new(depth.outputs[0], along.inputs[0])
+    links.new(incoming.outputs["XYZ"[ia]], along.inputs[1])
+    shift = vector("SCALE", None, (-900, 0))
+    links.new(to_object.outputs["Vector"], shift.inputs[0])
+    links.new(along.outputs[0], shift.inputs["Scale"])
+    lateral = nodes.new("ShaderNodeSeparateXYZ")
+    lateral.location = (-700, 0)
+    links.new(shift.outputs["Vector"], lateral.inputs["Vector"])
+    shift_uv = nodes.new("ShaderNodeCombineXYZ")
+    shift_uv.location = (-500, 0)
+    links.new(lateral.outputs["XYZ"[iu]], shift_uv.inputs["X"])
+    links.new(lateral.outputs["XYZ"[iv]], shift_uv.inputs["Y"])
+    scaled = vector("MULTIPLY", "UV per unit", (-300, 0))             # frame units -> page UV
+    links.new(shift_uv.outputs["Vector"], scaled.inputs[0])
+    # the shifted coordinate, clamped to the texel centres of the face's own tile
+    uv = nodes.new("ShaderNodeUVMap")
+    uv.uv_map = "UVMap"
+    uv.location = (-500, -300)
+    moved = vector("ADD", None, (-100, -100))
+    links.new(uv.outputs["UV"], moved.inputs[0])
+    links.new(scaled.outputs["Vector"], moved.inputs[1])
+    tile = vector("MULTIPLY", "Tiles per UV", (-300, -400))
+    links.new(uv.outputs["UV"], tile.inputs[0])
+    cell = vector("FLOOR", None, (-100, -400))
+    links.new(tile.outputs["Vector"], cell.inputs[0])
+    origin = vector("MULTIPLY", "UV per tile", (100, -400))
+    links.new(cell.outputs["Vector"], origin.inputs[0])
+    lo = vector("ADD", "Tile lo", (300, -400))
+    links.new(origin.outputs["Vector"], lo.inputs[0])
+    hi = vector("ADD", "Tile span", (500, -450))
+    links.new(lo.outputs["Vector"], hi.inputs[0])
+    above = vector("MAXIMUM", None, (300, -150))
+    links.new(moved.outputs["Vector"], above.inputs[0])
+    links.new(lo.outputs["Vector"], above.inputs[1])
+    inside = vector("MINIMUM", None, (500, -150))
+    links.new(above.outputs["Vector"], inside.inputs[0])
+    links.new(hi.outputs["Vector"], inside.inputs[1])
+    links.new(inside.outputs["Vector"], tex.inputs["Vector"])
+    # between this plane (R) and the next (G, s > 0) or the previous one (B, s < 0), by |s|
+    forward = math_node(nodes, "MAXIMUM", b=0.0, location=(-1100, 300))
+    links.new(offset.outputs[0], forward.inputs[0])
+    backward = math_node(nodes, "MULTIPLY_ADD", b=-1.0, location=(-1100, 450))
+    backward.inputs[2].default_value = 0.0
+    links.new(offset.outputs[0], backward.inputs[0])
+    behind = math_node(nodes, "MAXIMUM", b=0.0, location=(-900, 450))
+    links.new(backward.outputs[0], behind.inputs[0])
+    blended = split.outputs["Red"]
+    for channel, weight in (("Green", forward), ("Blue", behind)):
+        towards = math_node(nodes, "SUBTRACT", location=(1150, -150))
+        links.new(split.outputs[channel], towards.inputs[0])
+        links.new(split.outputs["Red"], towards.inputs[1])
+        mixed = math_node(nodes, "MULTIPLY_ADD", location=(1350, -150))
+        links.new(towards.outputs[0], mixed.inputs[0])
+        links.new(weight.outputs[0], mixed.inputs[1])
+        links.new(blended, mixed.inputs[2])
+        blended = mixed.outputs[0]
+    return blended
+
+
+def show_page(mat: Any, image: Any, page: AtlasPage, layout: StackLayout, exponent: float) -> None:
+    """Point a page's material at its image, the stack's plane spacing and, with jitter,
+    the page's tile layout."""
+    nodes = mat.node_tree.nodes
+    nodes["Slices"].image = image
+    nodes["Exponent"].outputs[0].default_value = exponent
+    if "Jitter" not in nodes:
+        return
+    nodes["Step"].outputs[0].default_value = layout.step
+    pw, ph = page.tile_w + 2, page.tile_h + 2
+    (u0, u1), (v0, v1) = layout.u_range, layout.v_range
+    constants = {"UV per unit": (page.tile_w / page.width / (u1 - u0), page.tile_h / page.height / (v1 - v0)),
+                 "Tiles per UV": (page.width / pw, page.height / ph),
+                 "UV per tile": (pw / page.width, ph / page.height),
+                 "Tile lo": (1.5 / page.width, 1.5 / page.height),           # the first texel's centre
+                 "Tile span": ((page.tile_w - 1) / page.width, (page.tile_h - 1) / page.height)}
+    for name, (u, v) in constants.items():
+        nodes[name].inputs[1].default_value = (u, v, 0.0)
 
 
 def plane_count(root: Any, n: int) -> int | None:
@@ -295,7 +433,7 @@ def commit_stack(root: Any, pending: Pending, axis: int) -> None:
         mesh = stack.mesh
         for p, (image, mat) in enumerate(zip(stack.images, stack.materials)):
             old = bpy.data.images.get(f"{base}.p{p:02d}")
-            show_page(mat, image, exponent)
+            show_page(mat, image, stack.pages[p], stack.layout, exponent)
             if old is not None and old != image:
                 bpy.data.images.remove(old)
             image.name = f"{base}.p{p:02d}"
@@ -388,8 +526,9 @@ def set_facing(root: Any, forward_world: Any = None, axis: int | None = None) ->
 
 def save_images(root: Any, folder: str | None = None) -> list[str]:
     """Write every plane image whose pixels are not on disk yet to the cache (OpenEXR,
-    one float32 channel, ZIP: exact, a tenth of RGBA's size; a new name per level and
-    region) and point the image at that file, so a saved .blend shows the level again."""
+    float32 RGB, ZIP: exact; the plane and its two neighbours, alpha is always 1; a new
+    name per level and region) and point the image at that file, so a saved .blend shows
+    the level again."""
     written: list[str] = []
     folder = folder or level_dir(root)
     os.makedirs(folder, exist_ok=True)
@@ -410,7 +549,7 @@ def save_images(root: Any, folder: str | None = None) -> list[str]:
     try:
         settings = settings_scene.render.image_settings
         settings.file_format = "OPEN_EXR"
-        settings.color_mode = "BW"
+        settings.color_mode = "RGB"
         settings.color_depth = "32"
         settings.exr_codec = "ZIP"
         for image in images:
@@ -451,6 +590,10 @@ class PlanesTarget(Target):
         "planes": IntProperty(name="Planes", default=0, min=0, soft_max=1024,
                               description=f"Planes per stack; 0: one per slice of the level, at least {MIN_PLANES} "
                                           f"(between slices, interpolated) and at most {MAX_PLANES}"),
+        "jitter": BoolProperty(name="Jitter", default=False,
+                               description="Read every render sample at a random depth within its plane's slab: "
+                                           "the bands of a few planes become noise that more samples remove "
+                                           "(about twice the render time)"),
     }
 
     def level_bytes(self, root: Any, block_shape: tuple[int, int, int]) -> int:
@@ -473,6 +616,7 @@ class PlanesTarget(Target):
         if settings.stacks == Stacks.ONE:
             layout.prop(settings, "axis", expand=True)
         layout.prop(settings, "planes")
+        layout.prop(settings, "jitter")
 
     def draw_root(self, layout: Any, root: Any) -> None:
         layout.operator("haarvol.show_facing")

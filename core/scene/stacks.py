@@ -133,17 +133,30 @@ def slice_image(block: NDArray[Any], layout: StackLayout, plane: int) -> NDArray
 
 
 def atlas_pixels(block: ArrayLike, layout: StackLayout, page: AtlasPage) -> NDArray[np.float32]:
-    """The page's pixels, ``(height, width, 4)`` float32 rows bottom-up: each slice's
-    values (unchanged, float32) in R, G and B, alpha 1, tiles padded by their edges."""
+    """The page's pixels, ``(height, width, 4)`` float32 rows bottom-up, tiles padded by
+    their edges: each tile's plane in R, the next plane of the stack in G and the one
+    before in B (the first and last plane stand in for missing neighbours, as a clamped
+    texture does), alpha 1. The neighbours let a material sample between two planes, at a
+    jittered depth. Values unchanged, float32."""
     data = np.asarray(block)
     out = np.zeros((page.height, page.width, 4), np.float32)
     out[..., 3] = 1.0
+    last = len(layout.indices) - 1
+    images: dict[int, NDArray[np.float32]] = {}
+
+    def padded(plane: int) -> NDArray[np.float32]:
+        if plane not in images:
+            image = slice_image(data, layout, plane).astype(np.float32)
+            if image.shape != (page.tile_h, page.tile_w):
+                raise InvalidInputError(f"slice {plane} is {image.shape}, the page expects "
+                                        f"{(page.tile_h, page.tile_w)}")
+            images[plane] = np.pad(image, 1, mode="edge")
+        return images[plane]
+
     for slot, plane in enumerate(page.tiles):
-        image = slice_image(data, layout, plane).astype(np.float32)
-        if image.shape != (page.tile_h, page.tile_w):
-            raise InvalidInputError(f"slice {plane} is {image.shape}, the page expects {(page.tile_h, page.tile_w)}")
-        padded = np.pad(image, 1, mode="edge")
         col, row = slot % page.cols, slot // page.cols
         y0, x0 = row * (page.tile_h + 2), col * (page.tile_w + 2)
-        out[y0:y0 + page.tile_h + 2, x0:x0 + page.tile_w + 2, :3] = padded[..., None]
+        tile = out[y0:y0 + page.tile_h + 2, x0:x0 + page.tile_w + 2]
+        for channel, neighbour in enumerate((plane, min(plane + 1, last), max(plane - 1, 0))):
+            tile[..., channel] = padded(neighbour)
     return out

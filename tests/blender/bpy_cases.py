@@ -1189,6 +1189,58 @@ def case_ui_slices(work: Path, store: str, target: str, page_side: int = 0, canc
     return out
 
 
+
+def case_jitter(work: Path, store: str, flat: str, size: int = 48, samples: int = 4) -> dict:
+    """The plane target with and without its Jitter setting: the jittered materials'
+    constants against the page layout, and renders of ``store`` (a phantom) and of
+    ``flat`` (one value everywhere) with the same camera."""
+    import haarvol
+    from haarvol.scene.stacks import atlas_pages, stack_layout
+
+    out: dict = {"materials": {}, "renders": {}}
+    for source, name in ((store, "phantom"), (flat, "flat")):
+        for jitter in (False, True):
+            m = fresh()
+            m_planes = m["targets.planes"]
+            scene = bpy.context.scene
+            root = load(m, source, "PLANES", jitter=jitter, planes=8, preset="CT")
+            assert bpy.ops.haarvol.refine_to_target(mode="WAIT") == {"FINISHED"}
+            m["headless"].setup_render(scene, size=size, samples=samples)
+            m["headless"].frame_camera(scene, root, azimuth=35.0, elevation=25.0)
+            image = m["headless"].render(scene, str(work / f"{name}-{jitter}.png"))
+            out["renders"][f"{name}-{jitter}"] = image.tolist()
+            if name != "phantom":
+                continue
+            opened = haarvol.open(source)
+            data = opened.read(0)
+            worst, kinds = 0.0, set()
+            for obj in m["targets.objects"].children(root, "planes"):
+                axis = m_planes.AXIS_OF[obj["haarvol_axis"]]
+                layout = stack_layout(axis, data.shape, opened.spacing, 0, planes=8)
+                tile_w, tile_h = data.shape[layout.u_axis], data.shape[layout.v_axis]
+                pages = atlas_pages(len(layout.indices), tile_w, tile_h, m_planes.page_side(tile_w, tile_h))
+                for p, page in enumerate(pages):
+                    nodes = obj.data.materials[p].node_tree.nodes
+                    kinds.add("Jitter" in nodes)
+                    if "Jitter" not in nodes:
+                        continue
+                    # each constant from the layout: UV per frame unit, tiles per UV, a tile's UV, its texel centres
+                    (u0, u1), (v0, v1) = layout.u_range, layout.v_range
+                    want = {"UV per unit": (tile_w / page.width / (u1 - u0), tile_h / page.height / (v1 - v0)),
+                            "Tiles per UV": (page.width / (tile_w + 2), page.height / (tile_h + 2)),
+                            "UV per tile": ((tile_w + 2) / page.width, (tile_h + 2) / page.height),
+                            "Tile lo": (1.5 / page.width, 1.5 / page.height),
+                            "Tile span": ((tile_w - 1) / page.width, (tile_h - 1) / page.height)}
+                    for key, (u, v) in want.items():
+                        got = tuple(nodes[key].inputs[1].default_value)
+                        worst = max(worst, abs(got[0] - u) / u, abs(got[1] - v) / v, abs(got[2]))
+                    worst = max(worst, abs(nodes["Step"].outputs[0].default_value - layout.step) / layout.step,
+                                abs(nodes["Jitter"].outputs[0].default_value - 1.0))
+            out["materials"][str(jitter)] = {"jittered": sorted(kinds), "worst_relative": worst}
+    return out
+
+
+
 def main() -> int:
     case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
     try:
@@ -1206,5 +1258,6 @@ def main() -> int:
 
 if __name__ == "__main__":
     main()
+
 
 

@@ -62,6 +62,17 @@ def test_a_store_to_one_level_with_one_render(tmp_path: Path, aniso) -> None:
     assert "level 1: in the scene" in result.stdout and "level 0:" not in result.stdout
 
 
+def test_a_plane_stack_renders_with_the_plane_targets_samples(tmp_path: Path, aniso, bpy_case) -> None:
+    """Without --samples the render takes the samples of the scene's targets, decided once
+    the roots are there (the script used to set them before: the volume's 8 for planes)."""
+    result = run_script(tmp_path, aniso.url, "--target", "planes", "--level", "1", "--render",
+                        str(tmp_path / "planes.png"), "--size", "16")
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    table = bpy_case("render_defaults", store=aniso.url)["table"]
+    wanted = table["PLANES"]
+    assert table["VOLUME"] != wanted and f"s, {wanted} samples, mean" in result.stdout, result.stdout
+
+
 @pytest.mark.parametrize("arguments,message", [((), "the following arguments are required"),
                                                (("x", "--level", "1", "--all-levels"), "not allowed with")])
 def test_bad_arguments_exit_with_a_message(tmp_path: Path, arguments, message) -> None:

@@ -257,6 +257,27 @@ def test_atlas_pages_fit_and_pixels_keep_orientation() -> None:
         atlas_pages(1, 20000, 10)
 
 
+def test_atlas_pixels_hold_each_planes_neighbours_for_the_jitter() -> None:
+    """G holds the next plane and B the one before (the stack's ends stand in for missing
+    neighbours), across page boundaries, interpolated planes included."""
+    z, y, x = np.mgrid[0:6, 0:5, 0:4]
+    data = (100 * z + 10 * y + x).astype(np.int16)
+    for planes in (None, 16):
+        layout = stack_layout(0, data.shape, (1, 1, 1), 0, planes=planes)
+        n = len(layout.indices)
+        pages = atlas_pages(n, data.shape[2], data.shape[1], max_side=2 * (data.shape[2] + 2))   # two tiles a page
+        assert len(pages) > 1
+        for page in pages:
+            pixels = atlas_pixels(data, layout, page)
+            for slot, plane in enumerate(page.tiles):
+                u0, v0, _, _ = page.uv(slot)
+                col0, row0 = round(u0 * page.width) - 1, round(v0 * page.height) - 1   # with the padding
+                tile = pixels[row0:row0 + page.tile_h + 2, col0:col0 + page.tile_w + 2]
+                for channel, neighbour in ((0, plane), (1, min(plane + 1, n - 1)), (2, max(plane - 1, 0))):
+                    expected = np.pad(slice_image(data, layout, neighbour).astype(np.float32), 1, mode="edge")
+                    assert np.array_equal(tile[..., channel], expected), (planes, plane, channel)
+
+
 @pytest.mark.parametrize("name", ["ct", "mri"])
 def test_ramp_points_reproduce_the_presets_in_32_points(name) -> None:
     table = preset(name).table
