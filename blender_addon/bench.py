@@ -147,7 +147,7 @@ def quality(store: str, cache: str, size: int) -> dict[str, Any]:
     rows = []
     for planes in (0, 32):
         for jitter in (False, True):
-            for samples in ((None, 16) if jitter else (None,)):
+            for samples in (None, 16):
                 images = level_renders(store, cache, size, "PLANES", samples, planes=planes, jitter=jitter)
                 for level, (image, seconds) in images.items():
                     opaque = np.ones(image.shape[:2])     # image_error composites RGBA over black
