@@ -205,10 +205,10 @@ class Session:
                 more = self._unit()
                 self._tell()
                 now = time.perf_counter()
-                # stop when the slice is used up, or when a next unit as long as this one would overrun
-                # it; a commit, whose length is not known ahead, begins a call of its own
+                # stop when the slice is used up, or when the next unit would overrun it; a
+                # commit, whose length is not known ahead, begins a call of its own
                 starts_commit = not self._committing and bool(self._units) and self._units[0].kind is UnitKind.LOAD
-                if not more or starts_commit or (now - began + (now - unit_began) >= seconds
+                if not more or starts_commit or (now - began + self._next_takes(now - unit_began) >= seconds
                                                  and not self._committing):
                     break
         except Exception as exc:  # noqa: BLE001 - every error reaches the user as a message
@@ -216,6 +216,15 @@ class Session:
         self._tell()
         self.slices.append(time.perf_counter() - began)
         return self.running
+
+    def _next_takes(self, last: float) -> float:
+        """Seconds the next piece of work may take: a staging unit's estimate from the units
+        of its name so far (:class:`.units.UnitTimes`), else as long as the last piece."""
+        if self._units and self._units[0].kind is UnitKind.STAGE:
+            estimate = STATE.unit_times.estimate(self._units[0])
+            if estimate is not None:
+                return estimate
+        return last
 
     def _tell(self) -> None:
         """Write the progress to stderr when it moved on: each tenth of an encode, each
@@ -402,6 +411,8 @@ class Session:
         if not unit(self._threads):
             return False
         self._units.pop(0)
+        if unit.kind is UnitKind.STAGE:
+            STATE.unit_times.record(unit)
         if self.tick_work:
             self.tick_work[-1].append((unit.kind.value, unit.work))
         timing = self.timings.setdefault(self._unit_level, LevelTiming(self._unit_level))

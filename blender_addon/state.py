@@ -17,6 +17,8 @@ from haarvol.errors import HaarvolError
 from haarvol.scene.sources import SourceInfo, inspect_source
 from haarvol.stream.refine import HaarStore
 
+from .units import UnitTimes
+
 NOT_INSPECTED = "not inspected yet: press Inspect Source"
 
 
@@ -39,6 +41,7 @@ class AddonState:
         # level files this process wrote that no saved .blend holds: only these are ever
         # deleted when superseded (a file found on disk may be another .blend's)
         self.written: set[str] = set()
+        self.unit_times = UnitTimes()     # what the units took: how many fit a timer call
 
     def store(self, url: str) -> HaarStore:
         """The store at ``url``, opened once (its chunk cache serves every session)."""

@@ -44,7 +44,7 @@ def fresh(enable: bool = True):
     return {name: importlib.import_module(f"{ADDON}.{name}")
             for name in ("session", "state", "props", "operators", "headless", "views", "follow", "targets.objects",
                          "targets.shading", "targets.registry", "targets.base", "targets.volume", "targets.planes",
-                         "vdb_worker")}
+                         "vdb_worker", "units")}
 
 
 def load(m, source: str, target: str = "VOLUME", **settings) -> object:
@@ -1241,6 +1241,61 @@ def case_jitter(work: Path, store: str, flat: str, size: int = 48, samples: int 
 
 
 
+def case_slice_packing(work: Path, store: str, costs: dict, slice_seconds: float) -> dict:
+    """The plane target streamed with ``mode='TIMER'`` on a clock that only the staging
+    units move, each by its fixed cost (``costs``: seconds by function name, as they take
+    in Blender), so that what each timer call ran is known exactly: the calls' lengths on
+    that clock and the names of the units in each."""
+    import functools
+
+    m = fresh()
+    session, units, planes = m["session"], m["units"], m["targets.planes"]
+
+    class Clock:
+        now = 0.0
+
+        def perf_counter(self) -> float:
+            return self.now
+
+    clock = Clock()
+    session.time = units.time = clock
+    session.SLICE_SECONDS = slice_seconds
+    ran: list[str] = []
+
+    def costing(name, fn):
+        @functools.wraps(fn)
+        def run(*args, **kwargs):
+            ran.append(name)
+            clock.now += costs[name]
+            return fn(*args, **kwargs)
+        return run
+
+    for name in costs:
+        setattr(planes, name, costing(name, getattr(planes, name)))
+    ticks: list[dict] = []
+    original_tick = session.Session.tick
+
+    def tick(self, *args, **kwargs):
+        began, first = clock.now, len(ran)
+        more = original_tick(self, *args, **kwargs)
+        ticks.append({"seconds": clock.now - began, "units": ran[first:]})
+        return more
+
+    session.Session.tick = tick
+    scene = bpy.context.scene
+    scene.haarvol.target = "PLANES"
+    assert bpy.ops.haarvol.load_preview(source=store, mode="TIMER") == {"FINISHED"}
+    root = bpy.context.view_layer.objects.active
+    while session.timer_tick() is not None:
+        pass
+    for goal in range(int(root["haarvol_level"]) - 1, -1, -1):
+        scene.haarvol.target_level = goal
+        assert bpy.ops.haarvol.refine_to_target(mode="TIMER") == {"FINISHED"}
+        while session.timer_tick() is not None:
+            pass
+    return {"ticks": [t for t in ticks if t["units"]], "level": int(root["haarvol_level"])}
+
+
 def main() -> int:
     case, work, arguments = sys.argv[1], Path(sys.argv[2]), json.loads(sys.argv[3])
     try:
@@ -1258,6 +1313,7 @@ def main() -> int:
 
 if __name__ == "__main__":
     main()
+
 
 
 
