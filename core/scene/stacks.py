@@ -4,6 +4,7 @@ go, and the texture atlases that hold their slices."""
 from __future__ import annotations
 
 import math
+import mmap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -132,6 +133,16 @@ def slice_image(block: NDArray[Any], layout: StackLayout, plane: int) -> NDArray
     return image
 
 
+def mapped_zeros(shape: tuple[int, ...]) -> NDArray[np.float32]:
+    """float32 zeros in an anonymous memory map of their own, unmapped when the array goes.
+    Pages are freed one by one on Blender's main thread once copied into their images; from
+    malloc's heap, the last free of a level returned the whole heap top to the system in one
+    call (28-72 ms measured for a 512^3 level's 29 pages of a stack), a map only its own
+    pages (about a millisecond for 10 MB)."""
+    count = math.prod(shape)
+    return np.frombuffer(mmap.mmap(-1, max(4 * count, 1)), np.float32, count).reshape(shape)
+
+
 def atlas_pixels(block: ArrayLike, layout: StackLayout, page: AtlasPage) -> NDArray[np.float32]:
     """The page's pixels, ``(height, width, 4)`` float32 rows bottom-up, tiles padded by
     their edges: each tile's plane in R, the next plane of the stack in G and the one
@@ -139,7 +150,7 @@ def atlas_pixels(block: ArrayLike, layout: StackLayout, page: AtlasPage) -> NDAr
     texture does), alpha 1. The neighbours let a material sample between two planes, at a
     jittered depth. Values unchanged, float32."""
     data = np.asarray(block)
-    out = np.zeros((page.height, page.width, 4), np.float32)
+    out = mapped_zeros((page.height, page.width, 4))
     out[..., 3] = 1.0
     last = len(layout.indices) - 1
     images: dict[int, NDArray[np.float32]] = {}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import mmap
 import os
 import subprocess
 import sys
@@ -276,6 +277,22 @@ def test_atlas_pixels_hold_each_planes_neighbours_for_the_jitter() -> None:
                 for channel, neighbour in ((0, plane), (1, min(plane + 1, n - 1)), (2, max(plane - 1, 0))):
                     expected = np.pad(slice_image(data, layout, neighbour).astype(np.float32), 1, mode="edge")
                     assert np.array_equal(tile[..., channel], expected), (planes, plane, channel)
+
+
+def test_atlas_pages_are_zeros_in_memory_maps_of_their_own() -> None:
+    """Each page's pixels own an anonymous map (freeing one on Blender's main thread unmaps
+    only it, never a heap's top), are zero where no tile lies and writable."""
+    pixels = atlas_pixels(np.ones((3, 5, 4), np.int16), stack_layout(0, (3, 5, 4), (1, 1, 1), 0),
+                          atlas_pages(3, 4, 5, max_side=20)[0])
+    base = pixels
+    while isinstance(base, np.ndarray) and base.base is not None:
+        base = base.base
+    owner = base.obj if isinstance(base, memoryview) else base
+    assert isinstance(owner, mmap.mmap) and len(owner) == pixels.nbytes
+    assert pixels.flags.writeable and pixels.flags.c_contiguous
+    covered = pixels[..., 0] == 1.0
+    assert 0 < covered.sum() < covered.size                        # padding and tiles, the rest empty
+    assert np.all(pixels[~covered][:, :3] == 0.0) and np.all(pixels[..., 3] == 1.0)
 
 
 @pytest.mark.parametrize("name", ["ct", "mri"])
