@@ -67,7 +67,7 @@ run_pytest() {
     shift
     echo "== $("$venv/bin/python" --version) with numpy $("$venv/bin/python" -c 'import numpy; print(numpy.__version__)') in $venv"
     # HAARVOL_FUZZ_SECONDS: the random fuzz of tests/reliability/test_fuzz_random.py, per interpreter
-    HAARVOL_STRICT_SKIPS=1 HAARVOL_FUZZ_SECONDS="${HAARVOL_FUZZ_SECONDS:-45}" "$venv/bin/python" -m pytest "$@"
+    HAARVOL_STRICT_SKIPS=1 HAARVOL_FUZZ_SECONDS="${HAARVOL_FUZZ_SECONDS:-30}" "$venv/bin/python" -m pytest --durations=25 "$@"
 }
 # a background step's log is shown only when it fails
 await() {

@@ -12,7 +12,7 @@ anything else (another exception, a hang, a death, an allocation past the cap) f
 test, and the input is saved as ``corpus/TARGET/HASH``, which test_fuzz.py's
 ``test_corpus_replays`` then replays for ever.
 
-Time: ``HAARVOL_FUZZ_SECONDS`` (tests/run.sh sets 60 per interpreter in CI; 20 when unset,
+Time: ``HAARVOL_FUZZ_SECONDS`` (tests/run.sh sets 30 per interpreter in CI; 20 when unset,
 for local runs). ``HAARVOL_FUZZ_SEED`` replays a run (the seed is printed).
 """
 
