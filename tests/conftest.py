@@ -1,13 +1,15 @@
 """Suite-wide policy: with HAARVOL_STRICT_SKIPS=1 (set by tests/run.sh, hence CI) a
 skip is a failure unless the test is marked ``gpu``; every other dependency is
 installed by the test command, so any other skip means a test silently did not run.
-Also the runner of memory-measuring scripts in a fresh process (:func:`fresh_process`)
-and the editor of a store's root metadata (:func:`edit_root`)."""
+Also the runner of memory-measuring scripts in a fresh process (:func:`fresh_process`),
+the editor of a store's root metadata (:func:`edit_root`), and Ctrl-C as a terminal
+gives it (:func:`pytest_configure`)."""
 
 from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
@@ -15,6 +17,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """SIGINT handled, not ignored, so that the children the tests press Ctrl-C on (``haarvol
+    serve``, ``haarvol encode``) get it: a suite started in the background by a shell without
+    job control (``./.ci/run &`` in a script) inherits SIGINT ignored, and so would they."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 # defined for every script fresh_process runs: the peak resident set so far (KiB) and
 # VmHWM, the peak of this process's own address space, as a cross-check
