@@ -41,15 +41,21 @@ def slice_kinds(runs: list[Any]) -> dict[str, float]:
     return longest
 
 
+def fresh_scene(target: str) -> Any:
+    """Factory settings, the add-on enabled, ``target`` chosen in the panel: the scene."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    addon_utils.enable(__package__, default_set=True)
+    scene = bpy.context.scene
+    scene.haarvol.target = target
+    return scene
+
+
 def measure(store: str, target: str, cache: str, render_size: int) -> dict[str, Any]:
     """One Load Preview, then Refine to Target one level at a time down to 0, inside this
     (bpy) process; the add-on's timer callback is called back to back, as Blender's event
     loop would; after each level, a Cycles render of it with the headless defaults but
     ``render_size`` pixels (render time is left out of the "in the scene at" times)."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    addon_utils.enable(__package__, default_set=True)
-    scene = bpy.context.scene
-    scene.haarvol.target = target
+    scene = fresh_scene(target)
     began = time.perf_counter()
     slices = []
     rendering = {"total": 0.0}
@@ -115,10 +121,7 @@ def level_renders(store: str, cache: str, size: int, target: str, samples: int |
     """Every level of ``store`` in ``target`` (the panel's ``settings`` besides), rendered
     as it reaches the scene at ``size`` pixels with ``samples`` (None: the default): per
     level the image and the render's seconds."""
-    bpy.ops.wm.read_factory_settings(use_empty=True)
-    addon_utils.enable(__package__, default_set=True)
-    scene = bpy.context.scene
-    scene.haarvol.target = target
+    scene = fresh_scene(target)
     for name, value in settings.items():
         setattr(scene.haarvol, name, value)
     assert bpy.ops.haarvol.load_preview(source=store, mode="WAIT", cache_dir=cache, new_object=True) == {"FINISHED"}

@@ -26,6 +26,7 @@ def pytest_configure(config: pytest.Config) -> None:
     if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
         signal.signal(signal.SIGINT, signal.default_int_handler)
 
+
 # defined for every script fresh_process runs: the peak resident set so far (KiB) and
 # VmHWM, the peak of this process's own address space, as a cross-check
 _PEAK_HELPERS = textwrap.dedent(
